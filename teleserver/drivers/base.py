@@ -1,0 +1,114 @@
+"""The robot driver contract: every backend (MuJoCo simulation, the real xArm7 + Inspire hand) implements it.
+
+In the spirit of LeRobot's `Robot`: connect / disconnect (context manager), `send_target` returns what was actually
+applied, `read_state` and `read_cameras` return typed, timestamped values. The 13-vector order is
+`teleserver.robot.robot.JOINT_NAMES`: 7 arm joints, then thumb yaw, thumb pitch, index, middle, ring, pinky [rad].
+Methods are thread-safe and never block for long: the server calls them from worker threads, not its event loop.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from teleserver.robot.robot import FINGERS, HAND_JOINT_NAMES, JOINT_NAMES
+
+
+class DriverError(RuntimeError):
+    """The backend failed (not connected, connection lost, hardware fault)."""
+
+
+class TargetError(ValueError):
+    """A joint target was rejected (wrong shape, non-finite, or out of range in strict mode); nothing was sent."""
+
+
+@dataclass(frozen=True)
+class Pose:
+    position: np.ndarray  # (3,) m, world frame
+    quaternion: np.ndarray  # (4,) w, x, y, z
+
+
+@dataclass(frozen=True)
+class AppliedTarget:
+    """What the driver actually commanded after validation."""
+
+    q: np.ndarray  # (13,) rad
+    clamped: np.ndarray  # (13,) bool: entries moved into the joint limits
+    timestamp_ns: int
+
+    @property
+    def was_clamped(self) -> bool:
+        return bool(self.clamped.any())
+
+    def clamped_joints(self) -> list[str]:
+        return [n for n, c in zip(JOINT_NAMES, self.clamped) if c]
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """One feedback sample.
+
+    fingertip_forces are what the haptics and the policy use: the hand's motor values through the hand's
+    calibration profile, on every backend. contact_forces is the simulator's ground truth (None on hardware).
+    """
+
+    timestamp_ns: int  # wall clock (time.time_ns) in real time; simulation time in lockstep
+    q: np.ndarray  # (13,) rad
+    dq: np.ndarray  # (13,) rad/s
+    motor_values: np.ndarray  # (6,) hand FORCE_ACT readings, HAND_JOINT_NAMES order (not register order)
+    fingertip_forces: np.ndarray  # (5,) N, FINGERS order, >= 0
+    contact_forces: np.ndarray | None = None  # (5,) N, simulation only
+    objects: dict[str, Pose] = field(default_factory=dict)  # simulation ground truth (block, basket)
+    sim_time: float | None = None  # s, simulation only
+
+    def __post_init__(self) -> None:
+        for name, shape in (("q", (len(JOINT_NAMES),)), ("dq", (len(JOINT_NAMES),)),
+                            ("motor_values", (len(HAND_JOINT_NAMES),)), ("fingertip_forces", (len(FINGERS),))):
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"RobotState.{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    camera: str
+    timestamp_ns: int  # when the scene was captured (same clock as RobotState.timestamp_ns)
+    rgb: np.ndarray  # (H, W, 3) uint8
+
+
+class RobotDriver(ABC):
+    joint_names: tuple[str, ...] = JOINT_NAMES
+
+    @property
+    @abstractmethod
+    def camera_names(self) -> tuple[str, ...]: ...
+
+    @property
+    @abstractmethod
+    def is_connected(self) -> bool: ...
+
+    @abstractmethod
+    def connect(self) -> None: ...
+
+    @abstractmethod
+    def disconnect(self) -> None: ...
+
+    @abstractmethod
+    def send_target(self, q: np.ndarray) -> AppliedTarget:
+        """Command a 13-joint position target [rad]. Raises TargetError and applies nothing on bad input."""
+
+    @abstractmethod
+    def read_state(self) -> RobotState: ...
+
+    @abstractmethod
+    def read_cameras(self) -> dict[str, CameraFrame]:
+        """Newest frame of each camera (may be empty right after connect)."""
+
+    def __enter__(self) -> "RobotDriver":
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.disconnect()

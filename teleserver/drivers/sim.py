@@ -1,0 +1,255 @@
+"""The MuJoCo simulation driver.
+
+Two modes:
+- "realtime": physics runs at the scene's timestep (500 Hz by default) paced to the wall clock on its own thread;
+  cameras render on a second thread at `camera_rate_hz` from a copy of the newest state. `send_target`,
+  `read_state` and `read_cameras` only swap references under a lock: safe and cheap from any thread.
+- "lockstep": nothing runs on its own; `step()` advances time deterministically from the seed, as fast as the
+  machine allows, and `read_cameras()` renders on the caller's thread. For data generation and evaluation.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from teleserver.drivers.base import AppliedTarget, CameraFrame, DriverError, RobotDriver, RobotState
+from teleserver.drivers.target import OutOfRange, validate_target
+from teleserver.haptics.calibration import ForceProfile, load_profile
+from teleserver.robot import inspire_hand
+from teleserver.robot.robot import joint_limits
+from teleserver.sim.physics import MujocoSim, motor_values_from_sim
+from teleserver.sim.render import CameraRig
+from teleserver.sim.scene import CAMERAS, SceneConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SimDriverConfig:
+    mode: Literal["realtime", "lockstep"] = "realtime"
+    seed: int = 0
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    cameras: tuple[str, ...] = CAMERAS  # () disables rendering
+    camera_rate_hz: float = 30.0  # realtime mode
+    calibration: str = "sim_inspire"  # profile name or path: motor value -> N
+    out_of_range: OutOfRange = "clamp"
+    hand_speed: float = 1.0  # like SPEED_SET / 1000
+    max_catch_up_s: float = 0.05  # realtime: never simulate more than this in one burst after a stall
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("realtime", "lockstep"):
+            raise ValueError(f"mode must be 'realtime' or 'lockstep', got {self.mode!r}")
+        unknown = [c for c in self.cameras if c not in CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown cameras {unknown}; available: {list(CAMERAS)}")
+        if self.camera_rate_hz <= 0:
+            raise ValueError("camera_rate_hz must be > 0")
+
+
+@dataclass
+class SimStats:
+    steps: int = 0
+    targets: int = 0
+    clamped_targets: int = 0
+    rejected_targets: int = 0
+    frames: int = 0
+    late_bursts: int = 0  # realtime: times the physics thread fell more than max_catch_up_s behind
+    dropped_sim_time_s: float = 0.0  # realtime: simulated time skipped to resynchronise after stalls
+
+
+class SimDriver(RobotDriver):
+    def __init__(self, config: SimDriverConfig | None = None) -> None:
+        self.config = config or SimDriverConfig()
+        self.profile: ForceProfile = load_profile(self.config.calibration)
+        self._limits = joint_limits()
+        self._sim: MujocoSim | None = None
+        self._lock = threading.Lock()
+        self._state: RobotState | None = None
+        self._frames: dict[str, CameraFrame] = {}
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._rig: CameraRig | None = None  # lockstep: lives on the caller's thread
+        self._thread_error: BaseException | None = None
+        self.stats = SimStats()
+
+    # -- RobotDriver ------------------------------------------------------------------------------------------
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return self.config.cameras
+
+    @property
+    def is_connected(self) -> bool:
+        return self._sim is not None
+
+    @property
+    def sim(self) -> MujocoSim:
+        """The physics (lockstep mode, or tests). Do not touch it from another thread in realtime mode."""
+        if self._sim is None:
+            raise DriverError("simulation driver is not connected")
+        return self._sim
+
+    def connect(self) -> None:
+        if self._sim is not None:
+            return
+        cfg = self.config
+        self._sim = MujocoSim(cfg.scene, cfg.seed, cfg.hand_speed)
+        self._state = self._snapshot(self._sim)
+        if cfg.mode == "realtime":
+            self._stop.clear()
+            self._threads = [threading.Thread(target=self._physics_loop, name="sim-physics", daemon=True)]
+            if cfg.cameras:
+                self._threads.append(threading.Thread(target=self._camera_loop, name="sim-cameras", daemon=True))
+            for t in self._threads:
+                t.start()
+
+    def disconnect(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self._threads = []
+        if self._rig is not None:
+            self._rig.close()
+            self._rig = None
+        self._sim = None
+
+    def send_target(self, q: np.ndarray) -> AppliedTarget:
+        self._check()
+        try:
+            target, clamped = validate_target(q, self._limits, self.config.out_of_range)
+        except Exception:
+            self.stats.rejected_targets += 1
+            raise
+        with self._lock:
+            self.sim.set_target(target)
+            self.stats.targets += 1
+            if clamped.any():
+                self.stats.clamped_targets += 1
+        return AppliedTarget(target, clamped, self._now_ns())
+
+    def read_state(self) -> RobotState:
+        self._check()
+        if self.config.mode == "lockstep":
+            return self._snapshot(self.sim)
+        with self._lock:
+            assert self._state is not None
+            return self._state
+
+    def read_cameras(self) -> dict[str, CameraFrame]:
+        self._check()
+        if self.config.mode == "realtime":
+            with self._lock:
+                return dict(self._frames)
+        if not self.config.cameras:
+            return {}
+        if self._rig is None:
+            s = self.config.scene
+            self._rig = CameraRig(self.sim.model, s.camera_height, s.camera_width, self.config.cameras)
+        ts = self._now_ns()
+        frames = {c: CameraFrame(c, ts, rgb) for c, rgb in self._rig.render_all(self.sim.data).items()}
+        self.stats.frames += len(frames)
+        return frames
+
+    # -- lockstep ---------------------------------------------------------------------------------------------
+    def step(self, seconds: float | None = None, steps: int | None = None) -> None:
+        """Lockstep only: advance by `seconds` of simulated time (rounded to whole steps) or `steps` steps."""
+        if self.config.mode != "lockstep":
+            raise DriverError("step() is for lockstep mode; realtime mode steps on its own thread")
+        if (seconds is None) == (steps is None):
+            raise ValueError("give exactly one of seconds, steps")
+        n = steps if steps is not None else int(round(seconds / self.sim.timestep))
+        self.sim.step(n)
+        self.stats.steps += n
+
+    # -- internals --------------------------------------------------------------------------------------------
+    def _check(self) -> None:
+        if self._thread_error is not None:
+            raise DriverError(f"simulation thread failed: {self._thread_error!r}") from self._thread_error
+        if self._sim is None:
+            raise DriverError("simulation driver is not connected (use connect() or a with block)")
+
+    def _now_ns(self) -> int:
+        if self.config.mode == "lockstep" and self._sim is not None:
+            return int(round(self._sim.time * 1e9))
+        return time.time_ns()
+
+    def _snapshot(self, sim: MujocoSim) -> RobotState:
+        motor = motor_values_from_sim(sim, self.profile)
+        return RobotState(
+            timestamp_ns=self._now_ns(),
+            q=sim.joint_positions(),
+            dq=sim.joint_velocities(),
+            motor_values=motor,
+            fingertip_forces=self.profile.to_newtons(motor[list(inspire_hand.FORCE_DOF)]),
+            contact_forces=sim.contact_forces(),
+            objects=sim.object_poses(),
+            sim_time=sim.time,
+        )
+
+    def _physics_loop(self) -> None:
+        sim, dt = self.sim, self.sim.timestep
+        try:
+            t0 = time.perf_counter()
+            sim_t0 = sim.time
+            while not self._stop.is_set():
+                behind = (time.perf_counter() - t0) - (sim.time - sim_t0)
+                n = int(behind / dt)
+                if n > 0:
+                    if behind > self.config.max_catch_up_s:  # a stall: resynchronise instead of racing
+                        self.stats.late_bursts += 1
+                        skipped = behind - self.config.max_catch_up_s
+                        self.stats.dropped_sim_time_s += skipped
+                        t0 += skipped
+                        n = int(self.config.max_catch_up_s / dt)
+                    with self._lock:
+                        sim.step(n)
+                        self.stats.steps += n
+                        self._state = self._snapshot(sim)
+                # Sleep until the next step is due.
+                wait = (sim.time - sim_t0 + dt) - (time.perf_counter() - t0)
+                if wait > 0:
+                    time.sleep(wait)
+        except BaseException as e:  # surfaced to callers by _check()
+            log.exception("simulation physics thread failed")
+            self._thread_error = e
+
+    def _camera_loop(self) -> None:
+        s = self.config.scene
+        try:
+            rig = CameraRig(self.sim.model, s.camera_height, s.camera_width, self.config.cameras)
+        except BaseException as e:
+            log.exception("camera rendering unavailable")
+            self._thread_error = e
+            return
+        data = mujoco.MjData(self.sim.model)
+        period = 1.0 / self.config.camera_rate_hz
+        next_t = time.perf_counter()
+        try:
+            while not self._stop.is_set():
+                with self._lock:  # copy just what rendering needs; render outside the lock
+                    data.qpos[:] = self.sim.data.qpos
+                    data.time = self.sim.data.time
+                    ts = time.time_ns()
+                mujoco.mj_kinematics(self.sim.model, data)
+                mujoco.mj_camlight(self.sim.model, data)
+                frames = {c: CameraFrame(c, ts, rgb.copy()) for c, rgb in rig.render_all(data).items()}
+                with self._lock:
+                    self._frames = frames
+                    self.stats.frames += len(frames)
+                next_t += period
+                delay = next_t - time.perf_counter()
+                if delay > 0:
+                    self._stop.wait(delay)
+                else:
+                    next_t = time.perf_counter()
+        except BaseException as e:
+            log.exception("camera thread failed")
+            self._thread_error = e
+        finally:
+            rig.close()
