@@ -41,7 +41,9 @@ class SimDriverConfig:
     calibration: str = "sim_inspire"  # profile name or path: motor value -> N
     out_of_range: OutOfRange = "clamp"
     hand_speed: float = 1.0  # like SPEED_SET / 1000
-    max_catch_up_s: float = 0.05  # realtime: never simulate more than this in one burst after a stall
+    # Realtime: after a stall of the process (this VM shows ~150 ms ones), catch up at most this much simulated
+    # time in one burst (~2 ms of CPU per 100 ms at 500 Hz); longer stalls are skipped, never raced.
+    max_catch_up_s: float = 0.25
 
     def __post_init__(self) -> None:
         if self.mode not in ("realtime", "lockstep"):
@@ -71,7 +73,6 @@ class SimDriver(RobotDriver):
         self._limits = joint_limits()
         self._sim: MujocoSim | None = None
         self._lock = threading.Lock()
-        self._state: RobotState | None = None
         self._frames: dict[str, CameraFrame] = {}
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -100,7 +101,6 @@ class SimDriver(RobotDriver):
             return
         cfg = self.config
         self._sim = MujocoSim(cfg.scene, cfg.seed, cfg.hand_speed)
-        self._state = self._snapshot(self._sim)
         if cfg.mode == "realtime":
             self._stop.clear()
             self._threads = [threading.Thread(target=self._physics_loop, name="sim-physics", daemon=True)]
@@ -135,11 +135,8 @@ class SimDriver(RobotDriver):
 
     def read_state(self) -> RobotState:
         self._check()
-        if self.config.mode == "lockstep":
+        with self._lock:  # built on demand (~50 us): the physics thread does no work nobody reads
             return self._snapshot(self.sim)
-        with self._lock:
-            assert self._state is not None
-            return self._state
 
     def read_cameras(self) -> dict[str, CameraFrame]:
         self._check()
@@ -180,6 +177,7 @@ class SimDriver(RobotDriver):
         return time.time_ns()
 
     def _snapshot(self, sim: MujocoSim) -> RobotState:
+        """The state of `sim` now; timestamps in realtime mode are the wall clock at the read."""
         motor = motor_values_from_sim(sim, self.profile)
         return RobotState(
             timestamp_ns=self._now_ns(),
@@ -210,7 +208,6 @@ class SimDriver(RobotDriver):
                     with self._lock:
                         sim.step(n)
                         self.stats.steps += n
-                        self._state = self._snapshot(sim)
                 # Sleep until the next step is due.
                 wait = (sim.time - sim_t0 + dt) - (time.perf_counter() - t0)
                 if wait > 0:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -53,16 +54,21 @@ class ForceProfile:
     def to_motor_values(self, forces: np.ndarray) -> np.ndarray:
         """Inverse for simulation: the smallest integer motor value whose force reaches each (5,) force [N].
 
-        Exact for monotone profiles (the simulator's); values saturate at the range ends.
+        Exact for monotone profiles (the simulator's); values saturate at the range ends; non-finite -> range start.
         """
         f = np.asarray(forces, dtype=float)
+        grid, tables = self._inverse_tables
+        out = np.full(len(FINGERS), grid[0])
+        for i in np.flatnonzero(np.isfinite(f)):
+            out[i] = grid[min(int(np.searchsorted(tables[i], f[i] - 1e-12)), len(grid) - 1)]
+        return out
+
+    @cached_property
+    def _inverse_tables(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self.motor_range
         grid = np.arange(np.ceil(lo), np.floor(hi) + 1.0)
-        out = np.empty(len(FINGERS))
-        for i in range(len(FINGERS)):
-            table = np.maximum.accumulate(self.to_newtons_row(i, grid))
-            out[i] = grid[min(int(np.searchsorted(table, f[i] - 1e-12)), len(grid) - 1)] if np.isfinite(f[i]) else lo
-        return out
+        tables = np.array([np.maximum.accumulate(self.to_newtons_row(i, grid)) for i in range(len(FINGERS))])
+        return grid, tables
 
     def to_newtons_row(self, finger: int, values: np.ndarray) -> np.ndarray:
         a, b, c, d = self.coefficients[finger]

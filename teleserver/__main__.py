@@ -1,0 +1,3 @@
+from teleserver.cli import main
+
+raise SystemExit(main())
