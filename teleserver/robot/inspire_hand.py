@@ -129,7 +129,7 @@ def build(parent: str, mount_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)) 
             Cylinder(0.035, 0.05, pos=(0, 0, 0.025)),  # wrist adaptor
             Box((0.043, 0.02, 0.0435), pos=(0, 0, FINGER_ROOT_Z - 0.0435)),  # palm
         ),
-        mass=0.39,
+        mass=0.35,
         rgba=_PALM,
     )
     links, joints, sites = [base], [Joint("hand_mount", parent, "hand_base", xyz=mount_xyz, type="fixed")], []

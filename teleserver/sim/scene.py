@@ -90,7 +90,7 @@ def _look_at(pos, target, up=(0.0, 0.0, 1.0)) -> str:
 
 
 def _v(*xs: float) -> str:
-    return " ".join(f"{x:.6g}" for x in xs)
+    return " ".join(f"{x:.9g}" for x in xs)
 
 
 def scene_xml(config: SceneConfig, block: BlockSpec) -> str:

@@ -346,8 +346,8 @@
   <link name="hand_base">
     <inertial>
       <origin xyz="0 0 0.0666932554" rpy="0 0 0" />
-      <mass value="0.39" />
-      <inertia ixx="0.000695800801" ixy="0" ixz="0" iyy="0.00081045421" iyz="0" izz="0.000271435302" />
+      <mass value="0.35" />
+      <inertia ixx="0.000624436616" ixy="0" ixz="0" iyy="0.000727330701" iyz="0" izz="0.000243595784" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.025" rpy="0 0 0" />

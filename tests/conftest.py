@@ -1,0 +1,8 @@
+import teleserver  # noqa: F401  (sets MUJOCO_GL before mujoco is imported anywhere)
+import numpy as np
+import pytest
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)

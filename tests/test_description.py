@@ -1,0 +1,143 @@
+"""The robot description: published kinematics, the emitted URDF (through placo), and the packaged file."""
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import placo
+import pytest
+
+from teleserver.robot import inspire_hand, xarm7
+from teleserver.robot.kinematics import link_poses, site_positions, xarm7_dh_flange
+from teleserver.robot.robot import (ARM_JOINT_NAMES, FINGERTIP_SITES, HOME, JOINT_NAMES, ROBOT,
+                                    full_joint_positions, joint_limits)
+from teleserver.robot.spec import Joint, Link, RobotDescription
+from teleserver.robot.transforms import matrix_to_rpy
+from teleserver.robot.urdf import packaged_urdf_path, to_urdf
+
+
+@pytest.fixture(scope="module")
+def placo_robot() -> placo.RobotWrapper:
+    return placo.RobotWrapper(str(packaged_urdf_path()), placo.Flags.ignore_collisions)
+
+
+def placo_frame(robot: placo.RobotWrapper, q13: np.ndarray, frame: str) -> np.ndarray:
+    for name, v in full_joint_positions(q13).items():
+        robot.set_joint(name, v)
+    robot.update_kinematics()
+    return np.asarray(robot.get_T_world_frame(frame))
+
+
+def random_q(rng: np.random.Generator) -> np.ndarray:
+    lim = joint_limits()
+    lo, hi = np.maximum(lim.lower, -np.pi), np.minimum(lim.upper, np.pi)
+    return rng.uniform(lo, hi)
+
+
+def test_flange_at_zero_matches_published_pose(placo_robot):
+    # xArm7 at q = 0: TCP at (206, 0, 120.5) mm, roll 180 deg, pitch 0, yaw 0 (vendor DH).
+    T = placo_frame(placo_robot, np.zeros(13), "link_eef")
+    np.testing.assert_allclose(T[:3, 3], [0.206, 0.0, 0.1205], atol=1e-3)
+    np.testing.assert_allclose(T[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-3)
+    np.testing.assert_allclose(T, xarm7_dh_flange(np.zeros(7)), atol=1e-3)
+
+
+def test_flange_at_home_matches_dh(placo_robot):
+    T = placo_frame(placo_robot, HOME, "link_eef")
+    T_dh = xarm7_dh_flange(HOME[:7])
+    assert np.linalg.norm(T[:3, 3] - T_dh[:3, 3]) < 1e-3
+    np.testing.assert_allclose(T[:3, :3], T_dh[:3, :3], atol=1e-3)
+    # Home puts the flange 0.4 m forward and 0.4 m up, pointing down.
+    np.testing.assert_allclose(T[:3, 3], [0.4, 0.0, 0.4], atol=2e-3)
+    assert T[2, 2] < -0.99
+
+
+def test_urdf_matches_dh_and_description_at_random_configurations(placo_robot, rng):
+    for _ in range(25):
+        q = random_q(rng)
+        T = placo_frame(placo_robot, q, "link_eef")
+        assert np.linalg.norm(T[:3, 3] - xarm7_dh_flange(q[:7])[:3, 3]) < 1e-3
+        sites = site_positions(ROBOT, full_joint_positions(q))
+        for name in FINGERTIP_SITES:
+            p = placo_frame(placo_robot, q, name)[:3, 3]
+            assert np.linalg.norm(p - sites[name]) < 1e-6
+
+
+def test_packaged_urdf_is_the_generated_one():
+    assert packaged_urdf_path().read_text() == to_urdf(ROBOT), "regenerate with `teleserver urdf -o <packaged path>`"
+
+
+def test_urdf_names_limits_and_couplings():
+    root = ET.fromstring(to_urdf(ROBOT))
+    joints = {j.get("name"): j for j in root.findall("joint")}
+    links = {lk.get("name") for lk in root.findall("link")}
+    assert {"link_base", *(f"link{i}" for i in range(1, 8)), "link_eef", "hand_base"} <= links
+    assert set(FINGERTIP_SITES) <= links
+    for i, name in enumerate(ARM_JOINT_NAMES):
+        lim = joints[name].find("limit")
+        _, _, lo, hi, eff, vel = xarm7._JOINTS[i]
+        assert float(lim.get("lower")) == pytest.approx(lo) and float(lim.get("upper")) == pytest.approx(hi)
+        assert float(lim.get("effort")) == eff and float(lim.get("velocity")) == vel
+        assert joints[name].find("axis").get("xyz") == "0 0 1"
+    mimics = {n: j.find("mimic") for n, j in joints.items() if j.find("mimic") is not None}
+    assert len(mimics) == 6
+    m = mimics["index_intermediate_joint"]
+    assert m.get("joint") == "index_proximal_joint"
+    assert float(m.get("multiplier")) == pytest.approx(1.06399) and float(m.get("offset")) == pytest.approx(-0.04545)
+    assert float(mimics["thumb_intermediate_joint"].get("multiplier")) == pytest.approx(1.334)
+    assert float(mimics["thumb_distal_joint"].get("multiplier")) == pytest.approx(0.667)
+    # No meshes anywhere: primitive geometry only.
+    assert root.find(".//mesh") is None
+
+
+def test_masses_and_inertias_are_physical():
+    for name, mass in zip(("link_base", *(f"link{i}" for i in range(1, 8))), xarm7._MASSES):
+        assert ROBOT.link(name).mass == mass
+    hand = [lk for lk in ROBOT.links if lk.name not in {"link_base", "link_eef"} and not lk.name.startswith("link")]
+    assert sum(lk.mass for lk in hand) == pytest.approx(0.5, abs=0.02)
+    for lk in ROBOT.links:
+        inertial = lk.inertial()
+        if inertial is None:
+            continue
+        ev = np.linalg.eigvalsh(inertial.inertia)
+        assert np.all(ev > 0), lk.name
+        assert ev[2] <= ev[0] + ev[1] + 1e-12, lk.name  # triangle inequality of principal moments
+
+
+def test_hand_dimensions_follow_the_reference():
+    # Straight hand: each fingertip lies proximal + tip length beyond its root (tip sites at the tip sphere centre).
+    P = link_poses(ROBOT, {})
+    root = P["hand_base"]
+    sites = site_positions(ROBOT, {})
+    for f, tip in inspire_hand.TIP_LENGTH.items():
+        local = np.linalg.inv(root) @ np.append(sites[f"{f}_tip"], 1.0)
+        expected_z = inspire_hand.FINGER_ROOT_Z + inspire_hand.PROXIMAL_LENGTH + tip - inspire_hand.FINGER_RADIUS
+        assert local[2] == pytest.approx(expected_z, abs=1e-9)
+
+
+def test_full_joint_positions_applies_couplings():
+    q = HOME.copy()
+    q[7:] = [1.0, 0.5, 1.2, 0.3, 0.0, 1.47]
+    full = full_joint_positions(q)
+    assert full["index_intermediate_joint"] == pytest.approx(1.06399 * 1.2 - 0.04545)
+    assert full["pinky_intermediate_joint"] == pytest.approx(1.06399 * 1.47 - 0.04545)
+    assert full["thumb_distal_joint"] == pytest.approx(0.667 * 0.5)
+    assert len(full) == 19 and all(n in full for n in JOINT_NAMES)
+    with pytest.raises(ValueError, match="13"):
+        full_joint_positions(np.zeros(12))
+
+
+def test_description_validation_names_what_is_wrong():
+    with pytest.raises(ValueError, match="unknown link 'nowhere'"):
+        RobotDescription("r", "a", (Link("a"),), (Joint("j", "a", "nowhere"),))
+    with pytest.raises(ValueError, match="lower"):
+        RobotDescription("r", "a", (Link("a"), Link("b")), (Joint("j", "a", "b", lower=1.0, upper=0.0),))
+    with pytest.raises(KeyError, match="links"):
+        ROBOT.link("link99")
+
+
+def test_rpy_roundtrip(rng):
+    from teleserver.robot.transforms import rpy_to_matrix
+
+    for _ in range(50):
+        rpy = rng.uniform([-3, -1.5, -3], [3, 1.5, 3])
+        np.testing.assert_allclose(matrix_to_rpy(rpy_to_matrix(rpy)), rpy, atol=1e-9)
