@@ -235,16 +235,17 @@ class SimDriver(RobotDriver):
                     ts = time.time_ns()
                 mujoco.mj_kinematics(self.sim.model, data)
                 mujoco.mj_camlight(self.sim.model, data)
-                frames = {c: CameraFrame(c, ts, rgb.copy()) for c, rgb in rig.render_all(data).items()}
+                # Renderer.render() returns a new array each call: no copy needed.
+                frames = {c: CameraFrame(c, ts, rgb) for c, rgb in rig.render_all(data).items()}
                 with self._lock:
                     self._frames = frames
                     self.stats.frames += len(frames)
-                next_t += period
-                delay = next_t - time.perf_counter()
-                if delay > 0:
-                    self._stop.wait(delay)
-                else:
-                    next_t = time.perf_counter()
+                next_t += period  # keep the 30 Hz grid after a late frame; resync only when a period behind
+                now = time.perf_counter()
+                if next_t < now - period:
+                    next_t = now
+                if next_t > now:
+                    self._stop.wait(next_t - now)
         except BaseException as e:
             log.exception("camera thread failed")
             self._thread_error = e
