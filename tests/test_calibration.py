@@ -80,6 +80,9 @@ def test_bad_profiles_are_rejected_with_reasons(tmp_path):
         ForceProfile("x", np.zeros((4, 4)))
     with pytest.raises(ValueError, match="finite"):
         ForceProfile("x", np.full((5, 4), np.nan))
+    for bad_range in ((0, 1e200), (0, float("inf")), (500, 100), (-1e6, 0)):
+        with pytest.raises(ValueError, match="motor_range"):
+            ForceProfile("x", TABLE1, bad_range)
     data = json.loads(load_profile("sim_inspire").to_json())
     del data["coefficients"]["ring"]
     path = tmp_path / "broken.json"

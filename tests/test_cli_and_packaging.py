@@ -39,9 +39,13 @@ def test_sim_demo_runs_in_real_time_and_writes_frames(tmp_path):
 
 
 def test_wheel_ships_the_description_and_profiles(tmp_path):
+    import shutil
+
+    src = tmp_path / "src"  # build from a copy: setuptools leaves build/ behind in the source tree
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "__pycache__"))
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
-         str(ROOT)],
+         str(src)],
         check=True, capture_output=True, timeout=300,
     )
     (wheel,) = tmp_path.glob("*.whl")

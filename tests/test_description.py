@@ -6,7 +6,7 @@ import numpy as np
 import placo
 import pytest
 
-from teleserver.robot import inspire_hand, xarm7
+from teleserver.robot import inspire_hand
 from teleserver.robot.kinematics import link_poses, site_positions, xarm7_dh_flange
 from teleserver.robot.robot import (ARM_JOINT_NAMES, FINGERTIP_SITES, HOME, JOINT_NAMES, ROBOT,
                                     full_joint_positions, joint_limits)
@@ -25,6 +25,20 @@ def placo_frame(robot: placo.RobotWrapper, q13: np.ndarray, frame: str) -> np.nd
         robot.set_joint(name, v)
     robot.update_kinematics()
     return np.asarray(robot.get_T_world_frame(frame))
+
+
+TAU = 2 * np.pi
+# shared/reference/hardware.md, xArm7 table: (xyz, rpy, lower, upper, effort, velocity), current joint-4 type.
+PUBLISHED_XARM7 = (
+    ((0, 0, 0.267), (0, 0, 0), -TAU, TAU, 50, 3.14),
+    ((0, 0, 0), (-1.5708, 0, 0), -2.059, 2.0944, 50, 3.14),
+    ((0, -0.293, 0), (1.5708, 0, 0), -TAU, TAU, 30, 3.14),
+    ((0.0525, 0, 0), (1.5708, 0, 0), -0.19198, 3.927, 30, 3.14),
+    ((0.0775, -0.3425, 0), (1.5708, 0, 0), -TAU, TAU, 30, 3.14),
+    ((0, 0, 0), (1.5708, 0, 0), -1.69297, np.pi, 20, 3.14),
+    ((0.076, 0.097, 0), (-1.5708, 0, 0), -TAU, TAU, 20, 3.14),
+)
+PUBLISHED_MASSES = (0.886, 2.382, 1.869, 1.638, 1.727, 1.320, 1.325, 0.170)  # base, link1..7 [kg]
 
 
 def random_q(rng: np.random.Generator) -> np.ndarray:
@@ -72,12 +86,14 @@ def test_urdf_names_limits_and_couplings():
     links = {lk.get("name") for lk in root.findall("link")}
     assert {"link_base", *(f"link{i}" for i in range(1, 8)), "link_eef", "hand_base"} <= links
     assert set(FINGERTIP_SITES) <= links
-    for i, name in enumerate(ARM_JOINT_NAMES):
-        lim = joints[name].find("limit")
-        _, _, lo, hi, eff, vel = xarm7._JOINTS[i]
+    for name, (xyz, rpy, lo, hi, eff, vel) in zip(ARM_JOINT_NAMES, PUBLISHED_XARM7):
+        j = joints[name]
+        lim = j.find("limit")
         assert float(lim.get("lower")) == pytest.approx(lo) and float(lim.get("upper")) == pytest.approx(hi)
         assert float(lim.get("effort")) == eff and float(lim.get("velocity")) == vel
-        assert joints[name].find("axis").get("xyz") == "0 0 1"
+        np.testing.assert_allclose([float(v) for v in j.find("origin").get("xyz").split()], xyz)
+        np.testing.assert_allclose([float(v) for v in j.find("origin").get("rpy").split()], rpy)
+        assert j.find("axis").get("xyz") == "0 0 1"
     mimics = {n: j.find("mimic") for n, j in joints.items() if j.find("mimic") is not None}
     assert len(mimics) == 6
     m = mimics["index_intermediate_joint"]
@@ -90,7 +106,7 @@ def test_urdf_names_limits_and_couplings():
 
 
 def test_masses_and_inertias_are_physical():
-    for name, mass in zip(("link_base", *(f"link{i}" for i in range(1, 8))), xarm7._MASSES):
+    for name, mass in zip(("link_base", *(f"link{i}" for i in range(1, 8))), PUBLISHED_MASSES):
         assert ROBOT.link(name).mass == mass
     hand = [lk for lk in ROBOT.links if lk.name not in {"link_base", "link_eef"} and not lk.name.startswith("link")]
     assert sum(lk.mass for lk in hand) == pytest.approx(0.5, abs=0.02)
@@ -141,3 +157,72 @@ def test_rpy_roundtrip(rng):
     for _ in range(50):
         rpy = rng.uniform([-3, -1.5, -3], [3, 1.5, 3])
         np.testing.assert_allclose(matrix_to_rpy(rpy_to_matrix(rpy)), rpy, atol=1e-9)
+
+
+def test_link_inertias_match_mujocos_own_computation():
+    """MuJoCo computes inertia from the same box / cylinder / sphere shapes (capsules: our equal-volume cylinder
+    approximation is replaced by the same cylinder here); the COM and full tensors must agree."""
+    import mujoco
+
+    from teleserver.robot.spec import Box, Capsule, Cylinder, Sphere
+    from teleserver.robot.transforms import matrix_to_quat, rpy_to_matrix
+
+    def mj_geom(s, mass):
+        q = " ".join(map(str, matrix_to_quat(rpy_to_matrix(s.rpy))))
+        pos = " ".join(map(str, s.pos))
+        if isinstance(s, Box):
+            return f'<geom type="box" size="{" ".join(map(str, s.half_extents))}" pos="{pos}" quat="{q}" mass="{mass}"/>'
+        if isinstance(s, Capsule):
+            s = Cylinder(s.radius, s.length + 4 / 3 * s.radius, s.pos, s.rpy)
+        if isinstance(s, Cylinder):
+            return f'<geom type="cylinder" size="{s.radius} {s.length / 2}" pos="{pos}" quat="{q}" mass="{mass}"/>'
+        assert isinstance(s, Sphere)
+        return f'<geom type="sphere" size="{s.radius}" pos="{pos}" mass="{mass}"/>'
+
+    checked = 0
+    for link in ROBOT.links:
+        inertial = link.inertial()
+        if inertial is None:
+            continue
+        vols = np.array([s.volume() for s in link.shapes])
+        geoms = "".join(mj_geom(s, m) for s, m in zip(link.shapes, link.mass * vols / vols.sum()))
+        xml = f'<mujoco><compiler inertiafromgeom="true"/><worldbody><body name="b"><freejoint/>{geoms}</body></worldbody></mujoco>'
+        model = mujoco.MjModel.from_xml_string(xml)
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        b = model.body("b").id
+        np.testing.assert_allclose(model.body_ipos[b], inertial.com, atol=1e-9, err_msg=link.name)
+        R = data.ximat[b].reshape(3, 3)  # principal axes in the body frame (body at identity)
+        I_mj = R @ np.diag(model.body_inertia[b]) @ R.T
+        np.testing.assert_allclose(I_mj, inertial.inertia, atol=1e-8, rtol=1e-6, err_msg=link.name)
+        checked += 1
+    assert checked >= 15
+
+
+def test_register_order_maps_the_hands_registers():
+    # ANGLE_SET[0..5] = pinky, ring, middle, index, thumb bend, thumb rotation (vendor).
+    names = [inspire_hand.ACTUATED[i] for i in inspire_hand.REGISTER_ORDER]
+    assert names == ["pinky_proximal_joint", "ring_proximal_joint", "middle_proximal_joint",
+                     "index_proximal_joint", "thumb_pitch_joint", "thumb_yaw_joint"]
+    assert [inspire_hand.ACTUATED[i] for i in inspire_hand.FORCE_DOF] == [
+        "thumb_pitch_joint", "index_proximal_joint", "middle_proximal_joint", "ring_proximal_joint",
+        "pinky_proximal_joint"]
+
+
+def test_coupled_joint_ranges_cover_their_couplings():
+    for j in ROBOT.movable_joints:
+        if j.mimic is None:
+            continue
+        src = ROBOT.joint(j.mimic.joint)
+        ends = [j.mimic.multiplier * v + j.mimic.offset for v in (src.lower, src.upper)]
+        assert j.lower <= min(ends) and max(ends) <= j.upper, j.name
+
+
+def test_joint4_variant_for_older_arms():
+    from teleserver.robot.robot import build_robot
+
+    legacy = build_robot(joint4="legacy").joint("joint4")
+    assert (legacy.lower, legacy.upper) == (-3.927, 0.19198)
+    assert (ROBOT.joint("joint4").lower, ROBOT.joint("joint4").upper) == (-0.19198, 3.927)
+    with pytest.raises(ValueError, match="legacy"):
+        build_robot(joint4="v2")

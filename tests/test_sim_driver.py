@@ -134,10 +134,14 @@ def test_calls_before_connect_fail_clearly():
 
 def test_realtime_mode_runs_on_its_own_threads():
     cfg = SimDriverConfig(mode="realtime", scene=SMALL, camera_rate_hz=30.0)
-    with SimDriver(cfg) as d:
+    d = SimDriver(cfg)
+    with d:
+        threads = list(d._threads)
+        time.sleep(0.3)
         t0, s0 = time.perf_counter(), d.read_state()
+        before = d.read_cameras()
         target = HOME.copy()
-        target[0] = 0.3
+        target[0] = 0.6
         d.send_target(target)
         time.sleep(1.5)
         s1, wall = d.read_state(), time.perf_counter() - t0
@@ -147,10 +151,57 @@ def test_realtime_mode_runs_on_its_own_threads():
     advanced = s1.sim_time - s0.sim_time
     assert 0.5 * wall < advanced < 1.1 * wall  # paced to the wall clock (loose: shared CI machines stall)
     assert s1.timestamp_ns > s0.timestamp_ns
-    assert s1.q[0] == pytest.approx(0.3, abs=0.01)
+    assert s1.q[0] == pytest.approx(0.6, abs=0.01)
     assert set(frames) == {"front", "wrist"} and frames["front"].rgb.shape == (120, 160, 3)
+    # The cameras follow the simulation: the arm turned, so both views changed.
+    for name in ("front", "wrist"):
+        assert frames[name].timestamp_ns > before[name].timestamp_ns
+        assert np.abs(frames[name].rgb.astype(int) - before[name].rgb.astype(int)).mean() > 1.0
     assert not d.is_connected
-    assert all(not t.is_alive() for t in d._threads)
+    assert len(threads) == 2 and all(not t.is_alive() for t in threads)
+
+
+def test_reconnect_starts_fresh():
+    d = SimDriver(SimDriverConfig(mode="realtime", scene=SMALL))
+    with d:
+        time.sleep(0.2)
+        assert d.read_cameras()
+        d.send_target(HOME + 0.2 * (np.arange(13) == 0))
+        time.sleep(0.3)
+    t_reconnect = time.time_ns()
+    with d:
+        frames = d.read_cameras()
+        assert all(f.timestamp_ns >= t_reconnect for f in frames.values())  # no frame of the old run
+        np.testing.assert_allclose(d.read_state().q, HOME, atol=1e-3)  # a new simulation
+    d.disconnect()  # twice is harmless
+
+
+def test_a_camera_failure_leaves_control_running(monkeypatch):
+    import teleserver.drivers.sim as simmod
+
+    def broken(*a, **k):
+        raise RuntimeError("no OpenGL here")
+
+    monkeypatch.setattr(simmod, "CameraRig", broken)
+    with SimDriver(SimDriverConfig(mode="realtime", scene=SMALL)) as d:
+        time.sleep(0.3)
+        with pytest.raises(DriverError, match="camera rendering failed"):
+            d.read_cameras()
+        target = HOME.copy()
+        target[0] = 0.3
+        d.send_target(target)
+        time.sleep(0.8)
+        assert d.read_state().q[0] == pytest.approx(0.3, abs=0.02)
+
+
+def test_lockstep_steps_whole_physics_steps_only():
+    with lockstep(cameras=()) as d:
+        with pytest.raises(ValueError, match="whole number"):
+            d.step(seconds=0.005)
+        with pytest.raises(ValueError, match="backwards"):
+            d.step(steps=-5)
+        d.step(seconds=0.006)
+        assert d.read_state().sim_time == pytest.approx(0.006)
 
 
 def test_realtime_state_is_readable_from_many_threads():

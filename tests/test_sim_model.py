@@ -97,9 +97,9 @@ def test_hand_servos_slew_at_their_rated_speed():
     assert sim.joint_positions()[9] == pytest.approx(1.47, abs=0.03)
 
 
-def _pinch_block(seed: int = 0) -> MujocoSim:
+def _pinch_block(seed: int = 0, model: mujoco.MjModel | None = None) -> MujocoSim:
     """A 30 mm block floating (no gravity) between the thumb and the index/middle fingers; then close the hand."""
-    sim = MujocoSim(SceneConfig(block=BlockSampling(half_size=(0.015, 0.015))), seed)
+    sim = MujocoSim(SceneConfig(block=BlockSampling(half_size=(0.015, 0.015))), seed, model=model)
     sim.model.opt.gravity[:] = 0
     target = HOME.copy()
     target[7] = inspire_hand.THUMB_YAW_RANGE[1]  # oppose the thumb first
@@ -161,3 +161,41 @@ def test_scene_config_rejects_nonsense():
         BlockSampling(half_size=(0.03, 0.02))
     with pytest.raises(ValueError, match="hand_speed"):
         MujocoSim(SceneConfig(), 0, hand_speed=0)
+
+
+def test_physics_refuses_non_finite_targets():
+    sim = MujocoSim(SceneConfig(), seed=0)
+    bad = HOME.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        sim.set_target(bad)
+    with pytest.raises(ValueError, match="finite"):
+        sim.set_target(HOME[:12])
+    sim.step(250)
+    np.testing.assert_allclose(sim.joint_positions(), HOME, atol=1e-3)
+
+
+def test_contact_forces_agree_with_mujocos_touch_sensors():
+    """An independent MuJoCo mechanism: touch sensors (normal force of the contacts inside a site volume) on
+    capsules a little larger than each distal phalanx must read what contact_forces() attributes to it."""
+    import xml.etree.ElementTree as ET
+
+    from teleserver.sim.physics import FINGERTIP_BODIES
+    from teleserver.sim.scene import scene_xml
+
+    config = SceneConfig(block=BlockSampling(half_size=(0.015, 0.015)))
+    root = ET.fromstring(scene_xml(config, BlockSpec.sample(0, config.block)))
+    sensor = ET.SubElement(root, "sensor")
+    for body in FINGERTIP_BODIES:
+        el = root.find(f".//body[@name='{body}']")
+        geom = el.find("geom")
+        r = float(geom.get("size")) + 0.002  # contact points lie within ~penetration of the surface
+        ET.SubElement(el, "site", name=f"{body}_touch", type="capsule", fromto=geom.get("fromto"), size=str(r))
+        ET.SubElement(sensor, "touch", name=f"{body}_touch", site=f"{body}_touch")
+    model = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    sim = _pinch_block(model=model)
+    mujoco.mj_forward(sim.model, sim.data)
+    touch = np.array([sim.data.sensor(f"{b}_touch").data[0] for b in FINGERTIP_BODIES])
+    forces = sim.contact_forces()
+    assert forces[:3].min() > 0.3
+    np.testing.assert_allclose(forces, touch, rtol=0.02, atol=0.02)

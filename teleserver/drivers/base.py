@@ -3,7 +3,8 @@
 In the spirit of LeRobot's `Robot`: connect / disconnect (context manager), `send_target` returns what was actually
 applied, `read_state` and `read_cameras` return typed, timestamped values. The 13-vector order is
 `teleserver.robot.robot.JOINT_NAMES`: 7 arm joints, then thumb yaw, thumb pitch, index, middle, ring, pinky [rad].
-Methods are thread-safe and never block for long: the server calls them from worker threads, not its event loop.
+`send_target`, `read_state` and `read_cameras` must return quickly (no I/O waits): slow hardware I/O belongs on the
+driver's own threads. Drivers say in their docstring which methods are thread-safe.
 """
 
 from __future__ import annotations

@@ -3,9 +3,11 @@
 Two modes:
 - "realtime": physics runs at the scene's timestep (500 Hz by default) paced to the wall clock on its own thread;
   cameras render on a second thread at `camera_rate_hz` from a copy of the newest state. `send_target`,
-  `read_state` and `read_cameras` only swap references under a lock: safe and cheap from any thread.
+  `read_state` and `read_cameras` are thread-safe and take the physics lock briefly (at most one catch-up burst,
+  ~1-3 ms after a stall). A camera failure disables the cameras only; control goes on.
 - "lockstep": nothing runs on its own; `step()` advances time deterministically from the seed, as fast as the
-  machine allows, and `read_cameras()` renders on the caller's thread. For data generation and evaluation.
+  machine allows, and `read_cameras()` renders on the caller's thread. Single-threaded: use it from one thread.
+  For data generation and evaluation.
 """
 
 from __future__ import annotations
@@ -72,12 +74,14 @@ class SimDriver(RobotDriver):
         self.profile: ForceProfile = load_profile(self.config.calibration)
         self._limits = joint_limits()
         self._sim: MujocoSim | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # guards the physics state against the physics and camera threads
+        self._lifecycle = threading.Lock()  # serialises connect / disconnect
         self._frames: dict[str, CameraFrame] = {}
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._rig: CameraRig | None = None  # lockstep: lives on the caller's thread
-        self._thread_error: BaseException | None = None
+        self._physics_error: BaseException | None = None  # fatal: state and targets fail
+        self._camera_error: BaseException | None = None  # cameras only: read_cameras fails, control goes on
         self.stats = SimStats()
 
     # -- RobotDriver ------------------------------------------------------------------------------------------
@@ -97,27 +101,40 @@ class SimDriver(RobotDriver):
         return self._sim
 
     def connect(self) -> None:
-        if self._sim is not None:
-            return
-        cfg = self.config
-        self._sim = MujocoSim(cfg.scene, cfg.seed, cfg.hand_speed)
-        if cfg.mode == "realtime":
-            self._stop.clear()
-            self._threads = [threading.Thread(target=self._physics_loop, name="sim-physics", daemon=True)]
-            if cfg.cameras:
-                self._threads.append(threading.Thread(target=self._camera_loop, name="sim-cameras", daemon=True))
-            for t in self._threads:
-                t.start()
+        with self._lifecycle:
+            if self._sim is not None:
+                return
+            cfg = self.config
+            self._physics_error = self._camera_error = None
+            self._frames = {}
+            sim = MujocoSim(cfg.scene, cfg.seed, cfg.hand_speed)
+            self._sim = sim
+            if cfg.mode == "realtime":
+                stop = self._stop = threading.Event()  # a fresh event: a straggler of an old run stays stopped
+                self._threads = [threading.Thread(target=self._physics_loop, args=(sim, stop), name="sim-physics",
+                                                  daemon=True)]
+                if cfg.cameras:
+                    self._threads.append(threading.Thread(target=self._camera_loop, args=(sim, stop),
+                                                          name="sim-cameras", daemon=True))
+                for t in self._threads:
+                    t.start()
 
     def disconnect(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5.0)
-        self._threads = []
-        if self._rig is not None:
-            self._rig.close()
-            self._rig = None
-        self._sim = None
+        with self._lifecycle:
+            self._stop.set()
+            stuck = []
+            for t in self._threads:
+                t.join(timeout=5.0)
+                if t.is_alive():
+                    stuck.append(t.name)
+            self._threads = []
+            if self._rig is not None:
+                self._rig.close()
+                self._rig = None
+            self._sim = None
+            self._frames = {}
+            if stuck:
+                raise DriverError(f"simulation threads did not stop within 5 s: {stuck}")
 
     def send_target(self, q: np.ndarray) -> AppliedTarget:
         self._check()
@@ -140,6 +157,8 @@ class SimDriver(RobotDriver):
 
     def read_cameras(self) -> dict[str, CameraFrame]:
         self._check()
+        if self._camera_error is not None:
+            raise DriverError(f"camera rendering failed: {self._camera_error!r}") from self._camera_error
         if self.config.mode == "realtime":
             with self._lock:
                 return dict(self._frames)
@@ -160,14 +179,19 @@ class SimDriver(RobotDriver):
             raise DriverError("step() is for lockstep mode; realtime mode steps on its own thread")
         if (seconds is None) == (steps is None):
             raise ValueError("give exactly one of seconds, steps")
-        n = steps if steps is not None else int(round(seconds / self.sim.timestep))
+        dt = self.sim.timestep
+        n = steps if steps is not None else int(round(seconds / dt))
+        if seconds is not None and abs(n * dt - seconds) > 1e-9:
+            raise ValueError(f"seconds={seconds} is not a whole number of {dt} s physics steps")
+        if n < 0:
+            raise ValueError(f"cannot step backwards ({n} steps)")
         self.sim.step(n)
         self.stats.steps += n
 
     # -- internals --------------------------------------------------------------------------------------------
     def _check(self) -> None:
-        if self._thread_error is not None:
-            raise DriverError(f"simulation thread failed: {self._thread_error!r}") from self._thread_error
+        if self._physics_error is not None:
+            raise DriverError(f"simulation physics thread failed: {self._physics_error!r}") from self._physics_error
         if self._sim is None:
             raise DriverError("simulation driver is not connected (use connect() or a with block)")
 
@@ -190,12 +214,12 @@ class SimDriver(RobotDriver):
             sim_time=sim.time,
         )
 
-    def _physics_loop(self) -> None:
-        sim, dt = self.sim, self.sim.timestep
+    def _physics_loop(self, sim: MujocoSim, stop: threading.Event) -> None:
+        dt = sim.timestep
         try:
             t0 = time.perf_counter()
             sim_t0 = sim.time
-            while not self._stop.is_set():
+            while not stop.is_set():
                 behind = (time.perf_counter() - t0) - (sim.time - sim_t0)
                 n = int(behind / dt)
                 if n > 0:
@@ -214,27 +238,27 @@ class SimDriver(RobotDriver):
                     time.sleep(wait)
         except BaseException as e:  # surfaced to callers by _check()
             log.exception("simulation physics thread failed")
-            self._thread_error = e
+            self._physics_error = e
 
-    def _camera_loop(self) -> None:
+    def _camera_loop(self, sim: MujocoSim, stop: threading.Event) -> None:
         s = self.config.scene
         try:
-            rig = CameraRig(self.sim.model, s.camera_height, s.camera_width, self.config.cameras)
+            rig = CameraRig(sim.model, s.camera_height, s.camera_width, self.config.cameras)
         except BaseException as e:
-            log.exception("camera rendering unavailable")
-            self._thread_error = e
+            log.exception("camera rendering unavailable; control goes on without cameras")
+            self._camera_error = e
             return
-        data = mujoco.MjData(self.sim.model)
+        data = mujoco.MjData(sim.model)
         period = 1.0 / self.config.camera_rate_hz
         next_t = time.perf_counter()
         try:
-            while not self._stop.is_set():
+            while not stop.is_set():
                 with self._lock:  # copy just what rendering needs; render outside the lock
-                    data.qpos[:] = self.sim.data.qpos
-                    data.time = self.sim.data.time
+                    data.qpos[:] = sim.data.qpos
+                    data.time = sim.data.time
                     ts = time.time_ns()
-                mujoco.mj_kinematics(self.sim.model, data)
-                mujoco.mj_camlight(self.sim.model, data)
+                mujoco.mj_kinematics(sim.model, data)
+                mujoco.mj_camlight(sim.model, data)
                 # Renderer.render() returns a new array each call: no copy needed.
                 frames = {c: CameraFrame(c, ts, rgb) for c, rgb in rig.render_all(data).items()}
                 with self._lock:
@@ -245,9 +269,9 @@ class SimDriver(RobotDriver):
                 if next_t < now - period:
                     next_t = now
                 if next_t > now:
-                    self._stop.wait(next_t - now)
+                    stop.wait(next_t - now)
         except BaseException as e:
-            log.exception("camera thread failed")
-            self._thread_error = e
+            log.exception("camera thread failed; control goes on without cameras")
+            self._camera_error = e
         finally:
             rig.close()

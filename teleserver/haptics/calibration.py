@@ -22,6 +22,7 @@ from teleserver.robot.inspire_hand import FINGERS
 
 PROFILE_DIR = Path(__file__).parent / "profiles"
 SCHEMA_VERSION = 1
+MOTOR_MIN, MOTOR_MAX = -32768, 32767  # int16 register
 
 
 @dataclass(frozen=True)
@@ -36,8 +37,12 @@ class ForceProfile:
         if c.shape != (len(FINGERS), 4) or not np.all(np.isfinite(c)):
             raise ValueError(f"profile {self.name!r}: coefficients must be finite, shape (5, 4); got {c.shape}")
         lo, hi = self.motor_range
-        if not lo < hi:
-            raise ValueError(f"profile {self.name!r}: motor_range {self.motor_range} is empty")
+        # FORCE_ACT is an int16 register: a range beyond it is a broken file (and would make the inverse table huge).
+        if not (np.isfinite(lo) and np.isfinite(hi) and MOTOR_MIN <= lo < hi <= MOTOR_MAX):
+            raise ValueError(
+                f"profile {self.name!r}: motor_range {self.motor_range} must be finite, ordered, within "
+                f"[{MOTOR_MIN}, {MOTOR_MAX}]"
+            )
         object.__setattr__(self, "coefficients", c)
 
     def to_newtons(self, motor_values: np.ndarray) -> np.ndarray:

@@ -78,8 +78,10 @@ def _finger(name: str, x: float, parent: str) -> tuple[list[Link], list[Joint], 
         child=f"{name}_intermediate_link",
         xyz=(0, 0, PROXIMAL_LENGTH),
         axis=(-1, 0, 0),
-        lower=-0.045,
-        upper=1.56,
+        # The reference range (-0.045 .. 1.56), widened to what the coupling reaches (-0.04545 at proximal 0) so the
+        # coupling never fights a joint limit.
+        lower=min(-0.045, FINGER_INTERMEDIATE.offset),
+        upper=max(1.56, FINGER_INTERMEDIATE.multiplier * hi + FINGER_INTERMEDIATE.offset),
         effort=0.6,
         velocity=1.06399 * (hi - lo) / STROKE_TIME,
         mimic=Mimic(f"{name}_proximal_joint", FINGER_INTERMEDIATE.multiplier, FINGER_INTERMEDIATE.offset),
@@ -109,10 +111,12 @@ def _thumb(parent: str) -> tuple[list[Link], list[Joint], list[Site]]:
         Joint("thumb_pitch_joint", "thumb_yaw_link", "thumb_proximal_link", xyz=(-0.03, 0, 0), axis=(0, 1, 0),
               lower=plo, upper=phi, velocity=(phi - plo) / STROKE_TIME, **common),
         Joint("thumb_intermediate_joint", "thumb_proximal_link", "thumb_intermediate_link", xyz=(-0.035, 0, 0),
-              axis=(0, 1, 0), lower=0.0, upper=0.8, effort=0.9, velocity=THUMB_INTERMEDIATE_GAIN * phi / STROKE_TIME,
+              axis=(0, 1, 0), lower=0.0, upper=max(0.8, THUMB_INTERMEDIATE_GAIN * phi), effort=0.9,
+              velocity=THUMB_INTERMEDIATE_GAIN * phi / STROKE_TIME,
               mimic=Mimic("thumb_pitch_joint", THUMB_INTERMEDIATE_GAIN), damping=0.01, armature=0.0005),
         Joint("thumb_distal_joint", "thumb_intermediate_link", "thumb_distal_link", xyz=(-0.025, 0, 0),
-              axis=(0, 1, 0), lower=0.0, upper=0.4, effort=0.9, velocity=THUMB_DISTAL_GAIN * phi / STROKE_TIME,
+              axis=(0, 1, 0), lower=0.0, upper=max(0.4, THUMB_DISTAL_GAIN * phi), effort=0.9,
+              velocity=THUMB_DISTAL_GAIN * phi / STROKE_TIME,
               mimic=Mimic("thumb_pitch_joint", THUMB_DISTAL_GAIN), damping=0.01, armature=0.0005),
     ]
     sites = [Site("thumb_tip", "thumb_distal_link", (-(THUMB_TIP_LENGTH - r), 0.0, 0.0))]

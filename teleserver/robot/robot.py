@@ -15,18 +15,19 @@ from teleserver.robot import inspire_hand, xarm7
 from teleserver.robot.spec import RobotDescription
 
 
-def _build() -> RobotDescription:
+def build_robot(joint4: str = "current") -> RobotDescription:
+    """The arm + hand description; `joint4` selects the arm generation's joint-4 range (xarm7.JOINT4_LIMITS)."""
     hand_links, hand_joints, hand_sites = inspire_hand.build(parent=xarm7.FLANGE)
     return RobotDescription(
         name="xarm7_inspire",
         root=xarm7.BASE,
         links=xarm7.LINKS + tuple(hand_links),
-        joints=xarm7.JOINTS + tuple(hand_joints),
+        joints=xarm7.joints(joint4) + tuple(hand_joints),
         sites=tuple(hand_sites),
     )
 
 
-ROBOT = _build()
+ROBOT = build_robot()  # the current arm generation; the packaged URDF is this one
 ARM_JOINT_NAMES = xarm7.ARM_JOINT_NAMES
 HAND_JOINT_NAMES = inspire_hand.ACTUATED
 JOINT_NAMES: tuple[str, ...] = ARM_JOINT_NAMES + HAND_JOINT_NAMES

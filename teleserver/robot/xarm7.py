@@ -33,11 +33,14 @@ _JOINTS = (
     ((0, 0, 0.267), (0, 0, 0), -TWO_PI, TWO_PI, 50.0, 3.14),
     ((0, 0, 0), (-HALF_PI, 0, 0), -2.059, 2.0944, 50.0, 3.14),
     ((0, -0.293, 0), (HALF_PI, 0, 0), -TWO_PI, TWO_PI, 30.0, 3.14),
-    ((0.0525, 0, 0), (HALF_PI, 0, 0), -0.19198, 3.927, 30.0, 3.14),
+    ((0.0525, 0, 0), (HALF_PI, 0, 0), None, None, 30.0, 3.14),  # limits: JOINT4_LIMITS[variant]
     ((0.0775, -0.3425, 0), (HALF_PI, 0, 0), -TWO_PI, TWO_PI, 30.0, 3.14),
     ((0, 0, 0), (HALF_PI, 0, 0), -1.69297, PI, 20.0, 3.14),
     ((0.076, 0.097, 0), (-HALF_PI, 0, 0), -TWO_PI, TWO_PI, 20.0, 3.14),
 )
+# Joint 4's range differs between arm generations (vendor: "check" the arm): current vs older type.
+JOINT4_LIMITS = {"current": (-0.19198, 3.927), "legacy": (-3.927, 0.19198)}
+
 _MASSES = (0.886, 2.382, 1.869, 1.638, 1.727, 1.320, 1.325, 0.170)  # base, link1..link7 [kg]
 
 _Y_AXIS = (HALF_PI, 0.0, 0.0)  # rpy turning a cylinder's z onto the link's y
@@ -62,17 +65,20 @@ def _links() -> list[Link]:
     ] + [Link("link_eef")]
 
 
-def _joints() -> list[Joint]:
+def joints(joint4: str = "current") -> tuple[Joint, ...]:
+    """The arm's joints; `joint4` picks the range of joint 4 ("current" or "legacy", see JOINT4_LIMITS)."""
+    if joint4 not in JOINT4_LIMITS:
+        raise ValueError(f"joint4 variant {joint4!r} unknown; valid: {sorted(JOINT4_LIMITS)}")
     # Damping, friction loss and armature after a well-known MuJoCo xArm7 model.
-    joints = [
+    out = [
         Joint(
             f"joint{i + 1}",
             parent="link_base" if i == 0 else f"link{i}",
             child=f"link{i + 1}",
             xyz=xyz,
             rpy=rpy,
-            lower=lo,
-            upper=hi,
+            lower=lo if lo is not None else JOINT4_LIMITS[joint4][0],
+            upper=hi if hi is not None else JOINT4_LIMITS[joint4][1],
             effort=eff,
             velocity=vel,
             damping=10.0,
@@ -81,12 +87,11 @@ def _joints() -> list[Joint]:
         )
         for i, (xyz, rpy, lo, hi, eff, vel) in enumerate(_JOINTS)
     ]
-    joints.append(Joint("joint_eef", parent="link7", child="link_eef", type="fixed"))
-    return joints
+    out.append(Joint("joint_eef", parent="link7", child="link_eef", type="fixed"))
+    return tuple(out)
 
 
 LINKS = tuple(_links())
-JOINTS = tuple(_joints())
 ARM_JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 8))
 FLANGE = "link_eef"
 BASE = "link_base"

@@ -21,12 +21,18 @@ FINGERTIP_BODIES = ("thumb_distal_link",) + tuple(f"{f}_intermediate_link" for f
 class MujocoSim:
     """The scene's model and data, with the 13-joint interface of the drivers."""
 
-    def __init__(self, config: SceneConfig, seed: int, hand_speed: float = 1.0) -> None:
-        """`hand_speed` in (0, 1] scales the hand servos' slew rate, like the hand's SPEED_SET / 1000."""
+    def __init__(
+        self, config: SceneConfig, seed: int, hand_speed: float = 1.0, *, model: mujoco.MjModel | None = None
+    ) -> None:
+        """`hand_speed` in (0, 1] scales the hand servos' slew rate, like the hand's SPEED_SET / 1000.
+        `model` replaces the compiled scene (tests that add instruments to it); the block spec still comes from
+        `seed`."""
         if not 0 < hand_speed <= 1:
             raise ValueError(f"hand_speed must be in (0, 1], got {hand_speed}")
         self.config = config
         self.model, self.block = build_model(config, seed)
+        if model is not None:
+            self.model = model
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
@@ -66,8 +72,13 @@ class MujocoSim:
         return float(self.model.opt.timestep)
 
     def set_target(self, q: np.ndarray) -> None:
-        """13-joint position target [rad], already validated and within limits (see drivers.target)."""
-        self._target = np.array(q, dtype=float)
+        """13-joint position target [rad]. Drivers validate and clamp first (drivers.target); this last guard keeps
+        a non-finite value out of MuJoCo's ctrl, where it would zero every actuator for a step. Out-of-range values
+        are clipped again by the actuators' ctrlrange."""
+        target = np.array(q, dtype=float)
+        if target.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(target)):
+            raise ValueError(f"set_target needs a finite ({len(JOINT_NAMES)},) vector, got {target!r}")
+        self._target = target
 
     def step(self, n: int = 1) -> None:
         """Advance `n` physics steps. The hand's servos slew toward their target at their rated speed."""

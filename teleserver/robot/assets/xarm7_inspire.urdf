@@ -1091,7 +1091,7 @@
     <child link="thumb_intermediate_link" />
     <origin xyz="-0.035 0 0" rpy="0 0 0" />
     <axis xyz="0 1 0" />
-    <limit lower="0" upper="0.8" effort="0.9" velocity="1.0005" />
+    <limit lower="0" upper="0.8004" effort="0.9" velocity="1.0005" />
     <dynamics damping="0.01" friction="0" />
     <mimic joint="thumb_pitch_joint" multiplier="1.334" offset="0" />
   </joint>
@@ -1100,7 +1100,7 @@
     <child link="thumb_distal_link" />
     <origin xyz="-0.025 0 0" rpy="0 0 0" />
     <axis xyz="0 1 0" />
-    <limit lower="0" upper="0.4" effort="0.9" velocity="0.50025" />
+    <limit lower="0" upper="0.4002" effort="0.9" velocity="0.50025" />
     <dynamics damping="0.01" friction="0" />
     <mimic joint="thumb_pitch_joint" multiplier="0.667" offset="0" />
   </joint>
@@ -1117,7 +1117,7 @@
     <child link="index_intermediate_link" />
     <origin xyz="0 0 0.0321" rpy="0 0 0" />
     <axis xyz="-1 0 0" />
-    <limit lower="-0.045" upper="1.56" effort="0.6" velocity="1.95508162" />
+    <limit lower="-0.04545" upper="1.56" effort="0.6" velocity="1.95508162" />
     <dynamics damping="0.01" friction="0" />
     <mimic joint="index_proximal_joint" multiplier="1.06399" offset="-0.04545" />
   </joint>
@@ -1134,7 +1134,7 @@
     <child link="middle_intermediate_link" />
     <origin xyz="0 0 0.0321" rpy="0 0 0" />
     <axis xyz="-1 0 0" />
-    <limit lower="-0.045" upper="1.56" effort="0.6" velocity="1.95508162" />
+    <limit lower="-0.04545" upper="1.56" effort="0.6" velocity="1.95508162" />
     <dynamics damping="0.01" friction="0" />
     <mimic joint="middle_proximal_joint" multiplier="1.06399" offset="-0.04545" />
   </joint>
@@ -1151,7 +1151,7 @@
     <child link="ring_intermediate_link" />
     <origin xyz="0 0 0.0321" rpy="0 0 0" />
     <axis xyz="-1 0 0" />
-    <limit lower="-0.045" upper="1.56" effort="0.6" velocity="1.95508162" />
+    <limit lower="-0.04545" upper="1.56" effort="0.6" velocity="1.95508162" />
     <dynamics damping="0.01" friction="0" />
     <mimic joint="ring_proximal_joint" multiplier="1.06399" offset="-0.04545" />
   </joint>
@@ -1168,7 +1168,7 @@
     <child link="pinky_intermediate_link" />
     <origin xyz="0 0 0.0321" rpy="0 0 0" />
     <axis xyz="-1 0 0" />
-    <limit lower="-0.045" upper="1.56" effort="0.6" velocity="1.95508162" />
+    <limit lower="-0.04545" upper="1.56" effort="0.6" velocity="1.95508162" />
     <dynamics damping="0.01" friction="0" />
     <mimic joint="pinky_proximal_joint" multiplier="1.06399" offset="-0.04545" />
   </joint>

@@ -1,0 +1,191 @@
+"""Control arbitration: which source drives the set-point (operator | policy | hold), and who holds it.
+
+Pure logic behind a lock, called from Zenoh's threads (control requests, liveliness) and from the 120 Hz tick
+(watchdog). Times are time.time_ns() values passed in, so tests can drive the clock.
+
+Rules:
+- One operator holds control at a time. `engage` from another client is refused while the holder is alive (seen
+  within the silence timeout and, if it declared one, its liveliness token present); a silent or vanished holder can
+  be replaced.
+- `hold` acts at once, from anyone (a stop button must never be refused). `release_hold` resumes the source that was
+  active before, if it is still alive.
+- `disengage` by the holder releases control (hold). `set_source policy` needs a live policy worker and is allowed
+  to the holder or when nobody holds control.
+- Watchdog: the active source silent past `silence_timeout_s` or its liveliness token gone -> hold, with the reason.
+  Hold keeps the last set-point: the server's twin stops moving, nothing jumps.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass
+
+SOURCES: tuple[str, ...] = ("operator", "policy", "hold")
+ACTIONS: tuple[str, ...] = ("engage", "disengage", "set_source", "hold", "release_hold")
+
+
+@dataclass(frozen=True)
+class ArbiterConfig:
+    silence_timeout_s: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not 0.01 <= self.silence_timeout_s <= 60:
+            raise ValueError(f"silence_timeout_s must be in [0.01, 60] s, got {self.silence_timeout_s}")
+
+
+@dataclass(frozen=True)
+class Decision:
+    ok: bool
+    action: str
+    source: str  # after the request
+    holder: str | None  # operator client id in control, if any
+    reason: str
+
+
+@dataclass(frozen=True)
+class Change:
+    """A change of control, for the status and the recorder (interventions)."""
+
+    t_ns: int
+    source: str
+    holder: str | None
+    reason: str
+
+
+@dataclass
+class _Client:
+    role: str
+    last_seen_ns: int = 0
+    token: bool = False  # liveliness token present now
+    had_token: bool = False  # declared one at some point (clients without tokens rely on the timeout alone)
+
+
+class Arbiter:
+    def __init__(self, config: ArbiterConfig | None = None) -> None:
+        self.config = config or ArbiterConfig()
+        self._lock = threading.Lock()
+        self._clients: dict[str, _Client] = {}
+        self._source = "hold"
+        self._holder: str | None = None
+        self._policy: str | None = None
+        self._before_hold: str | None = None
+        self._reason = "startup: waiting for an operator to engage"
+        self.changes: deque[Change] = deque(maxlen=1000)
+
+    # -- observations from the network -----------------------------------------------------------------------
+    def seen(self, client_id: str, role: str, now_ns: int) -> None:
+        """Any valid message or heartbeat from `client_id`."""
+        with self._lock:
+            c = self._clients.setdefault(client_id, _Client(role))
+            c.role = role
+            c.last_seen_ns = max(c.last_seen_ns, now_ns)
+
+    def liveliness(self, client_id: str, role: str, alive: bool, now_ns: int) -> Change | None:
+        """A liveliness token appeared (alive) or disappeared. Returns the resulting change of control, if any."""
+        with self._lock:
+            c = self._clients.setdefault(client_id, _Client(role))
+            c.role, c.token = role, alive
+            if alive:
+                c.had_token = True
+                c.last_seen_ns = max(c.last_seen_ns, now_ns)
+                return None
+            return self._check_locked(now_ns)
+
+    # -- requests ---------------------------------------------------------------------------------------------
+    def request(self, client_id: str, action: str, source: str | None, now_ns: int) -> Decision:
+        with self._lock:
+            if action not in ACTIONS:
+                return self._decide(False, action, f"unknown action {action!r}; valid: {', '.join(ACTIONS)}")
+            if action == "hold" or (action == "set_source" and source == "hold"):
+                if self._source != "hold":
+                    self._before_hold = self._source
+                self._set("hold", self._holder, f"hold requested by {client_id}", now_ns)
+                return self._decide(True, action, self._reason)
+            if action == "release_hold":
+                return self._release_hold(client_id, now_ns)
+            if action == "disengage":
+                if self._holder != client_id:
+                    return self._decide(False, action, f"{client_id} does not hold control (holder: {self._holder})")
+                self._before_hold = None
+                self._set("hold", None, f"{client_id} disengaged", now_ns)
+                return self._decide(True, action, self._reason)
+            if action == "engage" or (action == "set_source" and source == "operator"):
+                return self._engage(client_id, action, now_ns)
+            if action == "set_source" and source == "policy":
+                return self._to_policy(client_id, now_ns)
+            return self._decide(False, action, f"unknown source {source!r}; valid: {', '.join(SOURCES)}")
+
+    def _engage(self, client_id: str, action: str, now_ns: int) -> Decision:
+        holder = self._holder
+        if holder is not None and holder != client_id and self._alive(holder, now_ns):
+            return self._decide(False, action, f"operator {holder} holds control; it must disengage first")
+        c = self._clients.setdefault(client_id, _Client("operator"))
+        c.last_seen_ns = max(c.last_seen_ns, now_ns)
+        why = f"{client_id} engaged" if holder in (None, client_id) else f"{client_id} took over from gone {holder}"
+        self._set("operator", client_id, why, now_ns)
+        return self._decide(True, action, why)
+
+    def _to_policy(self, client_id: str, now_ns: int) -> Decision:
+        if self._holder is not None and self._holder != client_id and self._alive(self._holder, now_ns):
+            return self._decide(False, "set_source", f"operator {self._holder} holds control")
+        live = sorted(cid for cid, c in self._clients.items() if c.role == "policy" and self._alive(cid, now_ns))
+        if not live:
+            return self._decide(False, "set_source", "no policy worker is alive")
+        self._policy = live[0]
+        self._set("policy", self._holder, f"policy {live[0]} in control (requested by {client_id})", now_ns)
+        return self._decide(True, "set_source", self._reason)
+
+    def _release_hold(self, client_id: str, now_ns: int) -> Decision:
+        if self._source != "hold":
+            return self._decide(False, "release_hold", f"not holding (source is {self._source})")
+        prev = self._before_hold
+        if prev == "operator" and self._holder is not None and self._alive(self._holder, now_ns):
+            self._set("operator", self._holder, f"hold released by {client_id}", now_ns)
+            return self._decide(True, "release_hold", self._reason)
+        if prev == "policy" and self._policy is not None and self._alive(self._policy, now_ns):
+            self._set("policy", self._holder, f"hold released by {client_id}", now_ns)
+            return self._decide(True, "release_hold", self._reason)
+        return self._decide(False, "release_hold", "nothing to resume: the previous source is gone; engage again")
+
+    # -- watchdog ---------------------------------------------------------------------------------------------
+    def check(self, now_ns: int) -> Change | None:
+        """Hold if the active source went silent or lost its liveliness token. Returns the change, if any."""
+        with self._lock:
+            return self._check_locked(now_ns)
+
+    def _check_locked(self, now_ns: int) -> Change | None:
+        active = {"operator": self._holder, "policy": self._policy}.get(self._source)
+        if active is None:
+            return None
+        c = self._clients.get(active)
+        if c is not None and c.had_token and not c.token:
+            why = f"{self._source} {active} vanished (liveliness token gone)"
+        elif c is None or now_ns - c.last_seen_ns > self.config.silence_timeout_s * 1e9:
+            silent_ms = (now_ns - (c.last_seen_ns if c else 0)) / 1e6
+            why = f"{self._source} {active} silent for {silent_ms:.0f} ms"
+        else:
+            return None
+        self._before_hold = self._source
+        self._set("hold", self._holder, why, now_ns)
+        return self.changes[-1]
+
+    # -- helpers ------------------------------------------------------------------------------------------------
+    def _alive(self, client_id: str, now_ns: int) -> bool:
+        c = self._clients.get(client_id)
+        if c is None or (c.had_token and not c.token):
+            return False
+        return now_ns - c.last_seen_ns <= self.config.silence_timeout_s * 1e9
+
+    def _set(self, source: str, holder: str | None, reason: str, now_ns: int) -> None:
+        self._source, self._holder, self._reason = source, holder, reason
+        self.changes.append(Change(now_ns, source, holder, reason))
+
+    def _decide(self, ok: bool, action: str, reason: str) -> Decision:
+        return Decision(ok, action, self._source, self._holder, reason)
+
+    @property
+    def state(self) -> tuple[str, str | None, str]:
+        """(source, holder, reason of the last change)."""
+        with self._lock:
+            return self._source, self._holder, self._reason

@@ -1,0 +1,52 @@
+"""The teleoperation wire protocol: Zenoh key expressions (`keys`) and msgpack messages (`messages`).
+
+docs/protocol.md is the language-neutral specification; this package is its Python implementation.
+"""
+
+from teleserver.protocol.keys import DEFAULT_ROBOT, PREFIX, KeyInfo, Keys, is_valid_name, parse_key, validate_name
+from teleserver.protocol.messages import (
+    ACTIONS,
+    CAMERA_MAX_BYTES,
+    FRAMES,
+    MAX_ACTION_CHUNK,
+    MAX_BYTES,
+    MAX_POSITION_M,
+    MESSAGE_TYPES,
+    ROLES,
+    SCHEMA_VERSION,
+    SOURCES,
+    CameraFrameMsg,
+    ControlReply,
+    ControlRequest,
+    HapticCommand,
+    Heartbeat,
+    MalformedMessage,
+    Message,
+    NonFiniteValue,
+    OperatorHand,
+    OutOfRange,
+    OversizedMessage,
+    PolicyAction,
+    ProtocolError,
+    RobotStateMsg,
+    SequenceTracker,
+    Sequencer,
+    ServerStatus,
+    TwinSetpoint,
+    VersionMismatch,
+    WrongType,
+    decode_any,
+    message_class,
+    peek_type,
+)
+
+__all__ = [
+    "DEFAULT_ROBOT", "PREFIX", "KeyInfo", "Keys", "is_valid_name", "parse_key", "validate_name",
+    "ACTIONS", "CAMERA_MAX_BYTES", "FRAMES", "MAX_ACTION_CHUNK", "MAX_BYTES", "MAX_POSITION_M", "MESSAGE_TYPES",
+    "ROLES", "SCHEMA_VERSION", "SOURCES",
+    "ProtocolError", "MalformedMessage", "VersionMismatch", "WrongType", "OversizedMessage", "NonFiniteValue",
+    "OutOfRange",
+    "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
+    "PolicyAction", "ControlRequest", "ControlReply", "ServerStatus",
+    "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker",
+]

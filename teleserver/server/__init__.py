@@ -1,0 +1,1 @@
+"""The teleoperation server: one asyncio process holding the twin, the driver, arbitration and the Zenoh I/O."""

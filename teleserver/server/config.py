@@ -1,0 +1,43 @@
+"""The server's configuration: one typed tree, validated at construction."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+from teleserver.control.arbitration import ArbiterConfig
+from teleserver.control.safety import SafetyConfig
+from teleserver.drivers.sim import SimDriverConfig
+from teleserver.transport.session import TransportConfig, server_default
+from teleserver.twin.ik import TwinConfig
+from teleserver.twin.mapping import ClutchConfig
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    robot: str = "xarm7"  # key-expression prefix: tele/<robot>/...
+    transport: TransportConfig = field(default_factory=server_default)
+    rate_hz: float = 120.0  # twin / set-point tick
+    state_rate_hz: float = 30.0  # robot state, haptics and camera publishing
+    status_rate_hz: float = 1.0
+    publish_cameras: bool = True
+    jpeg_quality: int = 80
+    arbiter: ArbiterConfig = field(default_factory=ArbiterConfig)
+    twin: TwinConfig = field(default_factory=TwinConfig)
+    clutch: ClutchConfig = field(default_factory=ClutchConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    sim: SimDriverConfig = field(default_factory=SimDriverConfig)
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"[A-Za-z0-9_-]+", self.robot):
+            raise ValueError(f"robot name {self.robot!r} must match [A-Za-z0-9_-]+ (it is a key-expression chunk)")
+        if not 10 <= self.rate_hz <= 1000:
+            raise ValueError(f"rate_hz must be in [10, 1000], got {self.rate_hz}")
+        if not 1 <= self.state_rate_hz <= self.rate_hz:
+            raise ValueError(f"state_rate_hz must be in [1, rate_hz], got {self.state_rate_hz}")
+        if not 0.1 <= self.status_rate_hz <= 10:
+            raise ValueError(f"status_rate_hz must be in [0.1, 10], got {self.status_rate_hz}")
+        if not 10 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in [10, 100], got {self.jpeg_quality}")
+        if abs(self.twin.rate_hz - self.rate_hz) > 1e-9 or abs(self.safety.rate_hz - self.rate_hz) > 1e-9:
+            raise ValueError("twin.rate_hz and safety.rate_hz must equal rate_hz (their step bounds use it)")
