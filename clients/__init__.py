@@ -1,2 +1,1 @@
-"""Operator-side programs (`teleclient`): headset and glove sources and the glove sink, talking to the server over
-Zenoh. Empty until the teleoperation-core issue lands."""
+"""Operator-side programs: `teleclient`, the shim between a headset / glove (or a script) and the server."""

@@ -14,6 +14,62 @@ def _cmd_sim_demo(args: argparse.Namespace) -> int:
                           frames_dir=args.frames))
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+    import signal
+
+    from teleserver.control.arbitration import ArbiterConfig
+    from teleserver.drivers.sim import SimDriver, SimDriverConfig
+    from teleserver.server.app import TeleServer
+    from teleserver.server.config import ServerConfig
+    from teleserver.sim.scene import CAMERAS
+    from teleserver.transport.session import transport_from_args
+    from teleserver.twin.mapping import ClutchConfig
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cameras = () if args.no_cameras else CAMERAS
+    config = ServerConfig(
+        robot=args.robot,
+        transport=transport_from_args(args, "server"),
+        publish_cameras=not args.no_cameras,
+        arbiter=ArbiterConfig(silence_timeout_s=args.silence_timeout),
+        clutch=ClutchConfig(scale=args.scale),
+        sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras),
+    )
+    server = TeleServer(config, SimDriver(config.sim))
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        runner = asyncio.create_task(server.run(stop))
+        await server.started.wait()
+        endpoints = ", ".join(config.transport.listen or config.transport.connect)
+        print(f"teleserver: serving robot {config.robot!r} (simulation, seed {args.seed}) on {endpoints}; "
+              f"Ctrl-C stops", flush=True)
+        started = loop.time()
+        while not runner.done():
+            await asyncio.wait([runner], timeout=args.print_every)
+            if runner.done() or (args.duration and loop.time() - started >= args.duration):
+                break
+            st = server.status()
+            lat = st.latencies_ms
+            print(f"teleserver: source={st.source} holder={st.holder} tick={st.rates_hz['tick']:.0f}Hz "
+                  f"state={st.rates_hz['state']:.0f}Hz hand={st.rates_hz['operator_hand']:.0f}Hz "
+                  f"lateness p99={lat.get('tick_lateness_p99', float('nan')):.2f}ms "
+                  f"op->cmd p50={lat.get('operator_to_command_p50', float('nan')):.2f}ms "
+                  f"rejected={st.counters.get('rejected', 0)} | {st.message}", flush=True)
+        stop.set()
+        await runner
+        print("teleserver: stopped", flush=True)
+
+    asyncio.run(main())
+    return 0
+
+
 def _cmd_urdf(args: argparse.Namespace) -> int:
     from teleserver.robot.robot import ROBOT
     from teleserver.robot.urdf import packaged_urdf_path, to_urdf
@@ -43,6 +99,12 @@ def _cmd_mjcf(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_transport_args(parser: argparse.ArgumentParser) -> None:
+    from teleserver.transport.session import add_transport_args as add
+
+    add(parser)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleserver", description="Haptic-ACT teleoperation server")
     sub = p.add_subparsers(dest="command", required=True)
@@ -53,6 +115,19 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--no-cameras", action="store_true", help="do not render the cameras")
     demo.add_argument("--frames", type=Path, default=None, help="write the last camera frames as PNG here")
     demo.set_defaults(func=_cmd_sim_demo)
+
+    serve = sub.add_parser("serve", help="run the teleoperation server (simulated robot, embedded Zenoh peer)")
+    serve.add_argument("--robot", default="xarm7", help="robot name: the key-expression prefix tele/<robot>/")
+    serve.add_argument("--seed", type=int, default=0, help="scene seed: block pose and size")
+    serve.add_argument("--no-cameras", action="store_true", help="do not render or publish cameras")
+    serve.add_argument("--scale", type=float, default=1.0, help="operator-to-robot translation scale")
+    serve.add_argument("--silence-timeout", type=float, default=0.25,
+                       help="hold when the controlling source is silent this long [s] (default 0.25)")
+    serve.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    serve.add_argument("--print-every", type=float, default=5.0, help="status line period [s]")
+    serve.add_argument("-v", "--verbose", action="store_true")
+    add_transport_args(serve)
+    serve.set_defaults(func=_cmd_serve)
 
     urdf = sub.add_parser("urdf", help="print (or write) the robot's URDF")
     urdf.add_argument("-o", "--output", help="write to this file instead of stdout")

@@ -176,7 +176,12 @@ def test_bad_target_raises_and_leaves_state_unchanged(twin, bad):
 def test_hand_passes_through_clipped(twin):
     twin.reset(HOME)
     hand = np.array([0.5, 0.3, -0.2, 0.7, 2.0, 1.0])
-    q = twin.step(None, hand_q=hand)
+    max_step = LIM.velocity[7:] / twin.config.rate_hz
+    prev = twin.q
+    for _ in range(120):  # 1 s: longer than a full 0.8 s stroke
+        q = twin.step(None, hand_q=hand)
+        assert np.all(np.abs(q[7:] - prev[7:]) <= max_step + 1e-12)  # slews at the rated speed, never jumps
+        prev = q
     assert np.allclose(q[7:], np.clip(hand, LIM.lower[7:], LIM.upper[7:]))
     assert np.array_equal(q[:7], HOME[:7])
     q2 = twin.step(None, hand_q=None)  # None keeps the hand
@@ -194,9 +199,9 @@ def test_hand_open_and_closed_extremes_do_not_break_the_ik(twin):
     target = xarm7_dh_flange(HOME[:7])
     target[:3, 3] += (0.0, 0.05, 0.0)
     for hand in (LIM.lower[7:], LIM.upper[7:]):
-        for _ in range(60):
+        for _ in range(120):
             q = twin.step(target, hand_q=hand)
-        assert np.array_equal(q[7:], hand)
+        assert np.allclose(q[7:], hand, atol=1e-12)
     assert pose_error(twin.flange_pose(), target)[0] < 2e-3
 
 
@@ -225,3 +230,21 @@ def test_twin_set_points_pass_the_safety_filter_unclamped(twin):
         res = safety.filter(q_prev, twin.step(target))
         assert not res.rejected and not res.clamped.any()
         q_prev = res.q
+
+
+def test_sync_keeps_tracking_the_target(twin):
+    twin.reset(HOME)
+    target = xarm7_dh_flange(HOME[:7])
+    target[:3, 3] += (0.05, 0.0, -0.03)
+    for _ in range(5):
+        twin.step(target)
+    moved = twin.q
+    twin.sync(HOME)  # a safety filter sent HOME instead
+    np.testing.assert_array_equal(twin.q, HOME)
+    assert twin.target is not None
+    for _ in range(240):
+        twin.step(None)
+    assert pose_error(twin.flange_pose(), target)[0] < 2e-3
+    assert not np.array_equal(moved, twin.q)
+    with pytest.raises(ValueError):
+        twin.sync(np.full(13, np.nan))

@@ -107,6 +107,8 @@ class TwinIK:
         self.config = config if config is not None else TwinConfig()
         lim = joint_limits()
         self._lower, self._upper = lim.lower, lim.upper
+        # Hand DoF slew at their rated speed, so a jump in the operator's flexion never becomes a jump in q.
+        self._max_hand_step = self.config.velocity_scale * lim.velocity[_N_ARM:] * self.config.dt
 
         self._robot = placo.RobotWrapper(str(packaged_urdf_path()), placo.Flags.ignore_collisions)
         names = list(self._robot.joint_names())
@@ -123,9 +125,8 @@ class TwinIK:
         for n in names:
             if n not in ARM_JOINT_NAMES:
                 solver.mask_dof(n)
-                # Masked DoF still enter placo's joint-limit constraint; the finger intermediate's mimic value at
-                # an open hand (-0.04545 rad) lies just below its URDF limit (-0.045), which would make the QP
-                # infeasible. The hand is clipped to its actuated limits on our side instead.
+                # Masked DoF still enter placo's joint-limit constraint: a coupled value a hair outside its URDF
+                # limit would make the QP infeasible. The hand is limited on our side instead (step()).
                 self._robot.set_joint_limits(n, -10.0, 10.0)
         for n in ARM_JOINT_NAMES:
             self._robot.set_velocity_limit(n, self.config.velocity_scale * xarm7.SAFE_JOINT_VELOCITY)
@@ -167,6 +168,14 @@ class TwinIK:
         """Pose of `link_eef` at the current set-point (4x4, robot base frame, metres)."""
         return np.array(self._robot.get_T_world_frame(FLANGE))
 
+    def sync(self, q13: np.ndarray) -> None:
+        """Set the twin to `q13` (what the robot was actually told, after a safety filter) and keep tracking the
+        current target. Raises ValueError on a wrong shape or non-finite values, leaving the state unchanged."""
+        target = self._target
+        steps = self._step_count
+        self.reset(q13)
+        self._target, self._step_count = target, steps
+
     def reset(self, q13: np.ndarray) -> None:
         """Set the twin to `q13` (13,) [rad], clipped to the joint limits, and drop the target (hold still).
 
@@ -190,7 +199,8 @@ class TwinIK:
 
         flange_target: 4x4 pose of `link_eef` in the base frame, or None to keep the last target (hold still if
             there is none since the last reset). A target out of reach is tracked as closely as the limits allow.
-        hand_q: (6,) actuated hand DoF [rad], clipped to the hand's limits, or None to keep them.
+        hand_q: (6,) actuated hand DoF [rad], clipped to the hand's limits and approached at the hand's rated
+            speed (velocity_scale x joint velocity limit), or None to keep them.
         Raises ValueError (state unchanged) on a malformed or non-finite target or hand vector.
         """
         target = None if flange_target is None else _check_pose(flange_target)
@@ -207,7 +217,9 @@ class TwinIK:
             self._target = target
             self._frame_task.T_world_frame = target
         if hand is not None:
-            self._q[_N_ARM:] = np.clip(hand, self._lower[_N_ARM:], self._upper[_N_ARM:])
+            prev_hand = self._q[_N_ARM:]
+            hand = np.clip(hand, self._lower[_N_ARM:], self._upper[_N_ARM:])
+            self._q[_N_ARM:] = prev_hand + np.clip(hand - prev_hand, -self._max_hand_step, self._max_hand_step)
 
         if self._target is not None:
             prev = self._q[:_N_ARM].copy()

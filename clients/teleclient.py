@@ -1,0 +1,216 @@
+"""`teleclient`: the operator-side shim. Publishes the operator's hand (from a source) to the server over Zenoh,
+with a heartbeat and a liveliness token, asks for control, and shows the haptic duty cycles it receives (the
+glove sink's role).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from clients.sources import HandSource
+from teleserver.protocol.keys import Keys, validate_name
+from teleserver.protocol.messages import (ControlReply, ControlRequest, HapticCommand, Heartbeat, OperatorHand,
+                                          ProtocolError, Sequencer, ServerStatus)
+from teleserver.robot.robot import FINGERS
+from teleserver.transport.session import (TransportConfig, add_transport_args, client_default, open_session,
+                                          transport_from_args)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    robot: str = "xarm7"
+    client_id: str = "operator-1"
+    operator_id: str = ""
+    rate_hz: float = 72.0  # Quest 3 display default
+    heartbeat_hz: float = 10.0
+    engage: bool = True  # ask for control at start (and again every retry_s while refused)
+    retry_s: float = 1.0
+    print_hz: float = 1.0  # 0: quiet
+    transport: TransportConfig = field(default_factory=client_default)
+
+    def __post_init__(self) -> None:
+        validate_name(self.client_id, "client_id")
+        if not 1 <= self.rate_hz <= 500:
+            raise ValueError(f"rate_hz must be in [1, 500], got {self.rate_hz}")
+
+
+@dataclass
+class ClientStats:
+    sent: int = 0
+    haptics: int = 0
+    rejected: int = 0
+    last_duty: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    last_reply: ControlReply | None = None
+    last_status: ServerStatus | None = None
+    haptic_latency_ms: float = float("nan")  # robot state sample -> duty received here
+
+
+class TeleClient:
+    def __init__(self, config: ClientConfig, source: HandSource, session: zenoh.Session | None = None) -> None:
+        self.config = config
+        self.source = source
+        self.keys = Keys(config.robot)
+        self._session = session
+        self._owns_session = session is None
+        self.stats = ClientStats()
+        self.engaged_control = False
+
+    def _on_haptics(self, sample: zenoh.Sample) -> None:
+        try:
+            h = HapticCommand.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            self.stats.rejected += 1
+            return
+        self.stats.haptics += 1
+        self.stats.last_duty = h.duty
+        self.stats.haptic_latency_ms = (time.time_ns() - h.state_t_ns) / 1e6
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            self.stats.last_status = ServerStatus.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            self.stats.rejected += 1
+
+    def request(self, action: str, source: str | None = None, timeout_s: float = 2.0) -> ControlReply | None:
+        """Send a control request; the server's reply (None if no server answered in time)."""
+        assert self._session is not None
+        req = ControlRequest(client_id=self.config.client_id, operator_id=self.config.operator_id, action=action,
+                             source=source)
+        for reply in self._session.get(self.keys.control, payload=req.encode(), timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                r = ControlReply.decode(reply.ok.payload.to_bytes())
+            except ProtocolError:
+                self.stats.rejected += 1
+                continue
+            self.stats.last_reply = r
+            return r
+        return None
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> ClientStats:
+        cfg, k = self.config, self.keys
+        if self._session is None:
+            self._session = open_session(cfg.transport)
+        s = self._session
+        token = s.liveliness().declare_token(k.liveliness("operator", cfg.client_id))
+        hand_pub = s.declare_publisher(k.operator_hand, congestion_control=zenoh.CongestionControl.DROP,
+                                       priority=zenoh.Priority.REAL_TIME, express=True)
+        hb_pub = s.declare_publisher(k.heartbeat(cfg.client_id))
+        subs = [s.declare_subscriber(k.haptics, self._on_haptics), s.declare_subscriber(k.status, self._on_status)]
+        hand_seq, hb_seq = Sequencer(), Sequencer()
+        period, hb_period = 1.0 / cfg.rate_hz, 1.0 / cfg.heartbeat_hz
+        t0 = time.perf_counter()
+        next_t = next_hb = next_print = next_engage = t0
+        try:
+            while not stop.is_set():
+                now = time.perf_counter()
+                t = now - t0
+                if duration_s is not None and t >= duration_s:
+                    break
+                if cfg.engage and not self.engaged_control and now >= next_engage:
+                    r = self.request("engage")
+                    self.engaged_control = bool(r and r.ok)
+                    print(f"teleclient: engage -> {'ok' if self.engaged_control else 'refused'}: "
+                          f"{r.reason if r else 'no server answered'}", flush=True)
+                    next_engage = now + cfg.retry_s
+                status = self.stats.last_status
+                if self.engaged_control and status is not None and status.holder != cfg.client_id:
+                    self.engaged_control = False  # lost control (hold, timeout): ask again
+                if now >= next_hb:
+                    hb_pub.put(Heartbeat(client_id=cfg.client_id, role="operator", seq=hb_seq.next()).encode())
+                    next_hb += hb_period
+                sample = self.source.sample(t)
+                if sample is not None:
+                    msg = OperatorHand(
+                        client_id=cfg.client_id, operator_id=cfg.operator_id, engaged=sample.engaged,
+                        frame=sample.frame, wrist_position=sample.wrist_position,
+                        wrist_quaternion=sample.wrist_quaternion, flexion=sample.flexion,
+                        thumb_abduction=sample.thumb_abduction, seq=hand_seq.next(),
+                        **({"t_ns": sample.t_ns} if sample.t_ns is not None else {}),
+                    )
+                    hand_pub.put(msg.encode())
+                    self.stats.sent += 1
+                if cfg.print_hz > 0 and now >= next_print:
+                    self._print(t)
+                    next_print += 1.0 / cfg.print_hz
+                next_t += period
+                if next_t < time.perf_counter() - period:
+                    next_t = time.perf_counter()
+                stop.wait(max(0.0, next_t - time.perf_counter()))
+        finally:
+            try:
+                if self.engaged_control:
+                    self.request("disengage", timeout_s=0.5)
+            finally:
+                for sub in subs:
+                    sub.undeclare()
+                hand_pub.undeclare()
+                hb_pub.undeclare()
+                token.undeclare()
+                if self._owns_session:
+                    s.close()
+                self.source.close()
+        return self.stats
+
+    def _print(self, t: float) -> None:
+        st = self.stats
+        bars = " ".join(f"{f[:2]}:{'#' * int(round(d * 10)):<10}" for f, d in zip(FINGERS, st.last_duty))
+        status = st.last_status
+        src = f"{status.source}/{status.holder}" if status else "no status yet"
+        print(f"t={t:6.1f}s sent={st.sent} control={src} duty {bars} haptic_latency={st.haptic_latency_ms:.1f}ms",
+              flush=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleclient", description="operator-side shim: hand source -> Zenoh -> server")
+    p.add_argument("--source", choices=("scripted", "udp"), default="scripted")
+    p.add_argument("--robot", default="xarm7")
+    p.add_argument("--client-id", default="operator-1")
+    p.add_argument("--operator-id", default="", help="who is operating (recorded with demonstrations)")
+    p.add_argument("--rate", type=float, default=72.0, help="publish rate [Hz] (headset rate; default 72)")
+    p.add_argument("--seed", type=int, default=0, help="scripted source: trajectory seed")
+    p.add_argument("--amplitude", type=float, default=1.0, help="scripted source: motion scale")
+    p.add_argument("--udp-bind", default="127.0.0.1:9870", help="udp source: HOST:PORT to receive JSON datagrams")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--no-engage", action="store_true", help="do not ask for control")
+    p.add_argument("--quiet", action="store_true")
+    add_transport_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    if args.source == "scripted":
+        from clients.sources.scripted import ScriptedConfig, ScriptedSource
+
+        source: HandSource = ScriptedSource(ScriptedConfig(seed=args.seed, amplitude=args.amplitude))
+    else:
+        from clients.sources.udp import UdpSource
+
+        host, _, port = args.udp_bind.rpartition(":")
+        source = UdpSource(host or "127.0.0.1", int(port))
+        print(f"teleclient: listening for JSON datagrams on udp {source.address[0]}:{source.address[1]}", flush=True)
+    cfg = ClientConfig(robot=args.robot, client_id=args.client_id, operator_id=args.operator_id, rate_hz=args.rate,
+                       engage=not args.no_engage, print_hz=0 if args.quiet else 1.0,
+                       transport=transport_from_args(args, "client"))
+    stop = threading.Event()
+    try:
+        TeleClient(cfg, source).run(stop, args.duration)
+    except KeyboardInterrupt:
+        stop.set()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

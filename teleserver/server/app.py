@@ -1,0 +1,352 @@
+"""The teleoperation server: a digital twin at 120 Hz, decoupled from the robot's 30 Hz feedback.
+
+Threads and loops (nothing blocking runs on the event loop):
+- Zenoh's threads run the subscriber and queryable callbacks: decode + validate, then hand values over through
+  latest-value slots (operator hand) or the thread-safe arbiter (control, presence). Bad messages are counted and
+  dropped there.
+- The asyncio loop runs three tasks: the 120 Hz tick (arbitration watchdog, clutch mapping, one IK step, safety
+  filter, command to the driver, set-point publish), the 30 Hz state task (robot state, haptics, camera JPEGs;
+  driver reads and JPEG encoding go to worker threads), and the 1 Hz status task.
+- The driver runs its own threads (the simulator's physics and cameras).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from teleserver.control.arbitration import Arbiter
+from teleserver.control.safety import SafetyFilter
+from teleserver.drivers.base import CameraFrame, RobotDriver
+from teleserver.haptics.glove import force_to_duty
+from teleserver.protocol.keys import Keys, parse_key
+from teleserver.protocol.messages import (
+    CameraFrameMsg,
+    ControlReply,
+    ControlRequest,
+    HapticCommand,
+    Heartbeat,
+    OperatorHand,
+    ProtocolError,
+    RobotStateMsg,
+    Sequencer,
+    ServerStatus,
+    TwinSetpoint,
+)
+from teleserver.robot.transforms import matrix_to_quat
+from teleserver.server.config import ServerConfig
+from teleserver.server.stats import RateMeter, Rolling
+from teleserver.transport.session import open_session
+from teleserver.transport.slots import Counters, LatestSlot, Stamped
+from teleserver.twin.ik import TwinIK
+from teleserver.twin.mapping import Clutch, fingers_to_hand_q, openxr_to_robot, quat_xyzw_to_matrix
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Publishers:
+    setpoint: zenoh.Publisher
+    state: zenoh.Publisher
+    haptics: zenoh.Publisher
+    status: zenoh.Publisher
+    cameras: dict[str, zenoh.Publisher]
+
+
+def hand_pose_robot(hand: OperatorHand) -> np.ndarray:
+    """The operator's wrist pose as a 4x4 in the robot base frame (change of basis for OpenXR input)."""
+    if hand.frame == "openxr":
+        return openxr_to_robot(hand.wrist_position, hand.wrist_quaternion)
+    T = np.eye(4)
+    T[:3, :3] = quat_xyzw_to_matrix(hand.wrist_quaternion)
+    T[:3, 3] = hand.wrist_position
+    return T
+
+
+class TeleServer:
+    def __init__(self, config: ServerConfig, driver: RobotDriver, session: zenoh.Session | None = None) -> None:
+        self.config = config
+        self.driver = driver
+        self.keys = Keys(config.robot)
+        self._session = session
+        self._owns_session = session is None
+        self.arbiter = Arbiter(config.arbiter)
+        self.safety = SafetyFilter(config.safety)
+        self.clutch = Clutch(config.clutch)
+        self.twin: TwinIK | None = None
+        self.counters = Counters()
+        self.hand_slot: LatestSlot[OperatorHand] = LatestSlot()
+        self.tick = 0
+        self._cmd: np.ndarray | None = None  # last command handed to the driver (13,)
+        self._hand: Stamped[OperatorHand] | None = None
+        self._following = False
+        self._control_seen: tuple[str, str | None, str] | None = None
+        self._seq = {name: Sequencer() for name in ("setpoint", "state", "haptics", "status", "camera")}
+        self._last_frame_ns: dict[str, int] = {}
+        self.tick_lateness_ms = Rolling()
+        self.tick_compute_ms = Rolling()
+        self.operator_to_command_ms = Rolling()
+        self.operator_one_way_ms = Rolling()
+        self.rates = {name: RateMeter() for name in ("tick", "state", "operator_hand", "camera")}
+        self.started = asyncio.Event()
+
+    # -- Zenoh callbacks (Zenoh's threads: never block) ------------------------------------------------------
+    def _reject(self, stream: str, err: Exception) -> None:
+        kind = type(err).__name__
+        self.counters.add(f"rejected.{stream}.{kind}")
+        self.counters.add("rejected")
+        log.debug("dropped %s message: %s", stream, err)
+
+    def _on_hand(self, sample: zenoh.Sample) -> None:
+        try:
+            hand = OperatorHand.decode(sample.payload.to_bytes())
+        except ProtocolError as e:
+            return self._reject("operator_hand", e)
+        now = time.time_ns()
+        self.counters.add("received.operator_hand")
+        self.rates["operator_hand"].tick()
+        self.operator_one_way_ms.add((now - hand.t_ns) / 1e6)
+        self.arbiter.seen(hand.client_id, "operator", now)
+        self.hand_slot.put(hand)
+
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        try:
+            hb = Heartbeat.decode(sample.payload.to_bytes())
+        except ProtocolError as e:
+            return self._reject("heartbeat", e)
+        info = parse_key(str(sample.key_expr))
+        if info is None or not info.args or info.args[0] != hb.client_id:
+            return self._reject("heartbeat", ValueError("client id of key and payload differ"))
+        self.counters.add("received.heartbeat")
+        self.arbiter.seen(hb.client_id, hb.role, time.time_ns())
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        info = parse_key(str(sample.key_expr))
+        if info is None or len(info.args) != 2:
+            return self._reject("liveliness", ValueError(f"unexpected token key {sample.key_expr}"))
+        role, client_id = info.args
+        alive = sample.kind == zenoh.SampleKind.PUT
+        change = self.arbiter.liveliness(client_id, role, alive, time.time_ns())
+        self.counters.add("liveliness.appeared" if alive else "liveliness.vanished")
+        if change is not None:
+            log.warning("control: %s", change.reason)
+
+    def _on_control(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            if payload is None:
+                raise ValueError("control request without payload")
+            req = ControlRequest.decode(payload.to_bytes())
+        except (ProtocolError, ValueError) as e:
+            self._reject("control", e)
+            reply = ControlReply(ok=False, action="invalid", source=self.arbiter.state[0],
+                                 holder=self.arbiter.state[1], reason=f"invalid request: {e}"[:1000])
+        else:
+            self.counters.add("received.control")
+            d = self.arbiter.request(req.client_id, req.action, req.source, time.time_ns())
+            reply = ControlReply(ok=d.ok, action=d.action, source=d.source, holder=d.holder, reason=d.reason)
+            log.info("control request %s/%s from %s: %s (%s)", req.action, req.source, req.client_id,
+                     "ok" if d.ok else "refused", d.reason)
+        query.reply(self.keys.control, reply.encode())
+
+    # -- the 120 Hz tick -----------------------------------------------------------------------------------------
+    def step(self, now_ns: int) -> np.ndarray:
+        """One control tick: arbitration, mapping, IK, safety, command, set-point. Returns the command (13,)."""
+        assert self.twin is not None and self._cmd is not None
+        change = self.arbiter.check(now_ns)
+        if change is not None:
+            log.warning("control: %s", change.reason)
+        control = self.arbiter.state
+        source, holder, _ = control
+        new = self.hand_slot.take_new()
+        if new is not None and new.value.client_id == holder:
+            self._hand = new
+        elif new is not None:
+            self.counters.add("ignored.operator_hand_not_holder")
+        hand = self._hand
+        fresh = hand is not None and now_ns - hand.received_ns <= self.config.arbiter.silence_timeout_s * 1e9
+        following = (source == "operator" and fresh and hand is not None and hand.value.client_id == holder
+                     and hand.value.engaged)
+        target = hand_q = None
+        if following:
+            assert hand is not None
+            pose = hand_pose_robot(hand.value)
+            if not self._following or control != self._control_seen:
+                # Engage (or re-engage after any change of control): anchor at the current set-point: no jump.
+                self.clutch.engage(pose, self.twin.flange_pose())
+            target = self.clutch.target(pose)
+            hand_q = fingers_to_hand_q(hand.value.flexion, hand.value.thumb_abduction)
+        elif self._following:
+            # Clutch released, hold or silence: freeze the set-point where it is (drop the IK target).
+            self.clutch.disengage()
+            self.twin.reset(self.twin.q)
+        self._following, self._control_seen = following, control
+        q = self.twin.step(target, hand_q)
+        safe = self.safety.filter(self._cmd, q)
+        if safe.rejected or safe.clamped.any():
+            # Keep the twin on what the robot is actually told; it keeps tracking the operator's target (a target
+            # outside the workspace is simply not followed until the hand comes back).
+            self.twin.sync(safe.q)
+        self._cmd = safe.q
+        self.driver.send_target(safe.q)
+        if following and new is not None:
+            self.operator_to_command_ms.add((time.time_ns() - new.value.t_ns) / 1e6)
+        T = self.twin.flange_pose()
+        msg = TwinSetpoint(q=safe.q, source=source, tick=self.tick, flange_position=T[:3, 3],
+                           flange_quaternion=matrix_to_quat(T[:3, :3]), seq=self._seq["setpoint"].next())
+        self._pubs.setpoint.put(msg.encode())
+        self.tick += 1
+        return safe.q
+
+    async def _tick_loop(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        next_t = time.perf_counter()
+        while True:
+            now = time.perf_counter()
+            self.tick_lateness_ms.add((now - next_t) * 1e3)
+            try:
+                self.step(time.time_ns())
+            except Exception:  # a bug must not kill control silently: count, log, keep ticking (holding)
+                self.counters.add("errors.tick")
+                log.exception("tick failed")
+            self.tick_compute_ms.add((time.perf_counter() - now) * 1e3)
+            self.rates["tick"].tick()
+            next_t += period
+            if next_t < time.perf_counter() - period:  # fell a whole period behind: resynchronise
+                self.counters.add("tick.resync")
+                next_t = time.perf_counter()
+            await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+
+    # -- the 30 Hz state task ----------------------------------------------------------------------------------
+    async def _state_loop(self) -> None:
+        period = 1.0 / self.config.state_rate_hz
+        next_t = time.perf_counter()
+        while True:
+            try:
+                await self._publish_state()
+            except Exception:
+                self.counters.add("errors.state")
+                log.exception("state publishing failed")
+            next_t += period
+            if next_t < time.perf_counter() - period:
+                next_t = time.perf_counter()
+            await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+
+    async def _publish_state(self) -> None:
+        state = await asyncio.to_thread(self.driver.read_state)
+        self.rates["state"].tick()
+        self._pubs.state.put(RobotStateMsg(
+            q=state.q, dq=state.dq, motor_values=state.motor_values, fingertip_forces=state.fingertip_forces,
+            contact_forces=state.contact_forces, state_t_ns=state.timestamp_ns, seq=self._seq["state"].next(),
+        ).encode())
+        forces = state.fingertip_forces
+        self._pubs.haptics.put(HapticCommand(
+            forces=forces, duty=force_to_duty(forces), state_t_ns=state.timestamp_ns,
+            seq=self._seq["haptics"].next(),
+        ).encode())
+        if self.config.publish_cameras and self.driver.camera_names:
+            frames = await asyncio.to_thread(self._encode_new_frames)
+            for name, msg in frames.items():
+                self._pubs.cameras[name].put(msg)
+                self.rates["camera"].tick()
+
+    def _encode_new_frames(self) -> dict[str, bytes]:
+        """Worker thread: JPEG-encode frames not sent yet."""
+        from PIL import Image
+
+        try:
+            frames: dict[str, CameraFrame] = self.driver.read_cameras()
+        except Exception as e:
+            self.counters.add("errors.camera")
+            log.debug("cameras unavailable: %s", e)
+            return {}
+        out = {}
+        for name, f in frames.items():
+            if self._last_frame_ns.get(name) == f.timestamp_ns:
+                continue
+            self._last_frame_ns[name] = f.timestamp_ns
+            buf = io.BytesIO()
+            Image.fromarray(f.rgb).save(buf, format="JPEG", quality=self.config.jpeg_quality)
+            h, w = f.rgb.shape[:2]
+            out[name] = CameraFrameMsg(camera=name, width=w, height=h, jpeg=buf.getvalue(),
+                                       capture_t_ns=f.timestamp_ns, seq=self._seq["camera"].next()).encode()
+        return out
+
+    # -- status ---------------------------------------------------------------------------------------------
+    def status(self) -> ServerStatus:
+        source, holder, reason = self.arbiter.state
+        lat = {}
+        for name, roll in (("tick_lateness", self.tick_lateness_ms), ("tick_compute", self.tick_compute_ms),
+                           ("operator_to_command", self.operator_to_command_ms),
+                           ("operator_one_way", self.operator_one_way_ms)):
+            for k, v in roll.percentiles().items():
+                lat[f"{name}_{k}"] = v
+        counters = self.counters.snapshot()
+        sc = self.safety.counters
+        counters |= {f"safety.{k}": int(v) for k, v in vars(sc).items()}
+        counters["hand.superseded"] = self.hand_slot.superseded
+        counters["tick"] = self.tick
+        return ServerStatus(source=source, holder=holder, rates_hz={k: r.rate() for k, r in self.rates.items()},
+                            latencies_ms=lat, counters=counters, message=reason[:4000],
+                            seq=self._seq["status"].next())
+
+    async def _status_loop(self) -> None:
+        while True:
+            await asyncio.sleep(1.0 / self.config.status_rate_hz)
+            try:
+                self._pubs.status.put(self.status().encode())
+            except Exception:
+                self.counters.add("errors.status")
+                log.exception("status publishing failed")
+
+    # -- lifecycle ----------------------------------------------------------------------------------------------
+    async def run(self, stop: asyncio.Event) -> None:
+        """Run until `stop` is set; then stop every task, undeclare, close the session and the driver."""
+        await asyncio.to_thread(self.driver.connect)
+        try:
+            if self._session is None:
+                self._session = await asyncio.to_thread(open_session, self.config.transport)
+            s, k = self._session, self.keys
+            drop, rt = zenoh.CongestionControl.DROP, zenoh.Priority.REAL_TIME
+            self._pubs = _Publishers(
+                setpoint=s.declare_publisher(k.setpoint, congestion_control=drop, priority=rt, express=True),
+                state=s.declare_publisher(k.robot_state, congestion_control=drop, priority=rt, express=True),
+                haptics=s.declare_publisher(k.haptics, congestion_control=drop, priority=rt, express=True),
+                status=s.declare_publisher(k.status),
+                cameras={c: s.declare_publisher(k.camera(c), congestion_control=drop, priority=zenoh.Priority.DATA)
+                         for c in self.driver.camera_names},
+            )
+            decls = [
+                s.declare_subscriber(k.operator_hand, self._on_hand),
+                s.declare_subscriber(k.heartbeat_any, self._on_heartbeat),
+                s.liveliness().declare_subscriber(k.liveliness_any, self._on_liveliness, history=True),
+                s.declare_queryable(k.control, self._on_control),
+            ]
+            q0 = (await asyncio.to_thread(self.driver.read_state)).q
+            self.twin = TwinIK(self.config.twin, q0=q0)
+            self._cmd = self.twin.q
+            tasks = [asyncio.create_task(c, name=n) for n, c in (
+                ("tick", self._tick_loop()), ("state", self._state_loop()), ("status", self._status_loop()))]
+            self.started.set()
+            try:
+                await stop.wait()
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+                for d in decls:
+                    d.undeclare()
+                for p in (self._pubs.setpoint, self._pubs.state, self._pubs.haptics, self._pubs.status,
+                          *self._pubs.cameras.values()):
+                    p.undeclare()
+        finally:
+            if self._owns_session and self._session is not None:
+                self._session.close()
+                self._session = None
+            await asyncio.to_thread(self.driver.disconnect)

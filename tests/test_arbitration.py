@@ -1,0 +1,86 @@
+"""Control arbitration rules, with a driven clock."""
+
+import pytest
+
+from teleserver.control.arbitration import Arbiter, ArbiterConfig
+
+MS = 1_000_000
+
+
+def test_engage_and_second_operator_refused():
+    a = Arbiter()
+    d = a.request("alice", "engage", None, 0)
+    assert d.ok and d.source == "operator" and d.holder == "alice"
+    a.seen("alice", "operator", 100 * MS)
+    d = a.request("bob", "engage", None, 150 * MS)
+    assert not d.ok and "alice holds control" in d.reason
+    assert a.state[:2] == ("operator", "alice")
+
+
+def test_silence_holds_and_a_gone_holder_can_be_replaced():
+    a = Arbiter(ArbiterConfig(silence_timeout_s=0.25))
+    a.request("alice", "engage", None, 0)
+    a.seen("alice", "operator", 200 * MS)
+    assert a.check(400 * MS) is None
+    change = a.check(460 * MS)
+    assert change is not None and change.source == "hold" and "silent" in change.reason
+    assert a.state[0] == "hold"
+    d = a.request("bob", "engage", None, 500 * MS)
+    assert d.ok and d.holder == "bob" and "took over" in d.reason
+
+
+def test_vanished_token_holds_at_once():
+    a = Arbiter()
+    a.liveliness("alice", "operator", True, 0)
+    a.request("alice", "engage", None, 0)
+    change = a.liveliness("alice", "operator", False, 10 * MS)
+    assert change is not None and "vanished" in change.reason and a.state[0] == "hold"
+    assert a.request("bob", "engage", None, 20 * MS).ok  # alice is gone
+
+
+def test_hold_from_anyone_and_release():
+    a = Arbiter()
+    a.request("alice", "engage", None, 0)
+    d = a.request("viewer", "hold", None, 10 * MS)
+    assert d.ok and d.source == "hold" and d.holder == "alice"
+    a.seen("alice", "operator", 20 * MS)
+    d = a.request("viewer", "release_hold", None, 30 * MS)
+    assert d.ok and d.source == "operator"
+    assert not a.request("viewer", "release_hold", None, 40 * MS).ok  # not holding
+
+
+def test_release_hold_refuses_when_the_source_is_gone():
+    a = Arbiter()
+    a.request("alice", "engage", None, 0)
+    a.request("x", "hold", None, 1 * MS)
+    d = a.request("x", "release_hold", None, 1000 * MS)
+    assert not d.ok and "engage again" in d.reason
+
+
+def test_disengage_only_by_the_holder():
+    a = Arbiter()
+    a.request("alice", "engage", None, 0)
+    d = a.request("bob", "disengage", None, 1 * MS)
+    assert not d.ok and "does not hold" in d.reason
+    d = a.request("alice", "disengage", None, 2 * MS)
+    assert d.ok and d.source == "hold" and d.holder is None
+
+
+def test_policy_needs_a_live_worker_and_holds_when_it_goes_silent():
+    a = Arbiter()
+    d = a.request("alice", "set_source", "policy", 0)
+    assert not d.ok and "no policy worker" in d.reason
+    a.seen("act-1", "policy", 0)
+    d = a.request("alice", "set_source", "policy", 10 * MS)
+    assert d.ok and d.source == "policy"
+    change = a.check(400 * MS)
+    assert change is not None and "policy act-1 silent" in change.reason
+
+
+def test_bad_requests_are_refused_with_reasons():
+    a = Arbiter()
+    assert "unknown action" in a.request("x", "launch", None, 0).reason
+    assert "unknown source" in a.request("x", "set_source", "joystick", 0).reason
+    assert a.state[0] == "hold"
+    with pytest.raises(ValueError):
+        ArbiterConfig(silence_timeout_s=0)

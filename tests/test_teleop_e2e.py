@@ -1,0 +1,333 @@
+"""End to end over real Zenoh on loopback: server (real-time simulation) + clients (in-process and separate
+processes). Each test gets its own port."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+
+import msgpack
+import numpy as np
+import pytest
+
+from clients.sources import HandSample
+from clients.teleclient import ClientConfig, TeleClient
+from teleserver.control.arbitration import ArbiterConfig
+from teleserver.drivers.sim import SimDriver, SimDriverConfig
+from teleserver.protocol.keys import Keys
+from teleserver.protocol.messages import OperatorHand, RobotStateMsg, ServerStatus, TwinSetpoint
+from teleserver.robot.kinematics import xarm7_dh_flange
+from teleserver.server.app import TeleServer
+from teleserver.server.config import ServerConfig
+from teleserver.server.runner import ServerThread
+from teleserver.transport.session import client_default, open_session, server_default
+
+R_XR_TO_ROBOT = np.array([[0, 0, -1], [-1, 0, 0], [0, 1, 0]], dtype=float)
+P0 = np.array([0.0, 1.1, -0.35])  # OpenXR wrist position
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout_s: float = 5.0, what: str = "condition"):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class MovableSource:
+    """A hand the test moves; `silent` makes it send nothing (a stalled headset)."""
+
+    def __init__(self) -> None:
+        self.position = P0.copy()
+        self.flexion = np.zeros(5)
+        self.engaged = True
+        self.silent = False
+
+    def sample(self, t: float) -> HandSample | None:
+        if self.silent:
+            return None
+        return HandSample(self.position.copy(), np.array([0.0, 0.0, 0.0, 1.0]), self.flexion.copy(), 0.5,
+                          self.engaged)
+
+    def close(self) -> None:
+        pass
+
+
+class Recorder:
+    """Subscribes to set-points, robot states and status on the wire."""
+
+    def __init__(self, session, keys: Keys) -> None:
+        self.setpoints: list[tuple[float, TwinSetpoint]] = []
+        self.states: list[RobotStateMsg] = []
+        self.status: list[ServerStatus] = []
+        self._lock = threading.Lock()
+        self._subs = [
+            session.declare_subscriber(keys.setpoint, lambda s: self._add(self.setpoints, (
+                time.monotonic(), TwinSetpoint.decode(s.payload.to_bytes())))),
+            session.declare_subscriber(keys.robot_state, lambda s: self._add(
+                self.states, RobotStateMsg.decode(s.payload.to_bytes()))),
+            session.declare_subscriber(keys.status, lambda s: self._add(
+                self.status, ServerStatus.decode(s.payload.to_bytes()))),
+        ]
+
+    def _add(self, lst, item) -> None:
+        with self._lock:
+            lst.append(item)
+
+    def last_setpoint(self) -> TwinSetpoint:
+        return wait_for(lambda: self.setpoints and self.setpoints[-1][1], what="a set-point")
+
+    def setpoints_since(self, t: float) -> list[TwinSetpoint]:
+        with self._lock:
+            return [m for (tm, m) in self.setpoints if tm >= t]
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+@contextmanager
+def teleop(cameras: tuple[str, ...] = (), silence_timeout_s: float = 1.0, **server_kw):
+    """Server + a test session. Tests not about the silence timeout use 1 s: this shared VM stalls processes for
+    up to ~300 ms at times, which would trip the 250 ms default in the middle of unrelated checks."""
+    port = free_port()
+    cfg = ServerConfig(transport=server_default(port), publish_cameras=bool(cameras),
+                       arbiter=ArbiterConfig(silence_timeout_s=silence_timeout_s),
+                       sim=SimDriverConfig(mode="realtime", cameras=cameras), **server_kw)
+    server = TeleServer(cfg, SimDriver(cfg.sim))
+    with ServerThread(server):
+        session = open_session(client_default(port))
+        rec = Recorder(session, server.keys)
+        try:
+            yield server, session, rec, port
+        finally:
+            rec.close()
+            session.close()
+
+
+@contextmanager
+def client(port: int, source, client_id: str = "operator-1", rate_hz: float = 72.0):
+    c = TeleClient(ClientConfig(client_id=client_id, rate_hz=rate_hz, print_hz=0, transport=client_default(port)),
+                   source)
+    stop = threading.Event()
+    t = threading.Thread(target=c.run, args=(stop,), daemon=True)
+    t.start()
+    try:
+        yield c
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def flange_position(q: np.ndarray) -> np.ndarray:
+    return xarm7_dh_flange(q[:7])[:3, 3]
+
+
+def test_simulated_robot_follows_the_operator(tmp_path):
+    with teleop() as (server, session, rec, port), client(port, src := MovableSource()):
+        wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
+        time.sleep(0.3)
+        anchor = rec.last_setpoint().flange_position.copy()
+        delta_xr = np.array([0.05, -0.04, -0.06])  # right, down, forward in OpenXR
+        for u in np.linspace(0, 1, 60):  # 1 s smooth move
+            src.position = P0 + (3 * u**2 - 2 * u**3) * delta_xr
+            src.flexion = np.full(5, 0.5 * u)
+            time.sleep(1 / 60)
+        time.sleep(2.0)  # settle
+        expected = anchor + R_XR_TO_ROBOT @ delta_xr  # (0.06 forward, -0.05 right, -0.04 down) in robot axes
+        sp = rec.last_setpoint()
+        state = rec.states[-1]
+        # The twin reaches the mapped target, and the measured robot the twin (after settling).
+        assert np.linalg.norm(sp.flange_position - expected) < 1e-3
+        assert np.linalg.norm(flange_position(state.q) - expected) < 3e-3
+        assert state.q[9] == pytest.approx(0.5 * 1.47, abs=0.05)  # index flexion 0.5
+        assert sp.source == "operator"
+
+
+def test_setpoint_ticks_at_120hz_whatever_the_client_does():
+    with teleop() as (server, session, rec, port), client(port, src := MovableSource(), rate_hz=30.0):
+        wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
+        for phase in ("30 Hz client", "stalled client"):
+            src.silent = phase == "stalled client"
+            t0 = time.monotonic()
+            time.sleep(2.0)
+            msgs = rec.setpoints_since(t0)
+            ticks = msgs[-1].tick - msgs[0].tick
+            wall = 2.0
+            # 120 Hz nominal; this shared 2-core VM stalls for ~100 ms at times, hence the margin.
+            assert ticks / wall > 0.75 * 120, (phase, ticks)
+            assert len(msgs) / wall > 0.75 * 120, (phase, len(msgs))
+        # Stalled: the set-point is frozen, not wandering.
+        qs = np.array([m.q for m in rec.setpoints_since(time.monotonic() - 1.0)])
+        assert np.abs(qs - qs[-1]).max() < 1e-9
+
+
+def _spawn_client(port: int, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "clients.teleclient", "--port", str(port), "--quiet", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+
+
+def test_hold_on_silence_and_on_kill_then_reengage_without_a_jump():
+    with teleop(silence_timeout_s=0.25) as (server, session, rec, port):
+        proc = _spawn_client(port, "--client-id", "op-a")
+        try:
+            wait_for(lambda: server.arbiter.state[1] == "op-a", timeout_s=20, what="op-a engaged")
+            time.sleep(1.0)
+            os.kill(proc.pid, signal.SIGSTOP)  # frozen: no messages, token still declared
+            t_freeze = time.monotonic()
+            wait_for(lambda: server.arbiter.state[0] == "hold", timeout_s=2, what="hold on silence")
+            assert time.monotonic() - t_freeze < 1.0
+            assert "silent" in server.arbiter.state[2]
+            held = rec.last_setpoint().q.copy()
+            time.sleep(0.5)
+            np.testing.assert_array_equal(rec.last_setpoint().q, held)  # hold keeps the last set-point
+            # A second client takes over the silent holder's control; op-a wakes up (and is refused), then is
+            # killed outright.
+            with client(port, src := MovableSource(), client_id="op-b") as c:
+                wait_for(lambda: server.arbiter.state[1] == "op-b", timeout_s=5, what="op-b engaged")
+                os.kill(proc.pid, signal.SIGCONT)
+                time.sleep(0.5)
+                assert server.arbiter.state[:2] == ("operator", "op-b")
+                proc.kill()
+                proc.wait(5)
+                time.sleep(0.5)
+                assert server.arbiter.state[:2] == ("operator", "op-b")  # op-a's death does not affect op-b
+                # op-b: hold, move the hand elsewhere, then re-engage: the set-point must not jump.
+                assert c.request("hold").ok
+                time.sleep(0.2)
+                before = rec.last_setpoint().flange_position.copy()
+                src.position = P0 + np.array([0.15, -0.1, 0.1])
+                time.sleep(0.2)
+                t_engage = time.monotonic()
+                r = c.request("release_hold")
+                assert r.ok and r.source == "operator", r
+                time.sleep(0.5)
+                after = rec.setpoints_since(t_engage)
+                assert after and max(np.linalg.norm(m.flange_position - before) for m in after) < 1e-3
+        finally:
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGCONT)
+                proc.kill()
+
+
+def test_killed_operator_leads_to_hold_within_a_second():
+    with teleop(silence_timeout_s=0.25) as (server, session, rec, port):
+        proc = _spawn_client(port, "--client-id", "op-k")
+        try:
+            wait_for(lambda: server.arbiter.state[1] == "op-k", timeout_s=20, what="op-k engaged")
+            time.sleep(0.5)
+            t_kill = time.monotonic()
+            proc.kill()
+            wait_for(lambda: server.arbiter.state[0] == "hold", timeout_s=2, what="hold on kill")
+            assert time.monotonic() - t_kill < 1.0
+            reason = server.arbiter.state[2]
+            assert "vanished" in reason or "silent" in reason
+        finally:
+            proc.kill()
+
+
+def test_arbitration_replies_over_the_wire():
+    with teleop() as (server, session, rec, port), client(port, MovableSource(), client_id="alice") as alice:
+        wait_for(lambda: server.arbiter.state[1] == "alice", what="alice engaged")
+        bob = TeleClient(ClientConfig(client_id="bob", print_hz=0, transport=client_default(port)), MovableSource(),
+                         session=session)
+        r = bob.request("engage")
+        assert r is not None and not r.ok and "alice holds control" in r.reason and r.holder == "alice"
+        r = bob.request("set_source", "policy")
+        assert not r.ok and "alice holds control" in r.reason
+        r = bob.request("hold")
+        assert r.ok and r.source == "hold"
+        r = alice.request("release_hold")
+        assert r.ok and r.source == "operator" and r.holder == "alice"
+        r = alice.request("set_source", "policy")
+        assert not r.ok and "no policy worker" in r.reason
+        r = alice.request("disengage")
+        assert r.ok and r.source == "hold" and r.holder is None
+        wait_for(lambda: rec.status and rec.status[-1].source == "hold", timeout_s=3, what="status says hold")
+
+
+def test_malformed_messages_are_counted_and_dropped(tmp_path):
+    with teleop() as (server, session, rec, port), client(port, src := MovableSource()) as c:
+        wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
+        keys = server.keys
+        good = OperatorHand(client_id="operator-1", operator_id="", engaged=True, frame="openxr",
+                            wrist_position=P0, wrist_quaternion=[0, 0, 0, 1], flexion=np.zeros(5),
+                            thumb_abduction=0.5).to_wire()
+        nan = dict(good, wrist_position=[float("nan"), 1.0, 0.0])
+        bad_payloads = {
+            "MalformedMessage": [b"", b"\xc1\xc1garbage", b'{"json": true}', msgpack.packb([1, 2, 3]),
+                                 msgpack.packb(dict(good, flexion=[0.1] * 4))],
+            "VersionMismatch": [msgpack.packb(dict(good, v=99))],
+            "WrongType": [msgpack.packb(dict(good, type="heartbeat"))],
+            "NonFiniteValue": [msgpack.packb(nan)],
+            "OutOfRange": [msgpack.packb(dict(good, flexion=[1.5, 0, 0, 0, 0]))],
+            "OversizedMessage": [b"\x00" * 200_000],
+        }
+        tick0 = server.tick
+        for payloads in bad_payloads.values():
+            for p in payloads:
+                session.put(keys.operator_hand, p)
+        session.put(keys.heartbeat("operator-1"), b"\x93\x01\x02\x03")
+        replies = list(session.get(keys.control, payload=b"not a request", timeout=2.0))
+        assert replies and replies[0].ok is not None
+        from teleserver.protocol.messages import ControlReply
+
+        reply = ControlReply.decode(replies[0].ok.payload.to_bytes())
+        assert not reply.ok and "invalid request" in reply.reason
+        n_bad = sum(len(p) for p in bad_payloads.values()) + 2  # + the heartbeat and the control request
+        counters = wait_for(lambda: (c := server.status().counters).get("rejected", 0) >= n_bad and c,
+                            what="rejections counted")
+        for kind, payloads in bad_payloads.items():
+            assert counters.get(f"rejected.operator_hand.{kind}", 0) == len(payloads), (kind, counters)
+        assert counters.get("rejected.heartbeat.MalformedMessage") == 1, counters
+        assert counters.get("rejected.control.MalformedMessage", 0) + counters.get(
+            "rejected.control.ValueError", 0) == 1
+        # The loops kept running and the operator still drives the robot.
+        time.sleep(0.3)
+        assert server.tick - tick0 > 20
+        assert server.arbiter.state[:2] == ("operator", "operator-1")
+        before = rec.last_setpoint().flange_position.copy()
+        src.position = P0 + np.array([0.0, 0.05, 0.0])  # up 5 cm
+        time.sleep(1.5)
+        assert rec.last_setpoint().flange_position[2] == pytest.approx(before[2] + 0.05, abs=2e-3)
+
+
+def test_cameras_and_haptics_are_published():
+    from teleserver.protocol.messages import CameraFrameMsg, HapticCommand
+
+    with teleop(cameras=("front", "wrist")) as (server, session, rec, port):
+        frames, haptics = [], []
+        subs = [session.declare_subscriber(server.keys.camera_any,
+                                           lambda s: frames.append(CameraFrameMsg.decode(s.payload.to_bytes()))),
+                session.declare_subscriber(server.keys.haptics,
+                                           lambda s: haptics.append(HapticCommand.decode(s.payload.to_bytes())))]
+        time.sleep(2.0)
+        for s in subs:
+            s.undeclare()
+        names = {f.camera for f in frames}
+        assert names == {"front", "wrist"}
+        f = frames[-1]
+        assert (f.width, f.height) == (640, 480) and f.jpeg[:2] == b"\xff\xd8"
+        from io import BytesIO
+
+        from PIL import Image
+
+        img = np.asarray(Image.open(BytesIO(f.jpeg)))
+        assert img.shape == (480, 640, 3) and img.std() > 15
+        assert len(haptics) > 30 and all(np.all(h.duty == 0) for h in haptics)  # nothing touched
