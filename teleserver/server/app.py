@@ -91,8 +91,10 @@ class TeleServer:
         self._last_frame_ns: dict[str, int] = {}
         self.tick_lateness_ms = Rolling()
         self.tick_compute_ms = Rolling()
-        self.operator_to_command_ms = Rolling()
-        self.operator_one_way_ms = Rolling()
+        self.operator_to_command_ms = Rolling()  # client timestamp -> command handed to the driver
+        self.operator_one_way_ms = Rolling()  # client timestamp -> decoded in the server's callback
+        self.hand_wait_ms = Rolling()  # decoded -> picked up by a tick (the wait for the next tick)
+        self.tick_to_command_ms = Rolling()  # tick start -> command handed to the driver
         self.rates = {name: RateMeter() for name in ("tick", "state", "operator_hand", "camera")}
         self.started = asyncio.Event()
 
@@ -145,7 +147,7 @@ class TeleServer:
             req = ControlRequest.decode(payload.to_bytes())
         except (ProtocolError, ValueError) as e:
             self._reject("control", e)
-            reply = ControlReply(ok=False, action="invalid", source=self.arbiter.state[0],
+            reply = ControlReply(ok=False, action="", source=self.arbiter.state[0],
                                  holder=self.arbiter.state[1], reason=f"invalid request: {e}"[:1000])
         else:
             self.counters.add("received.control")
@@ -196,7 +198,10 @@ class TeleServer:
         self._cmd = safe.q
         self.driver.send_target(safe.q)
         if following and new is not None:
-            self.operator_to_command_ms.add((time.time_ns() - new.value.t_ns) / 1e6)
+            sent_ns = time.time_ns()
+            self.operator_to_command_ms.add((sent_ns - new.value.t_ns) / 1e6)
+            self.hand_wait_ms.add((now_ns - new.received_ns) / 1e6)
+            self.tick_to_command_ms.add((sent_ns - now_ns) / 1e6)
         T = self.twin.flange_pose()
         msg = TwinSetpoint(q=safe.q, source=source, tick=self.tick, flange_position=T[:3, 3],
                            flange_quaternion=matrix_to_quat(T[:3, :3]), seq=self._seq["setpoint"].next())
@@ -284,7 +289,8 @@ class TeleServer:
         lat = {}
         for name, roll in (("tick_lateness", self.tick_lateness_ms), ("tick_compute", self.tick_compute_ms),
                            ("operator_to_command", self.operator_to_command_ms),
-                           ("operator_one_way", self.operator_one_way_ms)):
+                           ("operator_one_way", self.operator_one_way_ms), ("hand_wait", self.hand_wait_ms),
+                           ("tick_to_command", self.tick_to_command_ms)):
             for k, v in roll.percentiles().items():
                 lat[f"{name}_{k}"] = v
         counters = self.counters.snapshot()
