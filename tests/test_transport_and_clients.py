@@ -1,0 +1,176 @@
+"""Transport configuration, the latest-value slot, the client shim's sources, and clean shutdown of both commands."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from clients.sources.scripted import ScriptedConfig, ScriptedSource
+from clients.sources.udp import DatagramError, UdpSource, parse_datagram
+from teleserver.transport.session import TransportConfig, client_default, server_default, zenoh_config
+from teleserver.transport.slots import LatestSlot
+
+from test_teleop_e2e import free_port, teleop, wait_for
+
+
+def get(conf, key: str):
+    return json.loads(conf.get_json(key))
+
+
+def test_default_transport_stays_on_loopback_without_scouting():
+    conf = zenoh_config(server_default(7447))
+    assert get(conf, "mode") == "peer"
+    assert get(conf, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert get(conf, "connect/endpoints") == []
+    assert get(conf, "scouting/multicast/enabled") is False
+    c = zenoh_config(client_default(7447))
+    assert get(c, "connect/endpoints") == ["tcp/127.0.0.1:7447"] and get(c, "listen/endpoints") == ["tcp/127.0.0.1:0"]
+    assert get(c, "transport/link/tx/lease") == 2000
+
+
+def test_a_zenoh_configuration_file_is_loaded_and_options_apply_on_top(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7999"] }, '
+                    'transport: { link: { tx: { lease: 3000 } } } }')
+    conf = zenoh_config(TransportConfig(config_file=path))
+    assert get(conf, "listen/endpoints") == ["tcp/127.0.0.1:7999"] and get(conf, "transport/link/tx/lease") == 3000
+    assert get(conf, "scouting/multicast/enabled") is False  # our safe default still applies
+    conf = zenoh_config(TransportConfig(config_file=path, connect=("tcp/127.0.0.1:7000",)))
+    assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7000"]
+    assert get(conf, "listen/endpoints") == ["tcp/127.0.0.1:7999"]  # kept from the file
+
+
+def test_transport_config_rejects_nonsense():
+    with pytest.raises(ValueError, match="proto/address:port"):
+        TransportConfig(listen=("127.0.0.1:7447",))
+    with pytest.raises(ValueError, match="client mode needs"):
+        TransportConfig(mode="client")
+    with pytest.raises(ValueError, match="mode"):
+        TransportConfig(mode="broker")  # type: ignore[arg-type]
+
+
+def test_latest_slot_keeps_the_newest_and_counts_superseded():
+    slot: LatestSlot[int] = LatestSlot()
+    assert slot.take_new() is None
+    for v in range(5):
+        slot.put(v)
+    item = slot.take_new()
+    assert item is not None and item.value == 4 and item.count == 5
+    assert slot.superseded == 4 and slot.take_new() is None
+    threads = [threading.Thread(target=lambda: [slot.put(i) for i in range(1000)]) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert slot.count == 4005
+
+
+def test_scripted_source_is_repeatable_per_seed_and_smooth():
+    a, b, c = (ScriptedSource(ScriptedConfig(seed=s)) for s in (1, 1, 2))
+    ts = np.linspace(0, a.period, 400)
+    pa = np.array([a.sample(t).wrist_position for t in ts])
+    pb = np.array([b.sample(t).wrist_position for t in ts])
+    pc = np.array([c.sample(t).wrist_position for t in ts])
+    np.testing.assert_array_equal(pa, pb)
+    assert np.abs(pa - pc).max() > 1e-3
+    speed = np.linalg.norm(np.diff(pa, axis=0), axis=1) / np.diff(ts)
+    assert speed.max() < 0.5  # m/s: a calm operator
+    assert max(a.sample(t).flexion[1] for t in ts) > 0.5  # it grasps
+
+
+def _datagram(**kw) -> bytes:
+    d = {"wrist_position": [0.0, 1.1, -0.35], "wrist_quaternion": [0, 0, 0, 1], "flexion": [0.1, 0.2, 0.3, 0.4, 0.5],
+         "thumb_abduction": 0.5, "engaged": True}
+    d.update(kw)
+    return json.dumps(d).encode()
+
+
+@pytest.mark.parametrize("bad, match", [
+    (b"\xff\xfe", "UTF-8 JSON"), (b"[1, 2]", "JSON object"), (_datagram(flexion=[0.1] * 4), "flexion"),
+    (_datagram(wrist_position=[0, "x", 0]), "wrist_position"), (_datagram(engaged="yes"), "engaged"),
+    (_datagram(frame="unity"), "frame"), (b" " * 5000, "exceeds"),
+    (b'{"wrist_position": [NaN, 0, 0], "wrist_quaternion": [0,0,0,1], "flexion": [0,0,0,0,0]}', "finite"),
+])
+def test_udp_datagrams_are_validated(bad, match):
+    with pytest.raises(DatagramError, match=match):
+        parse_datagram(bad)
+
+
+def test_udp_source_receives_rejects_and_expires():
+    src = UdpSource("127.0.0.1", 0, max_age_s=0.3)
+    try:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx.sendto(b"garbage", src.address)
+        tx.sendto(_datagram(flexion=[2, 0, 0, 0, 0]), src.address)
+        s = wait_for(lambda: src.sample(0.0), what="a sample")
+        assert s.flexion[0] == 1.0 and s.t_ns is not None  # clipped to [0, 1], stamped on arrival
+        assert src.rejected == 1 and "JSON" in src.last_error
+        time.sleep(0.4)
+        assert src.sample(0.0) is None  # a silent app is not republished
+    finally:
+        src.close()
+
+
+def test_a_udp_fed_client_drives_the_robot():
+    with teleop() as (server, session, rec, port):
+        udp_port = free_port()
+        proc = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--source", "udp", "--udp-bind",
+                                 f"127.0.0.1:{udp_port}", "--port", str(port), "--quiet", "--client-id", "unity"],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        stop = threading.Event()
+        pos = [0.0, 1.1, -0.35]
+
+        def feed() -> None:
+            while not stop.is_set():
+                tx.sendto(_datagram(wrist_position=pos), ("127.0.0.1", udp_port))
+                time.sleep(1 / 60)
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
+        try:
+            wait_for(lambda: server.arbiter.state[1] == "unity", timeout_s=20, what="unity engaged")
+            time.sleep(0.5)
+            z0 = rec.last_setpoint().flange_position[2]
+            pos[1] = 1.14  # hand up 4 cm (OpenXR +Y) -> robot up 4 cm
+            time.sleep(1.5)
+            assert rec.last_setpoint().flange_position[2] == pytest.approx(z0 + 0.04, abs=2e-3)
+        finally:
+            stop.set()
+            feeder.join(2)
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=10)
+        assert proc.returncode == 0, out
+        wait_for(lambda: server.arbiter.state[1] is None, timeout_s=3, what="disengaged on exit")
+
+
+def test_serve_and_teleclient_stop_cleanly_on_ctrl_c():
+    port = free_port()
+    server = subprocess.Popen([sys.executable, "-m", "teleserver", "serve", "--no-cameras", "--port", str(port),
+                               "--print-every", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = server.stdout.readline()
+        assert "serving robot" in line, line
+        client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--port", str(port)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert "engage -> ok" in client.stdout.readline()
+        time.sleep(1.0)
+        client.send_signal(signal.SIGINT)
+        out, _ = client.communicate(timeout=10)
+        assert client.returncode == 0, out
+        t0 = time.monotonic()
+        server.send_signal(signal.SIGINT)
+        out, _ = server.communicate(timeout=15)
+        assert server.returncode == 0 and "teleserver: stopped" in out, out
+        assert time.monotonic() - t0 < 10
+        assert "source=operator holder=operator-1" in out  # it was driven before stopping
+    finally:
+        server.kill()
