@@ -77,13 +77,7 @@ def _cmd_urdf(args: argparse.Namespace) -> int:
     if args.path:
         print(packaged_urdf_path())
         return 0
-    text = to_urdf(ROBOT)
-    if args.output:
-        Path(args.output).write_text(text)
-        print(f"wrote {args.output}", file=sys.stderr)
-    else:
-        sys.stdout.write(text)
-    return 0
+    return _emit(to_urdf(ROBOT), args.output)
 
 
 def _cmd_mjcf(args: argparse.Namespace) -> int:
@@ -91,9 +85,14 @@ def _cmd_mjcf(args: argparse.Namespace) -> int:
 
     cfg = SceneConfig()
     text = scene_xml(cfg, BlockSpec.sample(args.seed, cfg.block))
-    if args.output:
-        Path(args.output).write_text(text)
-        print(f"wrote {args.output} (view it: python -m mujoco.viewer --mjcf={args.output})", file=sys.stderr)
+    return _emit(text, args.output, f" (view it: python -m mujoco.viewer --mjcf={args.output})")
+
+
+def _emit(text: str, output: str | None, note: str = "") -> int:
+    """Write `text` to `output`, or to stdout when no file is given."""
+    if output:
+        Path(output).write_text(text)
+        print(f"wrote {output}{note}", file=sys.stderr)
     else:
         sys.stdout.write(text)
     return 0
