@@ -16,6 +16,8 @@ from teleserver.protocol import (
     CAMERA_MAX_BYTES,
     MAX_BYTES,
     MESSAGE_TYPES,
+    RecordReply,
+    RecordRequest,
     SCHEMA_VERSION,
     CameraFrameMsg,
     ControlReply,
@@ -76,6 +78,12 @@ def samples() -> list[Message]:
         ServerStatus(source="operator", holder="quest-1", rates_hz={"ik": 120.0, "operator_hand": 71.9},
                      latencies_ms={"hand_to_setpoint": 3.2, "clock_skewed": -0.4},
                      counters={"dropped": 3, "lost": 0}, message="ok", **env),
+        RecordRequest(client_id="viewer-1", action="stop", label="success", operator_id="alice", notes="clean", **env),
+        RecordRequest(client_id="viewer-1", action="start", **env),
+        RecordReply(ok=True, action="start", recording=True, episode_id="ep-0001", path="/data/ep.mcap",
+                    counters={"written": 12, "dropped": 0}, reason="recording", **env),
+        RecordReply(ok=False, action="stop", recording=False, episode_id=None, path="", counters={},
+                    reason="not recording", **env),
     ]
 
 
@@ -243,6 +251,10 @@ def test_other_types_errors() -> None:
         (ServerStatus, wire(SAMPLES[12], rates_hz={"ik": True}), MalformedMessage, "rates_hz['ik']"),
         (ServerStatus, wire(SAMPLES[12], rates_hz=[1.0]), MalformedMessage, "rates_hz"),
         (ServerStatus, wire(SAMPLES[12], latencies_ms={b"ik": 1.0}), MalformedMessage, "latencies_ms"),
+        (RecordRequest, wire(SAMPLES[-4], label="great"), OutOfRange, "label"),
+        (RecordRequest, wire(SAMPLES[-4], action="pause"), OutOfRange, "action"),
+        (RecordRequest, wire(SAMPLES[-4], task="a/b"), OutOfRange, "task"),
+        (RecordReply, wire(SAMPLES[-2], counters={"written": -1}), OutOfRange, "counters['written']"),
     ]
     for cls, payload, error, name in cases:
         with pytest.raises(error) as info:

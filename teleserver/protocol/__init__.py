@@ -28,6 +28,8 @@ from teleserver.protocol.messages import (
     OversizedMessage,
     PolicyAction,
     ProtocolError,
+    RecordReply,
+    RecordRequest,
     RobotStateMsg,
     SequenceTracker,
     Sequencer,
@@ -47,6 +49,6 @@ __all__ = [
     "ProtocolError", "MalformedMessage", "VersionMismatch", "WrongType", "OversizedMessage", "NonFiniteValue",
     "OutOfRange",
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
-    "PolicyAction", "ControlRequest", "ControlReply", "ServerStatus",
+    "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "ServerStatus",
     "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker",
 ]

@@ -37,6 +37,7 @@ _FIXED = {
     "glove/haptics": "haptic_command",
     "policy/action": "policy_action",
     "control/request": "control_request",  # a queryable: replies carry control_reply
+    "recorder/request": "record_request",  # a queryable: replies carry record_reply
     "server/status": "server_status",
 }
 
@@ -97,6 +98,11 @@ class Keys:
     def control(self) -> str:
         """The server's queryable: query payload ControlRequest, reply payload ControlReply."""
         return f"{self.prefix}/control/request"
+
+    @property
+    def recorder(self) -> str:
+        """The recorder's queryable: query payload RecordRequest, reply payload RecordReply."""
+        return f"{self.prefix}/recorder/request"
 
     @property
     def status(self) -> str:

@@ -39,6 +39,8 @@ FRAMES = ("openxr", "robot")
 ROLES = ("operator", "policy", "viewer", "recorder", "other")
 SOURCES = ("operator", "policy", "hold")
 ACTIONS = ("engage", "disengage", "set_source", "hold", "release_hold")
+RECORD_ACTIONS = ("start", "stop", "label", "status")
+LABELS = ("success", "failure", "unknown")
 JPEG_SOI = b"\xff\xd8"
 
 
@@ -623,6 +625,39 @@ class ControlReply(Message, tag="control_reply"):
 
 
 @dataclass(frozen=True, eq=False)
+class RecordRequest(Message, tag="record_request"):
+    """Client -> server as a Zenoh query on the recorder key; the server replies with a RecordReply.
+
+    action "start": open a new episode (fails while one is recording); "stop": close it, with an optional
+    label; "label": set the label / notes of the current (or, when stopped, the last) episode; "status": ask.
+    label: "success" | "failure" | "unknown" (None: leave as is). operator_id / notes: free text, recorded.
+    task: a short name of the task being demonstrated (a key-safe name).
+    """
+
+    client_id: str = _f(_NAME)
+    action: str = _f(_choice(RECORD_ACTIONS))
+    label: str | None = _f(_choice(LABELS, optional=True), default=None)
+    operator_id: str = _f(_Str(), default="")
+    notes: str = _f(_Str(max_len=4096), default="")
+    task: str = _f(_NAME, default="pick_place")
+
+
+@dataclass(frozen=True, eq=False)
+class RecordReply(Message, tag="record_reply"):
+    """The server's answer to a RecordRequest: ok, the action (echoed, free text), whether an episode is being
+    recorded now, the episode id and file path concerned (None / "" if none), counters of the episode so far
+    (messages written, dropped), and why."""
+
+    ok: bool = _f(_Bool())
+    action: str = _f(_Str(max_len=MAX_NAME_LEN))
+    recording: bool = _f(_Bool())
+    episode_id: str | None = _f(_Str(max_len=MAX_NAME_LEN, name=True, optional=True))
+    path: str = _f(_Str(max_len=4096))
+    counters: dict[str, int] = _f(_Table(_Int(0, UINT64_MAX)))
+    reason: str = _f(_Str(max_len=1024))
+
+
+@dataclass(frozen=True, eq=False)
 class ServerStatus(Message, tag="server_status"):
     """Server -> clients at 1 Hz: current source and holder, and named measurements (<= 256 each, names of
     1..64 characters): rates_hz (>= 0), latencies_ms (may be negative across unsynchronized clocks), counters
@@ -719,6 +754,7 @@ __all__ = [
     "ProtocolError", "MalformedMessage", "VersionMismatch", "WrongType", "OversizedMessage", "NonFiniteValue",
     "OutOfRange",
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
-    "PolicyAction", "ControlRequest", "ControlReply", "ServerStatus",
+    "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "ServerStatus",
+    "RECORD_ACTIONS", "LABELS",
     "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker",
 ]

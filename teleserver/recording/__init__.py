@@ -1,0 +1,1 @@
+"""Demonstration recording: one MCAP file per episode, Foxglove-readable, crash-tolerant."""

@@ -1,0 +1,217 @@
+"""Recorder -> MCAP -> reader round trips, Foxglove schemas, crash recovery, write errors."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from PIL import Image
+
+from teleserver.protocol.messages import (CameraFrameMsg, HapticCommand, OperatorHand, RobotStateMsg, ServerStatus,
+                                          TwinSetpoint)
+from teleserver.recording import topics as T
+from teleserver.recording.reader import read_recording, recover
+from teleserver.recording.recorder import Recorder, RecorderConfig
+from teleserver.robot.robot import HOME, ROBOT
+from teleserver.robot.urdf import to_urdf
+
+URDF = to_urdf(ROBOT)
+
+
+def jpeg(color=(200, 30, 30)) -> bytes:
+    buf = io.BytesIO()
+    Image.new("RGB", (64, 48), color).save(buf, format="JPEG")
+    return buf.getvalue()
+
+
+def samples(k: int) -> list[tuple[T.Topic, object]]:
+    q = HOME + 0.001 * k
+    return [
+        (T.OPERATOR_HAND, OperatorHand(client_id="op", operator_id="alice", engaged=True, frame="openxr",
+                                       wrist_position=[0.0, 1.1, -0.3 - 0.001 * k],
+                                       wrist_quaternion=[0, 0, 0, 1], flexion=np.full(5, 0.1), thumb_abduction=0.5,
+                                       seq=k)),
+        (T.SETPOINT, TwinSetpoint(q=q, source="operator", tick=k, flange_position=[0.4, 0, 0.4],
+                                  flange_quaternion=[0, 1, 0, 0], seq=k)),
+        (T.ROBOT_STATE, RobotStateMsg(q=q, dq=np.zeros(13), motor_values=np.arange(6.0), fingertip_forces=np.full(5, 0.2),
+                                      state_t_ns=1_000 + k, contact_forces=np.full(5, 0.2), seq=k)),
+        (T.HAPTICS, HapticCommand(forces=np.full(5, 0.2), duty=np.full(5, 0.28), state_t_ns=1_000 + k, seq=k)),
+        (T.camera_topic("front"), CameraFrameMsg(camera="front", width=64, height=48, jpeg=jpeg(), capture_t_ns=2_000 + k,
+                                                 seq=k)),
+        (T.CONTROL, {"source": "operator", "holder": "op", "reason": "op engaged"}),
+        (T.STATUS, ServerStatus(source="operator", holder="op", rates_hz={"tick": 120.0},
+                                latencies_ms={"tick_lateness_p99": 1.0}, counters={"rejected": 0}, message="ok")),
+    ]
+
+
+def make_recorder(tmp_path: Path, **kw) -> Recorder:
+    meta = lambda: {"robot": {"name": "xarm7", "calibration": "sim_inspire"}, "software": {"teleserver": "test"}}  # noqa
+    return Recorder(RecorderConfig(directory=tmp_path, **kw), meta, URDF)
+
+
+def test_every_stream_round_trips(tmp_path):
+    r = make_recorder(tmp_path)
+    out = r.start(task="pick_place", operator_id="alice", notes="first")
+    assert out.ok and out.recording and out.path.endswith(".mcap")
+    sent = []
+    for k in range(20):
+        for topic, msg in samples(k):
+            r.record(topic, msg, log_time_ns=10_000 + 100 * k)
+            sent.append((topic, msg))
+    assert r.label("success", "clean grasp").ok
+    done = r.stop()
+    assert done.ok and not done.recording and done.counters["dropped"] == 0
+    r.close()
+
+    rec = read_recording(done.path)
+    assert rec.complete and not rec.truncated_error
+    assert rec.metadata["episode"]["operator_id"] == "alice"
+    assert rec.metadata["episode_end"]["label"] == "success" and rec.metadata["episode_end"]["notes"] == "clean grasp"
+    assert rec.metadata["robot"]["calibration"] == "sim_inspire"
+    assert rec.attachments["robot.urdf"].decode() == URDF
+    assert rec.topic(T.ROBOT_DESCRIPTION.name)[0].data["data"] == URDF
+    for topic in (T.OPERATOR_HAND, T.SETPOINT, T.ROBOT_STATE, T.HAPTICS, T.STATUS):
+        got = rec.topic(topic.name)
+        want = [m for t, m in sent if t is topic]
+        assert len(got) == len(want) == 20
+        for g, w in zip(got, want):
+            assert type(w).from_wire(g.data) == w  # the JSON is the protocol map: it decodes back exactly
+    cams = rec.topic("/camera/front")
+    assert len(cams) == 20 and base64.b64decode(cams[0].data["data"]) == jpeg()
+    assert cams[0].data["timestamp"] == {"sec": 0, "nsec": 2_000}
+    assert rec.topic(T.CONTROL.name)[0].data["holder"] == "op"
+    events = [m.data["event"] for m in rec.topic(T.EPISODE.name)]
+    assert events == ["start", "label", "stop"]
+    # The seeking reader (what Foxglove uses) reads it too, with an index.
+    with open(done.path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == len(rec.messages)
+
+
+def test_foxglove_well_known_schemas(tmp_path):
+    r = make_recorder(tmp_path)
+    r.start()
+    for topic, msg in samples(0):
+        r.record(topic, msg)
+    path = r.stop().path
+    r.close()
+    rec = read_recording(path)
+    assert rec.channels["/camera/front"] == "foxglove.CompressedImage"
+    assert rec.channels["/tf"] == "foxglove.FrameTransforms"
+    img = rec.schemas["foxglove.CompressedImage"]["properties"]
+    assert set(img) == {"timestamp", "frame_id", "data", "format"}
+    assert img["data"]["contentEncoding"] == "base64"
+    tf = rec.schemas["foxglove.FrameTransforms"]["properties"]["transforms"]["items"]["properties"]
+    assert set(tf) == {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
+    assert set(tf["rotation"]["properties"]) == {"x", "y", "z", "w"}
+    transforms = rec.topic("/tf")[0].data["transforms"]
+    frames = {t["child_frame_id"]: t for t in transforms}
+    assert {"link_base", "link1", "link_eef", "hand_base", "index_intermediate_link"} <= set(frames)
+    eef = frames["link_eef"]["translation"]
+    from teleserver.robot.kinematics import xarm7_dh_flange
+
+    np.testing.assert_allclose([eef["x"], eef["y"], eef["z"]], xarm7_dh_flange((HOME)[:7])[:3, 3], atol=1e-5)
+    # Our own channels carry JSON schemas with a title and the message's documentation.
+    assert rec.schemas["teleop.TwinSetpoint"]["properties"]["q"]["type"] == "array"
+    assert "joint target" in rec.schemas["teleop.TwinSetpoint"]["description"]
+
+
+def test_requests_are_checked(tmp_path):
+    r = make_recorder(tmp_path)
+    assert not r.stop().ok
+    assert "not recording" in r.label("success").reason
+    bad = r.start(task="a/b")
+    assert not bad.ok and "task name" in bad.reason and not bad.recording
+    assert r.start().ok
+    out = r.start()
+    assert not out.ok and "already recording" in out.reason
+    assert not r.label("great").ok
+    assert r.stop("failure").ok
+    r.close()
+    with pytest.raises(ValueError):
+        RecorderConfig(queue_size=1)
+
+
+def test_a_full_queue_drops_and_counts(tmp_path):
+    r = make_recorder(tmp_path, queue_size=16)
+    r.start()
+    big = samples(0)[4][1]
+    for _ in range(2000):
+        r.record(T.camera_topic("front"), big)
+    out = r.stop()
+    r.close()
+    assert out.ok and out.counters["dropped_total"] > 0 and out.counters["written"] + out.counters["dropped_total"] >= 2000
+
+
+def test_disk_full_stops_the_recording_cleanly(tmp_path):
+    """/dev/full: every write fails with ENOSPC, as on a full disk."""
+    r = make_recorder(tmp_path, opener=lambda p: open("/dev/full", "wb"), chunk_size=4096)
+    out = r.start()
+    if out.ok:  # the header may sit in a buffer: the failure then comes with the first flushed chunk
+        for k in range(200):
+            for topic, msg in samples(k):
+                r.record(topic, msg)
+        time.sleep(1.0)
+        out = r.status()
+    assert not out.recording
+    assert "No space left" in r.last_error and r.errors >= 1
+    assert r.status().ok  # the recorder thread is alive and answers
+    r.close()
+
+
+WRITER_SCRIPT = textwrap.dedent("""
+    import sys, time, numpy as np
+    from pathlib import Path
+    sys.path.insert(0, {tests!r})
+    from test_recording import make_recorder, samples
+    r = make_recorder(Path({dir!r}))
+    r.start()
+    k = 0
+    t0 = time.monotonic()
+    while True:
+        for topic, msg in samples(k):
+            r.record(topic, msg, log_time_ns=int(1e9 * (time.monotonic() - t0)) + 1)
+        if k % 30 == 0:
+            print(k, flush=True)
+        k += 1
+        time.sleep(1 / 30)
+""")
+
+
+def test_kill_9_mid_episode_loses_under_a_second_and_recovers(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", WRITER_SCRIPT.format(tests=str(Path(__file__).parent),
+                                                                        dir=str(tmp_path))],
+                            stdout=subprocess.PIPE, text=True)
+    last = 0
+    t_end = time.monotonic() + 3.0
+    while time.monotonic() < t_end:
+        last = int(proc.stdout.readline())
+    time.sleep(0.5)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    (path,) = tmp_path.glob("*.mcap")
+    broken = read_recording(path)
+    assert not broken.complete and broken.truncated_error
+    report = recover(path)
+    fixed = read_recording(report.output)
+    assert fixed.complete and report.messages == len(fixed.messages) - 0
+    states = fixed.topic(T.ROBOT_STATE.name)
+    # ~30 Hz for >= 3.5 s were sent; at most about a second may be missing at the end.
+    duration_s = states[-1].log_time_ns / 1e9
+    assert len(states) >= last - 30 and duration_s > 2.5
+    ks = [m.data["seq"] for m in states]
+    assert ks == list(range(len(ks)))  # nothing missing in the middle
+    assert fixed.metadata["recovery"]["was_complete"] == "False"
+    with open(report.output, "rb") as f:
+        assert make_reader(f).get_summary() is not None
