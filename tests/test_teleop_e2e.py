@@ -304,8 +304,8 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         assert server.arbiter.state[:2] == ("operator", "operator-1")
         before = rec.last_setpoint().flange_position.copy()
         src.position = P0 + np.array([0.0, 0.05, 0.0])  # up 5 cm
-        time.sleep(1.5)
-        assert rec.last_setpoint().flange_position[2] == pytest.approx(before[2] + 0.05, abs=2e-3)
+        wait_for(lambda: abs(rec.last_setpoint().flange_position[2] - (before[2] + 0.05)) < 2e-3, timeout_s=5,
+                 what="the set-point 5 cm up")
 
 
 def test_cameras_and_haptics_are_published():

@@ -72,6 +72,7 @@ class Arbiter:
         self._before_hold: str | None = None
         self._reason = "startup: waiting for an operator to engage"
         self.changes: deque[Change] = deque(maxlen=1000)
+        self.change_count = 0  # all changes ever (the deque keeps the last 1000)
 
     # -- observations from the network -----------------------------------------------------------------------
     def seen(self, client_id: str, role: str, now_ns: int) -> None:
@@ -180,6 +181,7 @@ class Arbiter:
     def _set(self, source: str, holder: str | None, reason: str, now_ns: int) -> None:
         self._source, self._holder, self._reason = source, holder, reason
         self.changes.append(Change(now_ns, source, holder, reason))
+        self.change_count += 1
 
     def _decide(self, ok: bool, action: str, reason: str) -> Decision:
         return Decision(ok, action, self._source, self._holder, reason)

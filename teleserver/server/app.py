@@ -34,12 +34,18 @@ from teleserver.protocol.messages import (
     Heartbeat,
     OperatorHand,
     ProtocolError,
+    RecordReply,
+    RecordRequest,
     RobotStateMsg,
     Sequencer,
     ServerStatus,
     TwinSetpoint,
 )
+from teleserver.recording import topics
+from teleserver.recording.recorder import Recorder, config_metadata, urdf_digest
+from teleserver.robot.robot import JOINT_NAMES, ROBOT
 from teleserver.robot.transforms import matrix_to_quat
+from teleserver.robot.urdf import to_urdf
 from teleserver.server.config import ServerConfig
 from teleserver.server.stats import RateMeter, Rolling
 from teleserver.transport.session import open_session
@@ -96,6 +102,8 @@ class TeleServer:
         self.hand_wait_ms = Rolling()  # decoded -> picked up by a tick (the wait for the next tick)
         self.tick_to_command_ms = Rolling()  # tick start -> command handed to the driver
         self.rates = {name: RateMeter() for name in ("tick", "state", "operator_hand", "camera")}
+        self.recorder: Recorder | None = None
+        self._changes_recorded = 0
         self.started = asyncio.Event()
 
     # -- Zenoh callbacks (Zenoh's threads: never block) ------------------------------------------------------
@@ -116,6 +124,7 @@ class TeleServer:
         self.operator_one_way_ms.add((now - hand.t_ns) / 1e6)
         self.arbiter.seen(hand.client_id, "operator", now)
         self.hand_slot.put(hand)
+        self._record(topics.OPERATOR_HAND, hand, now)
 
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
         try:
@@ -157,6 +166,60 @@ class TeleServer:
                      "ok" if d.ok else "refused", d.reason)
         query.reply(self.keys.control, reply.encode())
 
+    def _on_record(self, query: zenoh.Query) -> None:
+        """Recorder requests (Zenoh's thread; waits for the recorder thread, never for the event loop)."""
+        assert self.recorder is not None
+        try:
+            payload = query.payload
+            if payload is None:
+                raise ValueError("record request without payload")
+            req = RecordRequest.decode(payload.to_bytes())
+        except (ProtocolError, ValueError) as e:
+            self._reject("record", e)
+            out = self.recorder.status()
+            reply = RecordReply(ok=False, action="", recording=out.recording, episode_id=out.episode_id,
+                                path=out.path, counters=out.counters, reason=f"invalid request: {e}"[:1000])
+        else:
+            self.counters.add("received.record")
+            r = self.recorder
+            out = {"start": lambda: r.start(req.task, req.operator_id, req.notes),
+                   "stop": lambda: r.stop(req.label, req.notes or None),
+                   "label": lambda: r.label(req.label, req.notes or None),
+                   "status": r.status}[req.action]()
+            log.info("record %s from %s: %s", req.action, req.client_id, out.reason)
+            reply = RecordReply(ok=out.ok, action=req.action, recording=out.recording, episode_id=out.episode_id,
+                                path=out.path, counters=out.counters, reason=out.reason[:1000])
+        query.reply(self.keys.recorder, reply.encode())
+
+    def _record(self, topic: topics.Topic, item: object, log_time_ns: int | None = None) -> None:
+        if self.recorder is not None:
+            self.recorder.record(topic, item, log_time_ns)  # type: ignore[arg-type]
+
+    def _static_metadata(self) -> dict[str, dict[str, str]]:
+        import importlib.metadata as md
+        import platform
+
+        from teleserver import __version__
+
+        profile = getattr(self.driver, "profile", None)
+        versions = {"teleserver": __version__, "python": platform.python_version()}
+        for pkg in ("mujoco", "placo", "eclipse-zenoh", "mcap", "numpy"):
+            try:
+                versions[pkg] = md.version(pkg)
+            except md.PackageNotFoundError:
+                pass
+        from teleserver.protocol.messages import SCHEMA_VERSION
+
+        versions["protocol_schema_version"] = str(SCHEMA_VERSION)
+        return {
+            "robot": {"name": self.config.robot, "description": ROBOT.name, "driver": type(self.driver).__name__,
+                      "joint_names": ",".join(JOINT_NAMES), "urdf_sha256": urdf_digest(to_urdf(ROBOT)),
+                      "calibration_profile": getattr(profile, "name", ""),
+                      "calibration_json": profile.to_json() if profile is not None else ""},
+            "config": config_metadata(self.config),
+            "software": versions,
+        }
+
     # -- the 120 Hz tick -----------------------------------------------------------------------------------------
     def step(self, now_ns: int) -> np.ndarray:
         """One control tick: arbitration, mapping, IK, safety, command, set-point. Returns the command (13,)."""
@@ -164,6 +227,7 @@ class TeleServer:
         change = self.arbiter.check(now_ns)
         if change is not None:
             log.warning("control: %s", change.reason)
+        self._record_control_changes()
         control = self.arbiter.state
         source, holder, _ = control
         new = self.hand_slot.take_new()
@@ -206,8 +270,19 @@ class TeleServer:
         msg = TwinSetpoint(q=safe.q, source=source, tick=self.tick, flange_position=T[:3, 3],
                            flange_quaternion=matrix_to_quat(T[:3, :3]), seq=self._seq["setpoint"].next())
         self._pubs.setpoint.put(msg.encode())
+        self._record(topics.SETPOINT, msg)
         self.tick += 1
         return safe.q
+
+    def _record_control_changes(self) -> None:
+        """Every change of control (engage, hold, take-over, ...) goes into the recording: interventions."""
+        new = self.arbiter.change_count - self._changes_recorded
+        if new <= 0:
+            return
+        for c in list(self.arbiter.changes)[-min(new, len(self.arbiter.changes)):]:
+            self._record(topics.CONTROL, {"t_ns": c.t_ns, "source": c.source, "holder": c.holder, "reason": c.reason},
+                         c.t_ns)
+        self._changes_recorded = self.arbiter.change_count
 
     async def _tick_loop(self) -> None:
         period = 1.0 / self.config.rate_hz
@@ -246,22 +321,25 @@ class TeleServer:
     async def _publish_state(self) -> None:
         state = await asyncio.to_thread(self.driver.read_state)
         self.rates["state"].tick()
-        self._pubs.state.put(RobotStateMsg(
+        state_msg = RobotStateMsg(
             q=state.q, dq=state.dq, motor_values=state.motor_values, fingertip_forces=state.fingertip_forces,
             contact_forces=state.contact_forces, state_t_ns=state.timestamp_ns, seq=self._seq["state"].next(),
-        ).encode())
+        )
+        self._pubs.state.put(state_msg.encode())
         forces = state.fingertip_forces
-        self._pubs.haptics.put(HapticCommand(
-            forces=forces, duty=force_to_duty(forces), state_t_ns=state.timestamp_ns,
-            seq=self._seq["haptics"].next(),
-        ).encode())
+        haptic = HapticCommand(forces=forces, duty=force_to_duty(forces), state_t_ns=state.timestamp_ns,
+                               seq=self._seq["haptics"].next())
+        self._pubs.haptics.put(haptic.encode())
+        self._record(topics.ROBOT_STATE, state_msg)
+        self._record(topics.HAPTICS, haptic)
         if self.config.publish_cameras and self.driver.camera_names:
             frames = await asyncio.to_thread(self._encode_new_frames)
-            for name, msg in frames.items():
-                self._pubs.cameras[name].put(msg)
+            for name, (msg, data) in frames.items():
+                self._pubs.cameras[name].put(data)
+                self._record(topics.camera_topic(name), msg)
                 self.rates["camera"].tick()
 
-    def _encode_new_frames(self) -> dict[str, bytes]:
+    def _encode_new_frames(self) -> dict[str, tuple[CameraFrameMsg, bytes]]:
         """Worker thread: JPEG-encode frames not sent yet."""
         from PIL import Image
 
@@ -279,8 +357,9 @@ class TeleServer:
             buf = io.BytesIO()
             Image.fromarray(f.rgb).save(buf, format="JPEG", quality=self.config.jpeg_quality)
             h, w = f.rgb.shape[:2]
-            out[name] = CameraFrameMsg(camera=name, width=w, height=h, jpeg=buf.getvalue(),
-                                       capture_t_ns=f.timestamp_ns, seq=self._seq["camera"].next()).encode()
+            msg = CameraFrameMsg(camera=name, width=w, height=h, jpeg=buf.getvalue(), capture_t_ns=f.timestamp_ns,
+                                 seq=self._seq["camera"].next())
+            out[name] = (msg, msg.encode())
         return out
 
     # -- status ---------------------------------------------------------------------------------------------
@@ -298,6 +377,12 @@ class TeleServer:
         counters |= {f"safety.{k}": int(v) for k, v in vars(sc).items()}
         counters["hand.superseded"] = self.hand_slot.superseded
         counters["tick"] = self.tick
+        if self.recorder is not None:
+            counters["recorder.recording"] = int(self.recorder.recording)
+            counters["recorder.dropped"] = self.recorder.dropped_total
+            counters["recorder.errors"] = self.recorder.errors
+            if self.recorder.last_error and not self.recorder.recording:
+                reason = f"{reason} | recorder: {self.recorder.last_error}"
         return ServerStatus(source=source, holder=holder, rates_hz={k: r.rate() for k, r in self.rates.items()},
                             latencies_ms=lat, counters=counters, message=reason[:4000],
                             seq=self._seq["status"].next())
@@ -306,7 +391,9 @@ class TeleServer:
         while True:
             await asyncio.sleep(1.0 / self.config.status_rate_hz)
             try:
-                self._pubs.status.put(self.status().encode())
+                st = self.status()
+                self._pubs.status.put(st.encode())
+                self._record(topics.STATUS, st)
             except Exception:
                 self.counters.add("errors.status")
                 log.exception("status publishing failed")
@@ -315,6 +402,7 @@ class TeleServer:
     async def run(self, stop: asyncio.Event) -> None:
         """Run until `stop` is set; then stop every task, undeclare, close the session and the driver."""
         await asyncio.to_thread(self.driver.connect)
+        self.recorder = Recorder(self.config.recorder, self._static_metadata, to_urdf(ROBOT))
         try:
             if self._session is None:
                 self._session = await asyncio.to_thread(open_session, self.config.transport)
@@ -333,6 +421,7 @@ class TeleServer:
                 s.declare_subscriber(k.heartbeat_any, self._on_heartbeat),
                 s.liveliness().declare_subscriber(k.liveliness_any, self._on_liveliness, history=True),
                 s.declare_queryable(k.control, self._on_control),
+                s.declare_queryable(k.recorder, self._on_record),
             ]
             q0 = (await asyncio.to_thread(self.driver.read_state)).q
             self.twin = TwinIK(self.config.twin, q0=q0)
@@ -352,6 +441,7 @@ class TeleServer:
                           *self._pubs.cameras.values()):
                     p.undeclare()
         finally:
+            await asyncio.to_thread(self.recorder.close)  # finishes an episode still recording
             if self._owns_session and self._session is not None:
                 self._session.close()
                 self._session = None

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.safety import SafetyConfig
 from teleserver.drivers.sim import SimDriverConfig
+from teleserver.recording.recorder import RecorderConfig
 from teleserver.transport.session import TransportConfig, server_default
 from teleserver.twin.ik import TwinConfig
 from teleserver.twin.mapping import ClutchConfig
@@ -27,6 +28,7 @@ class ServerConfig:
     clutch: ClutchConfig = field(default_factory=ClutchConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     sim: SimDriverConfig = field(default_factory=SimDriverConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z0-9_-]+", self.robot):
