@@ -21,6 +21,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from teleserver.control.arbitration import ArbiterConfig
     from teleserver.drivers.sim import SimDriver, SimDriverConfig
+    from teleserver.recording.recorder import RecorderConfig
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.sim.scene import CAMERAS
@@ -37,6 +38,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         arbiter=ArbiterConfig(silence_timeout_s=args.silence_timeout),
         clutch=ClutchConfig(scale=args.scale),
         sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras),
+        recorder=RecorderConfig(directory=args.record_dir),
     )
     server = TeleServer(config, SimDriver(config.sim))
 
@@ -67,6 +69,33 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print("teleserver: stopped", flush=True)
 
     asyncio.run(main())
+    return 0
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from teleserver.protocol.keys import Keys
+    from teleserver.recording.client import request_record
+    from teleserver.transport.session import open_session, transport_from_args
+
+    with open_session(transport_from_args(args, "client")) as session:
+        reply = request_record(session, Keys(args.robot), args.client_id, args.action, label=args.label,
+                               operator_id=args.operator_id, notes=args.notes or "", task=args.task)
+    if reply is None:
+        print("record: no server answered (is `teleserver serve` running on this port / router?)", file=sys.stderr)
+        return 2
+    state = f"recording {reply.episode_id}" if reply.recording else "not recording"
+    print(f"record {args.action}: {'ok' if reply.ok else 'refused'}: {reply.reason} [{state}] {reply.path}")
+    return 0 if reply.ok else 1
+
+
+def _cmd_recover(args: argparse.Namespace) -> int:
+    from teleserver.recording.reader import recover
+
+    report = recover(args.file, args.output)
+    state = "was complete" if report.was_complete else f"was truncated ({report.truncated_error})"
+    print(f"recover: {report.source} {state}; wrote {report.messages} messages to {report.output}")
+    for topic, n in sorted(report.topics.items()):
+        print(f"  {topic}: {n}")
     return 0
 
 
@@ -124,9 +153,27 @@ def build_parser() -> argparse.ArgumentParser:
                        help="hold when the controlling source is silent this long [s] (default 0.25)")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     serve.add_argument("--print-every", type=float, default=5.0, help="status line period [s]")
+    serve.add_argument("--record-dir", type=Path, default=Path("recordings"),
+                       help="where episodes are recorded (default ./recordings)")
     serve.add_argument("-v", "--verbose", action="store_true")
     add_transport_args(serve)
     serve.set_defaults(func=_cmd_serve)
+
+    record = sub.add_parser("record", help="ask a running server to start / stop / label a recorded episode")
+    record.add_argument("action", choices=("start", "stop", "label", "status"))
+    record.add_argument("--label", choices=("success", "failure", "unknown"), default=None)
+    record.add_argument("--notes", default=None, help="free text stored with the episode")
+    record.add_argument("--operator-id", default="", help="who demonstrates (start)")
+    record.add_argument("--task", default="pick_place", help="task name (start)")
+    record.add_argument("--robot", default="xarm7")
+    record.add_argument("--client-id", default="recorder-cli")
+    add_transport_args(record)
+    record.set_defaults(func=_cmd_record)
+
+    recover = sub.add_parser("recover", help="rewrite a truncated recording (e.g. after a crash) into a valid file")
+    recover.add_argument("file", type=Path)
+    recover.add_argument("-o", "--output", type=Path, default=None, help="default: FILE.recovered.mcap")
+    recover.set_defaults(func=_cmd_recover)
 
     urdf = sub.add_parser("urdf", help="print (or write) the robot's URDF")
     urdf.add_argument("-o", "--output", help="write to this file instead of stdout")

@@ -215,3 +215,65 @@ def test_kill_9_mid_episode_loses_under_a_second_and_recovers(tmp_path):
     assert fixed.metadata["recovery"]["was_complete"] == "False"
     with open(report.output, "rb") as f:
         assert make_reader(f).get_summary() is not None
+
+
+def test_server_records_a_teleoperated_episode(tmp_path):
+    """Server (cameras on) + operator; record start / label / stop over Zenoh, then read the file back."""
+    from test_teleop_e2e import MovableSource, client, teleop, wait_for
+
+    from teleserver.recording.client import request_record
+    from teleserver.recording.recorder import RecorderConfig
+
+    with teleop(cameras=("front", "wrist"), recorder=RecorderConfig(directory=tmp_path)) as (server, session, _, port):
+        with client(port, MovableSource()):
+            wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
+            r = request_record(session, server.keys, "viewer", "start", operator_id="alice", notes="demo 1")
+            assert r is not None and r.ok and r.recording, r
+            time.sleep(2.0)
+            assert request_record(session, server.keys, "viewer", "label", label="success").ok
+            assert server.arbiter.request("viewer", "hold", None, time.time_ns()).ok  # an intervention
+            time.sleep(0.2)
+            ticks0 = server.tick
+            done = request_record(session, server.keys, "viewer", "stop", notes="good")
+            assert done.ok and not done.recording and done.counters["dropped"] == 0, done
+            time.sleep(0.1)
+            assert server.tick - ticks0 >= 6  # the tick keeps running while the file is finished
+        refused = request_record(session, server.keys, "viewer", "stop")
+        assert not refused.ok and "not recording" in refused.reason
+    rec = read_recording(done.path)
+    assert rec.complete
+    n = {t: len(rec.topic(t)) for t in rec.topics}
+    assert n["/twin/setpoint"] > 0.7 * 120 * 2.2  # every tick
+    assert n["/robot/state"] > 0.7 * 30 * 2.2 and abs(n["/glove/haptics"] - n["/robot/state"]) <= 1
+    assert n["/camera/front"] > 20 and n["/camera/wrist"] > 20
+    assert n["/operator/hand"] > 0.7 * 72 * 2.2
+    assert n["/tf"] > 20 and n["/server/status"] >= 1 and n["/robot_description"] == 1
+    reasons = [m.data["reason"] for m in rec.topic("/control/events")]
+    assert any("hold requested by viewer" in x for x in reasons)
+    meta = rec.metadata
+    assert meta["episode"]["operator_id"] == "alice" and meta["episode_end"]["label"] == "success"
+    assert meta["episode_end"]["notes"] == "good"
+    assert meta["robot"]["calibration_profile"] == "sim_inspire" and "joint1" in meta["robot"]["joint_names"]
+    assert json.loads(meta["config"]["json"])["rate_hz"] == 120.0
+    assert "mujoco" in meta["software"] and meta["software"]["protocol_schema_version"] == "1"
+    img = np.asarray(Image.open(io.BytesIO(base64.b64decode(rec.topic("/camera/front")[-1].data["data"]))))
+    assert img.shape == (480, 640, 3)
+
+
+def test_a_failing_disk_stops_recording_and_control_goes_on(tmp_path):
+    from test_teleop_e2e import teleop, wait_for
+
+    from teleserver.recording.client import request_record
+
+    cfg = RecorderConfig(directory=tmp_path, opener=lambda p: open("/dev/full", "wb"), chunk_size=4096)
+    with teleop(recorder=cfg) as (server, session, _, port):
+        r = request_record(session, server.keys, "viewer", "start")
+        assert r is not None
+        wait_for(lambda: not server.recorder.recording and server.recorder.errors >= 1, timeout_s=5,
+                 what="the recording to stop on ENOSPC")
+        assert "No space left" in server.recorder.last_error
+        t0 = server.tick
+        time.sleep(0.5)
+        assert server.tick - t0 > 30  # control keeps ticking
+        st = server.status()
+        assert st.counters["recorder.errors"] >= 1 and "No space left" in st.message

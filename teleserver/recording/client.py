@@ -1,0 +1,24 @@
+"""Asking a running server's recorder to start, stop or label an episode (any Zenoh session)."""
+
+from __future__ import annotations
+
+import zenoh
+
+from teleserver.protocol.keys import Keys
+from teleserver.protocol.messages import ProtocolError, RecordReply, RecordRequest
+
+
+def request_record(session: zenoh.Session, keys: Keys, client_id: str, action: str, *, label: str | None = None,
+                   operator_id: str = "", notes: str = "", task: str = "pick_place",
+                   timeout_s: float = 5.0) -> RecordReply | None:
+    """The server's reply, or None when no server answered within `timeout_s`."""
+    req = RecordRequest(client_id=client_id, action=action, label=label, operator_id=operator_id, notes=notes,
+                        task=task)
+    for reply in session.get(keys.recorder, payload=req.encode(), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            return RecordReply.decode(reply.ok.payload.to_bytes())
+        except ProtocolError:
+            continue
+    return None
