@@ -287,7 +287,9 @@ class InspireHand:
         turn = 0
         next_t = time.perf_counter()
         while not stop.is_set():
-            self._attempt(self._write_target)
+            target = self._pending_target()
+            if target is not None:
+                self._attempt(lambda: self._write_target(target))
             motion = self._attempt(self._read_motion)
             block = self._attempt(lambda: self._read_block(slow[turn]))
             extra = {slow[turn]: block} if block is not None else {}
@@ -328,14 +330,15 @@ class InspireHand:
             log.warning("Inspire hand unhealthy after %d failed transactions: %s", self._consecutive_failures,
                         self._last_error)
 
-    def _write_target(self) -> None:
+    def _pending_target(self) -> list[int] | None:
         with self._lock:
-            target, pending = self._target, self._pending
-        if pending and target is not None:
-            self._client.write_registers(self.config.hand_id, ANGLE_SET, target)
-            with self._lock:
-                if self._target is target:  # a newer target arrived meanwhile: keep that one pending
-                    self._pending = False
+            return self._target if self._pending else None
+
+    def _write_target(self, target: list[int]) -> None:
+        self._client.write_registers(self.config.hand_id, ANGLE_SET, target)
+        with self._lock:
+            if self._target is target:  # a newer target arrived meanwhile: keep that one pending
+                self._pending = False
 
     def _read_motion(self) -> tuple[list[int], list[int], int]:
         hid = self.config.hand_id

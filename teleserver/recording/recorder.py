@@ -209,13 +209,20 @@ class Recorder:
             return self._outcome(False, f"already recording {self._episode.episode_id}; stop it first")
         if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", task):
             return self._outcome(False, f"task name {task!r} must match [A-Za-z0-9_-]{{1,64}}")
-        self._counter += 1
         now = time.time_ns()
-        episode_id = f"{time.strftime('%Y%m%d-%H%M%S', time.localtime(now / 1e9))}-{task}-{self._counter:03d}"
-        path = self.config.directory / f"{episode_id}.mcap"
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now / 1e9))
         try:
             self.config.directory.mkdir(parents=True, exist_ok=True)
-            stream = self.config.opener(path)
+            while True:  # the next free name (another recorder may share the directory); "xb" never overwrites
+                self._counter += 1
+                episode_id = f"{stamp}-{task}-{self._counter:03d}"
+                path = self.config.directory / f"{episode_id}.mcap"
+                try:
+                    stream = self.config.opener(path)
+                    break
+                except FileExistsError:
+                    if self._counter > 10_000:
+                        raise
             writer = EpisodeWriter(stream, path, self.config.chunk_size, self.config.flush_period_s)
             ep = _Episode(episode_id, path, writer, now, task, operator_id, notes)
             writer.metadata("episode", {"episode_id": episode_id, "task": task, "operator_id": operator_id,
@@ -230,7 +237,7 @@ class Recorder:
             writer.flush()
         except OSError as e:
             self.errors += 1
-            self.last_error = f"cannot start recording at {path}: {e.strerror or e}"
+            self.last_error = f"cannot start recording in {self.config.directory}: {e.strerror or e}"
             log.error(self.last_error)
             return self._outcome(False, self.last_error)
         self._episode = ep

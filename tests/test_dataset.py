@@ -1,0 +1,92 @@
+"""The dataset reader's alignment against a recording with known timestamps, and its filters."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from policy.dataset import DatasetConfig, EpisodeError, load_episode, load_episodes
+from teleserver.protocol.messages import CameraFrameMsg, RobotStateMsg, TwinSetpoint
+from teleserver.recording import topics as T
+from teleserver.recording.recorder import Recorder, RecorderConfig
+from teleserver.robot.robot import HOME, ROBOT
+from teleserver.robot.urdf import to_urdf
+
+T0 = 1_000_000_000_000  # ns
+
+
+def jpeg_of(value: int) -> bytes:
+    buf = io.BytesIO()
+    Image.new("RGB", (32, 24), (value, 255 - value, 0)).save(buf, format="JPEG", quality=95)
+    return buf.getvalue()
+
+
+def record_known(tmp_path, label="success", task="pick_place", seconds=2.0):
+    """State at 30 Hz with q[0] = its own time [s]; set-points at 120 Hz with q[1] = time; camera at 30 Hz whose
+    red channel encodes the frame index (offset 5 ms)."""
+    r = Recorder(RecorderConfig(directory=tmp_path), lambda: {}, to_urdf(ROBOT))
+    assert r.start(task=task).ok
+    n_state, n_sp = int(30 * seconds), int(120 * seconds)
+    events = []
+    for k in range(n_sp):
+        t = T0 + int(k * 1e9 / 120)
+        q = HOME.copy()
+        q[1] = k / 120
+        events.append((t, T.SETPOINT, TwinSetpoint(q=q, source="operator", tick=k, flange_position=[0.4, 0, 0.4],
+                                                   flange_quaternion=[1, 0, 0, 0], t_ns=t)))
+    for k in range(n_state):
+        t = T0 + int(k * 1e9 / 30)
+        q = HOME.copy()
+        q[0] = k / 30
+        forces = np.full(5, k / 30)
+        events.append((t, T.ROBOT_STATE, RobotStateMsg(q=q, dq=np.zeros(13), motor_values=np.zeros(6),
+                                                       fingertip_forces=forces, state_t_ns=t, t_ns=t)))
+        tc = t + 5_000_000
+        events.append((tc, T.camera_topic("front"), CameraFrameMsg(camera="front", width=32, height=24,
+                                                                   jpeg=jpeg_of(4 * k), capture_t_ns=tc, t_ns=tc)))
+    for t, topic, msg in sorted(events, key=lambda e: e[0]):
+        r.record(topic, msg, log_time_ns=t)
+    out = r.stop(label)
+    r.close()
+    return out.path
+
+
+def test_alignment_is_zero_order_hold_on_source_timestamps(tmp_path):
+    path = record_known(tmp_path)
+    ep = load_episode(path, DatasetConfig(rate_hz=50.0, cameras=("front",)))
+    # The grid starts when every stream has a sample: the first camera frame at +5 ms.
+    grid_ns = T0 + 5_000_000 + np.arange(len(ep)) * 20_000_000
+    np.testing.assert_allclose(ep.t, (grid_ns - grid_ns[0]) / 1e9)
+    k_state = np.floor((grid_ns - T0) / (1e9 / 30) + 1e-9)
+    np.testing.assert_allclose(ep.q[:, 0], k_state / 30)
+    np.testing.assert_allclose(ep.forces[:, 2], k_state / 30)
+    k_sp = np.floor((grid_ns - T0) / (1e9 / 120) + 1e-9)
+    np.testing.assert_allclose(ep.actions[:, 1], k_sp / 120)
+    k_cam = np.floor((grid_ns - T0 - 5_000_000) / (1e9 / 30) + 1e-9)
+    red = ep.images["front"][:, 12, 16, 0].astype(int)
+    np.testing.assert_allclose(red, 4 * k_cam, atol=3)  # JPEG rounding
+    assert ep.images["front"].shape == (len(ep), 24, 32, 3)
+    assert ep.label == "success" and ep.task == "pick_place"
+    # It ends at the last robot state: nothing extrapolated.
+    assert grid_ns[-1] <= T0 + (60 - 1) * 1e9 / 30
+
+
+def test_resize_and_missing_camera(tmp_path):
+    path = record_known(tmp_path, seconds=0.5)
+    ep = load_episode(path, DatasetConfig(rate_hz=15, image_size=(12, 16)))
+    assert ep.images["front"].shape[1:] == (12, 16, 3)
+    with pytest.raises(EpisodeError, match="camera 'wrist'"):
+        load_episode(path, DatasetConfig(cameras=("wrist",)))
+
+
+def test_label_and_task_filters(tmp_path):
+    record_known(tmp_path, "success", seconds=0.3)
+    record_known(tmp_path, "failure", seconds=0.3)
+    record_known(tmp_path, "success", task="stack", seconds=0.3)
+    assert len(load_episodes(tmp_path, DatasetConfig())) == 2
+    assert len(load_episodes(tmp_path, DatasetConfig(labels=None))) == 3
+    assert [e.task for e in load_episodes(tmp_path, DatasetConfig(tasks=("stack",)))] == ["stack"]
+    assert [e.label for e in load_episodes(tmp_path, DatasetConfig(labels=("failure",)))] == ["failure"]
