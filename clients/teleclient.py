@@ -173,7 +173,10 @@ class TeleClient:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleclient", description="operator-side shim: hand source -> Zenoh -> server")
-    p.add_argument("--source", choices=("scripted", "udp"), default="scripted")
+    p.add_argument("--source", choices=("scripted", "udp", "replay"), default="scripted")
+    p.add_argument("--file", default=None, help="replay source: the recording (.mcap) whose operator to replay")
+    p.add_argument("--speed", type=float, default=1.0, help="replay source: speed factor")
+    p.add_argument("--loop", action="store_true", help="replay source: start over at the end")
     p.add_argument("--robot", default="xarm7")
     p.add_argument("--client-id", default="operator-1")
     p.add_argument("--operator-id", default="", help="who is operating (recorded with demonstrations)")
@@ -195,6 +198,13 @@ def main(argv: list[str] | None = None) -> int:
         from clients.sources.scripted import ScriptedConfig, ScriptedSource
 
         source: HandSource = ScriptedSource(ScriptedConfig(seed=args.seed, amplitude=args.amplitude))
+    elif args.source == "replay":
+        from teleserver.recording.replay import ReplayConfig, ReplaySource
+
+        if not args.file:
+            raise SystemExit("teleclient: --source replay needs --file RECORDING.mcap")
+        source = ReplaySource(args.file, ReplayConfig(speed=args.speed, loop=args.loop))
+        print(f"teleclient: replaying {source.duration:.1f} s of operator input from {args.file}", flush=True)
     else:
         from clients.sources.udp import UdpSource
 

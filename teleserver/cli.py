@@ -99,6 +99,26 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from teleserver.protocol.keys import Keys
+    from teleserver.recording.replay import ReplayConfig, replay
+    from teleserver.transport.session import open_session, transport_from_args
+
+    config = ReplayConfig(speed=args.speed, loop=args.loop, start_s=args.start, end_s=args.end,
+                          cameras=not args.no_cameras)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    print(f"replay: {args.file} on tele/{args.robot}/ at {args.speed}x{' (loop)' if args.loop else ''}; Ctrl-C stops",
+          flush=True)
+    with open_session(transport_from_args(args, "server")) as session:
+        stats = replay(session, Keys(args.robot), args.file, config, stop)
+    print(f"replay: published {stats.published} messages ({stats.rejected} rejected, {stats.loops} loops)")
+    return 0
+
+
 def _cmd_urdf(args: argparse.Namespace) -> int:
     from teleserver.robot.robot import ROBOT
     from teleserver.robot.urdf import packaged_urdf_path, to_urdf
@@ -174,6 +194,18 @@ def build_parser() -> argparse.ArgumentParser:
     recover.add_argument("file", type=Path)
     recover.add_argument("-o", "--output", type=Path, default=None, help="default: FILE.recovered.mcap")
     recover.set_defaults(func=_cmd_recover)
+
+    rp = sub.add_parser("replay", help="re-publish a recording on Zenoh at its original timing")
+    rp.add_argument("file", type=Path)
+    rp.add_argument("--robot", default="replay",
+                    help="key prefix tele/<robot>/ to publish under (default 'replay', apart from a live server)")
+    rp.add_argument("--speed", type=float, default=1.0)
+    rp.add_argument("--loop", action="store_true")
+    rp.add_argument("--start", type=float, default=0.0, help="seconds from the start of the recording")
+    rp.add_argument("--end", type=float, default=None)
+    rp.add_argument("--no-cameras", action="store_true")
+    add_transport_args(rp)
+    rp.set_defaults(func=_cmd_replay)
 
     urdf = sub.add_parser("urdf", help="print (or write) the robot's URDF")
     urdf.add_argument("-o", "--output", help="write to this file instead of stdout")
