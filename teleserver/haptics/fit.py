@@ -27,6 +27,7 @@ DEFAULT_BASE = "inspire_rh56_table1"
 MIN_POINTS = 4  # a cubic has 4 coefficients
 SLOPE_TOLERANCE = 1e-6  # N per count: flatter than this counts as flat, not falling
 GRID_POINTS = 1001
+ZERO_NOISE_N = 0.2  # gauge readings down to this much below 0 are zero noise, kept for an unbiased fit
 
 
 class CalibrationCsvError(ValueError):
@@ -74,8 +75,9 @@ class FitReport:
         for f in self.fingers:
             if not f.fitted:
                 out.append(f"{f.finger}: not measured, kept from {self.base_name}")
-                continue
-            if not f.monotonic_observed:
+                if not f.monotonic_range:
+                    out.append(f"{f.finger}: the kept row is not monotonic over {self.profile.motor_range}")
+            elif not f.monotonic_observed:
                 out.append(f"{f.finger}: not monotonic over the measured values: more force would read less")
             elif not f.monotonic_range:
                 out.append(f"{f.finger}: not monotonic over {self.profile.motor_range} (outside the measured "
@@ -186,8 +188,9 @@ def read_calibration_csv(path: str | Path) -> list[CalibrationRow]:
             f = _number(cells[2], "force_n", problems)
             if v is not None and not MOTOR_MIN <= v <= MOTOR_MAX:
                 problems.append(f"motor_value {v:g} outside the int16 register range")
-            if f is not None and f < 0:
-                problems.append(f"force_n {f:g} is negative (a gauge pushing reads >= 0: re-zero it)")
+            if f is not None and f < -ZERO_NOISE_N:
+                problems.append(f"force_n {f:g} is below -{ZERO_NOISE_N:g} N (a pushed gauge reads >= 0: "
+                                f"re-zero it, or check the sign)")
             if problems:
                 errors.append(f"{path}:{n}: {'; '.join(problems)}")
             else:

@@ -92,6 +92,7 @@ class Recorder:
         self.dropped_total = 0
         self.errors = 0
         self.last_error = ""
+        self.cpu_s = 0.0  # CPU time of the recorder thread so far (its share of a core, for benchmarks)
         self._counter = 0
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
@@ -143,6 +144,7 @@ class Recorder:
     def _run(self) -> None:
         while True:
             item = self._queue.get()
+            self.cpu_s = time.thread_time()
             kind = item[0]
             if kind == "quit":
                 return
