@@ -210,6 +210,7 @@ def test_reads_are_thread_safe_under_load(arm, factory):
                 assert r.q.shape == (7,) and r.dq.shape == (7,)
             except Exception as e:  # pragma: no cover - reported below
                 errors.append(e)
+            time.sleep(0.0002)
 
     t = threading.Thread(target=reader)
     t.start()

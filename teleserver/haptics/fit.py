@@ -226,7 +226,7 @@ def format_report(report: FitReport) -> str:
         if f.fitted:
             lo, hi = f.value_range
             mono = "yes" if f.monotonic else ("no (measured)" if not f.monotonic_observed else "no (range)")
-            lines.append(f"{f.finger:<7} {f.n_points:>6} {f'{lo:g}..{hi:g}':>11} {coeffs} {f.rms_n:>7.3f} "
+            lines.append(f"{f.finger:<7} {f.n_points:>6} {f'{lo:.0f}..{hi:.0f}':>11} {coeffs} {f.rms_n:>7.3f} "
                          f"{f.max_residual_n:>7.3f} {f.r2:>7.4f}  {mono}")
         else:
             lines.append(f"{f.finger:<7} {'-':>6} {'-':>11} {coeffs} {'':>7} {'':>7} {'':>7}  "
