@@ -15,6 +15,7 @@ import numpy as np
 import zenoh
 
 from clients.sources import HandSource
+from teleserver.haptics.glove_profiles import NOVA, GloveProfile, get_glove_profile, glove_duty
 from teleserver.protocol.keys import Keys, validate_name
 from teleserver.protocol.messages import (ControlReply, ControlRequest, HapticCommand, Heartbeat, OperatorHand,
                                           ProtocolError, Sequencer, ServerStatus)
@@ -35,6 +36,7 @@ class ClientConfig:
     engage: bool = True  # ask for control at start (and again every retry_s while refused)
     retry_s: float = 1.0
     print_hz: float = 1.0  # 0: quiet
+    glove: GloveProfile = NOVA  # applied here, on the operator's side: brakes, gain, dead-band
     transport: TransportConfig = field(default_factory=client_default)
 
     def __post_init__(self) -> None:
@@ -48,7 +50,8 @@ class ClientStats:
     sent: int = 0
     haptics: int = 0
     rejected: int = 0
-    last_duty: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    last_duty: np.ndarray = field(default_factory=lambda: np.zeros(5))  # the server's duty law
+    last_brake: np.ndarray = field(default_factory=lambda: np.zeros(5))  # what this glove's brakes get
     last_reply: ControlReply | None = None
     last_status: ServerStatus | None = None
     haptic_latency_ms: float = float("nan")  # robot state sample -> duty received here
@@ -72,6 +75,7 @@ class TeleClient:
             return
         self.stats.haptics += 1
         self.stats.last_duty = h.duty
+        self.stats.last_brake = glove_duty(h.forces, self.config.glove)
         self.stats.haptic_latency_ms = (time.time_ns() - h.state_t_ns) / 1e6
 
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -164,10 +168,13 @@ class TeleClient:
 
     def _print(self, t: float) -> None:
         st = self.stats
-        bars = " ".join(f"{f[:2]}:{'#' * int(round(d * 10)):<10}" for f, d in zip(FINGERS, st.last_duty))
+        brakes = self.config.glove.fingers_with_brakes
+        bars = " ".join(f"{f[:2]}:{('#' * int(round(d * 10))) if b else '(none)':<10}"
+                        for f, d, b in zip(FINGERS, st.last_brake, brakes))
         status = st.last_status
         src = f"{status.source}/{status.holder}" if status else "no status yet"
-        print(f"t={t:6.1f}s sent={st.sent} control={src} duty {bars} haptic_latency={st.haptic_latency_ms:.1f}ms",
+        print(f"t={t:6.1f}s sent={st.sent} control={src} {self.config.glove.name} brakes {bars} "
+              f"haptic_latency={st.haptic_latency_ms:.1f}ms",
               flush=True)
 
 
@@ -186,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--udp-bind", default="127.0.0.1:9870", help="udp source: HOST:PORT to receive JSON datagrams")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--no-engage", action="store_true", help="do not ask for control")
+    p.add_argument("--glove", default="nova", help="glove profile: dk1, nova or a profile JSON file")
     p.add_argument("--quiet", action="store_true")
     add_transport_args(p)
     return p
@@ -213,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleclient: listening for JSON datagrams on udp {source.address[0]}:{source.address[1]}", flush=True)
     cfg = ClientConfig(robot=args.robot, client_id=args.client_id, operator_id=args.operator_id, rate_hz=args.rate,
                        engage=not args.no_engage, print_hz=0 if args.quiet else 1.0,
+                       glove=get_glove_profile(args.glove),
                        transport=transport_from_args(args, "client"))
     stop = threading.Event()
     try:

@@ -20,7 +20,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import signal
 
     from teleserver.control.arbitration import ArbiterConfig
-    from teleserver.drivers.sim import SimDriver, SimDriverConfig
+    from teleserver.drivers.sim import SimDriverConfig
     from teleserver.recording.recorder import RecorderConfig
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
@@ -40,7 +40,19 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras),
         recorder=RecorderConfig(directory=args.record_dir),
     )
-    server = TeleServer(config, SimDriver(config.sim))
+    from teleserver.drivers.composite import make_driver
+    from teleserver.drivers.inspire import InspireConfig
+    from teleserver.drivers.xarm import XArmConfig
+
+    if args.backend.startswith("xarm") and not args.arm_ip:
+        print("teleserver serve: --backend with a real xArm needs --arm-ip ADDRESS", file=sys.stderr)
+        return 2
+    driver = make_driver(args.backend, sim=config.sim,
+                         arm=XArmConfig(ip=args.arm_ip, joint4=args.joint4, command_rate_hz=args.arm_rate),
+                         hand=InspireConfig(port=args.hand_port, hand_id=args.hand_id, speed=args.hand_speed,
+                                            force_threshold=args.hand_force),
+                         profile=args.calibration)
+    server = TeleServer(config, driver)
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -48,10 +60,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         runner = asyncio.create_task(server.run(stop))
-        await server.started.wait()
+        started = asyncio.create_task(server.started.wait())
+        await asyncio.wait([runner, started], return_when=asyncio.FIRST_COMPLETED)
+        if runner.done():  # it failed before serving (a driver that cannot connect, a port in use, ...)
+            started.cancel()
+            raise SystemExit(f"teleserver serve: could not start: {runner.exception()!r}")
         endpoints = ", ".join(config.transport.listen or config.transport.connect)
-        print(f"teleserver: serving robot {config.robot!r} (simulation, seed {args.seed}) on {endpoints}; "
-              f"Ctrl-C stops", flush=True)
+        backend = f"simulation, seed {args.seed}" if args.backend == "sim" else args.backend
+        print(f"teleserver: serving robot {config.robot!r} ({backend}) on {endpoints}; Ctrl-C stops", flush=True)
         started = loop.time()
         while not runner.done():
             await asyncio.wait([runner], timeout=args.print_every)
@@ -69,6 +85,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print("teleserver: stopped", flush=True)
 
     asyncio.run(main())
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from teleserver.haptics.fit import calibrate_main
+
+    try:
+        calibrate_main(args.csv, args.name, args.output, base=args.base)
+    except (ValueError, OSError) as e:  # a bad CSV names its lines
+        print(f"teleserver calibrate: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -116,6 +143,32 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     with open_session(transport_from_args(args, "server")) as session:
         stats = replay(session, Keys(args.robot), args.file, config, stop)
     print(f"replay: published {stats.published} messages ({stats.rejected} rejected, {stats.loops} loops)")
+    return 0
+
+
+def _task_name(text: str) -> tuple[str, str]:
+    task, sep, instruction = text.partition("=")
+    if not sep or not task or not instruction:
+        raise argparse.ArgumentTypeError(f"expected TASK=INSTRUCTION, got {text!r}")
+    return task, instruction
+
+
+def _cmd_export_lerobot(args: argparse.Namespace) -> int:
+    from policy.dataset import DatasetConfig
+    from policy.lerobot_export import ExportError, export_folder
+
+    config = DatasetConfig(rate_hz=args.rate, cameras=tuple(args.cameras),
+                           image_size=tuple(args.image_size) if args.image_size else None,
+                           labels=None if args.all_labels else tuple(args.labels),
+                           tasks=tuple(args.tasks) if args.tasks else None)
+    try:
+        report = export_folder(args.recordings, args.output, config, robot_type=args.robot_type,
+                               task_names=dict(args.task_name), overwrite=args.overwrite, vcodec=args.vcodec,
+                               force_in_state=args.force_in_state)
+    except (ExportError, FileExistsError) as e:
+        print(f"export-lerobot: {e}", file=sys.stderr)
+        return 1
+    print(f"export-lerobot: {report.summary()}")
     return 0
 
 
@@ -173,11 +226,33 @@ def build_parser() -> argparse.ArgumentParser:
                        help="hold when the controlling source is silent this long [s] (default 0.25)")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     serve.add_argument("--print-every", type=float, default=5.0, help="status line period [s]")
+    from teleserver.drivers.composite import BACKENDS
+
+    hw = serve.add_argument_group("robot backend (real hardware)")
+    hw.add_argument("--backend", choices=BACKENDS, default="sim",
+                    help="sim (default) | xarm+inspire | sim-arm+inspire | xarm+sim-hand")
+    hw.add_argument("--arm-ip", default=None, help="the xArm controller's address (required with a real arm)")
+    hw.add_argument("--joint4", choices=("current", "legacy"), default="current",
+                    help="joint 4 range of the arm generation (see docs/hardware.md)")
+    hw.add_argument("--arm-rate", type=float, default=100.0, help="servo command rate [Hz] (<= 250)")
+    hw.add_argument("--hand-port", default="/dev/ttyUSB0", help="the Inspire hand's RS485 adapter")
+    hw.add_argument("--hand-id", type=int, default=1)
+    hw.add_argument("--hand-speed", type=int, default=1000, help="SPEED_SET 0..1000")
+    hw.add_argument("--hand-force", type=int, default=500, help="FORCE_SET threshold 0..1000")
+    hw.add_argument("--calibration", default=None,
+                    help="force profile (name or JSON file) for a real hand (default inspire_rh56_table1)")
     serve.add_argument("--record-dir", type=Path, default=Path("recordings"),
                        help="where episodes are recorded (default ./recordings)")
     serve.add_argument("-v", "--verbose", action="store_true")
     add_transport_args(serve)
     serve.set_defaults(func=_cmd_serve)
+
+    cal = sub.add_parser("calibrate", help="fit a motor value -> force profile from force-gauge measurements")
+    cal.add_argument("csv", type=Path, help="CSV with header finger,motor_value,force_n")
+    cal.add_argument("--name", required=True, help="profile name")
+    cal.add_argument("-o", "--output", type=Path, default=None, help="profile JSON to write (default NAME.json)")
+    cal.add_argument("--base", default="inspire_rh56_table1", help="profile whose rows unmeasured fingers keep")
+    cal.set_defaults(func=_cmd_calibrate)
 
     record = sub.add_parser("record", help="ask a running server to start / stop / label a recorded episode")
     record.add_argument("action", choices=("start", "stop", "label", "status"))
@@ -206,6 +281,25 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-cameras", action="store_true")
     add_transport_args(rp)
     rp.set_defaults(func=_cmd_replay)
+
+    ex = sub.add_parser("export-lerobot", help="export recorded episodes as a LeRobot v3.0 dataset")
+    ex.add_argument("recordings", type=Path, help="a folder of .mcap recordings (or one file)")
+    ex.add_argument("output", type=Path, help="the dataset folder to write")
+    ex.add_argument("--rate", type=float, default=30.0, help="sampling rate = the dataset's fps, an integer")
+    ex.add_argument("--cameras", nargs="*", default=["front"], help="cameras to export (none: no video)")
+    ex.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
+                    help="resize the frames (even numbers; default: as recorded)")
+    ex.add_argument("--labels", nargs="+", default=["success"], help="episode labels to keep (default: success)")
+    ex.add_argument("--all-labels", action="store_true", help="keep every episode whatever its label")
+    ex.add_argument("--tasks", nargs="+", default=None, help="task ids to keep (default: all)")
+    ex.add_argument("--task-name", type=_task_name, action="append", default=[], metavar="TASK=INSTRUCTION",
+                    help="the language instruction stored for a task id (repeatable)")
+    ex.add_argument("--robot-type", default="xarm7_inspire")
+    ex.add_argument("--vcodec", default="auto", help="auto (AV1, else H.264, else MPEG-4), libsvtav1, h264, mpeg4")
+    ex.add_argument("--force-in-state", action="store_true",
+                    help="append the 5 fingertip forces to observation.state instead of observation.force")
+    ex.add_argument("--overwrite", action="store_true", help="replace a previous LeRobot export in OUTPUT")
+    ex.set_defaults(func=_cmd_export_lerobot)
 
     urdf = sub.add_parser("urdf", help="print (or write) the robot's URDF")
     urdf.add_argument("-o", "--output", help="write to this file instead of stdout")

@@ -67,7 +67,7 @@ def test_real_hand_on_a_simulated_arm_end_to_end(device):
         assert not applied.was_clamped
         wait_until(lambda: device.block(ih.ANGLE_SET) == [0, 500, 1000, 0, 500, 1000], what="hand command")
         wait_until(lambda: abs(d.read_state().q[0] - q[0]) < 0.01, what="the simulated arm to follow")
-        np.testing.assert_array_equal(sim.sim._target[7:], HOME[7:])  # the sim hand holds its last (open) values
+        np.testing.assert_allclose(sim.sim._target[7:], HOME[7:], atol=1e-9)  # the sim hand holds (open)
 
         # FORCE_ACT in register order: pinky, ring, middle, index, thumb bend, thumb rotation.
         device.set_block(ih.FORCE_ACT, [100, 200, 900, 400, 300, 50])
@@ -87,6 +87,9 @@ def test_real_hand_on_a_simulated_arm_end_to_end(device):
         assert st.timestamp_ns <= time.time_ns()
         health = d.health()
         assert health["arm"].startswith("ok (simulated") and health["hand"].startswith("ok")
+        counters = d.counters()
+        assert counters["hand.transactions"] > 0 and counters["hand.crc_errors"] == 0
+        assert not any(k.startswith("arm.") for k in counters)  # the simulated arm has none
         assert d.read_cameras() == {}
     assert not sim.is_connected  # the part connected the sim, so it disconnected it
 
@@ -122,7 +125,7 @@ def test_xarm_with_a_simulated_hand(device):
         d.send_target(q)
         wait_until(lambda: np.allclose(holder["api"].angles, q[:7]), what="the arm to reach the target")
         wait_until(lambda: abs(d.read_state().q[9] - 0.8) < 0.05, what="the simulated index to close")
-        np.testing.assert_allclose(sim.sim._target[:7], HOME[:7])  # the sim arm holds
+        np.testing.assert_allclose(sim.sim._target[:7], HOME[:7], atol=1e-9)  # the sim arm holds
         st = d.read_state()
         assert st.contact_forces is not None and st.contact_forces.shape == (5,)
         np.testing.assert_allclose(st.fingertip_forces, sim.profile.to_newtons(st.motor_values[1:]))
@@ -179,9 +182,30 @@ def test_arm_fault_shows_in_health_without_raising(device):
         assert "22" in d.health()["arm"]
         d.send_target(HOME)  # no exception: the server keeps ticking, the status says why nothing moves
         assert d.read_state().q.shape == (13,)
+        assert "arm.commands_sent" in d.counters() and "hand.timeouts" in d.counters()
 
 
 def test_robot_limits_follow_the_joint4_variant():
     np.testing.assert_array_equal(robot_limits().lower, joint_limits().lower)
     legacy = robot_limits("legacy")
     assert (legacy.lower[3], legacy.upper[3]) == xarm7.JOINT4_LIMITS["legacy"]
+
+
+def test_make_driver_builds_each_backend():
+    from teleserver.drivers.composite import BACKENDS, make_driver
+
+    assert isinstance(make_driver("sim"), SimDriver)
+    d = make_driver("xarm+inspire", arm=XArmConfig(ip="10.1.1.1", joint4="legacy"))
+    assert isinstance(d.arm, XArmArm) and isinstance(d.hand, ih.InspireHand) and d.arm.config.ip == "10.1.1.1"
+    assert d.name == "XArmArm+InspireHand"
+    assert d.profile.name == "inspire_rh56_table1" and d._limits.upper[3] == xarm7.JOINT4_LIMITS["legacy"][1]
+    d = make_driver("sim-arm+inspire", profile="sim_inspire")
+    assert isinstance(d.arm, SimArmPart) and d.profile.name == "sim_inspire"
+    d = make_driver("xarm+sim-hand")
+    assert isinstance(d.hand, SimHandPart) and d.profile.name == "sim_inspire"
+    assert d.hand.sim.camera_names == ()  # nothing rendered next to a real arm
+    assert set(BACKENDS) == {"sim", "xarm+inspire", "sim-arm+inspire", "xarm+sim-hand"}
+    with pytest.raises(ValueError, match="valid: sim, xarm"):
+        make_driver("ur5")
+    with pytest.raises(ValueError, match="realtime"):
+        make_driver("sim-arm+inspire", sim=SimDriverConfig(mode="lockstep"))

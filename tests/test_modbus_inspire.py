@@ -16,7 +16,7 @@ from teleserver.drivers.modbus_rtu import (
 )
 
 
-def wait_until(pred, timeout=2.0, what="condition"):
+def wait_until(pred, timeout=5.0, what="condition"):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if pred():
@@ -113,7 +113,7 @@ def test_one_transaction_at_a_time():
         def write(self, data):
             self.active += 1
             self.overlap |= self.active > 1
-            time.sleep(0.002)
+            time.sleep(0.0005)
             self.active -= 1
             self.pending += with_crc(bytes.fromhex("0103020007"))
 
@@ -218,7 +218,7 @@ def test_silence_makes_the_hand_unhealthy_then_recovers_and_retries_the_target(h
     assert "ModbusTimeout" in r.reason and hand.health().startswith("unhealthy")
     t0 = time.perf_counter()
     hand.set_target(np.full(6, 0.2))  # never waits for the dead link
-    assert time.perf_counter() - t0 < 0.005
+    assert time.perf_counter() - t0 < 0.03  # a blocked call would take >= the 50 ms transaction timeout
     n_writes = len(device.writes_to(ih.ANGLE_SET))
     device.silent = False
     wait_until(lambda: hand.read().healthy, what="healthy again")

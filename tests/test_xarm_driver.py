@@ -61,15 +61,16 @@ def test_connect_runs_the_servo_mode_sequence_before_any_command(arm, factory):
     arm.set_target(HOME + 0.01)
     wait_until(lambda: factory.api.servo_commands, what="a servo command")
     names = factory.api.call_names()
-    first_servo = names.index("set_servo_angle_j")
-    setup = names[:first_servo]
-    assert setup == ["clean_warn", "clean_error", "motion_enable", "set_mode", "set_state", "get_servo_angle"]
+    setup = names[:names.index("set_servo_angle_j")]
+    assert setup[:7] == ["clean_warn", "clean_error", "motion_enable", "set_mode", "set_state", "get_err_warn_code",
+                         "get_servo_angle"]
+    assert set(setup[7:]) <= {"get_err_warn_code"}  # the state thread's polls
     calls = {c[0]: c for c in factory.api.calls}
     assert calls["set_mode"][1] == (1,) and calls["set_state"][2] == {"state": 0}
     assert calls["motion_enable"][2]["enable"] is True
     assert calls["set_servo_angle_j"][2] == {"is_radian": True}
     assert factory.api.servo_before_ready == 0
-    np.testing.assert_allclose(arm.read().q, HOME + 0.01, atol=1e-12)  # the state thread reads the report
+    wait_until(lambda: np.allclose(arm.read().q, HOME + 0.01, atol=1e-12), what="the report read back")
 
 
 def test_no_motion_before_the_first_target(arm, factory):
@@ -154,7 +155,7 @@ def test_sdk_error_stops_commanding_and_is_reported(arm, factory):
 def test_command_codes_from_the_sdk_are_counted(factory):
     arm = XArmArm(XArmConfig(settle_s=0.0, max_command_failures=3), api_factory=factory)
     with arm:
-        factory.api.set_state(state=4)  # the arm left the ready state: servo commands return "not ready"
+        factory.api.set_mode(0)  # someone switched the arm out of servo mode: commands return "not ready"
         arm.set_target(HOME + 0.05)
         wait_until(lambda: not arm.read().commanding, what="fault after repeated failures")
         assert arm.read().counters.command_errors == 3 and "returned 9" in arm.read().fault
@@ -220,3 +221,30 @@ def test_reads_are_thread_safe_under_load(arm, factory):
     stop.set()
     t.join()
     assert not errors
+
+
+def test_an_arm_that_stops_without_an_error_code_is_a_fault(arm, factory):
+    factory.api.set_state(state=4)  # e.g. stopped from xArm Studio
+    wait_until(lambda: not arm.read().commanding, what="the fault")
+    assert "state 4" in arm.read().fault
+
+
+def test_joint_velocity_from_the_report(arm, factory):
+    target = HOME + np.array([0.3, 0, 0, 0, 0, 0, 0])
+    arm.set_target(target)
+    wait_until(lambda: arm.read().dq[0] > 0.5, what="joint 1 moving")  # ~2.14 rad/s at the step limit
+    assert np.all(np.abs(arm.read().dq[1:]) < 1e-9)
+    wait_until(lambda: np.array_equal(arm.read().command, target), what="the target")
+    wait_until(lambda: not arm.read().dq.any(), what="at rest")
+
+
+def test_connect_waits_for_the_ready_state():
+    class NeverReady(FakeXArmAPI):
+        def set_state(self, state=0):
+            self._record("set_state", state=state)
+            return 0  # the report keeps showing state 4
+
+    arm = XArmArm(XArmConfig(settle_s=0.0, ready_timeout_s=0.05), api_factory=lambda ip, **kw: NeverReady(ip, **kw))
+    with pytest.raises(DriverError, match="did not become ready"):
+        arm.connect()
+    assert not arm.is_connected

@@ -17,20 +17,23 @@ would log it 120 times a second): the part stops acting on targets and `health()
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import weakref
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol
 
 import numpy as np
 
 from teleserver.drivers.base import AppliedTarget, CameraFrame, DriverError, RobotDriver, RobotState
-from teleserver.drivers.sim import SimDriver
+from teleserver.drivers.inspire import InspireConfig, InspireHand
+from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.drivers.target import OutOfRange, validate_target
+from teleserver.drivers.xarm import XArmArm, XArmConfig
 from teleserver.haptics.calibration import ForceProfile, load_profile
 from teleserver.robot import inspire_hand
-from teleserver.robot.robot import JointLimits, build_robot
+from teleserver.robot.robot import JOINT_NAMES, JointLimits, build_robot
 
 N_ARM = 7
 ARM = slice(0, N_ARM)
@@ -51,7 +54,6 @@ class HandSampleLike(Protocol):
     timestamp_ns: int
 
 
-@runtime_checkable
 class Part(Protocol):
     @property
     def is_connected(self) -> bool: ...
@@ -206,8 +208,6 @@ class SimHandPart(_SimPart):
 
 def robot_limits(joint4: str = "current") -> JointLimits:
     """Joint limits of the 13-vector for an arm generation's joint-4 variant."""
-    from teleserver.robot.robot import JOINT_NAMES
-
     robot = build_robot(joint4)
     js = [robot.joint(n) for n in JOINT_NAMES]
     return JointLimits(lower=np.array([j.lower for j in js]), upper=np.array([j.upper for j in js]),
@@ -231,6 +231,11 @@ class ArmHandDriver(RobotDriver):
         self._out_of_range = out_of_range
         self._lifecycle = threading.Lock()
         self._connected = False
+
+    @property
+    def name(self) -> str:
+        """The parts, e.g. 'XArmArm+InspireHand' (for metadata and logs)."""
+        return f"{type(self.arm).__name__}+{type(self.hand).__name__}"
 
     # -- RobotDriver ----------------------------------------------------------------------------------------------
     @property
@@ -300,6 +305,21 @@ class ArmHandDriver(RobotDriver):
         """Part status lines for the server status: {'arm': ..., 'hand': ..., 'forces': profile}."""
         return {"arm": self.arm.health(), "hand": self.hand.health(), "forces": f"profile {self.profile.name}"}
 
+    def counters(self) -> dict[str, int]:
+        """Integer counters of the real parts for the server status: arm.stalls, hand.crc_errors, ..."""
+        out: dict[str, int] = {}
+        for name, part in (("arm", self.arm), ("hand", self.hand)):
+            try:
+                reading = part.read()
+            except DriverError:
+                continue
+            for group in ("counters", "comms"):  # ArmReading.counters, HandReading.comms
+                values = getattr(reading, group, None)
+                if dataclasses.is_dataclass(values):
+                    out |= {f"{name}.{k}": int(v) for k, v in dataclasses.asdict(values).items()
+                            if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        return out
+
     def _sim_state(self) -> RobotState | None:
         for part in (self.arm, self.hand):
             if isinstance(part, _SimPart):
@@ -311,5 +331,30 @@ class ArmHandDriver(RobotDriver):
             raise DriverError("arm+hand driver is not connected (use connect() or a with block)")
 
 
-__all__ = ["ArmHandDriver", "ArmPart", "ArmSample", "HandPart", "HandSample", "SimArmPart", "SimHandPart",
-           "robot_limits"]
+# -- choosing a backend --------------------------------------------------------------------------------------------
+BACKENDS = ("sim", "xarm+inspire", "sim-arm+inspire", "xarm+sim-hand")
+
+
+def make_driver(backend: str, *, sim: SimDriverConfig | None = None, arm: XArmConfig | None = None,
+                hand: InspireConfig | None = None, profile: ForceProfile | str | None = None) -> RobotDriver:
+    """The RobotDriver for a backend name (BACKENDS). `profile` applies to the real hand (default Table 1)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown robot backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    sim_cfg = sim or SimDriverConfig()
+    arm_cfg = arm or XArmConfig()
+    if backend == "sim":
+        return SimDriver(sim_cfg)
+    if sim_cfg.mode != "realtime":
+        raise ValueError("a real part needs the simulator in realtime mode (one wall clock)")
+    limits = robot_limits(arm_cfg.joint4)
+    if backend == "xarm+inspire":
+        return ArmHandDriver(XArmArm(arm_cfg), InspireHand(hand or InspireConfig()), profile=profile, limits=limits)
+    if backend == "sim-arm+inspire":
+        return ArmHandDriver(SimArmPart(SimDriver(sim_cfg)), InspireHand(hand or InspireConfig()), profile=profile)
+    # A real arm: the simulated scene's cameras would show a simulated arm, so they are not rendered at all.
+    sim_only_hand = SimDriver(dataclasses.replace(sim_cfg, cameras=()))
+    return ArmHandDriver(XArmArm(arm_cfg), SimHandPart(sim_only_hand), profile=profile, limits=limits)
+
+
+__all__ = ["BACKENDS", "ArmHandDriver", "ArmPart", "ArmSample", "HandPart", "HandSample", "SimArmPart", "SimHandPart",
+           "make_driver", "robot_limits"]

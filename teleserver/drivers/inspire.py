@@ -278,7 +278,7 @@ class InspireHand:
             return f"stopped ({link})"
         if not r.healthy:
             return f"unhealthy: {r.reason} ({link})"
-        return (f"errors: {r.error_summary()} ({link})" if r.has_errors else f"ok ({link})")
+        return f"errors: {r.error_summary()} ({link})" if r.has_errors else f"ok ({link})"
 
     # -- the I/O thread ---------------------------------------------------------------------------------------
     def _io_loop(self, stop: threading.Event) -> None:

@@ -6,11 +6,12 @@ newest set-point (which arrives at ~120 Hz from the twin), each step limited to 
 joint and to `max_tcp_step_m` of motion of the flange and of a point `tool_offset_m` ahead of it (the hand), both
 measured with the vendor's DH model. Users report ~190 ms stalls of `set_servo_angle_j`: the call runs on that
 thread only, so `set_target` never waits for it, and after a stall the thread resumes from its last command
-toward the newest target (no burst of stale commands). A state thread reads the SDK's report cache (joint
-positions, speeds, error and warning codes; 100 Hz with report_type='real').
+toward the newest target (no burst of stale commands). A state thread reads the SDK's report cache (joints
+and state, 100 Hz with report_type='real'), derives joint velocities from it, and polls the error / warning codes
+(`get_err_warn_code`, which that report does not carry) at `error_poll_hz` and at once when the arm stops.
 
-On an SDK error code != 0 (or a lost connection) commanding stops and `read()` reports it; `recover()` clears
-the error, re-enables servo mode and resumes from the measured pose.
+On an SDK error code != 0, the arm stopping (state 4), or a lost connection, commanding stops and `read()`
+reports it; `recover()` clears the error, re-enables servo mode and resumes from the measured pose.
 
 Threads: `connect` / `disconnect` / `recover` block; `set_target`, `read` and `health` are thread-safe and
 non-blocking. Units: rad, rad/s; the SDK is opened with is_radian=True.
@@ -34,11 +35,12 @@ log = logging.getLogger(__name__)
 
 N_ARM = 7
 REPORT_TYPES = ("real", "rich", "normal")
+STOPPED_STATES = (4, 5)  # SDK `state`: 4 stopped, 5 (the SDK treats it as not ready too)
 
 
 @dataclass(frozen=True)
 class XArmConfig:
-    ip: str = "192.168.1.185"
+    ip: str = ""  # the controller's address: no default, so nothing is contacted by accident
     command_rate_hz: float = 100.0  # servo stream; the SDK allows <= 250 Hz
     state_rate_hz: float = 100.0
     max_tcp_step_m: float = 0.01  # per command, flange and tool point
@@ -47,6 +49,8 @@ class XArmConfig:
     report_type: str = "real"  # 'real' = the 100 Hz report port; the SDK's default 'rich' reports at 5 Hz
     joint4: str = "current"  # joint-4 range of the arm generation (xarm7.JOINT4_LIMITS)
     stall_s: float = 0.05  # a set_servo_angle_j call longer than this counts as a stall
+    error_poll_hz: float = 5.0  # get_err_warn_code() polls (a round trip each)
+    ready_timeout_s: float = 2.0  # connect: wait this long for the report to show the arm ready
     clear_errors_on_connect: bool = True
     settle_s: float = 0.1  # wait after set_state(0) before the first servo command
     max_command_failures: int = 10  # consecutive non-zero return codes, then stop commanding
@@ -57,15 +61,18 @@ class XArmConfig:
         if not 1 <= self.state_rate_hz <= 500:
             raise ValueError(f"state_rate_hz must be in [1, 500], got {self.state_rate_hz}")
         if not 0 < self.max_tcp_step_m <= 0.01:
-            raise ValueError(f"max_tcp_step_m must be in (0, 0.01] (vendor: < 10 mm a command), got {self.max_tcp_step_m}")
+            raise ValueError(f"max_tcp_step_m must be in (0, 0.01] (vendor: < 10 mm a command), "
+                             f"got {self.max_tcp_step_m}")
         if not 0 < self.max_joint_velocity <= 3.14:
             raise ValueError(f"max_joint_velocity must be in (0, 3.14] rad/s, got {self.max_joint_velocity}")
         if self.report_type not in REPORT_TYPES:
             raise ValueError(f"report_type must be one of {REPORT_TYPES}, got {self.report_type!r}")
         if self.joint4 not in xarm7.JOINT4_LIMITS:
             raise ValueError(f"joint4 variant {self.joint4!r} unknown; valid: {sorted(xarm7.JOINT4_LIMITS)}")
-        if self.tool_offset_m < 0 or self.stall_s <= 0 or self.settle_s < 0 or self.max_command_failures < 1:
-            raise ValueError("tool_offset_m, settle_s must be >= 0; stall_s > 0; max_command_failures >= 1")
+        if (self.tool_offset_m < 0 or self.stall_s <= 0 or self.settle_s < 0 or self.max_command_failures < 1
+                or not 0.1 <= self.error_poll_hz <= 50 or self.ready_timeout_s <= 0):
+            raise ValueError("need tool_offset_m, settle_s >= 0; stall_s, ready_timeout_s > 0; "
+                             "max_command_failures >= 1; error_poll_hz in [0.1, 50]")
 
 
 @dataclass(frozen=True)
@@ -82,7 +89,7 @@ class ArmCounters:
 @dataclass(frozen=True)
 class ArmReading:
     q: np.ndarray  # (7,) rad, measured
-    dq: np.ndarray  # (7,) rad/s, measured (SDK realtime_joint_speeds)
+    dq: np.ndarray  # (7,) rad/s, finite differences of the reported joints (the 'real' report has no speeds)
     error_code: int  # controller error code (xArm manual ch. 7); != 0 stops commanding
     warn_code: int
     timestamp_ns: int  # wall clock of the report-cache read
@@ -97,6 +104,8 @@ ApiFactory = Callable[..., Any]
 
 def sdk_factory(ip: str, **kwargs: Any) -> Any:
     """The vendor SDK's XArmAPI (imported lazily: only the real arm needs the `hardware` extra)."""
+    if not ip:
+        raise DriverError("no xArm address configured (XArmConfig.ip / teleserver serve --arm-ip)")
     try:
         from xarm.wrapper import XArmAPI
     except ImportError as e:
@@ -157,6 +166,8 @@ class XArmArm:
         self._target: np.ndarray | None = None
         self._cmd = np.zeros(N_ARM)
         self._fault = ""
+        self._codes = (0, 0)  # (error_code, warn_code), last polled
+        self._epoch = 0  # bumped by connect / recover
         self._reading: ArmReading | None = None
         self._counts = dict(vars(ArmCounters()))
         self._stop = threading.Event()
@@ -187,12 +198,15 @@ class XArmArm:
                 raise DriverError(f"cannot connect to the xArm at {cfg.ip} (SDK reports not connected)")
             self._api = api
             try:
-                q0 = self._enable(api)
-            except Exception:
+                q0, codes = self._enable(api)
+            except Exception as e:
                 self._close_api()
-                raise
+                if isinstance(e, DriverError):
+                    raise
+                raise DriverError(f"enabling the xArm at {cfg.ip} failed: {e!r}") from e
             with self._lock:
                 self._target, self._cmd, self._fault = None, q0.copy(), ""
+                self._codes, self._epoch = codes, self._epoch + 1
                 self._counts = dict(vars(ArmCounters()))
                 self._reading = ArmReading(q0, np.zeros(N_ARM), 0, 0, time.time_ns(), ArmCounters(), q0.copy(), True)
             stop = self._stop = threading.Event()
@@ -225,9 +239,10 @@ class XArmArm:
         api = self._api
         if api is None:
             raise DriverError("xArm is not connected")
-        q0 = self._enable(api, force_clear=True)
+        q0, codes = self._enable(api, force_clear=True)
         with self._lock:
-            self._cmd, self._fault = q0.copy(), ""
+            # A new epoch: error codes polled before the clean-up are stale and must not fault again.
+            self._cmd, self._fault, self._codes, self._epoch = q0.copy(), "", codes, self._epoch + 1
         log.info("xArm recovered; commanding resumes from %s", np.round(q0, 3))
 
     def __enter__(self) -> "XArmArm":
@@ -270,8 +285,8 @@ class XArmArm:
         return f"ok{f', warning {r.warn_code}' if r.warn_code else ''} ({detail})"
 
     # -- internals --------------------------------------------------------------------------------------------
-    def _enable(self, api: Any, force_clear: bool = False) -> np.ndarray:
-        """The SDK's servo-mode sequence; returns the measured joint angles [rad]."""
+    def _enable(self, api: Any, force_clear: bool = False) -> tuple[np.ndarray, tuple[int, int]]:
+        """The SDK's servo-mode sequence; returns the measured joint angles [rad] and (error, warn) codes."""
         def check(code: Any, what: str) -> None:
             if code != 0:
                 raise DriverError(f"xArm {what} returned code {code} (error_code {getattr(api, 'error_code', '?')}, "
@@ -285,12 +300,22 @@ class XArmArm:
         check(api.set_state(state=0), "set_state(0)")
         if self.config.settle_s:
             time.sleep(self.config.settle_s)
+        # The report may still show the state from before set_state(0): wait for it, or the state thread would
+        # take the stale "stopped" for a fault.
+        deadline = time.monotonic() + self.config.ready_timeout_s
+        while int(getattr(api, "state", 0) or 0) in STOPPED_STATES:
+            if time.monotonic() > deadline:
+                raise DriverError(f"xArm did not become ready within {self.config.ready_timeout_s} s "
+                                  f"(state {api.state}, error_code {getattr(api, 'error_code', '?')})")
+            time.sleep(0.01)
+        code, codes = api.get_err_warn_code()
+        check(code, "get_err_warn_code()")
+        if codes[0]:
+            raise DriverError(f"xArm reports error code {codes[0]} after enabling (see the xArm manual, ch. 7; "
+                              f"clear it and retry)")
         code, angles = api.get_servo_angle(is_radian=True)
         check(code, "get_servo_angle()")
-        if getattr(api, "error_code", 0):
-            raise DriverError(f"xArm reports error code {api.error_code} after enabling (see the xArm manual, "
-                              f"ch. 7; clear it and retry)")
-        return np.asarray(angles[:N_ARM], dtype=float)
+        return np.asarray(angles[:N_ARM], dtype=float), (0, int(codes[1]))
 
     def _command_loop(self, api: Any, stop: threading.Event) -> None:
         cfg = self.config
@@ -337,19 +362,44 @@ class XArmArm:
             stop.wait(next_t - now)
 
     def _state_loop(self, api: Any, stop: threading.Event) -> None:
-        period = 1.0 / self.config.state_rate_hz
+        """Joints from the report cache every tick; error / warning codes polled at error_poll_hz (the 'real'
+        report carries joints, state and mode, not the codes), and at once when the arm leaves the ready state."""
+        cfg = self.config
+        period = 1.0 / cfg.state_rate_hz
         to_rad = 1.0 if getattr(api, "default_is_radian", True) else np.pi / 180.0
+        last_q: np.ndarray | None = None
+        last_t = 0
+        dq = np.zeros(N_ARM)
+        next_poll = 0.0
         next_t = time.perf_counter()
         while not stop.is_set():
             try:
                 q = np.asarray(api.angles[:N_ARM], dtype=float) * to_rad
-                dq = np.asarray(api.realtime_joint_speeds[:N_ARM], dtype=float) * to_rad
-                err, warn = int(api.error_code or 0), int(api.warn_code or 0)
-                connected = bool(getattr(api, "connected", True))
                 t_ns = time.time_ns()
+                # Velocity by finite differences between report updates (the 'real' report has no speeds).
+                if last_q is None:
+                    last_q, last_t = q, t_ns
+                elif not np.array_equal(q, last_q):
+                    dq = (q - last_q) / max((t_ns - last_t) * 1e-9, 1e-4)
+                    last_q, last_t = q, t_ns
+                elif t_ns - last_t > 3e7:  # no change for 30 ms (3 report periods): at rest
+                    dq = np.zeros(N_ARM)
+                state = int(getattr(api, "state", 0) or 0)
+                now = time.perf_counter()
+                stopped = state in STOPPED_STATES
+                if now >= next_poll or (stopped and not self._fault):
+                    epoch = self._epoch
+                    code, codes = api.get_err_warn_code()
+                    with self._lock:
+                        if code == 0 and epoch == self._epoch:
+                            self._codes = (int(codes[0]), int(codes[1]))
+                    next_poll = now + 1.0 / cfg.error_poll_hz
+                err, warn = self._codes
                 if err:
                     self._set_fault(f"SDK error code {err}")
-                elif not connected:
+                elif stopped:
+                    self._set_fault(f"the arm stopped (state {state}) without an error code")
+                elif not getattr(api, "connected", True):
                     self._set_fault("connection to the arm lost")
                 with self._lock:
                     self._reading = ArmReading(q, dq, err, warn, t_ns, ArmCounters(**self._counts), self._cmd.copy(),

@@ -212,7 +212,8 @@ class TeleServer:
 
         versions["protocol_schema_version"] = str(SCHEMA_VERSION)
         return {
-            "robot": {"name": self.config.robot, "description": ROBOT.name, "driver": type(self.driver).__name__,
+            "robot": {"name": self.config.robot, "description": ROBOT.name,
+                      "driver": getattr(self.driver, "name", type(self.driver).__name__),
                       "joint_names": ",".join(JOINT_NAMES), "urdf_sha256": urdf_digest(to_urdf(ROBOT)),
                       "calibration_profile": getattr(profile, "name", ""),
                       "calibration_json": profile.to_json() if profile is not None else ""},
@@ -375,6 +376,12 @@ class TeleServer:
         counters = self.counters.snapshot()
         sc = self.safety.counters
         counters |= {f"safety.{k}": int(v) for k, v in vars(sc).items()}
+        health = getattr(self.driver, "health", None)
+        if callable(health):  # hardware parts: comms, error and status bits (non-blocking)
+            reason = f"{reason} | " + "; ".join(f"{k}: {v}" for k, v in health().items())
+        driver_counters = getattr(self.driver, "counters", None)
+        if callable(driver_counters):
+            counters |= {f"driver.{k}": int(v) for k, v in driver_counters().items()}
         counters["hand.superseded"] = self.hand_slot.superseded
         counters["tick"] = self.tick
         if self.recorder is not None:

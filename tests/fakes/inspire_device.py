@@ -122,7 +122,8 @@ class FakeInspireDevice:
             else:
                 count = int.from_bytes(frame[4:6], "big")
                 data = frame[7:-2]
-                self.requests.append((fc, address, [int.from_bytes(data[i:i + 2], "big") for i in range(0, 2 * count, 2)]))
+                values = [int.from_bytes(data[i:i + 2], "big") for i in range(0, 2 * count, 2)]
+                self.requests.append((fc, address, values))
             if self.silent:
                 return None
             reply = self._answer(fc, address, frame)

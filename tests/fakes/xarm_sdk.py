@@ -1,7 +1,7 @@
 """A fake of the vendor SDK's `XArmAPI` (xarm-python-sdk), recording every call.
 
 Same names and return conventions as the SDK (methods return an int code, 0 = success; `get_servo_angle`
-returns (code, angles); properties `angles`, `realtime_joint_speeds`, `error_code`, `warn_code`, `connected`,
+returns (code, angles), `get_err_warn_code` (code, [error, warn]); properties `angles`, `realtime_joint_speeds`, `error_code`, `warn_code`, `connected`,
 `default_is_radian`, `mode`, `state`). Servo commands are only accepted after motion_enable(True), set_mode(1),
 set_state(0) (otherwise code 9 "not ready", and `servo_before_ready` counts them). The measured joints jump to
 each accepted command. Test knobs: `stall_s` (the next set_servo_angle_j blocks that long), `inject_error(code)`.
@@ -109,6 +109,10 @@ class FakeXArmAPI:
         self._record("set_state", state=state)
         self._state = 0 if state == 0 and self._enabled and not self._error_code else 4
         return 0
+
+    def get_err_warn_code(self, show: bool = False, lang: str = "en") -> tuple[int, list[int]]:
+        self._record("get_err_warn_code")
+        return 0, [self._error_code, self._warn_code]
 
     def get_servo_angle(self, servo_id: int | None = None, is_radian: bool | None = None) -> tuple[int, list[float]]:
         self._record("get_servo_angle", servo_id=servo_id, is_radian=is_radian)
