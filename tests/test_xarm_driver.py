@@ -113,7 +113,7 @@ def test_a_stalled_sdk_call_never_delays_set_target(arm, factory):
     api = factory.api
     a = HOME + np.array([0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0])
     b = HOME + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    api.stall_s = 0.2
+    api.stall_s = 0.5  # longer than the loop below even on a loaded machine
     arm.set_target(a)
     wait_until(lambda: "set_servo_angle_j" in api.call_names(), what="the stalled call to start")
     stalled_at = [c[3] for c in api.calls if c[0] == "set_servo_angle_j"][0]
@@ -124,8 +124,8 @@ def test_a_stalled_sdk_call_never_delays_set_target(arm, factory):
         arm.set_target(b if i == 19 else a + i * 1e-4)
         worst = max(worst, time.perf_counter() - t0)
         time.sleep(1 / 240)
-    assert worst < 0.005
-    assert time.perf_counter() - stalled_at < 0.2  # all of that happened inside the stall
+    assert worst < 0.05  # a blocked call would take the whole stall (0.5 s)
+    assert time.perf_counter() - stalled_at < 0.5  # all of that happened inside the stall
     wait_until(lambda: arm.read().timestamp_ns > t_read, what="state during the stall")
     wait_until(lambda: np.array_equal(arm.read().command, b), what="reaching the newest target")
     after = [q for t, q in api.servo_commands if t > stalled_at]
