@@ -11,6 +11,8 @@ One run measures, in order:
    (client timestamp -> decoded in the server), the wait for the next tick, and the tick's compute up to the
    command; and beside it raw Zenoh one-way latency measured in the same run by a bare subscriber in this
    process (timestamp unpacked, no validation): the floor of the network leg.
+4. robot-state-to-glove latency: from the driver's state sample to the haptic command received by a subscriber
+   (the glove shim's position) in the same run.
 Prints medians and p99 (this machine is noisy); "server overhead" = decode-to-command minus the tick wait.
 """
 
@@ -85,6 +87,7 @@ def server_run(seconds: float, cameras: bool) -> dict[str, np.ndarray]:
                        arbiter=ArbiterConfig(silence_timeout_s=1.0), sim=SimDriverConfig(cameras=cams))
     server = TeleServer(cfg, SimDriver(cfg.sim))
     raw = Rolling(100_000)
+    glove = Rolling(100_000)
     with ServerThread(server):
         session = open_session(client_default(port))
 
@@ -92,7 +95,11 @@ def server_run(seconds: float, cameras: bool) -> dict[str, np.ndarray]:
             now = time.time_ns()
             raw.add((now - msgpack.unpackb(sample.payload.to_bytes())["t_ns"]) / 1e6)
 
+        def on_haptics(sample) -> None:  # robot state sampled -> haptic command received by a client process
+            glove.add((time.time_ns() - msgpack.unpackb(sample.payload.to_bytes())["state_t_ns"]) / 1e6)
+
         sub = session.declare_subscriber(server.keys.operator_hand, on_raw)
+        sub_h = session.declare_subscriber(server.keys.haptics, on_haptics)
         client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--port", str(port), "--quiet",
                                    "--duration", str(seconds + 2)], stdout=subprocess.DEVNULL)
         try:
@@ -104,6 +111,7 @@ def server_run(seconds: float, cameras: bool) -> dict[str, np.ndarray]:
                       server.operator_one_way_ms, server.hand_wait_ms, server.tick_to_command_ms):
                 r._v.clear()
             raw._v.clear()
+            glove._v.clear()
             t0, tick0 = time.monotonic(), server.tick
             time.sleep(seconds)
             out = {
@@ -115,10 +123,12 @@ def server_run(seconds: float, cameras: bool) -> dict[str, np.ndarray]:
                 "wait": server.hand_wait_ms.values(),
                 "tick_to_cmd": server.tick_to_command_ms.values(),
                 "raw": raw.values(),
+                "glove": glove.values(),
             }
         finally:
             client.wait(30)
             sub.undeclare()
+            sub_h.undeclare()
             session.close()
     return out
 
@@ -143,6 +153,7 @@ def main() -> None:
     print(f"decoded -> picked up by a tick (wait) [ms]      {pct(r['wait'])}")
     print(f"tick start -> command to driver [ms]            {pct(r['tick_to_cmd'])}")
     print(f"operator -> command to driver [ms]              {pct(r['op_to_cmd'])}")
+    print(f"robot state -> glove command received [ms]      {pct(r['glove'])}")
     overhead = med(r["op_to_cmd"]) - med(r["raw"]) - med(r["wait"])
     print(f"server overhead above raw Zenoh at the median (op->cmd - raw - tick wait): {overhead:.3f} ms; "
           f"op->cmd / raw at the median: {med(r['op_to_cmd']) / med(r['raw']):.1f}x")
