@@ -331,3 +331,48 @@ def test_cameras_and_haptics_are_published():
         img = np.asarray(Image.open(BytesIO(f.jpeg)))
         assert img.shape == (480, 640, 3) and img.std() > 15
         assert len(haptics) > 30 and all(np.all(h.duty == 0) for h in haptics)  # nothing touched
+
+
+def test_stale_operator_messages_are_ignored_by_sequence_number():
+    """Duplicated and reordered hand messages: a late, older target must not undo a newer one."""
+    with teleop() as (server, session, rec, port):
+        keys = server.keys
+        assert server.arbiter.request("raw-op", "engage", None, time.time_ns()).ok
+
+        def hand(seq: int, y: float) -> bytes:
+            return OperatorHand(client_id="raw-op", operator_id="", engaged=True, frame="openxr",
+                                wrist_position=[0.0, y, -0.35], wrist_quaternion=[0, 0, 0, 1], flexion=np.zeros(5),
+                                thumb_abduction=0.5, seq=seq).encode()
+
+        stop = threading.Event()
+        state = {"seq": 0, "y": 1.1}
+        sent: list[bytes] = []  # every payload as it left the "headset" (created with its own t_ns)
+
+        def stream() -> None:  # a 60 Hz operator (keeps the holder alive and anchors the clutch at y = 1.1)
+            while not stop.is_set():
+                state["seq"] += 1
+                payload = hand(state["seq"], state["y"])
+                sent.append(payload)
+                session.put(keys.operator_hand, payload)
+                time.sleep(1 / 60)
+
+        t = threading.Thread(target=stream, daemon=True)
+        t.start()
+        try:
+            time.sleep(0.5)
+            z0 = rec.last_setpoint().flange_position[2]
+            old = list(sent[-20:-5])  # targets at y = 1.1, held back by the "network"
+            state["y"] = 1.15  # up 5 cm from now on
+            time.sleep(0.3)
+            stale_before = server.counters.get("dropped.operator_hand.stale")
+            for late in old:  # the late (reordered) copies arrive now, each followed by a duplicate of the newest
+                session.put(keys.operator_hand, late)
+                session.put(keys.operator_hand, sent[-1])
+            time.sleep(1.0)
+            assert server.counters.get("dropped.operator_hand.stale") - stale_before >= 15 + 15
+            assert rec.last_setpoint().flange_position[2] == pytest.approx(z0 + 0.05, abs=2e-3)
+            st = server.status().counters
+            assert st["seq.raw-op.reordered"] + st["seq.raw-op.duplicates"] >= 30
+        finally:
+            stop.set()
+            t.join(2)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import io
 import logging
+import threading
 import time
 from dataclasses import dataclass
 
@@ -37,6 +38,7 @@ from teleserver.protocol.messages import (
     RecordReply,
     RecordRequest,
     RobotStateMsg,
+    SequenceTracker,
     Sequencer,
     ServerStatus,
     TwinSetpoint,
@@ -88,6 +90,8 @@ class TeleServer:
         self.twin: TwinIK | None = None
         self.counters = Counters()
         self.hand_slot: LatestSlot[OperatorHand] = LatestSlot()
+        self._hand_seq: dict[str, SequenceTracker] = {}  # per operator client: drop stale (reordered, duplicate)
+        self._hand_seq_lock = threading.Lock()
         self.tick = 0
         self._cmd: np.ndarray | None = None  # last command handed to the driver (13,)
         self._hand: Stamped[OperatorHand] | None = None
@@ -119,6 +123,12 @@ class TeleServer:
         except ProtocolError as e:
             return self._reject("operator_hand", e)
         now = time.time_ns()
+        with self._hand_seq_lock:
+            tracker = self._hand_seq.setdefault(hand.client_id, SequenceTracker())
+            fresh = tracker.observe(hand.seq, hand.t_ns)
+        if not fresh:  # a duplicate, or older than one already applied: a newer target must never be undone
+            self.counters.add("dropped.operator_hand.stale")
+            return
         self.counters.add("received.operator_hand")
         self.rates["operator_hand"].tick()
         self.operator_one_way_ms.add((now - hand.t_ns) / 1e6)
@@ -383,6 +393,11 @@ class TeleServer:
         if callable(driver_counters):
             counters |= {f"driver.{k}": int(v) for k, v in driver_counters().items()}
         counters["hand.superseded"] = self.hand_slot.superseded
+        with self._hand_seq_lock:
+            for cid, tr in self._hand_seq.items():
+                counters[f"seq.{cid}.lost"] = tr.lost
+                counters[f"seq.{cid}.reordered"] = tr.reordered
+                counters[f"seq.{cid}.duplicates"] = tr.duplicates
         counters["tick"] = self.tick
         if self.recorder is not None:
             counters["recorder.recording"] = int(self.recorder.recording)
