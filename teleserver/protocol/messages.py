@@ -297,8 +297,11 @@ class _Table(_Spec):
 
     values: _Spec
     max_entries: int = 256
+    optional: bool = False
 
-    def check(self, tag: str, name: str, value: Any) -> dict[str, Any]:
+    def check(self, tag: str, name: str, value: Any) -> dict[str, Any] | None:
+        if value is None and self.optional:
+            return None
         if not isinstance(value, dict):
             _fail(MalformedMessage, tag, name, f"expected a map, got {_tname(value)}")
         if len(value) > self.max_entries:
@@ -311,7 +314,7 @@ class _Table(_Spec):
         return out
 
     def to_wire(self, value: dict[str, Any]) -> dict[str, Any]:
-        return dict(value)
+        return {k: self.values.to_wire(v) for k, v in value.items()}
 
 
 def _f(spec: _Spec, **kw: Any) -> Any:
@@ -544,6 +547,8 @@ class RobotStateMsg(Message, tag="robot_state"):
     q (13,) rad and dq (13,) rad/s in JOINT_NAMES order; motor_values (6,) the hand's raw force readings in
     HAND_JOINT_NAMES order; fingertip_forces (5,) N >= 0 in FINGERS order; state_t_ns: when the driver sampled
     it (ns, the driver's clock); contact_forces (5,) N >= 0, the simulator's ground truth, None on hardware.
+    objects: the simulator's object poses (e.g. "block", "basket"): name -> (7,) = position x, y, z [m] in the
+    robot base frame, then quaternion w, x, y, z; None on hardware.
     """
 
     q: np.ndarray = _f(_JOINTS)
@@ -552,6 +557,8 @@ class RobotStateMsg(Message, tag="robot_state"):
     fingertip_forces: np.ndarray = _f(_FORCES)
     state_t_ns: int = _f(_STAMP)
     contact_forces: np.ndarray | None = _f(_Array((N_FINGERS,), lo=0.0, optional=True), default=None)
+    objects: dict[str, np.ndarray] | None = _f(_Table(_Array((7,), **_POS), max_entries=32, optional=True),
+                                               default=None)
 
 
 @dataclass(frozen=True, eq=False)

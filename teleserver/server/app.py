@@ -335,6 +335,7 @@ class TeleServer:
         state_msg = RobotStateMsg(
             q=state.q, dq=state.dq, motor_values=state.motor_values, fingertip_forces=state.fingertip_forces,
             contact_forces=state.contact_forces, state_t_ns=state.timestamp_ns, seq=self._seq["state"].next(),
+            objects={n: np.concatenate([p.position, p.quaternion]) for n, p in state.objects.items()} or None,
         )
         self._pubs.state.put(state_msg.encode())
         forces = state.fingertip_forces
