@@ -158,16 +158,23 @@ class TeleServer:
         if change is not None:
             log.warning("control: %s", change.reason)
 
-    def _on_control(self, query: zenoh.Query) -> None:
+    def _decode_query(self, query: zenoh.Query, cls: type, stream: str):
+        """A query's payload decoded as `cls`, or the error (counted) when it cannot be."""
         try:
             payload = query.payload
             if payload is None:
-                raise ValueError("control request without payload")
-            req = ControlRequest.decode(payload.to_bytes())
+                raise ValueError(f"{stream} request without payload")
+            return cls.decode(payload.to_bytes())
         except (ProtocolError, ValueError) as e:
-            self._reject("control", e)
-            reply = ControlReply(ok=False, action="", source=self.arbiter.state[0],
-                                 holder=self.arbiter.state[1], reason=f"invalid request: {e}"[:1000])
+            self._reject(stream, e)
+            return e
+
+    def _on_control(self, query: zenoh.Query) -> None:
+        req = self._decode_query(query, ControlRequest, "control")
+        if isinstance(req, Exception):
+            source, holder, _ = self.arbiter.state
+            reply = ControlReply(ok=False, action="", source=source, holder=holder,
+                                 reason=f"invalid request: {req}"[:1000])
         else:
             self.counters.add("received.control")
             d = self.arbiter.request(req.client_id, req.action, req.source, time.time_ns())
@@ -178,27 +185,22 @@ class TeleServer:
 
     def _on_record(self, query: zenoh.Query) -> None:
         """Recorder requests (Zenoh's thread; waits for the recorder thread, never for the event loop)."""
-        assert self.recorder is not None
-        try:
-            payload = query.payload
-            if payload is None:
-                raise ValueError("record request without payload")
-            req = RecordRequest.decode(payload.to_bytes())
-        except (ProtocolError, ValueError) as e:
-            self._reject("record", e)
-            out = self.recorder.status()
-            reply = RecordReply(ok=False, action="", recording=out.recording, episode_id=out.episode_id,
-                                path=out.path, counters=out.counters, reason=f"invalid request: {e}"[:1000])
+        r = self.recorder
+        assert r is not None
+        req = self._decode_query(query, RecordRequest, "record")
+        if isinstance(req, Exception):
+            out, action, why = r.status(), "", f"invalid request: {req}"
         else:
             self.counters.add("received.record")
-            r = self.recorder
             out = {"start": lambda: r.start(req.task, req.operator_id, req.notes),
                    "stop": lambda: r.stop(req.label, req.notes or None),
                    "label": lambda: r.label(req.label, req.notes or None),
                    "status": r.status}[req.action]()
+            action, why = req.action, out.reason
             log.info("record %s from %s: %s", req.action, req.client_id, out.reason)
-            reply = RecordReply(ok=out.ok, action=req.action, recording=out.recording, episode_id=out.episode_id,
-                                path=out.path, counters=out.counters, reason=out.reason[:1000])
+        ok = out.ok and not isinstance(req, Exception)
+        reply = RecordReply(ok=ok, action=action, recording=out.recording, episode_id=out.episode_id, path=out.path,
+                            counters=out.counters, reason=why[:1000])
         query.reply(self.keys.recorder, reply.encode())
 
     def _record(self, topic: topics.Topic, item: object, log_time_ns: int | None = None) -> None:
