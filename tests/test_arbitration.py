@@ -84,3 +84,26 @@ def test_bad_requests_are_refused_with_reasons():
     assert a.state[0] == "hold"
     with pytest.raises(ValueError):
         ArbiterConfig(silence_timeout_s=0)
+
+
+def test_a_silence_hold_resumes_when_the_holder_is_back_but_a_requested_hold_does_not():
+    a = Arbiter(ArbiterConfig(silence_timeout_s=0.25))
+    a.request("alice", "engage", None, 0)
+    assert a.check(300 * MS).source == "hold"
+    a.seen("bob", "operator", 310 * MS)  # somebody else: no resume
+    assert a.state[0] == "hold"
+    a.seen("alice", "operator", 900 * MS)  # the Wi-Fi came back
+    source, holder, reason = a.state
+    assert (source, holder) == ("operator", "alice") and "back after 900 ms of silence" in reason
+    assert a.request("viewer", "hold", None, 950 * MS).ok
+    a.seen("alice", "operator", 960 * MS)
+    assert a.state[0] == "hold"  # a requested hold waits for release_hold
+
+
+def test_a_vanished_holder_does_not_resume_by_itself():
+    a = Arbiter()
+    a.liveliness("alice", "operator", True, 0)
+    a.request("alice", "engage", None, 0)
+    a.liveliness("alice", "operator", False, 10 * MS)
+    a.seen("alice", "operator", 20 * MS)  # a late message of the dead session
+    assert a.state[0] == "hold"

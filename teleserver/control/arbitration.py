@@ -13,6 +13,9 @@ Rules:
   to the holder or when nobody holds control.
 - Watchdog: the active source silent past `silence_timeout_s` or its liveliness token gone -> hold, with the reason.
   Hold keeps the last set-point: the server's twin stops moving, nothing jumps.
+- A hold caused by silence (a network stall) ends by itself when that same source is heard again (the server
+  re-anchors the clutch on every change of control, so resuming never jumps). A requested hold, a disengage or a
+  vanished token never resumes by itself.
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ class Arbiter:
         self._holder: str | None = None
         self._policy: str | None = None
         self._before_hold: str | None = None
+        self._hold_cause = "startup"  # "request" | "silence" | "vanished" | "released" | "startup"
         self._reason = "startup: waiting for an operator to engage"
         self.changes: deque[Change] = deque(maxlen=1000)
         self.change_count = 0  # all changes ever (the deque keeps the last 1000)
@@ -80,7 +84,16 @@ class Arbiter:
         with self._lock:
             c = self._clients.setdefault(client_id, _Client(role))
             c.role = role
+            silent_ms = (now_ns - c.last_seen_ns) / 1e6
             c.last_seen_ns = max(c.last_seen_ns, now_ns)
+            if self._source == "hold" and self._hold_cause == "silence":
+                prev = self._before_hold
+                back = (prev == "operator" and client_id == self._holder) or (prev == "policy" and
+                                                                              client_id == self._policy)
+                if back and not (c.had_token and not c.token):
+                    self._hold_cause = ""
+                    self._set(prev, self._holder, f"{prev} {client_id} back after {silent_ms:.0f} ms of silence",
+                              now_ns)
 
     def liveliness(self, client_id: str, role: str, alive: bool, now_ns: int) -> Change | None:
         """A liveliness token appeared (alive) or disappeared. Returns the resulting change of control, if any."""
@@ -101,6 +114,7 @@ class Arbiter:
             if action == "hold" or (action == "set_source" and source == "hold"):
                 if self._source != "hold":
                     self._before_hold = self._source
+                self._hold_cause = "request"
                 self._set("hold", self._holder, f"hold requested by {client_id}", now_ns)
                 return self._decide(True, action, self._reason)
             if action == "release_hold":
@@ -109,6 +123,7 @@ class Arbiter:
                 if self._holder != client_id:
                     return self._decide(False, action, f"{client_id} does not hold control (holder: {self._holder})")
                 self._before_hold = None
+                self._hold_cause = "released"
                 self._set("hold", None, f"{client_id} disengaged", now_ns)
                 return self._decide(True, action, self._reason)
             if action == "engage" or (action == "set_source" and source == "operator"):
@@ -162,9 +177,11 @@ class Arbiter:
         c = self._clients.get(active)
         if c is not None and c.had_token and not c.token:
             why = f"{self._source} {active} vanished (liveliness token gone)"
+            self._hold_cause = "vanished"
         elif c is None or now_ns - c.last_seen_ns > self.config.silence_timeout_s * 1e9:
             silent_ms = (now_ns - (c.last_seen_ns if c else 0)) / 1e6
             why = f"{self._source} {active} silent for {silent_ms:.0f} ms"
+            self._hold_cause = "silence"
         else:
             return None
         self._before_hold = self._source
