@@ -1,10 +1,17 @@
 #!/usr/bin/env bash
 # Installs everything the project needs on a fresh Debian/Ubuntu machine: Mesa for offscreen rendering without a
 # GPU, a virtual environment in .venv, and the project (editable) with its test extras. Safe to run again.
+#   --with-browser   also Debian's chromium, for the viewer's headless-browser tests (CI uses it)
 set -euo pipefail
 cd "$(dirname "$0")"
 
 DEBIAN_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libosmesa6)
+for arg in "$@"; do
+  case "$arg" in
+    --with-browser) DEBIAN_PACKAGES+=(chromium) ;;
+    *) echo "install.sh: unknown option $arg (known: --with-browser)" >&2; exit 2 ;;
+  esac
+done
 if command -v apt-get >/dev/null 2>&1; then
   missing=()
   for p in "${DEBIAN_PACKAGES[@]}"; do
