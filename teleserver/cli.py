@@ -68,24 +68,47 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         endpoints = ", ".join(config.transport.listen or config.transport.connect)
         backend = f"simulation, seed {args.seed}" if args.backend == "sim" else args.backend
         print(f"teleserver: serving robot {config.robot!r} ({backend}) on {endpoints}; Ctrl-C stops", flush=True)
+        viewer = _start_viewer(args, config)  # after the server is up: the viewer connects at once
         started = loop.time()
-        while not runner.done():
-            await asyncio.wait([runner], timeout=args.print_every)
-            if runner.done() or (args.duration and loop.time() - started >= args.duration):
-                break
-            st = server.status()
-            lat = st.latencies_ms
-            print(f"teleserver: source={st.source} holder={st.holder} tick={st.rates_hz['tick']:.0f}Hz "
-                  f"state={st.rates_hz['state']:.0f}Hz hand={st.rates_hz['operator_hand']:.0f}Hz "
-                  f"lateness p99={lat.get('tick_lateness_p99', float('nan')):.2f}ms "
-                  f"op->cmd p50={lat.get('operator_to_command_p50', float('nan')):.2f}ms "
-                  f"rejected={st.counters.get('rejected', 0)} | {st.message}", flush=True)
+        try:
+            while not runner.done():
+                await asyncio.wait([runner], timeout=args.print_every)
+                if runner.done() or (args.duration and loop.time() - started >= args.duration):
+                    break
+                st = server.status()
+                lat = st.latencies_ms
+                print(f"teleserver: source={st.source} holder={st.holder} tick={st.rates_hz['tick']:.0f}Hz "
+                      f"state={st.rates_hz['state']:.0f}Hz hand={st.rates_hz['operator_hand']:.0f}Hz "
+                      f"lateness p99={lat.get('tick_lateness_p99', float('nan')):.2f}ms "
+                      f"op->cmd p50={lat.get('operator_to_command_p50', float('nan')):.2f}ms "
+                      f"rejected={st.counters.get('rejected', 0)} | {st.message}", flush=True)
+        finally:
+            if viewer is not None:
+                await asyncio.to_thread(viewer.stop)
         stop.set()
         await runner
         print("teleserver: stopped", flush=True)
 
     asyncio.run(main())
     return 0
+
+
+def _start_viewer(args: argparse.Namespace, config):
+    """The browser viewer as a child process (its own interpreter: it never takes the control loop's GIL)."""
+    if args.no_viewer:
+        return None
+    from teleserver.viewer.main import ViewerProcess
+
+    viewer = ViewerProcess.for_server(robot=config.robot, transport=config.transport, host=args.viewer_host,
+                                      port=args.viewer_port, cameras=config.publish_cameras).start()
+    print(f"teleserver: viewer on http://{args.viewer_host}:{args.viewer_port}", flush=True)
+    return viewer
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from teleserver.viewer.main import cli_view
+
+    return cli_view(args)
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
@@ -127,6 +150,10 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    if args.viewer:  # the file in the browser viewer (play / pause / seek), nothing published on Zenoh
+        from teleserver.viewer.main import replay_viewer_main
+
+        return replay_viewer_main(args)
     import signal
     import threading
 
@@ -244,8 +271,16 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--record-dir", type=Path, default=Path("recordings"),
                        help="where episodes are recorded (default ./recordings)")
     serve.add_argument("-v", "--verbose", action="store_true")
+    from teleserver.viewer.main import add_viewer_args  # argparse only, no viser import
+
+    add_viewer_args(serve, "serve")
     add_transport_args(serve)
     serve.set_defaults(func=_cmd_serve)
+
+    view = sub.add_parser("view", help="the browser viewer of a running server (or, with --recording, of a file)")
+    add_viewer_args(view, "view")
+    add_transport_args(view)
+    view.set_defaults(func=_cmd_view)
 
     cal = sub.add_parser("calibrate", help="fit a motor value -> force profile from force-gauge measurements")
     cal.add_argument("csv", type=Path, help="CSV with header finger,motor_value,force_n")
@@ -279,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--start", type=float, default=0.0, help="seconds from the start of the recording")
     rp.add_argument("--end", type=float, default=None)
     rp.add_argument("--no-cameras", action="store_true")
+    add_viewer_args(rp, "replay")
     add_transport_args(rp)
     rp.set_defaults(func=_cmd_replay)
 

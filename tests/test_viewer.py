@@ -1,0 +1,346 @@
+"""The browser viewer without a browser: a real server (real-time simulation, cameras) and a scripted operator on
+loopback, the viewer in-process (render steps driven by the test) or as a child process."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("viser", reason="the viewer needs viser (pip install 'viser>=1.1.1,<1.2')")
+pytest.importorskip("yourdfpy", reason="the viewer needs yourdfpy (pip install 'yourdfpy>=0.0.60,<0.1')")
+
+import viser  # noqa: E402
+import yourdfpy  # noqa: E402
+from test_teleop_e2e import P0, MovableSource, client, free_port, teleop, wait_for  # noqa: E402
+
+from teleserver.recording.reader import read_recording  # noqa: E402
+from teleserver.recording.recorder import RecorderConfig  # noqa: E402
+from teleserver.robot.robot import HOME  # noqa: E402
+from teleserver.robot.urdf import packaged_urdf_path  # noqa: E402
+from teleserver.transport.session import TransportConfig, client_default  # noqa: E402
+from teleserver.viewer import ViewerConfig  # noqa: E402
+from teleserver.viewer.app import Viewer  # noqa: E402
+from teleserver.viewer.live import LiveSource  # noqa: E402
+from teleserver.viewer.main import ViewerProcess, viewer_transport_args  # noqa: E402
+from teleserver.viewer.playback import RecordingSource  # noqa: E402
+from teleserver.viewer.scene import UrdfModel  # noqa: E402
+from teleserver.viewer.sources import SetpointHistory  # noqa: E402
+from teleserver.viewer.tracking import tracking  # noqa: E402
+
+
+def click(handle, value: str | None = None) -> None:
+    """Press a button (or one option of a button group) the way viser does for a browser click: set the value,
+    then call each on_click callback with a GuiEvent (viser runs them on its thread pool; here, inline)."""
+    if value is not None:
+        handle._impl.value = value
+    for cb in handle._impl.update_cb:
+        cb(viser.GuiEvent(client=None, client_id=None, target=handle))
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """Server with cameras and a recorder, an engaged scripted operator, and an in-process viewer (no render
+    thread: tests call viewer.update())."""
+    rec_dir = tmp_path_factory.mktemp("recordings")
+    with teleop(cameras=("front", "wrist"), recorder=RecorderConfig(directory=rec_dir)) as (
+            server, session, rec, port), client(port, src := MovableSource(), client_id="operator-1"):
+        wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=10, what="operator engaged")
+        cfg = ViewerConfig(port=0, transport=client_default(port), client_id="viewer-test")
+        viewer = Viewer(cfg, LiveSource(cfg))
+        viewer.start(render=False)
+        try:
+            yield server, rec, viewer, src, rec_dir
+        finally:
+            viewer.close()
+
+
+def _step_until(viewer: Viewer, cond, timeout_s: float = 5.0, what: str = "condition"):
+    def step():
+        viewer.update()
+        return cond()
+
+    return wait_for(step, timeout_s=timeout_s, what=what)
+
+
+def _ensure_operator(server, src) -> None:
+    src.silent, src.engaged = False, True
+    if server.arbiter.state[0] == "hold":
+        server.arbiter.request("operator-1", "release_hold", None, time.time_ns())
+    wait_for(lambda: server.arbiter.state[:2] == ("operator", "operator-1"), timeout_s=5, what="operator back")
+
+
+# ------------------------------------------------------------------------------------------------ live viewer
+def test_viewer_is_a_plain_client_with_a_viewer_token_and_heartbeats(live):
+    server, rec, viewer, src, _ = live
+    c = wait_for(lambda: (c := server.arbiter._clients.get("viewer-test")) and c.token and c, what="viewer token")
+    assert c.role == "viewer"
+    seen = []
+    for _ in range(4):  # heartbeats keep it fresh: last seen moves on, never older than a few periods
+        time.sleep(0.15)
+        seen.append(c.last_seen_ns)
+        assert time.time_ns() - c.last_seen_ns < 0.5e9
+    assert len(set(seen)) >= 3
+
+
+def test_ghost_follows_setpoints_and_solid_robot_follows_states(live):
+    server, rec, viewer, src, _ = live
+    _ensure_operator(server, src)
+    for u in np.linspace(0, 1, 30):  # move the operator's hand: the set-point and the robot move
+        src.position = P0 + np.array([0.06, -0.04, -0.05]) * u
+        time.sleep(1 / 60)
+        viewer.update()
+    sp = viewer.shown["setpoint"]
+    np.testing.assert_allclose(viewer.scene.ghost.q, sp.q, atol=1e-9)
+    assert not np.allclose(sp.q, HOME, atol=1e-3)  # it really moved
+    assert any(m.seq == sp.seq and np.array_equal(m.q, sp.q) for _, m in rec.setpoints)  # what the wire carried
+    # Hold freezes the set-point: after one update tick the ghost shows exactly the last set-point published.
+    assert viewer.control("hold").ok
+    time.sleep(0.3)
+    last = rec.last_setpoint()
+    _step_until(viewer, lambda: viewer.shown["setpoint"].seq >= last.seq, what="the held set-point shown")
+    np.testing.assert_allclose(viewer.scene.ghost.q, last.q, atol=1e-9)
+    np.testing.assert_allclose(viewer.scene.ghost.cfg, last.q[viewer.scene.ghost.order], atol=1e-9)
+    # The measured robot: the newest state, with the block and basket at the reported poses.
+    st = _step_until(viewer, lambda: viewer.shown.get("state"), what="a state shown")
+    np.testing.assert_allclose(viewer.scene.measured.q, st.q, atol=1e-9)
+    assert set(st.objects) == {"block", "basket"}
+    np.testing.assert_allclose(viewer.scene.objects.block.position, st.objects["block"][:3], atol=1e-6)
+    assert viewer.scene.objects.block.visible and viewer.scene.objects.basket.visible
+    # Set-point -> feedback: at hold, the robot settles on the set-point (error well under a degree).
+    assert viewer.tracking is not None and viewer.tracking.error_rad < 0.02
+    _ensure_operator(server, src)
+
+
+def test_cameras_arrive_as_jpeg_images(live):
+    server, rec, viewer, src, _ = live
+    _step_until(viewer, lambda: set(viewer.panels.cameras) == {"front", "wrist"}, timeout_s=8, what="two cameras")
+    for name, handle in viewer.panels.cameras.items():
+        assert handle._format == "jpeg" and handle._data[:2] == b"\xff\xd8"  # passed through, not re-encoded
+        assert handle._data == viewer.shown[f"camera.{name}"].jpeg
+
+
+def test_hold_button_holds_at_once_and_shows_the_reply(live):
+    server, rec, viewer, src, _ = live
+    _ensure_operator(server, src)
+    t0 = time.monotonic()
+    click(viewer.panels.hold)
+    assert time.monotonic() - t0 < 1.0
+    assert server.arbiter.state[0] == "hold"  # acted before the callback returned
+    assert viewer.last_control_reply is not None and viewer.last_control_reply.ok
+    assert "hold: OK" in viewer.panels.control_reply.content
+    assert "hold requested by viewer-test" in viewer.panels.control_reply.content
+    click(viewer.panels.release)
+    assert server.arbiter.state[:2] == ("operator", "operator-1")
+    assert "release_hold: OK" in viewer.panels.control_reply.content
+
+
+def test_a_refused_request_shows_the_reason(live):
+    server, rec, viewer, src, _ = live
+    _ensure_operator(server, src)
+    click(viewer.panels.source, "policy")  # the operator holds control: refused, with the reason
+    r = viewer.last_control_reply
+    assert r is not None and not r.ok and r.holder == "operator-1"
+    text = viewer.panels.control_reply.content
+    assert "REFUSED" in text and "operator operator-1 holds control" in text
+    assert server.arbiter.state[:2] == ("operator", "operator-1")
+
+
+def test_record_buttons_create_a_labelled_recording(live):
+    server, rec, viewer, src, rec_dir = live
+    viewer.panels.operator_id.value = "alice"
+    viewer.panels.notes.value = "from the viewer"
+    click(viewer.panels.episode, "start")
+    r = viewer.last_record_reply
+    assert r is not None and r.ok and r.recording, viewer.panels.record_reply.content
+    assert "start: OK" in viewer.panels.record_reply.content and r.episode_id in viewer.panels.record_reply.content
+    time.sleep(1.0)
+    click(viewer.panels.label, "success")
+    assert viewer.last_record_reply.ok
+    click(viewer.panels.episode, "stop")
+    r = viewer.last_record_reply
+    assert r.ok and not r.recording
+    click(viewer.panels.episode, "stop")  # nothing to stop now: refused, with the reason
+    assert not viewer.last_record_reply.ok and "REFUSED" in viewer.panels.record_reply.content
+    files = sorted(rec_dir.glob("*.mcap"))
+    assert len(files) == 1 and str(files[0]) == r.path
+    meta = read_recording(files[0], topics=set()).metadata
+    assert meta["episode"]["operator_id"] == "alice" and "from the viewer" in meta["episode"]["notes"]
+    assert meta["episode_end"]["label"] == "success"
+
+
+def test_a_viewer_holding_control_gives_it_back_when_it_exits(live):
+    server, rec, viewer, src, _ = live
+    cfg = ViewerConfig(port=0, transport=viewer.config.transport, client_id="viewer-taker", cameras=False)
+    taker = Viewer(cfg, LiveSource(cfg)).start(render=False)
+    try:
+        assert server.arbiter.request("operator-1", "disengage", None, time.time_ns()).ok  # nobody holds now
+        r = taker.control("set_source", "operator")  # before the operator's client asks again
+        assert r is not None and r.ok and r.holder == "viewer-taker", r
+    finally:
+        taker.close()
+    assert server.arbiter.state[1] != "viewer-taker"
+    wait_for(lambda: server.arbiter.state[:2] == ("operator", "operator-1"), timeout_s=10,
+             what="the operator's client engaged again")
+
+
+def test_render_thread_is_rate_limited_while_setpoints_come_at_120_hz(live):
+    server, rec, viewer, src, _ = live
+    cfg = ViewerConfig(port=0, transport=viewer.config.transport, client_id="viewer-rate", update_hz=20.0,
+                       cameras=False)
+    with Viewer(cfg, LiveSource(cfg)) as v:
+        time.sleep(0.5)
+        n0, t0 = v.updates, time.monotonic()
+        time.sleep(1.5)
+        rate = (v.updates - n0) / (time.monotonic() - t0)
+        stats = v.stats()
+    assert 5 <= rate <= 21, rate  # at most update_hz, whatever the 120 Hz input
+    assert stats["setpoint_hz"] > 80
+
+
+# ------------------------------------------------------------------------------------------------ replay
+def test_replay_seeks_and_shows_that_times_setpoint(live, tmp_path):
+    server, rec, viewer, src, rec_dir = live
+    _ensure_operator(server, src)
+    assert viewer.record("start").ok
+    for u in np.linspace(0, 1, 90):  # 1.5 s of motion
+        src.position = P0 + np.array([0.0, 0.05, -0.05]) * np.sin(np.pi * u)
+        time.sleep(1 / 60)
+    reply = viewer.record("stop", "failure")
+    assert reply.ok
+    clock = [100.0]
+    source = RecordingSource(reply.path, clock=lambda: clock[0])
+    rec_file = read_recording(reply.path, topics={"/twin/setpoint"})
+    sps = rec_file.messages
+    t_first = source.t0_ns
+    pv = Viewer(ViewerConfig(port=0), source).start(render=False)  # this test drives the render steps
+    try:
+        assert pv.controls is None and pv.playback is source and pv.panels.timeline is not None
+        for t in (0.9, 0.4, 1.2):  # out of order: seeking back works too
+            pv.seek(t)
+            pv.update()
+            expected = [m for m in sps if m.log_time_ns - t_first <= round(t * 1e9)][-1]
+            np.testing.assert_allclose(pv.scene.ghost.q, expected.data["q"], atol=1e-12)
+            np.testing.assert_allclose(pv.scene.ghost.q, source.setpoint_at(t), atol=1e-12)
+            assert pv.shown["setpoint"].tick == expected.data["tick"]
+            assert abs(pv.panels.timeline.value - t) < 0.006
+        # The timeline slider seeks like a user drag (its on_update callback).
+        pv.panels.timeline.value = 0.5
+        assert source.position_s == pytest.approx(0.5)
+        # Play at 2x on the fake clock: 0.25 s later the position is 0.5 s further on.
+        pv.set_speed(2.0)
+        click(pv.panels.play_button)
+        assert source.playing
+        clock[0] += 0.25
+        pv.update()
+        assert source.position_s == pytest.approx(1.0, abs=1e-6)
+        assert pv.panels.timeline.value == pytest.approx(1.0, abs=0.006)
+        assert pv.panels.play_button.label == "Pause"
+        clock[0] += 100.0  # past the end: stops there
+        pv.update()
+        assert not source.playing and source.position_s == pytest.approx(source.duration_s)
+        _step_until(pv, lambda: {"front", "wrist"} <= set(pv.panels.cameras), what="recorded cameras shown")
+    finally:
+        pv.close()
+
+
+# ------------------------------------------------------------------------------------------------ process
+def test_viewer_child_process_joins_the_server_as_a_viewer(live):
+    server, rec, viewer, src, _ = live
+    port = int(viewer.config.transport.connect[0].rsplit(":", 1)[1])
+    proc = ViewerProcess.for_server(robot="xarm7", transport=TransportConfig(listen=(f"tcp/127.0.0.1:{port}",)),
+                                    port=0, nice=0, extra=["--client-id", "viewer-proc"])
+    proc.proc = subprocess.Popen(proc.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines: list[str] = []
+        threading.Thread(target=lambda: lines.extend(iter(proc.proc.stdout.readline, "")), daemon=True).start()
+        url = wait_for(lambda: next((m.group(0) for ln in lines if (m := re.search(r"http://127\.0\.0\.1:\d+",
+                                                                                    ln))), None),
+                       timeout_s=30, what="the viewer's URL")
+        c = wait_for(lambda: (c := server.arbiter._clients.get("viewer-proc")) and c.token and c, timeout_s=10,
+                     what="the child's liveliness token")
+        assert c.role == "viewer"
+        import urllib.request
+
+        with urllib.request.urlopen(url, timeout=5) as page:
+            assert page.status == 200 and b"<html" in page.read(2000).lower()
+    finally:
+        assert proc.stop(timeout_s=10) is not None
+    wait_for(lambda: not server.arbiter._clients["viewer-proc"].token, timeout_s=5, what="token gone on exit")
+
+
+# ------------------------------------------------------------------------------------------------ units
+def test_fast_pose_matches_viser_urdf_update_cfg():
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        fast, ref = UrdfModel(server, "/fast"), UrdfModel(server, "/ref")
+        ref._fast = None  # the plain ViserUrdf.update_cfg path
+        rng = np.random.default_rng(3)
+        urdf = yourdfpy.URDF.load(str(packaged_urdf_path()))
+        for _ in range(3):
+            q = HOME + rng.uniform(-0.5, 0.5, 13)
+            q[7:] = rng.uniform(0.0, 1.0, 6)
+            fast.set_q(q)
+            ref.set_q(q)
+            urdf.update_cfg(fast.cfg)
+            for f_fast, f_ref, joint in zip(fast.urdf._joint_frames, ref.urdf._joint_frames,
+                                            fast.urdf._joint_map_values):
+                w1, w2 = np.asarray(f_fast.wxyz), np.asarray(f_ref.wxyz)
+                assert min(np.abs(w1 - w2).max(), np.abs(w1 + w2).max()) < 1e-9, joint.name
+                np.testing.assert_allclose(f_fast.position, f_ref.position, atol=1e-12)
+                T = urdf.get_transform(joint.child, joint.parent)
+                np.testing.assert_allclose(f_fast.position, T[:3, 3], atol=1e-12)
+        assert fast.sent > 0
+        sent = fast.sent
+        fast.set_q(q)  # unchanged: nothing re-sent
+        assert fast.sent == sent
+    finally:
+        server.stop()
+
+
+def test_tracking_finds_the_lag_of_a_delayed_robot():
+    t = np.arange(0, 120) * int(1e9 / 120)  # 1 s of set-points at 120 Hz
+    q = np.zeros((120, 13))
+    q[:, 0] = np.sin(2 * np.pi * 0.5 * t / 1e9)  # a moving joint 1
+    history = SetpointHistory(t, q)
+    state_t = int(t[-1])
+    measured = q[-1 - 6].copy()  # the robot is where the set-point was 6 ticks (50 ms) ago
+    tr = tracking(history, state_t, measured)
+    assert tr.lag_ms == pytest.approx(50.0, abs=0.1) and tr.residual_rad < 1e-12
+    assert tr.error_rad == pytest.approx(abs(q[-1, 0] - measured[0]))
+    at_rest = tracking(SetpointHistory(t, np.zeros((120, 13))), state_t, np.zeros(13))
+    assert at_rest.lag_ms == 0.0 and at_rest.settled
+    assert tracking(SetpointHistory.empty(), state_t, measured) is None
+
+
+def test_config_is_validated_and_loopback_by_default():
+    cfg = ViewerConfig()
+    assert cfg.host == "127.0.0.1" and cfg.port == 8080 and cfg.is_loopback
+    assert re.fullmatch(r"viewer-\d+", cfg.client_id)
+    assert not ViewerConfig(host="0.0.0.0").is_loopback
+    for bad in ({"update_hz": 0.5}, {"update_hz": 120}, {"ghost_alpha": 0.0}, {"ghost_color": (2.0, 0, 0)},
+                {"port": 70000}, {"client_id": "no spaces"}, {"host": ""}, {"robot": "a/b"}):
+        with pytest.raises(ValueError):
+            ViewerConfig(**bad)
+
+
+def test_viewer_connects_to_what_the_server_listens_on():
+    assert viewer_transport_args(TransportConfig(listen=("tcp/0.0.0.0:7447",))) == [
+        "--connect", "tcp/127.0.0.1:7447"]
+    assert viewer_transport_args(TransportConfig(mode="client", connect=("tcp/10.0.0.2:7447",))) == [
+        "--connect", "tcp/10.0.0.2:7447"]
+
+
+def test_no_server_means_no_reply_shown():
+    cfg = ViewerConfig(port=0, transport=client_default(free_port()), request_timeout_s=0.2, cameras=False,
+                       client_id="viewer-alone")
+    with Viewer(cfg, LiveSource(cfg)) as v:
+        assert v.server.request_share_url() is None  # never a public tunnel
+        assert v.control("hold") is None
+        assert "no reply" in v.panels.control_reply.content
+        v.panels.task.value = "not a name"  # a task must be a key-safe name: not sent, and said so
+        assert v.record("start") is None and "not sent" in v.panels.record_reply.content
