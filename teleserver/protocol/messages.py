@@ -399,6 +399,9 @@ def _specs(cls: type[Message]) -> tuple[tuple[str, _Spec], ...]:
 def _same(a: Any, b: Any) -> bool:
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+    if isinstance(a, dict) or isinstance(b, dict):  # tables may hold arrays (RobotStateMsg.objects)
+        return (isinstance(a, dict) and isinstance(b, dict) and a.keys() == b.keys()
+                and all(_same(a[k], b[k]) for k in a))
     return bool(a == b)
 
 
@@ -729,8 +732,11 @@ class SequenceTracker:
             self._floor = seq
             return self._accept(seq, t_ns, 1)
         if seq > last:
-            self.lost += seq - last - 1
-            return self._accept(seq, t_ns, (self._seen << (seq - last)) | 1)
+            jump = seq - last
+            self.lost = min(self.lost + jump - 1, UINT64_MAX)  # saturates: a forged jump cannot overflow it
+            # Shift only within the window: a forged far-ahead seq must not allocate a huge bitmap.
+            seen = (self._seen << jump) | 1 if jump < self.window else 1
+            return self._accept(seq, t_ns, seen)
         if seq == last:
             self.duplicates += 1
             return False

@@ -89,7 +89,9 @@ class TeleServer:
         self.clutch = Clutch(config.clutch)
         self.twin: TwinIK | None = None
         self.counters = Counters()
-        self.hand_slot: LatestSlot[OperatorHand] = LatestSlot()
+        # One latest-value slot per operator client: a second headset streaming fast can never supersede the
+        # holder's newest target (the tick only reads the holder's slot).
+        self.hand_slots: dict[str, LatestSlot[OperatorHand]] = {}
         self._hand_seq: dict[str, SequenceTracker] = {}  # per operator client: drop stale (reordered, duplicate)
         self._hand_seq_lock = threading.Lock()
         self.tick = 0
@@ -133,7 +135,13 @@ class TeleServer:
         self.rates["operator_hand"].tick()
         self.operator_one_way_ms.add((now - hand.t_ns) / 1e6)
         self.arbiter.seen(hand.client_id, "operator", now)
-        self.hand_slot.put(hand)
+        if hand.client_id != self.arbiter.state[1]:
+            self.counters.add("ignored.operator_hand_not_holder")  # kept in its own slot, never applied
+        slot = self.hand_slots.get(hand.client_id)
+        if slot is None:
+            with self._hand_seq_lock:
+                slot = self.hand_slots.setdefault(hand.client_id, LatestSlot())
+        slot.put(hand)
         self._record(topics.OPERATOR_HAND, hand, now)
 
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
@@ -243,12 +251,11 @@ class TeleServer:
         self._record_control_changes()
         control = self.arbiter.state
         source, holder, _ = control
-        new = self.hand_slot.take_new()
-        if new is not None and new.value.client_id == holder:
+        slot = self.hand_slots.get(holder) if holder is not None else None
+        new = slot.take_new() if slot is not None else None
+        if new is not None:
             self._hand = new
-        elif new is not None:
-            self.counters.add("ignored.operator_hand_not_holder")
-        hand = self._hand
+        hand = self._hand if self._hand is not None and self._hand.value.client_id == holder else None
         fresh = hand is not None and now_ns - hand.received_ns <= self.config.arbiter.silence_timeout_s * 1e9
         following = (source == "operator" and fresh and hand is not None and hand.value.client_id == holder
                      and hand.value.engaged)
@@ -395,7 +402,7 @@ class TeleServer:
         driver_counters = getattr(self.driver, "counters", None)
         if callable(driver_counters):
             counters |= {f"driver.{k}": int(v) for k, v in driver_counters().items()}
-        counters["hand.superseded"] = self.hand_slot.superseded
+        counters["hand.superseded"] = sum(slot.superseded for slot in list(self.hand_slots.values()))
         with self._hand_seq_lock:
             for cid, tr in self._hand_seq.items():
                 counters[f"seq.{cid}.lost"] = tr.lost
