@@ -194,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--no-engage", action="store_true", help="do not ask for control")
     p.add_argument("--glove", default="nova", help="glove profile: dk1, nova or a profile JSON file")
+    p.add_argument("--inject", default=None, metavar="SPEC",
+                   help="inject latency / loss on this client's streams, e.g. 'operator=300ms+-60ms,loss=20%%'")
+    p.add_argument("--inject-seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     add_transport_args(p)
     return p
@@ -223,11 +226,22 @@ def main(argv: list[str] | None = None) -> int:
                        engage=not args.no_engage, print_hz=0 if args.quiet else 1.0,
                        glove=get_glove_profile(args.glove),
                        transport=transport_from_args(args, "client"))
+    session = None
+    if args.inject:
+        from teleserver.faults.shaper import ShapedSession
+        from teleserver.faults.spec import parse_inject
+        from teleserver.transport.session import open_session
+
+        session = ShapedSession(open_session(cfg.transport), parse_inject(args.inject, seed=args.inject_seed),
+                                cfg.robot)
     stop = threading.Event()
     try:
-        TeleClient(cfg, source).run(stop, args.duration)
+        TeleClient(cfg, source, session=session).run(stop, args.duration)
     except KeyboardInterrupt:
         stop.set()
+    finally:
+        if session is not None:
+            session.close()
     return 0
 
 

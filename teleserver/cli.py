@@ -52,7 +52,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          hand=InspireConfig(port=args.hand_port, hand_id=args.hand_id, speed=args.hand_speed,
                                             force_threshold=args.hand_force),
                          profile=args.calibration)
-    server = TeleServer(config, driver)
+    shaped = None
+    if args.inject:  # latency / loss injection on named streams (docs/faults.md)
+        from teleserver.faults.shaper import ShapedSession
+        from teleserver.faults.spec import parse_inject
+        from teleserver.transport.session import open_session
+
+        shaped = ShapedSession(open_session(config.transport), parse_inject(args.inject, seed=args.inject_seed),
+                               config.robot)
+        print(f"teleserver: injecting {args.inject!r}", flush=True)
+    server = TeleServer(config, driver, session=shaped)
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -89,7 +98,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         await runner
         print("teleserver: stopped", flush=True)
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    finally:
+        if shaped is not None:
+            shaped.close()
     return 0
 
 
@@ -199,6 +212,14 @@ def _cmd_export_lerobot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fault_proxy(args: argparse.Namespace) -> int:
+    if args.kind == "udp":
+        from teleserver.faults.udp_proxy import main as proxy_main
+    else:
+        from teleserver.faults.tcp_proxy import main as proxy_main
+    return proxy_main(args.rest)
+
+
 def _cmd_urdf(args: argparse.Namespace) -> int:
     from teleserver.robot.robot import ROBOT
     from teleserver.robot.urdf import packaged_urdf_path, to_urdf
@@ -270,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="force profile (name or JSON file) for a real hand (default inspire_rh56_table1)")
     serve.add_argument("--record-dir", type=Path, default=Path("recordings"),
                        help="where episodes are recorded (default ./recordings)")
+    serve.add_argument("--inject", default=None, metavar="SPEC",
+                       help="inject latency / loss, e.g. 'operator=150ms+-40ms,loss=5%%' (docs/faults.md)")
+    serve.add_argument("--inject-seed", type=int, default=0)
     serve.add_argument("-v", "--verbose", action="store_true")
     from teleserver.viewer.main import add_viewer_args  # argparse only, no viser import
 
@@ -336,6 +360,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="append the 5 fingertip forces to observation.state instead of observation.force")
     ex.add_argument("--overwrite", action="store_true", help="replace a previous LeRobot export in OUTPUT")
     ex.set_defaults(func=_cmd_export_lerobot)
+
+    fp = sub.add_parser("fault-proxy", help="a loopback UDP / TCP proxy that delays, drops, duplicates, reorders "
+                                           "(UDP) or delays, throttles and cuts (TCP) Zenoh links")
+    fp.add_argument("kind", choices=("udp", "tcp"))
+    fp.add_argument("rest", nargs=argparse.REMAINDER, help="the proxy's own options (see --help after the kind)")
+    fp.set_defaults(func=_cmd_fault_proxy)
 
     urdf = sub.add_parser("urdf", help="print (or write) the robot's URDF")
     urdf.add_argument("-o", "--output", help="write to this file instead of stdout")
