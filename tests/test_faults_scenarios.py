@@ -55,7 +55,8 @@ from test_teleop_e2e import (R_XR_TO_ROBOT, MovableSource, Recorder, flange_posi
 LIMITS = joint_limits()
 MAX_STEP = SafetyConfig().max_step()  # rad per tick, per joint
 TICK_HZ = 120.0
-MIN_TICK_RATE = 0.75 * TICK_HZ  # this shared 2-core VM stalls processes for ~100-300 ms at times
+MIN_TICK_RATE = 0.6 * TICK_HZ  # a gross check: this shared 2-core VM stalls processes for ~100-300 ms at times
+# (under the full suite, with browsers and other servers just torn down); benchmarks/faults.py reports the rates
 TWIN_TOL_M, MEASURED_TOL_M = 2e-3, 5e-3
 # x the rated finger velocity: the simulated fingers overshoot it when commanded at it (the finger-speed finding
 # below: ~1.15 x on a fast close, ~1.3 x on direction reversals); a regression of the bound shows as >> 1.5.

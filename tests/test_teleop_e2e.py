@@ -168,9 +168,10 @@ def test_setpoint_ticks_at_120hz_whatever_the_client_does():
             msgs = rec.setpoints_since(t0)
             ticks = msgs[-1].tick - msgs[0].tick
             wall = 2.0
-            # 120 Hz nominal; this shared 2-core VM stalls for ~100 ms at times, hence the margin.
-            assert ticks / wall > 0.75 * 120, (phase, ticks)
-            assert len(msgs) / wall > 0.75 * 120, (phase, len(msgs))
+            # 120 Hz nominal; a gross check: this shared 2-core VM stalls processes for 100-300 ms at times
+            # (benchmarks/teleop_benchmark.py reports the real rate and lateness).
+            assert ticks / wall > 0.6 * 120, (phase, ticks)
+            assert len(msgs) / wall > 0.6 * 120, (phase, len(msgs))
         # Stalled: the set-point is frozen, not wandering.
         qs = np.array([m.q for m in rec.setpoints_since(time.monotonic() - 1.0)])
         assert np.abs(qs - qs[-1]).max() < 1e-9
@@ -292,14 +293,14 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         assert not reply.ok and "invalid request" in reply.reason
         n_bad = sum(len(p) for p in bad_payloads.values()) + 2  # + the heartbeat and the control request
         counters = wait_for(lambda: (c := server.status().counters).get("rejected", 0) >= n_bad and c,
-                            what="rejections counted")
+                            timeout_s=10, what="rejections counted")
         for kind, payloads in bad_payloads.items():
             assert counters.get(f"rejected.operator_hand.{kind}", 0) == len(payloads), (kind, counters)
         assert counters.get("rejected.heartbeat.MalformedMessage") == 1, counters
         assert counters.get("rejected.control.MalformedMessage", 0) + counters.get(
             "rejected.control.ValueError", 0) == 1
         # The loops kept running and the operator still drives the robot.
-        time.sleep(0.3)
+        time.sleep(0.5)
         assert server.tick - tick0 > 20
         assert server.arbiter.state[:2] == ("operator", "operator-1")
         before = rec.last_setpoint().flange_position.copy()
