@@ -15,6 +15,7 @@ from contextlib import contextmanager
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from clients.sources import HandSample
 from clients.teleclient import ClientConfig, TeleClient
@@ -281,10 +282,12 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
             "OversizedMessage": [b"\x00" * 200_000],
         }
         tick0 = server.tick
+        block = zenoh.CongestionControl.BLOCK  # put() drops on a full queue by default: the test needs delivery
         for payloads in bad_payloads.values():
             for p in payloads:
-                session.put(keys.operator_hand, p)
-        session.put(keys.heartbeat("operator-1"), b"\x93\x01\x02\x03")
+                session.put(keys.operator_hand, p, congestion_control=block)
+                time.sleep(0.005)
+        session.put(keys.heartbeat("operator-1"), b"\x93\x01\x02\x03", congestion_control=block)
         replies = list(session.get(keys.control, payload=b"not a request", timeout=2.0))
         assert replies and replies[0].ok is not None
         from teleserver.protocol.messages import ControlReply
