@@ -62,6 +62,7 @@ def scenarios(quick: bool) -> list[tuple[str, Callable[[], sc.Metrics]]]:
         ("hand stream stops 1 s", sc.run_hand_stream_stops),
         ("partition 1 s (shaper)", sc.run_partition),
         ("udp blackhole 3 s", lambda: sc.run_udp_partition("udp blackhole 3 s", 3.0)),
+        ("tcp connection cut while driving", sc.run_tcp_cut),
         ("garbage at the live server", sc.run_garbage),
         ("forged far-ahead seqs (10**12)", lambda: sc.run_garbage("forged far-ahead seqs (10**12)", 10**12)),
         ("second operator at 72 Hz", lambda: sc.run_second_operator("second operator at 72 Hz", 72.0)),

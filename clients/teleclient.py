@@ -229,11 +229,14 @@ def main(argv: list[str] | None = None) -> int:
     session = None
     if args.inject:
         from teleserver.faults.shaper import ShapedSession
-        from teleserver.faults.spec import parse_inject
+        from teleserver.faults.spec import InjectSpecError, parse_inject
         from teleserver.transport.session import open_session
 
-        session = ShapedSession(open_session(cfg.transport), parse_inject(args.inject, seed=args.inject_seed),
-                                cfg.robot)
+        try:
+            links = parse_inject(args.inject, seed=args.inject_seed)
+        except InjectSpecError as e:
+            raise SystemExit(f"teleclient: --inject: {e}") from None
+        session = ShapedSession(open_session(cfg.transport), links, cfg.robot)
     stop = threading.Event()
     try:
         TeleClient(cfg, source, session=session).run(stop, args.duration)

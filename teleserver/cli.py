@@ -55,11 +55,15 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     shaped = None
     if args.inject:  # latency / loss injection on named streams (docs/faults.md)
         from teleserver.faults.shaper import ShapedSession
-        from teleserver.faults.spec import parse_inject
+        from teleserver.faults.spec import InjectSpecError, parse_inject
         from teleserver.transport.session import open_session
 
-        shaped = ShapedSession(open_session(config.transport), parse_inject(args.inject, seed=args.inject_seed),
-                               config.robot)
+        try:
+            links = parse_inject(args.inject, seed=args.inject_seed)
+        except InjectSpecError as e:
+            print(f"teleserver serve: --inject: {e}", file=sys.stderr)
+            return 2
+        shaped = ShapedSession(open_session(config.transport), links, config.robot)
         print(f"teleserver: injecting {args.inject!r}", flush=True)
     server = TeleServer(config, driver, session=shaped)
 

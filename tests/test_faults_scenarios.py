@@ -491,7 +491,7 @@ def _expect_hold(r: Rig, m: Metrics, t_cut: float, why: str) -> None:
              f"held {m.hold_delay_ms:.0f} ms after the cut (timeout {timeout * 1e3:.0f} ms)")
     change = r.server.arbiter.changes[-1]
     client = r.server.arbiter._clients.get(change.holder or "")
-    if client is not None and client.last_seen_ns < change.t_ns:
+    if client is not None and client.last_seen_ns < change.t_ns and "silent" in change.reason:
         silent_ms = (change.t_ns - client.last_seen_ns) / 1e6
         m.expect(silent_ms >= timeout * 1e3 - 1, f"held after only {silent_ms:.0f} ms of silence")
     m.expect(why in change.reason, f"hold reason {change.reason!r}")
@@ -739,6 +739,38 @@ def test_fuzz_message_class_lookup(name):
     except ProtocolError:
         pass
 
+
+
+def run_tcp_cut(name: str = "tcp connection cut while driving", within_s: float = 10.0) -> Metrics:
+    """The client's TCP link to the server is reset (TCP proxy `cut`: a route flap, a NAT timeout, Wi-Fi roaming).
+    The server sees the liveliness token vanish at once and holds; Zenoh reconnects by itself (~3 s). Expected:
+    the client gets control back once reconnected, without a jump, and drives again."""
+    m = Metrics(name)
+    src = MovableSource()
+    with rig(None) as r, ProxyProcess("tcp", r.port) as px:
+        tc = TransportConfig(listen=(), connect=(f"tcp/127.0.0.1:{px.port}",), lease_ms=2000)
+        with operator(tc, src):
+            wait_for(lambda: r.server._following, timeout_s=20, what="the client driving through the proxy")
+            t0, tick0 = time.monotonic(), r.server.tick
+            _move_for(src, 0.5)
+            px.cut_all()
+            _expect_hold(r, m, time.monotonic(), "")
+            held = r.rec.last_setpoint()
+            _expect_resume(r, m, held, time.monotonic(), within_s)
+            m.notes += f"; proxy accepted {px.counters()['accepted']} connections"
+            if m.passed:
+                follow_move(r, src, m, move_s=0.6)
+            measure_window(r, m, t0, tick0)
+    return m
+
+
+@pytest.mark.xfail(strict=True, reason="FINDING: a reset TCP link makes the holder's liveliness token vanish at once: "
+                   "hold 'vanished', which never resumes by itself, and the holder field keeps the client's id, so "
+                   "TeleClient (which re-engages only when the status shows another holder or none) never asks "
+                   "again: it reconnects, streams hands, and stays held until restarted")
+def test_a_tcp_cut_while_driving_gives_control_back_after_reconnecting():
+    m = run_tcp_cut()
+    assert m.passed, m
 
 # ----------------------------------------------------------------------------------- garbage at the server
 def garbage(rng: np.random.Generator, cls: type[Message], n: int) -> list[bytes]:

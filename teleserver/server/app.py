@@ -402,6 +402,9 @@ class TeleServer:
         driver_counters = getattr(self.driver, "counters", None)
         if callable(driver_counters):
             counters |= {f"driver.{k}": int(v) for k, v in driver_counters().items()}
+        shaped = getattr(self._session, "counters", None)  # ShapedSession (--inject): faults.<stream>.<counter>
+        if callable(shaped):
+            counters |= {k: int(v) for k, v in shaped().items()}
         counters["hand.superseded"] = sum(slot.superseded for slot in list(self.hand_slots.values()))
         with self._hand_seq_lock:
             for cid, tr in self._hand_seq.items():
