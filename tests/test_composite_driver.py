@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+from fakes import wait_until as _wait_until
+
 import numpy as np
 import pytest
 
@@ -20,12 +22,7 @@ from teleserver.sim.scene import SceneConfig
 
 
 def wait_until(pred, timeout=3.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.005)
-    raise AssertionError(f"timed out waiting for {what}")
+    _wait_until(pred, timeout, what)
 
 
 @pytest.fixture

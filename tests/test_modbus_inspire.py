@@ -5,6 +5,8 @@ from __future__ import annotations
 import threading
 import time
 
+from fakes import wait_until as _wait_until
+
 import numpy as np
 import pytest
 
@@ -17,12 +19,7 @@ from teleserver.drivers.modbus_rtu import (
 
 
 def wait_until(pred, timeout=5.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.005)
-    raise AssertionError(f"timed out waiting for {what}")
+    _wait_until(pred, timeout, what)
 
 
 class ScriptedPort:
