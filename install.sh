@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs everything the project needs on a fresh Debian/Ubuntu machine: Mesa for offscreen rendering without a
-# GPU, a virtual environment in .venv, and the project (editable) with its test extras. Safe to run again.
+# GPU, a virtual environment in .venv, and the project (editable) with its test and policy (torch) extras. Safe to run again.
 #   --with-browser   also Debian's chromium, for the viewer's headless-browser tests (CI uses it)
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -30,5 +30,5 @@ fi
 PYTHON="${PYTHON:-python3}"
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade "pip>=23,<27"
-.venv/bin/python -m pip install -q -e ".[test]"
+.venv/bin/python -m pip install -q -e ".[test,policy]"
 echo "install.sh: done (.venv)"

@@ -1,2 +1,3 @@
-"""Learning side: the pick-and-place task, scripted demonstrations, ACT / Haptic-ACT training, evaluation and the
-policy worker. Empty until the Haptic-ACT issue lands."""
+"""Imitation learning on recorded demonstrations: the task, scripted demonstrations, ACT / Haptic-ACT, evaluation."""
+
+import teleserver  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)

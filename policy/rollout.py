@@ -1,0 +1,239 @@
+"""Episodes of the pick-and-place task in the lockstep simulator: a controller in the loop, the task monitor,
+and (optionally) the episode written as a recording in the same MCAP format as teleoperated ones.
+
+Per control step k (t_k = k / fps): the robot state and the camera frames are read at t_k, the controller returns
+the 13-joint set-point a_k, the driver applies it and the physics advances one control period. Recorded streams
+carry t_k as their timestamps (robot state, set-point, cameras), so `policy.dataset.load_episode` at the task's
+rate pairs observation k with action k exactly. Camera frames go through JPEG (the server's quality) both in the
+file and on their way to the controller, so a policy sees at evaluation what it was trained on.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+from PIL import Image
+
+from policy.task import TaskConfig, TaskMonitor, TaskResult
+from teleserver.drivers.sim import SimDriver, SimDriverConfig
+from teleserver.haptics.glove import force_to_duty
+from teleserver.protocol.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
+from teleserver.recording import topics as T
+from teleserver.recording.recorder import Recorder, RecorderConfig, config_metadata, urdf_digest
+from teleserver.robot.kinematics import link_poses
+from teleserver.robot.robot import FINGERS, FLANGE, JOINT_NAMES, ROBOT, full_joint_positions
+from teleserver.robot.transforms import matrix_to_quat
+from teleserver.robot.urdf import to_urdf
+from teleserver.sim.scene import CAMERAS, BlockSpec, SceneConfig
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    task: TaskConfig = field(default_factory=TaskConfig)
+    cameras: tuple[str, ...] = CAMERAS
+    camera_size: tuple[int, int] = (240, 320)  # (height, width) px rendered; the paper's 480x640 also works
+    jpeg_quality: int = 80  # the server's
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.cameras if c not in CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown cameras {unknown}; available: {list(CAMERAS)}")
+        if min(self.camera_size) < 16:
+            raise ValueError(f"camera_size {self.camera_size} too small (min 16x16)")
+        if not 10 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in [10, 100], got {self.jpeg_quality}")
+
+    def scene(self) -> SceneConfig:
+        return SceneConfig(camera_height=self.camera_size[0], camera_width=self.camera_size[1])
+
+
+@dataclass
+class Observation:
+    step: int
+    t_s: float  # s since the episode start
+    q: np.ndarray  # (13,) rad, measured
+    forces_n: np.ndarray  # (5,) N, fingertip forces (FINGERS order)
+    images: dict[str, np.ndarray]  # camera -> (H, W, 3) uint8, after the JPEG round trip
+    block: BlockSpec  # privileged: only the scripted demonstrator may look
+
+
+class Controller(Protocol):
+    name: str
+    needs_images: bool
+
+    def reset(self, block: BlockSpec) -> None: ...
+
+    def act(self, obs: Observation) -> np.ndarray: ...
+
+
+@dataclass
+class EpisodeRollout:
+    seed: int
+    controller: str
+    result: TaskResult
+    forces_n: np.ndarray  # (steps, 5) fingertip forces [N] at every step
+    q: np.ndarray  # (steps, 13) measured joints [rad]
+    actions: np.ndarray  # (steps, 13) set-points [rad]
+    path: Path | None  # the recording, if one was written
+    wall_s: float
+    act_s: np.ndarray  # (steps,) seconds the controller took per step
+
+
+def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def _unjpeg(data: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+def recorder_metadata(config: RolloutConfig, extra: Callable[[], dict[str, dict[str, str]]] | None = None
+                      ) -> Callable[[], dict[str, dict[str, str]]]:
+    """The static metadata of a simulated episode's file: the robot, the task and rollout configuration."""
+    from teleserver.haptics.calibration import load_profile
+
+    profile = load_profile(SimDriverConfig().calibration)
+
+    def meta() -> dict[str, dict[str, str]]:
+        out = {
+            "robot": {"name": "xarm7", "description": ROBOT.name, "driver": "sim-lockstep",
+                      "joint_names": ",".join(JOINT_NAMES), "urdf_sha256": urdf_digest(to_urdf(ROBOT)),
+                      "calibration_profile": profile.name, "calibration_json": profile.to_json()},
+            "rollout": config_metadata(config),
+        }
+        return out | (extra() if extra else {})
+
+    return meta
+
+
+class EpisodeRecorder:
+    """Writes rollouts as recordings (one MCAP file each) through the server's own Recorder."""
+
+    def __init__(self, directory: Path, config: RolloutConfig, operator_id: str,
+                 extra_metadata: Callable[[], dict[str, dict[str, str]]] | None = None) -> None:
+        self.operator_id = operator_id
+        self._seed: int | None = None
+        self._block: BlockSpec | None = None
+
+        def episode_meta() -> dict[str, dict[str, str]]:
+            b = self._block
+            sim = {"seed": str(self._seed), "block": "" if b is None else
+                   f"x={b.x:.6f} y={b.y:.6f} yaw={b.yaw:.6f} half_size={b.half_size:.6f}"}
+            return {"sim": sim} | (extra_metadata() if extra_metadata else {})
+
+        # Large queue: the lockstep loop produces faster than real time, and nothing may be dropped.
+        self.recorder = Recorder(RecorderConfig(directory=Path(directory), queue_size=65536),
+                                 recorder_metadata(config, episode_meta), to_urdf(ROBOT))
+        self.seq = {k: Sequencer() for k in ("state", "setpoint", "camera", "haptics")}
+
+    def start(self, seed: int, block: BlockSpec) -> None:
+        self._seed, self._block = seed, block
+        out = self.recorder.start(task="pick_place", operator_id=self.operator_id, notes=f"seed={seed}")
+        if not out.ok:
+            raise RuntimeError(f"cannot record: {out.reason}")
+
+    def stop(self, success: bool, notes: str) -> Path:
+        out = self.recorder.stop(label="success" if success else "failure", notes=notes)
+        if not out.ok:
+            raise RuntimeError(f"recording failed: {out.reason}")
+        if out.counters.get("dropped", 0):
+            raise RuntimeError(f"recording dropped {out.counters['dropped']} messages")
+        return Path(out.path)
+
+    def close(self) -> None:
+        self.recorder.close()
+
+
+def run_episode(seed: int, controller: Controller, config: RolloutConfig = RolloutConfig(),
+                recorder: EpisodeRecorder | None = None) -> EpisodeRollout:
+    """One episode from `seed` (block pose and size) with `controller` in the loop."""
+    record = recorder is not None
+    render = record or controller.needs_images
+    cams = config.cameras if render else ()
+    task = config.task
+    drv = SimDriver(SimDriverConfig(mode="lockstep", seed=seed, scene=config.scene(), cameras=cams))
+    forces = np.zeros((task.steps, len(FINGERS)))
+    qs = np.zeros((task.steps, len(JOINT_NAMES)))
+    actions = np.zeros_like(qs)
+    act_s = np.zeros(task.steps)
+    path = None
+    t_wall = time.perf_counter()
+    with drv:
+        sim = drv.sim
+        monitor = TaskMonitor(sim, task)
+        controller.reset(sim.block)
+        if record:
+            recorder.start(seed, sim.block)
+            base_ns = time.time_ns()
+        step_ns = int(round(1e9 / task.fps))
+        sim_steps = int(round(task.dt / sim.timestep))
+        for k in range(task.steps):
+            state = drv.read_state()
+            frames = drv.read_cameras() if cams else {}
+            jpegs = {c: _jpeg(f.rgb, config.jpeg_quality) for c, f in frames.items()}
+            images = {c: _unjpeg(j) for c, j in jpegs.items()} if controller.needs_images else {}
+            obs = Observation(k, k * task.dt, state.q, state.fingertip_forces, images, sim.block)
+            t0 = time.perf_counter()
+            a = np.asarray(controller.act(obs), dtype=float)
+            act_s[k] = time.perf_counter() - t0
+            applied = drv.send_target(a)
+            forces[k], qs[k], actions[k] = state.fingertip_forces, state.q, applied.q
+            if record:
+                t_ns = base_ns + k * step_ns
+                _record_step(recorder, t_ns, state, applied.q, jpegs, frames, controller.name, k)
+            drv.step(steps=sim_steps)
+            monitor.update()
+        result = monitor.result()
+    if record:
+        path = recorder.stop(result.success, f"seed={seed}; {result.reason}")
+    return EpisodeRollout(seed, controller.name, result, forces, qs, actions, path, time.perf_counter() - t_wall,
+                          act_s)
+
+
+def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpegs: dict[str, bytes],
+                 frames: dict, source: str, tick: int) -> None:
+    r, seq = rec.recorder, rec.seq
+    msg = RobotStateMsg(q=state.q, dq=state.dq, motor_values=state.motor_values,
+                        fingertip_forces=state.fingertip_forces, contact_forces=state.contact_forces,
+                        state_t_ns=t_ns, t_ns=t_ns, seq=seq["state"].next(),
+                        objects={n: np.concatenate([p.position, p.quaternion]) for n, p in state.objects.items()})
+    r.record(T.ROBOT_STATE, msg, t_ns)
+    r.record(T.HAPTICS, HapticCommand(forces=state.fingertip_forces, duty=force_to_duty(state.fingertip_forces),
+                                      state_t_ns=t_ns, t_ns=t_ns, seq=seq["haptics"].next()), t_ns)
+    flange = link_poses(ROBOT, full_joint_positions(q_cmd))[FLANGE]
+    r.record(T.SETPOINT, TwinSetpoint(q=q_cmd, source="policy" if source != "scripted" else "operator", tick=tick,
+                                      flange_position=flange[:3, 3], flange_quaternion=matrix_to_quat(flange[:3, :3]),
+                                      t_ns=t_ns, seq=seq["setpoint"].next()), t_ns)
+    for c, data in jpegs.items():
+        h, w = frames[c].rgb.shape[:2]
+        r.record(T.camera_topic(c), CameraFrameMsg(camera=c, width=w, height=h, jpeg=data, capture_t_ns=t_ns,
+                                                   t_ns=t_ns, seq=seq["camera"].next()), t_ns)
+
+
+class ScriptedController:
+    """The scripted demonstrator as a rollout controller."""
+
+    name = "scripted"
+    needs_images = False
+
+    def __init__(self, config=None, task: TaskConfig = TaskConfig(), scene: SceneConfig = SceneConfig()) -> None:
+        from policy.scripted import ScriptedConfig, ScriptedPickPlace
+
+        self.demo = ScriptedPickPlace(config or ScriptedConfig(), task, scene)
+
+    def reset(self, block: BlockSpec) -> None:
+        self.demo.reset(block)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self.demo.act(obs.step, obs.q, obs.forces_n)
+
+
+__all__ = ["Controller", "EpisodeRecorder", "EpisodeRollout", "Observation", "RolloutConfig", "ScriptedController",
+           "run_episode"]

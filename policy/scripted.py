@@ -1,0 +1,151 @@
+"""The scripted demonstrator of the pick-and-place task: waypoints in Cartesian space, IK to joints, a grasp that
+closes each finger until a gentle contact force, as an operator feeling the block through the glove would.
+
+Hand frame (= the flange `link_eef`): fingers extend along +z, the palm faces +y, the thumb and the index side at
+-x. The grasp is a side pinch: the hand comes level with the block, palm facing it, the thumb and the
+index / middle fingers closing on two opposite faces along the hand's z axis. The hand's x axis points up (so the
+ring and pinky pass above a small block instead of striking the table); its yaw follows the block's (a cube repeats
+every quarter turn), choosing the quarter that keeps the arm's wrist comfortable.
+
+The demonstrator uses privileged state (the block's pose from the simulator), like the paper's scripted data. It
+drives the same twin IK (placo) as teleoperation, at the task's control rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from policy.task import TaskConfig, block_yaw_mod_quarter
+from teleserver.robot import inspire_hand
+from teleserver.robot.robot import HOME, N_JOINTS
+from teleserver.sim.scene import BlockSpec, SceneConfig
+from teleserver.twin.ik import TwinConfig, TwinIK
+
+_N_ARM = 7
+# Hand DoF order: thumb yaw, thumb pitch, index, middle, ring, pinky (ACTUATED).
+_OPEN = np.array([inspire_hand.THUMB_YAW_RANGE[1], 0.0, 0.0, 0.0, 0.0, 0.0])  # thumb opposed, fingers open
+_CLOSED = np.array([inspire_hand.THUMB_YAW_RANGE[1], inspire_hand.THUMB_PITCH_RANGE[1],
+                    *([inspire_hand.FINGER_PROXIMAL_RANGE[1]] * 4)])
+# Which fingertip force (FINGERS order) stops each hand DoF closing; ring and pinky follow the middle finger.
+_FORCE_OF_DOF = (None, 0, 1, 2, 2, 2)
+
+# (phase, duration [s]); 8.0 s in all = the paper's 400 steps at 50 FPS.
+PHASES = (("approach", 2.0), ("reach", 1.0), ("close", 1.0), ("lift", 0.8), ("carry", 1.5), ("lower", 0.5),
+          ("release", 0.5), ("retreat", 0.7))
+
+
+@dataclass(frozen=True)
+class ScriptedConfig:
+    grasp_force_n: float = 1.0  # each closing finger stops at this fingertip force [N] (gentle: the block is 50 g)
+    close_speed: float = 0.6  # fraction of the hand's rated speed while closing (a careful operator)
+    # The block centre in the hand frame at the grasp [m]: between the thumb and the index / middle fingertips.
+    grasp_point: tuple[float, float, float] = (-0.025, 0.075, 0.13)
+    standoff_m: float = 0.07  # the reach starts this far back from the block, palm facing it
+    approach_height_m: float = 0.03  # ... and this much higher
+    lift_m: float = 0.12  # lift the block this high above the table
+    basket_height_m: float = 0.15  # carry the block over the basket at this height [m, world z]
+    lower_m: float = 0.05  # then lower it this much before opening
+    # Yaw of the hand's finger axis [rad]: the quarter turn closest to it is chosen (70 deg: hand yaws in 25..115 deg,
+    # where the arm reaches the grasp without a wrist limit; fingers pointing straight ahead fail the IK).
+    preferred_yaw: float = math.radians(70.0)
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.grasp_force_n <= 10:
+            raise ValueError(f"grasp_force_n must be in [0.05, 10] N, got {self.grasp_force_n}")
+        if not 0 < self.close_speed <= 1:
+            raise ValueError(f"close_speed must be in (0, 1], got {self.close_speed}")
+
+
+def min_jerk(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return u**3 * (10 - 15 * u + 6 * u * u)
+
+
+def hand_rotation(yaw: float) -> np.ndarray:
+    """Flange rotation (world) of the side grasp: x up, z (fingers) horizontal at `yaw`, y (palm) = z x x."""
+    z = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    x = np.array([0.0, 0.0, 1.0])
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+class ScriptedPickPlace:
+    """One episode's demonstrator: `reset(block)`, then `act(t_step, q_measured, forces)` every control step."""
+
+    def __init__(self, config: ScriptedConfig = ScriptedConfig(), task: TaskConfig = TaskConfig(),
+                 scene: SceneConfig = SceneConfig()) -> None:
+        self.config, self.task, self.scene = config, task, scene
+        self._ik = TwinIK(TwinConfig(rate_hz=task.fps))
+        rated = np.abs(_CLOSED - _OPEN) / inspire_hand.STROKE_TIME  # rad/s
+        self._close_step = config.close_speed * rated * task.dt
+        self._bounds = np.cumsum([0.0] + [d for _, d in PHASES])
+        scale = task.duration_s / self._bounds[-1]
+        self._bounds *= scale  # the phases fill the episode, whatever its length
+        self.phase = "approach"
+
+    def reset(self, block: BlockSpec, q0: np.ndarray = HOME) -> None:
+        c = self.config
+        self._ik.reset(q0)
+        quarter = block_yaw_mod_quarter(block.yaw)
+        yaw = min((quarter + k * math.pi / 2 for k in range(-2, 3)), key=lambda y: abs(y - c.preferred_yaw))
+        R = hand_rotation(yaw)
+        self._R = R
+        self._G = np.array(c.grasp_point)
+        grasp = np.array([block.x, block.y, block.half_size])
+        pre = grasp - R[:, 1] * c.standoff_m + [0, 0, c.approach_height_m]
+        lifted = grasp + [0, 0, c.lift_m]
+        bx, by = self.scene.basket_center
+        over = np.array([bx, by, c.basket_height_m])
+        down = over - [0, 0, c.lower_m]
+        away = over + [0, 0, 0.08] - R[:, 1] * 0.05
+        T0 = self._ik.flange_pose()
+        start = T0[:3, 3] + T0[:3, :3] @ self._G  # where the grasp point is at the start
+        # The block-centre path, one point per phase boundary.
+        self._path = [start, pre, grasp, grasp, lifted, over, down, down, away]
+        self._slerp = Slerp([0.0, 1.0], Rotation.from_matrix([T0[:3, :3], R]))
+        self._hand = q0[_N_ARM:].copy()
+        self._closing = np.zeros(6, dtype=bool)
+        self.phase = "approach"
+
+    def _phase_at(self, t: float) -> tuple[int, float]:
+        i = int(np.searchsorted(self._bounds, t, side="right") - 1)
+        i = min(max(i, 0), len(PHASES) - 1)
+        u = (t - self._bounds[i]) / (self._bounds[i + 1] - self._bounds[i])
+        return i, min(max(u, 0.0), 1.0)
+
+    def target_pose(self, t: float) -> np.ndarray:
+        """The flange target (4x4, world = robot base) at episode time t [s]."""
+        i, u = self._phase_at(t)
+        a = min_jerk(u)
+        p = self._path[i] + a * (self._path[i + 1] - self._path[i])
+        R = self._slerp(min_jerk(min(t / self._bounds[1], 1.0))).as_matrix() if i == 0 else self._R
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = p - R @ self._G
+        return T
+
+    def act(self, step: int, q: np.ndarray, forces_n: np.ndarray) -> np.ndarray:
+        """The 13-joint set-point [rad] for control step `step`, from the measured joints and fingertip forces."""
+        t = (step + 1) * self.task.dt  # the set-point is where the robot should be at the next step
+        i, _ = self._phase_at(t)
+        self.phase = PHASES[i][0]
+        if self.phase in ("approach", "reach"):
+            self._hand = _OPEN.copy()
+        elif self.phase in ("close", "lift", "carry", "lower"):
+            self._hand[0] = _OPEN[0]
+            for dof in range(1, 6):
+                f = forces_n[_FORCE_OF_DOF[dof]]
+                # Close until the target force; squeeze a little more if the contact slackens (the block slips).
+                if f < (self.config.grasp_force_n if self.phase == "close" else 0.5 * self.config.grasp_force_n):
+                    self._hand[dof] = min(self._hand[dof] + self._close_step[dof], _CLOSED[dof])
+        else:  # release, retreat
+            self._hand = _OPEN.copy()
+        return self._ik.step(self.target_pose(t), self._hand)
+
+
+assert N_JOINTS == _N_ARM + 6
+
+__all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk"]
