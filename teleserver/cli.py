@@ -44,6 +44,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from teleserver.drivers.inspire import InspireConfig
     from teleserver.drivers.xarm import XArmConfig
 
+    from teleserver.viewer.config import is_loopback_host
+
+    if not args.no_viewer and not args.viewer_expose and not is_loopback_host(args.viewer_host):
+        print(f"teleserver serve: --viewer-host {args.viewer_host} is not loopback: anyone who reaches the page can "
+              "press its controls; add --viewer-expose to accept that (docs/viewer.md)", file=sys.stderr)
+        return 2
     if args.backend.startswith("xarm") and not args.arm_ip:
         print("teleserver serve: --backend with a real xArm needs --arm-ip ADDRESS", file=sys.stderr)
         return 2
@@ -78,7 +84,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if runner.done():  # it failed before serving (a driver that cannot connect, a port in use, ...)
             started.cancel()
             raise SystemExit(f"teleserver serve: could not start: {runner.exception()!r}")
-        endpoints = ", ".join(config.transport.listen or config.transport.connect)
+        endpoints = ", ".join(config.transport.listen or config.transport.connect) or str(config.transport.config_file)
         backend = f"simulation, seed {args.seed}" if args.backend == "sim" else args.backend
         print(f"teleserver: serving robot {config.robot!r} ({backend}) on {endpoints}; Ctrl-C stops", flush=True)
         viewer = _start_viewer(args, config)  # after the server is up: the viewer connects at once
@@ -116,8 +122,10 @@ def _start_viewer(args: argparse.Namespace, config):
         return None
     from teleserver.viewer.main import ViewerProcess
 
+    extra = ["--zenoh-config", str(args.viewer_zenoh_config)] if args.viewer_zenoh_config else None
     viewer = ViewerProcess.for_server(robot=config.robot, transport=config.transport, host=args.viewer_host,
-                                      port=args.viewer_port, cameras=config.publish_cameras).start()
+                                      port=args.viewer_port, cameras=config.publish_cameras, extra=extra,
+                                      expose=args.viewer_expose).start()
     print(f"teleserver: viewer on http://{args.viewer_host}:{args.viewer_port}", flush=True)
     return viewer
 
@@ -224,6 +232,18 @@ def _cmd_fault_proxy(args: argparse.Namespace) -> int:
     return proxy_main(args.rest)
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    from teleserver.security.router import main as router_main
+
+    return router_main(args.config, args.listen, not args.no_denial_report, args.status_every, args.duration)
+
+
+def _cmd_certs(args: argparse.Namespace) -> int:
+    from teleserver.security.cli import certs_main
+
+    return certs_main(args)
+
+
 def _cmd_urdf(args: argparse.Namespace) -> int:
     from teleserver.robot.robot import ROBOT
     from teleserver.robot.urdf import packaged_urdf_path, to_urdf
@@ -302,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     from teleserver.viewer.main import add_viewer_args  # argparse only, no viser import
 
     add_viewer_args(serve, "serve")
+    serve.add_argument("--viewer-zenoh-config", type=Path, default=None, metavar="FILE",
+                       help="the viewer's own Zenoh configuration (its identity in a secured deployment; default: "
+                            "the server's transport)")
     add_transport_args(serve)
     serve.set_defaults(func=_cmd_serve)
 
@@ -370,6 +393,22 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("kind", choices=("udp", "tcp"))
     fp.add_argument("rest", nargs=argparse.REMAINDER, help="the proxy's own options (see --help after the kind)")
     fp.set_defaults(func=_cmd_fault_proxy)
+
+    rt = sub.add_parser("router", help="a Zenoh router in this process (where zenohd is not installed), with "
+                                       "TLS, authentication and access control from a config file")
+    rt.add_argument("--config", type=Path, default=None, metavar="FILE",
+                    help="Zenoh configuration (JSON5), e.g. deploy/router/router.json5 from `teleserver certs init`")
+    rt.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="listen here instead (repeatable; default without --config: tcp/127.0.0.1:7447)")
+    rt.add_argument("--no-denial-report", action="store_true",
+                    help="do not read Zenoh's access-control log to report refused traffic")
+    rt.add_argument("--status-every", type=float, default=10.0, help="print denial counts this often [s]")
+    rt.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    rt.set_defaults(func=_cmd_router)
+
+    from teleserver.security.cli import add_certs_parser  # argparse only
+
+    add_certs_parser(sub).set_defaults(func=_cmd_certs)
 
     urdf = sub.add_parser("urdf", help="print (or write) the robot's URDF")
     urdf.add_argument("-o", "--output", help="write to this file instead of stdout")

@@ -321,7 +321,9 @@ def test_config_is_validated_and_loopback_by_default():
     cfg = ViewerConfig()
     assert cfg.host == "127.0.0.1" and cfg.port == 8080 and cfg.is_loopback
     assert re.fullmatch(r"viewer-\d+", cfg.client_id)
-    assert not ViewerConfig(host="0.0.0.0").is_loopback
+    assert not ViewerConfig(host="0.0.0.0", expose=True).is_loopback
+    with pytest.raises(ValueError, match="--viewer-expose"):  # exposing it must be asked for
+        ViewerConfig(host="0.0.0.0")
     for bad in ({"update_hz": 0.5}, {"update_hz": 120}, {"ghost_alpha": 0.0}, {"ghost_color": (2.0, 0, 0)},
                 {"port": 70000}, {"client_id": "no spaces"}, {"host": ""}, {"robot": "a/b"}):
         with pytest.raises(ValueError):

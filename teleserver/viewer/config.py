@@ -31,7 +31,8 @@ class ViewerConfig:
     """What the browser viewer shows and where it listens.
 
     host / port: the HTTP + websocket address of the page. Loopback by default: anyone who can reach the page can
-    press its controls (HOLD, source, recording), so exposing it (e.g. host "0.0.0.0") must be asked for. Port 0
+    press its controls (HOLD, source, recording), so a host that is not loopback (e.g. "0.0.0.0") needs
+    `expose=True` (the `--viewer-expose` flag), said out loud. Port 0
     picks a free port (tests); a port in use is skipped upwards by viser (the URL printed / `Viewer.url` says which).
     update_hz: at most this many scene / GUI updates per second are pushed to browsers (newest values, batched).
     ghost_color (r, g, b in [0, 1]) and ghost_alpha (opacity in (0, 1]): the set-point twin's look.
@@ -53,12 +54,17 @@ class ViewerConfig:
     force_full_scale_n: float = 10.0  # N at which a force bar is full
     tracking_window_s: float = 1.0  # s of set-point history searched for the set-point -> feedback lag
     transport: TransportConfig = field(default_factory=client_default)
+    expose: bool = False  # allow a host that is not loopback (the page has no login: docs/viewer.md)
 
     def __post_init__(self) -> None:
         validate_name(self.robot, "robot name")
         validate_name(self.client_id, "client id")
         if not self.host:
             raise ValueError("host must not be empty (use 127.0.0.1 for this machine only)")
+        if not self.expose and not is_loopback_host(self.host):
+            raise ValueError(f"viewer host {self.host!r} is not loopback: anyone who reaches the page can press "
+                             "HOLD, switch the source and start recordings; pass --viewer-expose to accept that "
+                             "(or use an SSH tunnel, docs/viewer.md)")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be in [0, 65535] (0: any free port), got {self.port}")
         if not 1.0 <= self.update_hz <= 60.0:

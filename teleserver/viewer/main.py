@@ -34,9 +34,11 @@ def add_viewer_args(parser: argparse.ArgumentParser, mode: Literal["view", "serv
         g.add_argument("--viewer", action="store_true",
                        help="show the recording in the browser viewer (play / pause / seek) instead of publishing it")
     g.add_argument("--viewer-host", default="127.0.0.1",
-                   help="address the viewer page listens on (default 127.0.0.1: this machine only). 0.0.0.0 "
-                        "exposes it to the network: anyone who reaches it can press HOLD, switch sources and "
-                        "start recordings")
+                   help="address the viewer page listens on (default 127.0.0.1: this machine only). Another "
+                        "address (0.0.0.0) also needs --viewer-expose")
+    g.add_argument("--viewer-expose", action="store_true",
+                   help="allow a --viewer-host that is not loopback: the page has no login, so anyone who reaches "
+                        "it can press HOLD, switch sources and start recordings")
     g.add_argument("--viewer-port", type=int, default=DEFAULT_HTTP_PORT,
                    help=f"HTTP port of the viewer page (default {DEFAULT_HTTP_PORT}; a port in use is skipped)")
     if mode != "view":
@@ -60,7 +62,8 @@ def add_viewer_args(parser: argparse.ArgumentParser, mode: Literal["view", "serv
 
 def config_from_args(args: argparse.Namespace, transport: TransportConfig | None = None) -> ViewerConfig:
     cfg = ViewerConfig(robot=getattr(args, "robot", "xarm7"), host=args.viewer_host, port=args.viewer_port,
-                       update_hz=getattr(args, "update_hz", 30.0), cameras=not getattr(args, "no_cameras", False))
+                       update_hz=getattr(args, "update_hz", 30.0), cameras=not getattr(args, "no_cameras", False),
+                       expose=getattr(args, "viewer_expose", False))
     if getattr(args, "client_id", None):
         cfg = replace(cfg, client_id=args.client_id)
     if transport is not None:
@@ -113,8 +116,12 @@ def view_main(args: argparse.Namespace, transport: TransportConfig | None = None
     """`teleserver view`: live (a Zenoh client of the server, `transport`) or, with --recording, playback."""
     if args.nice:
         os.nice(args.nice)
+    try:
+        config = config_from_args(args, transport)
+    except ValueError as e:  # e.g. a host that is not loopback without --viewer-expose
+        print(f"teleserver view: {e}", file=sys.stderr)
+        return 2
     stop = _stop_on_signals()
-    config = config_from_args(args, transport)
     source: ViewerSource
     if args.recording is not None:
         from teleserver.viewer.playback import RecordingSource
@@ -140,9 +147,13 @@ def replay_viewer_main(args: argparse.Namespace) -> int:
     command's file, speed, loop, start and no_cameras options and --viewer-host / --viewer-port."""
     from teleserver.viewer.playback import RecordingSource
 
+    try:
+        config = ViewerConfig(robot="replay", host=args.viewer_host, port=args.viewer_port,
+                              cameras=not getattr(args, "no_cameras", False), expose=args.viewer_expose)
+    except ValueError as e:
+        print(f"teleserver replay: {e}", file=sys.stderr)
+        return 2
     stop = _stop_on_signals()
-    config = ViewerConfig(robot="replay", host=args.viewer_host, port=args.viewer_port,
-                          cameras=not getattr(args, "no_cameras", False))
     source = RecordingSource(args.file, speed=args.speed, loop=args.loop, start_s=args.start, autoplay=True,
                              cameras=config.cameras)
     print(f"replay: {args.file} ({source.duration_s:.1f} s) in the viewer; Ctrl-C stops", flush=True)
@@ -197,9 +208,10 @@ class ViewerProcess:
     @classmethod
     def for_server(cls, *, robot: str, transport: TransportConfig, host: str = "127.0.0.1",
                    port: int = DEFAULT_HTTP_PORT, cameras: bool = True, nice: int = 10,
-                   extra: list[str] | None = None) -> "ViewerProcess":
+                   extra: list[str] | None = None, expose: bool = False) -> "ViewerProcess":
         args = ["--robot", robot, "--viewer-host", host, "--viewer-port", str(port), "--nice", str(nice),
-                *viewer_transport_args(transport), *([] if cameras else ["--no-cameras"]), *(extra or [])]
+                *viewer_transport_args(transport), *([] if cameras else ["--no-cameras"]),
+                *(["--viewer-expose"] if expose else []), *(extra or [])]
         return cls(args)
 
     @property

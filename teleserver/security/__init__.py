@@ -1,0 +1,15 @@
+"""Secure multi-machine deployment: a certificate authority, identities and roles, Zenoh access-control rules,
+router and node configurations, the `teleserver router` command and its denial report (docs/deployment.md)."""
+
+from teleserver.security.acl import access_control
+from teleserver.security.ca import CertificateAuthority, CertSpec, IssuedCert, common_name
+from teleserver.security.denials import Denial, DenialLog
+from teleserver.security.deployment import Deployment, DeploymentSpec, add_identity, create, load_spec
+from teleserver.security.roles import ROLES, Identity, Role, Rule, read_rules, role_rules
+from teleserver.security.zconfig import TlsFiles, node_config, router_config, write_config
+
+__all__ = [
+    "ROLES", "CertSpec", "CertificateAuthority", "Denial", "DenialLog", "Deployment", "DeploymentSpec", "Identity",
+    "IssuedCert", "Role", "Rule", "TlsFiles", "access_control", "add_identity", "common_name", "create",
+    "load_spec", "node_config", "read_rules", "role_rules", "router_config", "write_config",
+]

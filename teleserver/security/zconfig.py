@@ -1,0 +1,103 @@
+"""Zenoh configuration files (JSON5) for the router and for each node of a deployment.
+
+Every node is a Zenoh *client* of the router: clients only talk to the router, never to each other, so every
+message passes the router's access control. Multicast scouting is off everywhere. Key names follow Zenoh 1.x
+(`transport/link/tls/*`, `transport/auth/usrpwd/*`, `access_control`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM paths as the node that reads the config sees them. mtls: present `certificate` / `private_key` and
+    require the peer's (the router asks every client for a certificate signed by `root_ca`)."""
+
+    root_ca: str
+    certificate: str | None = None
+    private_key: str | None = None
+    mtls: bool = True
+
+    def __post_init__(self) -> None:
+        if (self.certificate is None) != (self.private_key is None):
+            raise ValueError("certificate and private_key go together")
+        if self.mtls and self.certificate is None:
+            raise ValueError("mutual TLS needs this node's certificate and private key")
+
+
+def _check_endpoints(endpoints: tuple[str, ...], what: str) -> None:
+    if not endpoints:
+        raise ValueError(f"{what}: at least one endpoint is needed")
+    for e in endpoints:
+        if "/" not in e or ":" not in e:
+            raise ValueError(f"{what}: endpoint {e!r} must look like proto/host:port, e.g. tls/192.0.2.10:7447")
+
+
+def router_config(listen: tuple[str, ...], tls: TlsFiles | None, *, users_file: str | None = None,
+                  access_control: dict | None = None) -> dict:
+    """The router: listens on `listen` (TLS endpoints when `tls` is given: plain TCP is then refused), checks
+    usernames against `users_file` (`user:password` lines) and applies `access_control`."""
+    _check_endpoints(listen, "router listen")
+    if tls is not None and any(not e.startswith(("tls/", "quic/")) for e in listen):
+        raise ValueError(f"with TLS, the router listens on tls/ (or quic/) endpoints only, got {list(listen)}")
+    conf: dict = {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        # Nobody reads or writes the router's admin space (@/...) from the network (ACL denies it too).
+        "adminspace": {"enabled": False, "permissions": {"read": False, "write": False}},
+    }
+    if tls is not None:
+        conf["transport"] = {"link": {
+            "protocols": sorted({e.split("/", 1)[0] for e in listen}),
+            "tls": {"root_ca_certificate": tls.root_ca, "listen_certificate": tls.certificate,
+                    "listen_private_key": tls.private_key, "enable_mtls": tls.mtls,
+                    "close_link_on_expiration": True}}}
+    if users_file is not None:
+        conf.setdefault("transport", {})["auth"] = {"usrpwd": {"dictionary_file": users_file}}
+    if access_control is not None:
+        conf["access_control"] = access_control
+    return conf
+
+
+def node_config(connect: tuple[str, ...], tls: TlsFiles | None, *, user: str | None = None,
+                password: str | None = None, lease_ms: int = 2000) -> dict:
+    """A node (server, client shim, policy worker, viewer, recorder): a Zenoh client of the router at `connect`.
+    lease_ms: how fast the router declares this node gone when it freezes (the arbiter's liveliness)."""
+    _check_endpoints(connect, "connect")
+    if (user is None) != (password is None):
+        raise ValueError("user and password go together")
+    conf: dict = {
+        "mode": "client",
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": lease_ms}}},
+    }
+    if tls is not None:
+        link_tls: dict = {"root_ca_certificate": tls.root_ca, "enable_mtls": tls.mtls, "verify_name_on_connect": True}
+        if tls.certificate is not None:
+            link_tls.update(connect_certificate=tls.certificate, connect_private_key=tls.private_key)
+        conf["transport"]["link"]["tls"] = link_tls
+    if user is not None:
+        conf["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
+    return conf
+
+
+def write_config(conf: dict, path: Path, comment: str = "", secret: bool = False) -> Path:
+    """Write `conf` as JSON5 (JSON plus a comment header). secret: mode 0600 (it holds a password)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    head = "".join(f"// {line}\n" for line in comment.splitlines())
+    text = head + json.dumps(conf, indent=2) + "\n"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if secret else 0o644)
+    with os.fdopen(fd, "w") as f:
+        os.fchmod(f.fileno(), 0o600 if secret else 0o644)  # also when the file already existed
+        f.write(text)
+    return path
