@@ -8,8 +8,12 @@ Zenoh does not hand denials to the application; its access-control interceptor l
 - `Using cached result: ZID is unauthorized to KIND (FLOW) on KEY`: a real message, denied (ZID only).
 - `ZID on SUBJECT is unauthorized to KIND (FLOW) on KEY` outside such a burst: a real message (queries), denied.
 and, at INFO, a node that matches no subject at all (everything it sends is then denied, with no detail).
-`DenialLog.feed` counts real denials per (identity, message, flow, key) and returns a line worth printing the
-first time a combination is seen (later ones are only counted, so a 120 Hz stream does not flood the output).
+Refused connections come from other targets: the TLS link (WARN: no client certificate, a certificate of another
+CA, a plain-TCP client) and the session establishment (DEBUG: no or a wrong user/password); the TLS link's DEBUG
+line `Accepted TLS connection on ..: PEER. Common Name: CN.` says who tried.
+`DenialLog.feed` counts real denials per (identity, message, flow, key) and refusals per reason, and returns a
+line worth printing the first time a combination is seen (later ones are only counted, so a 120 Hz stream does
+not flood the output).
 """
 
 from __future__ import annotations
@@ -26,6 +30,10 @@ _DECISION = re.compile(r"(?P<cached>Using cached result: )?(?P<zid>[0-9a-f]+)(?:
                        r"(?P<verdict>unauthorized|authorized) to (?P<message>.+?) \((?P<flow>ingress|egress)\) "
                        r"on (?P<key>\S+)")
 _UNMATCHED = re.compile(r"(?P<zid>[0-9a-f]+) did not match any configured ACL subject")
+_ACCEPTED = re.compile(r"Accepted TLS connection on \S+: (?P<peer>\S+?)\.? Common Name: (?P<cn>[^.\s]*)")
+_TLS_REFUSAL = re.compile(r"zenoh_link_tls::unicast: (?P<why>peer sent no certificates|invalid peer certificate: "
+                          r"\w+|received fatal alert: \w+|received corrupt message[^.]*)")
+_USRPWD_REFUSAL = re.compile(r"UsrPwd extension - Recv \w+\. (?P<why>Expected extension|Invalid password|.+?)\.? at ")
 _FIELD = re.compile(r"(CertCommonName|Username)\(([^)]*)\)")
 # What the interceptor logs as a message kind -> the ACL's name for it.
 _KINDS = {"Put": "put", "Delete": "delete", "Query": "query", "Reply": "reply",
@@ -64,13 +72,15 @@ class DenialLog:
     def __init__(self) -> None:
         self.counts: Counter[Denial] = Counter()
         self.unmatched: list[str] = []
+        self.refused: Counter[str] = Counter()  # refused connections, per reason
+        self._peer: dict[str, str] = {}  # log thread -> the TLS peer it accepted last
         self.who: dict[str, str] = {}  # Zenoh id -> identity, learnt from evaluation lines
         self._burst: dict[str, tuple[str, str]] = {}  # log thread -> (flow, key) being evaluated
         self._lock = threading.Lock()
 
     def feed(self, line: str) -> str | None:
         """Parse one log line; a report line the first time a denial (or an unknown node) is seen, else None."""
-        if "access_control" not in line:
+        if not any(t in line for t in ("access_control", "zenoh_link_tls", "UsrPwd")):
             return None
         text = _ANSI.sub("", line)
         t = _THREAD.search(text)
@@ -92,10 +102,33 @@ class DenialLog:
                 self.counts[d] += 1
                 return d.describe() if self.counts[d] == 1 else None
             self._burst.pop(thread, None)
+            if (m := _ACCEPTED.search(text)) is not None:
+                self._peer[thread] = f"{m['peer']} (cert {m['cn']})"
+                return None
+            if (m := _USRPWD_REFUSAL.search(text)) is not None:
+                why = {"Expected extension": "no user/password", "Invalid password": "wrong user/password"}.get(
+                    m["why"], m["why"])
+                return self._refuse(why, self._peer.pop(thread, "a peer"))
+            if (m := _TLS_REFUSAL.search(text)) is not None:
+                why = m["why"]
+                if why.startswith("received corrupt message"):
+                    why = "not TLS (a plain-TCP client?)"
+                elif why.startswith("received fatal alert"):
+                    why = f"the peer rejected our certificate ({why}: it trusts another CA?)"
+                elif why.startswith("invalid peer certificate"):
+                    why = f"{why} (not signed by this deployment's CA)"
+                else:
+                    why = "no client certificate"
+                return self._refuse(why, "a TLS peer")
             if (m := _UNMATCHED.search(text)) is not None:
                 self.unmatched.append(m["zid"])
                 return f"DENIED everything from zid {m['zid']}: it matches no identity of the access-control rules"
         return None
+
+    def _refuse(self, why: str, who: str) -> str:
+        """Count a refused connection (the lock is held)."""
+        self.refused[why] += 1
+        return f"REFUSED a connection from {who}: {why}"
 
     @property
     def total(self) -> int:
@@ -108,4 +141,5 @@ class DenialLog:
             lines = [f"{n:8d} x {d.describe()}" for d, n in items]
             if self.unmatched:
                 lines.append(f"{len(self.unmatched):8d} x a node that matches no identity (all its traffic denied)")
+            lines += [f"{n:8d} x REFUSED a connection: {why}" for why, n in self.refused.most_common()]
         return lines

@@ -24,7 +24,10 @@ from teleserver.security.denials import DenialLog
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
-LOG_FILTER = f"warn,{ACL_TARGET}=trace"  # TRACE: the interceptor's per-message decisions (denials included)
+# TRACE: the interceptor's per-message decisions (denials included); DEBUG: who connects (TLS common name) and why
+# a session was refused (user/password). Both are a few lines per connection.
+LOG_FILTER = (f"warn,{ACL_TARGET}=trace,zenoh_link_tls::unicast=debug,"
+              "zenoh_transport::unicast::establishment::accept=debug")
 
 
 @dataclass(frozen=True)
@@ -99,7 +102,7 @@ class _LogTap:
             report = self.log.feed(line)
             if report is not None:
                 print(f"router: {report}", file=self.out, flush=True)
-            elif " WARN " in line or " ERROR " in line:
+            elif (" WARN " in line or " ERROR " in line) and "zenoh_link_tls" not in line:  # TLS ones: reported
                 self.out.write(line)
                 self.out.flush()
 
@@ -130,10 +133,13 @@ def run(cfg: RouterConfig, stop: threading.Event, duration_s: float | None = Non
                     break
                 if cfg.status_every_s > 0 and now >= next_status:
                     next_status = now + cfg.status_every_s
-                    if log.total != last_total:
-                        last_total = log.total
-                        print(f"router: {log.total} messages denied so far", file=out, flush=True)
-        print("router: stopped; denials:" if log.total or log.unmatched else "router: stopped; no denials",
+                    total = log.total + sum(log.refused.values())
+                    if total != last_total:
+                        last_total = total
+                        print(f"router: {log.total} messages denied, {sum(log.refused.values())} connections "
+                              "refused so far", file=out, flush=True)
+        busy = log.total or log.unmatched or log.refused
+        print("router: stopped; denials:" if busy else "router: stopped; no denials",
               file=out, flush=True)
         for line in log.summary():
             print(f"router: {line}", file=out, flush=True)
