@@ -111,6 +111,9 @@ class TeleClient:
                                        priority=zenoh.Priority.REAL_TIME, express=True)
         hb_pub = s.declare_publisher(k.heartbeat(cfg.client_id))
         subs = [s.declare_subscriber(k.haptics, self._on_haptics), s.declare_subscriber(k.status, self._on_status)]
+        attach = getattr(self.source, "attach", None)  # a source that shows feedback (WebXR: camera, haptics)
+        if callable(attach):
+            attach(s, k)
         hand_seq, hb_seq = Sequencer(), Sequencer()
         period, hb_period = 1.0 / cfg.rate_hz, 1.0 / cfg.heartbeat_hz
         t0 = time.perf_counter()
@@ -158,6 +161,9 @@ class TeleClient:
             finally:
                 for sub in subs:
                     sub.undeclare()
+                detach = getattr(self.source, "detach", None)
+                if callable(detach):
+                    detach()
                 hand_pub.undeclare()
                 hb_pub.undeclare()
                 token.undeclare()
@@ -180,7 +186,7 @@ class TeleClient:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleclient", description="operator-side shim: hand source -> Zenoh -> server")
-    p.add_argument("--source", choices=("scripted", "udp", "replay"), default="scripted")
+    p.add_argument("--source", choices=("scripted", "udp", "replay", "webxr"), default="scripted")
     p.add_argument("--file", default=None, help="replay source: the recording (.mcap) whose operator to replay")
     p.add_argument("--speed", type=float, default=1.0, help="replay source: speed factor")
     p.add_argument("--loop", action="store_true", help="replay source: start over at the end")
@@ -191,6 +197,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="scripted source: trajectory seed")
     p.add_argument("--amplitude", type=float, default=1.0, help="scripted source: motion scale")
     p.add_argument("--udp-bind", default="127.0.0.1:9870", help="udp source: HOST:PORT to receive JSON datagrams")
+    p.add_argument("--webxr-bind", default="127.0.0.1:8443",
+                   help="webxr source: HOST:PORT serving the headset page (0.0.0.0:8443 for a headset on Wi-Fi)")
+    p.add_argument("--webxr-host", action="append", default=[], metavar="NAME_OR_IP",
+                   help="webxr source: an address the headset uses, added to the certificate (repeatable)")
+    p.add_argument("--webxr-cert-dir", default=None, help="webxr source: certificate and token directory "
+                   "(default ~/.config/haptic-act/webxr)")
+    p.add_argument("--webxr-no-tls", action="store_true",
+                   help="webxr source: plain http (only for http://localhost, e.g. through adb reverse)")
+    p.add_argument("--webxr-camera", default="front", help="webxr source: the robot camera shown on the page")
+    p.add_argument("--webxr-smoothing-ms", type=float, default=30.0,
+                   help="webxr source: low-pass time constant [ms] (the lag it adds to a steady motion; 0: off)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--no-engage", action="store_true", help="do not ask for control")
     p.add_argument("--glove", default="nova", help="glove profile: dk1, nova or a profile JSON file")
@@ -200,6 +217,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     add_transport_args(p)
     return p
+
+
+def _webxr_source(args: argparse.Namespace) -> HandSource:
+    from clients.sources.webxr import WebXRSource, WebXRSourceConfig
+    from clients.webxr.server import WebXRServerConfig
+    from clients.webxr.smoothing import SmoothingConfig
+
+    host, _, port = args.webxr_bind.rpartition(":")
+    tau = args.webxr_smoothing_ms / 1e3
+    try:
+        cfg = WebXRSourceConfig(
+            server=WebXRServerConfig(host=host or "127.0.0.1", port=int(port), tls=not args.webxr_no_tls,
+                                     cert_dir=args.webxr_cert_dir, cert_names=tuple(args.webxr_host)),
+            smoothing=SmoothingConfig(position_tau_s=tau, rotation_tau_s=tau, fingers_tau_s=tau and max(tau, 0.05)),
+            camera=args.webxr_camera)
+        source = WebXRSource(cfg)
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"teleclient: --source webxr: {e}") from None
+    srv = source.server
+    local = host in ("127.0.0.1", "localhost", "::1")
+    hosts = list(args.webxr_host) or ([] if local else ["<this machine's address>"])
+    print(f"teleclient: WebXR page on {srv.url}", flush=True)
+    for h in hosts:
+        print(f"teleclient:   on the headset open {srv.url_for(h)}", flush=True)
+    if srv.cert is not None:
+        print(f"teleclient:   certificate {srv.cert.cert} (SHA-256 {srv.cert.fingerprint_sha256[:23]}...), "
+              f"covers {', '.join(srv.cert.names)}", flush=True)
+    return source
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit("teleclient: --source replay needs --file RECORDING.mcap")
         source = ReplaySource(args.file, ReplayConfig(speed=args.speed, loop=args.loop))
         print(f"teleclient: replaying {source.duration:.1f} s of operator input from {args.file}", flush=True)
+    elif args.source == "webxr":
+        source = _webxr_source(args)
     else:
         from clients.sources.udp import UdpSource
 

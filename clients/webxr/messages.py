@@ -84,7 +84,7 @@ def _poses(values: object, n: int, what: str) -> np.ndarray:
     if np.abs(a[:, :3]).max() > MAX_POSITION_M:
         raise PageMessageError("OutOfRange", f"{what}: a position is further than {MAX_POSITION_M} m")
     norms = np.linalg.norm(a[:, 3:], axis=1)
-    if not ((norms > 0.5) & (norms < 2.0)).all():
+    if not ((norms >= 0.5) & (norms <= 2.0)).all():  # as the wire protocol: [0.5, 2], then normalised
         raise PageMessageError("OutOfRange", f"{what}: a quaternion is far from unit norm")
     a[:, 3:] /= norms[:, None]
     return a

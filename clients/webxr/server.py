@@ -212,13 +212,17 @@ class WebXRServer:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         ssl_ctx = server_context(self.cert) if self.cert is not None else None
-        async with serve(self._connection, self.config.host, self.config.port, ssl=ssl_ctx,
-                         process_request=self._http, max_size=messages.MAX_MESSAGE_BYTES, ping_interval=5,
-                         ping_timeout=5, server_header=None) as server:
-            self.port = server.sockets[0].getsockname()[1]
-            self._ready.set()
-            await self._stop.wait()
-            server.close()
+        server = await serve(self._connection, self.config.host, self.config.port, ssl=ssl_ctx,
+                             process_request=self._http, max_size=messages.MAX_MESSAGE_BYTES, ping_interval=5,
+                             ping_timeout=5, server_header=None)
+        self.port = server.sockets[0].getsockname()[1]
+        self._ready.set()
+        await self._stop.wait()
+        server.close()
+        try:  # bounded: a browser holding an idle HTTP connection open must not delay shutdown
+            await asyncio.wait_for(server.wait_closed(), 1.0)
+        except asyncio.TimeoutError:  # (not the builtin TimeoutError before Python 3.11)
+            log.debug("webxr server: connections still open at shutdown; dropped")
 
     def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         """Static files for plain GETs; the WebSocket handshake (with the token) for /ws."""
