@@ -87,10 +87,11 @@ LEFT_AT = (-0.25, 1.0, -0.3)  # the left hand, out of the way, in the XR frame [
 
 
 def pinch_hold(t0: float, right: dict, hold_s: float = 1.0) -> list[dict]:
-    """Key frames: the left hand pinches from t0 for hold_s (toggles the clutch once), then opens; the right hand
-    stays at `right`."""
+    """Key frames: the left hand open for 0.2 s from t0, then pinching for hold_s (toggles the clutch once), then
+    open again; the right hand stays at `right`."""
     open_l = hand_input(synthetic.open_hand(), LEFT_AT, left=True)
     pinch_l = hand_input(synthetic.pinch(), LEFT_AT, left=True)
-    return [{"t": t0, "right": right, "left": open_l}, {"t": t0 + 0.01, "right": right, "left": pinch_l},
-            {"t": t0 + hold_s, "right": right, "left": pinch_l}, {"t": t0 + hold_s + 0.01, "right": right,
-                                                                  "left": open_l}]
+    t1 = t0 + 0.2
+    return [{"t": t0, "right": right, "left": open_l}, {"t": t1, "right": right, "left": open_l},
+            {"t": t1 + 0.01, "right": right, "left": pinch_l}, {"t": t1 + hold_s, "right": right, "left": pinch_l},
+            {"t": t1 + hold_s + 0.01, "right": right, "left": open_l}]

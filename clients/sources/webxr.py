@@ -79,7 +79,8 @@ class WebXRSource:
         self._received_at = 0.0  # time.monotonic() of the newest frame
         self._release_until = 0.0  # after a drop: disengaged samples until then
         self._connected = False
-        self.mode = "none"  # "hands" | "controller" | "none" (no right hand / controller tracked)
+        self.mode = "none"  # the right-hand input: "hands" | "controller" | "none" (never seen yet)
+        self.tracked = False  # the right hand / controller is tracked in the newest frame
         self._t_s = 0.0
         self._status: ServerStatus | None = None
         self._haptic_latency_ms = math.nan
@@ -117,20 +118,27 @@ class WebXRSource:
         t_ns = recv_ns if page_ns is None else min(page_ns, recv_ns)  # never in the future
         t_s = t_ns / 1e9
         right, left = frame.right, frame.left
-        mode = {"hand": "hands", "controller": "controller"}.get(right.kind, "none") if right else "none"
         with self._lock:
             self.stats.frames += 1
-            if mode != self.mode:  # a new input: engage deliberately again, do not blend across
-                self.gesture.reset()
-                self._smoother.reset()
-                self.mode = mode
             self._t_s = t_s
             if right is None:
-                # Tracking lost: hold the robot (disengaged), keep the toggle for when the hand comes back.
+                # Tracking lost: hold the robot (disengaged), keep the toggle for when the hand comes back (the
+                # server re-anchors then: no jump). The left pinch still counts (it arms the gesture).
+                self.tracked = False
+                if self.mode == "hands":
+                    left_pts = left.joints[:, :3] if left is not None and left.kind == "hand" else None
+                    self.gesture.update_pinch(t_s, handmath.pinch_distance(left_pts) if left_pts is not None
+                                              else None)
                 if self._latest is not None:
                     self._latest = replace(self._latest, engaged=False)
                     self._received_at = time.monotonic()
                 return
+            self.tracked = True
+            mode = "hands" if right.kind == "hand" else "controller"
+            if mode != self.mode:  # another kind of input: engage deliberately again, do not blend across
+                self.gesture.reset()
+                self._smoother.reset()
+                self.mode = mode
             if right.kind == "hand":
                 pts = right.joints[:, :3]  # type: ignore[index]
                 flex = handmath.flexion(pts, self.config.hand)
@@ -153,7 +161,8 @@ class WebXRSource:
             engaged = bool(self._latest is not None and self._latest.engaged)
             pinch = self.gesture.progress(self._t_s)
         lat = st.latencies_ms.get("operator_to_command_p50") if st is not None else None
-        return {"engaged": engaged, "mode": self.mode, "pinch": pinch,
+        mode = self.mode if self.tracked or self.mode == "none" else f"{self.mode} (not tracked)"
+        return {"engaged": engaged, "mode": mode, "pinch": pinch,
                 "control": f"{st.source}/{st.holder or '-'}" if st is not None else "no server status",
                 "reason": st.message[:200] if st is not None else "",
                 "haptic_latency_ms": None if math.isnan(self._haptic_latency_ms) else self._haptic_latency_ms,

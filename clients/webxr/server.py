@@ -179,9 +179,14 @@ class WebXRServer:
         return self
 
     def stop(self) -> None:
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(5)
+        """Idempotent (the client shim closes its source, and so may its owner)."""
+        if self._loop is not None and self._stop is not None and not self._loop.is_closed():
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:  # closed meanwhile
+                pass
+        if self._thread.is_alive():
+            self._thread.join(5)
 
     def push_camera(self, jpeg: bytes) -> None:
         """The newest camera frame (replaces any not sent yet)."""

@@ -133,7 +133,7 @@ export class SimXRSession extends EventTarget {
     super();
     this.rateHz = rateHz;
     this.renderState = { baseLayer: null };
-    this.headPosition = [0, 1.35, 0.25];
+    this.headPosition = [0, 1.25, 0.9]; // a step back: both panels and the hands in view
     this.sources = {};
     this.inputSources = [];
     this.keyFrames = [];
