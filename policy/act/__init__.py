@@ -1,0 +1,1 @@
+"""ACT and Haptic-ACT: configuration, model, training data, training, inference."""

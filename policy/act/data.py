@@ -1,0 +1,75 @@
+"""Training samples for ACT from recorded episodes: observation at step t, the next `chunk` set-points.
+
+An epoch draws one random step from every episode (as ACT's EpisodicDataset); the draw is seeded by (seed, epoch,
+index), so a run is repeatable and a resumed run continues the same sequence. Chunks that run past the episode's
+end are padded with its last set-point and marked in `is_pad`, so the loss ignores them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from policy.dataset import EpisodeData
+
+STD_FLOOR = 1e-2  # ACT clips the std: a constant signal (an unused finger) must not blow up
+
+
+def normalization_stats(episodes: list[EpisodeData]) -> dict[str, np.ndarray]:
+    """Mean / std of joint positions, fingertip forces and actions over every step of `episodes`."""
+    if not episodes:
+        raise ValueError("no episodes to compute normalisation statistics from")
+    out = {}
+    for key, attr in (("state", "q"), ("forces", "forces"), ("actions", "actions")):
+        x = np.concatenate([getattr(e, attr) for e in episodes]).astype(np.float64)
+        out[f"{key}_mean"] = x.mean(0).astype(np.float32)
+        out[f"{key}_std"] = np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
+    return out
+
+
+class ChunkDataset(Dataset):
+    def __init__(self, episodes: list[EpisodeData], cameras: tuple[str, ...], chunk: int, seed: int = 0,
+                 fixed_steps: int | None = None) -> None:
+        """`fixed_steps`: instead of one random step per episode, `fixed_steps` evenly spaced steps of each
+        (validation: the same samples every time)."""
+        if not episodes:
+            raise ValueError("ChunkDataset needs at least one episode")
+        for e in episodes:
+            missing = [c for c in cameras if c not in e.images]
+            if missing:
+                raise ValueError(f"episode {e.episode_id} has no images of cameras {missing}")
+        self.episodes, self.cameras, self.chunk, self.seed = episodes, cameras, chunk, seed
+        self.fixed_steps = fixed_steps
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.episodes) * (self.fixed_steps or 1)
+
+    def index(self, i: int) -> tuple[EpisodeData, int]:
+        if self.fixed_steps:
+            e = self.episodes[i // self.fixed_steps]
+            j = i % self.fixed_steps
+            return e, int(round(j * (len(e) - 1) / max(self.fixed_steps - 1, 1)))
+        e = self.episodes[i]
+        t = int(np.random.default_rng((self.seed, self.epoch, i)).integers(len(e)))
+        return e, t
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        e, t = self.index(i)
+        n = len(e)
+        idx = np.minimum(np.arange(t, t + self.chunk), n - 1)
+        images = np.stack([e.images[c][t] for c in self.cameras])  # (C, H, W, 3) uint8
+        return {
+            "state": torch.as_tensor(e.q[t], dtype=torch.float32),
+            "forces": torch.as_tensor(e.forces[t], dtype=torch.float32),
+            "images": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
+            "actions": torch.as_tensor(e.actions[idx], dtype=torch.float32),
+            "is_pad": torch.as_tensor(np.arange(t, t + self.chunk) >= n),
+        }
+
+
+__all__ = ["ChunkDataset", "STD_FLOOR", "normalization_stats"]

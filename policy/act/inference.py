@@ -1,0 +1,119 @@
+"""Running a trained policy step by step: observation in, one 13-joint set-point out.
+
+Two ways to turn chunks into set-points, as ACT:
+- chunk execution: query every `query_every` steps and play the chunk's next actions open loop;
+- temporal ensembling (`ensemble_m` set): query every step, and average every chunk's prediction for the current
+  step with weights exp(-m * i), i = 0 for the oldest prediction (ACT's m = 0.01).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policy.act.train import load_checkpoint
+from teleserver.sim.scene import BlockSpec
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    ensemble_m: float | None = None  # temporal ensembling weight; None: chunk execution
+    query_every: int | None = None  # chunk execution: steps between queries (None: the whole chunk)
+    device: str = "auto"
+    threads: int | None = None  # torch CPU threads (None: torch's default)
+
+    def __post_init__(self) -> None:
+        if self.ensemble_m is not None and self.ensemble_m < 0:
+            raise ValueError("ensemble_m must be >= 0")
+        if self.query_every is not None and self.query_every < 1:
+            raise ValueError("query_every must be >= 1")
+
+
+class PolicyRunner:
+    def __init__(self, checkpoint: str | Path, config: InferenceConfig = InferenceConfig()) -> None:
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.policy, self.cfg, ckpt = load_checkpoint(checkpoint, config.device)
+        self.device = next(self.policy.parameters()).device
+        self.config = config
+        self.checkpoint = Path(checkpoint)
+        self.epoch = ckpt.get("epoch")
+        m = self.cfg.model
+        self.chunk = m.chunk
+        self.query_every = min(config.query_every or m.chunk, m.chunk)
+        self.name = "haptic-act" if m.haptic else "act"
+        self.query_s: list[float] = []
+        self.reset()
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.cfg.model.cameras
+
+    def reset(self) -> None:
+        self._step = 0
+        self._plan: np.ndarray | None = None  # chunk execution: the current chunk and where we are in it
+        self._plan_i = 0
+        self._chunks: deque[tuple[int, np.ndarray]] = deque()  # ensembling: (step queried, chunk)
+
+    def _images(self, images: dict[str, np.ndarray]) -> torch.Tensor:
+        h, w = self.cfg.model.image_size
+        out = []
+        for c in self.cameras:
+            if c not in images:
+                raise ValueError(f"the policy needs camera {c!r}; got {sorted(images)}")
+            img = images[c]
+            if img.shape[:2] != (h, w):
+                from PIL import Image
+
+                img = np.asarray(Image.fromarray(img).resize((w, h), Image.BILINEAR))
+            out.append(torch.from_numpy(np.array(img, dtype=np.uint8)).permute(2, 0, 1))  # a writable copy
+        return torch.stack(out)[None].to(self.device).float().div_(255.0)
+
+    def query(self, q: np.ndarray, forces_n: np.ndarray, images: dict[str, np.ndarray]) -> np.ndarray:
+        """One forward pass: the (chunk, 13) set-points [rad] for this step and the next chunk - 1."""
+        t0 = time.perf_counter()
+        state = torch.as_tensor(np.asarray(q, dtype=np.float32))[None].to(self.device)
+        forces = torch.as_tensor(np.asarray(forces_n, dtype=np.float32))[None].to(self.device)
+        chunk = self.policy.predict(state, self._images(images), forces)[0].cpu().numpy().astype(np.float64)
+        self.query_s.append(time.perf_counter() - t0)
+        return chunk
+
+    def act(self, q: np.ndarray, forces_n: np.ndarray, images: dict[str, np.ndarray]) -> np.ndarray:
+        k = self._step
+        self._step += 1
+        if self.config.ensemble_m is not None:
+            self._chunks.append((k, self.query(q, forces_n, images)))
+            while self._chunks and self._chunks[0][0] <= k - self.chunk:
+                self._chunks.popleft()
+            preds = np.stack([c[k - s] for s, c in self._chunks])  # oldest first
+            w = np.exp(-self.config.ensemble_m * np.arange(len(preds)))
+            return (w[:, None] * preds).sum(0) / w.sum()
+        if self._plan is None or self._plan_i >= self.query_every:
+            self._plan, self._plan_i = self.query(q, forces_n, images), 0
+        a = self._plan[self._plan_i]
+        self._plan_i += 1
+        return a
+
+
+class PolicyController:
+    """A trained policy as a rollout controller (policy.rollout)."""
+
+    needs_images = True
+
+    def __init__(self, runner: PolicyRunner) -> None:
+        self.runner = runner
+        self.name = runner.name
+
+    def reset(self, block: BlockSpec) -> None:  # the policy does not see the block's pose
+        self.runner.reset()
+
+    def act(self, obs) -> np.ndarray:
+        return self.runner.act(obs.q, obs.forces_n, obs.images)
+
+
+__all__ = ["InferenceConfig", "PolicyController", "PolicyRunner"]

@@ -1,0 +1,198 @@
+"""`policy train`: ACT / Haptic-ACT on recorded episodes, with a validation split, checkpoints and resume.
+
+Checkpoints (`last.pt` every `checkpoint_every` epochs and at the end, `best.pt` at the lowest validation loss)
+hold the configuration, the weights with the normalisation statistics, the optimiser, the epoch, the loss history
+and the episodes used, so `--resume` continues exactly and `policy eval` needs nothing else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from policy.act.config import PolicyConfig
+from policy.act.data import ChunkDataset, normalization_stats
+from policy.act.model import ACTPolicy, count_parameters
+from policy.cli import command_line
+from policy.dataset import DatasetConfig, EpisodeData, load_episodes
+
+log = logging.getLogger(__name__)
+CHECKPOINT_FORMAT = "haptic-act-checkpoint/1"
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def load_training_episodes(sources, cfg: PolicyConfig) -> list[EpisodeData]:
+    m = cfg.model
+    return load_episodes(sources, DatasetConfig(rate_hz=cfg.rate_hz, cameras=m.cameras, image_size=m.image_size,
+                                                labels=("success",)))
+
+
+def split(episodes: list[EpisodeData], val_fraction: float, seed: int) -> tuple[list[EpisodeData], list[EpisodeData]]:
+    n = len(episodes)
+    n_val = 0 if n < 2 or val_fraction == 0 else max(1, int(round(n * val_fraction)))
+    order = np.random.default_rng(seed).permutation(n)
+    val = [episodes[i] for i in sorted(order[:n_val])]
+    train = [episodes[i] for i in sorted(order[n_val:])]
+    return train, val
+
+
+def save_checkpoint(path: Path, policy: ACTPolicy, cfg: PolicyConfig, **extra) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "state_dict": policy.state_dict(), **extra},
+               tmp)
+    tmp.replace(path)  # a crash mid-write never leaves a truncated checkpoint
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ACTPolicy, PolicyConfig, dict]:
+    """The policy (eval mode, on `device`), its configuration and the checkpoint's other entries."""
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} file (format {ckpt.get('format')!r})")
+    cfg = PolicyConfig.from_dict(ckpt["config"])
+    model_cfg = dataclasses.replace(cfg.model, pretrained=False)  # the weights come from the checkpoint
+    policy = ACTPolicy(model_cfg)
+    policy.load_state_dict(ckpt["state_dict"])
+    policy.to(pick_device(device) if isinstance(device, str) else device).eval()
+    return policy, cfg, ckpt
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    epochs: int
+    history: list[dict]
+    best_val: float
+    seconds: float
+    steps: int
+
+
+def _batches(loader: DataLoader, device: torch.device):
+    for b in loader:
+        yield {k: v.to(device, non_blocking=True) for k, v in b.items()}
+
+
+def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False, progress: bool = True,
+          episodes: list[EpisodeData] | None = None) -> TrainResult:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tc = cfg.train
+    device = pick_device(tc.device)
+    torch.manual_seed(tc.seed)
+    episodes = episodes if episodes is not None else load_training_episodes(sources, cfg)
+    if not episodes:
+        raise ValueError(f"no successful episodes in {sources}")
+    train_eps, val_eps = split(episodes, tc.val_fraction, tc.seed)
+    stats = normalization_stats(train_eps)
+    policy = ACTPolicy(cfg.model, stats).to(device)
+    backbone = [p for n, p in policy.named_parameters() if n.startswith("model.backbones")]
+    rest = [p for n, p in policy.named_parameters() if not n.startswith("model.backbones")]
+    opt = torch.optim.AdamW([{"params": rest, "lr": tc.lr}, {"params": backbone, "lr": tc.lr_backbone}],
+                            weight_decay=tc.weight_decay)
+    history: list[dict] = []
+    start_epoch, best_val, steps = 0, math.inf, 0
+    last = out / "last.pt"
+    if resume and last.exists():
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        if ckpt["config"]["model"] != cfg.to_dict()["model"]:
+            raise ValueError(f"{last}: the checkpoint's model configuration differs from the requested one")
+        policy.load_state_dict(ckpt["state_dict"])
+        opt.load_state_dict(ckpt["optimizer"])
+        start_epoch, history = ckpt["epoch"] + 1, ckpt["history"]
+        best_val, steps = ckpt.get("best_val", math.inf), ckpt.get("steps", 0)
+        torch.set_rng_state(ckpt["torch_rng"])
+        log.info("resumed from %s at epoch %d", last, start_epoch)
+    elif resume:
+        log.warning("--resume: no %s yet; starting from scratch", last)
+    ds = ChunkDataset(train_eps, cfg.model.cameras, cfg.model.chunk, tc.seed)
+    loader = DataLoader(ds, batch_size=tc.batch_size, shuffle=True, num_workers=tc.workers, drop_last=False,
+                        generator=torch.Generator().manual_seed(tc.seed))
+    val_loader = None
+    if val_eps:
+        val_ds = ChunkDataset(val_eps, cfg.model.cameras, cfg.model.chunk, tc.seed, fixed_steps=8)
+        val_loader = DataLoader(val_ds, batch_size=max(tc.batch_size, 16), shuffle=False)
+    meta = {"data": str(sources), "train_episodes": [e.episode_id for e in train_eps], "val_episodes": [e.episode_id for e in val_eps],
+            "stats": {k: v.tolist() for k, v in stats.items()}, "weights_source": policy.model.weights_source,
+            "parameters": count_parameters(policy), "device": str(device), "command": command_line()}
+    (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"meta": meta}, indent=2, default=str))
+    log.info("training %s: %d train / %d val episodes, %.1f M parameters, backbone %s, %s",
+             "Haptic-ACT" if cfg.model.haptic else "ACT", len(train_eps), len(val_eps),
+             meta["parameters"] / 1e6, policy.model.weights_source, device)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=tc.epochs, initial=start_epoch, desc="epochs", unit="ep", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    epoch = start_epoch - 1
+    for epoch in range(start_epoch, tc.epochs):
+        policy.train()
+        ds.set_epoch(epoch)
+        sums = {"loss": 0.0, "recon": 0.0, "kl": 0.0}
+        n = 0
+        for batch in _batches(loader, device):
+            terms = policy.loss(batch, tc.loss, tc.kl_weight)
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
+            opt.step()
+            steps += 1
+            for k in sums:
+                sums[k] += float(terms[k].detach()) * len(batch["state"])
+            n += len(batch["state"])
+        row = {"epoch": epoch, "steps": steps, **{k: v / n for k, v in sums.items()}}
+        if val_loader is not None:
+            row["val_recon"] = evaluate_loss(policy, val_loader, device, tc.loss)
+        history.append(row)
+        val = row.get("val_recon", row["recon"])
+        last_epoch = epoch == tc.epochs - 1
+        extra = {"epoch": epoch, "history": history, "steps": steps, "torch_rng": torch.get_rng_state(), **meta}
+        if val < best_val:
+            best_val = val
+            save_checkpoint(out / "best.pt", policy, cfg, best_val=best_val, **extra)
+        if (epoch + 1) % tc.checkpoint_every == 0 or last_epoch:
+            save_checkpoint(last, policy, cfg, optimizer=opt.state_dict(), best_val=best_val, **extra)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{row['loss']:.4f}", val=f"{val:.4f}")
+        elif (epoch + 1) % tc.checkpoint_every == 0 or last_epoch:
+            log.info("epoch %d/%d (%d steps, %.0f s): loss %.4f recon %.4f kl %.3f val %.4f", epoch + 1, tc.epochs,
+                     steps, time.perf_counter() - t0, row["loss"], row["recon"], row["kl"], val)
+    if bar is not None:
+        bar.close()
+    (out / "history.json").write_text(json.dumps(history, indent=1))
+    return TrainResult(out, epoch + 1, history, best_val, time.perf_counter() - t0, steps)
+
+
+@torch.no_grad()
+def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, kind: str) -> float:
+    """Mean reconstruction loss with the style latent at 0 (how the policy acts at inference)."""
+    policy.eval()
+    total, n = 0.0, 0
+    for b in _batches(loader, device):
+        pred = policy.model(policy.norm("state", b["state"]), b["images"],
+                            policy.norm("forces", b["forces"]) if policy.cfg.haptic else None)[0]
+        target = policy.norm("actions", b["actions"])
+        err = (pred - target) ** 2 if kind == "mse" else (pred - target).abs()
+        valid = (~b["is_pad"]).unsqueeze(-1).to(err.dtype)
+        total += float((err * valid).sum() / (valid.sum() * err.shape[-1]).clamp(min=1.0)) * len(b["state"])
+        n += len(b["state"])
+    policy.train()
+    return total / max(n, 1)
+
+
+__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "load_checkpoint", "load_training_episodes", "pick_device",
+           "save_checkpoint", "split", "train"]

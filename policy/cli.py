@@ -1,0 +1,137 @@
+"""The `policy` command: collect scripted demonstrations, train ACT / Haptic-ACT, evaluate in simulation."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+
+_COMMAND: list[str] | None = None  # this process's `policy ...` command line, for reports and checkpoints
+
+
+def command_line() -> list[str]:
+    """The command that is running, as a user would type it ("policy train ..."), else sys.argv."""
+    return list(_COMMAND) if _COMMAND is not None else list(sys.argv)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH (e.g. 240x320), got {text!r}") from None
+    return h, w
+
+
+def _cameras(text: str) -> tuple[str, ...]:
+    return tuple(c for c in text.split(",") if c)
+
+
+def cmd_collect(a: argparse.Namespace) -> int:
+    from policy.collect import CollectConfig, collect
+    from policy.rollout import RolloutConfig
+    from policy.scripted import ScriptedConfig
+
+    cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(cameras=a.cameras, camera_size=a.camera_size),
+                        ScriptedConfig(grasp_force_n=a.grasp_force))
+    collect(a.out, cfg)
+    return 0
+
+
+def cmd_train(a: argparse.Namespace) -> int:
+    from policy.act.config import preset
+    from policy.act.train import train
+
+    cfg = preset(a.preset, haptic=a.model == "haptic-act", cameras=a.cameras, image_size=a.image_size,
+                 epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, lr_backbone=a.lr, loss=a.loss, seed=a.seed,
+                 kl_weight=a.kl_weight, device=a.device, pretrained=a.pretrained,
+                 checkpoint_every=a.checkpoint_every)
+    r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress)
+    last = r.history[-1] if r.history else {}
+    print(f"trained {a.model} for {r.epochs} epochs ({r.steps} steps) in {r.seconds:.0f} s: final loss "
+          f"{last.get('loss', float('nan')):.4f}, best validation {r.best_val:.4f}; checkpoints in {r.out_dir}")
+    return 0
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    from policy.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
+                     camera_size=a.camera_size, device=a.device, demos=a.demos, scripted=a.scripted)
+    report = evaluate(a.checkpoints, a.names, a.out, cfg)
+    print(report["markdown_path"])
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="policy", description=__doc__)
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("collect", help="scripted demonstrations of the pick-and-place task, as MCAP recordings")
+    c.add_argument("--out", type=Path, default=Path("demos"), help="output folder (default demos/)")
+    c.add_argument("-n", "--episodes", type=int, default=50)
+    c.add_argument("--seed", type=int, default=0, help="episode i uses seed + i (block pose and size)")
+    c.add_argument("--cameras", type=_cameras, default=("front",), help="comma-separated (front,wrist)")
+    c.add_argument("--camera-size", type=_size, default=(240, 320), help="rendered HxW (default 240x320)")
+    c.add_argument("--grasp-force", type=float, default=1.0, help="the demonstrator's grasp force target [N]")
+    c.set_defaults(func=cmd_collect)
+
+    t = sub.add_parser("train", help="train ACT or Haptic-ACT on recorded episodes")
+    t.add_argument("data", help="folder of .mcap episodes (teleoperated or collected); successful ones are used")
+    t.add_argument("--out", type=Path, required=True, help="checkpoint folder")
+    t.add_argument("--model", choices=("act", "haptic-act"), default="haptic-act")
+    t.add_argument("--preset", choices=("paper", "cpu-small"), default="paper",
+                   help="paper: the published configuration; cpu-small: fits a 2-core CPU (docs/policy.md)")
+    t.add_argument("--epochs", type=int)
+    t.add_argument("--batch-size", type=int)
+    t.add_argument("--lr", type=float)
+    t.add_argument("--loss", choices=("mse", "l1"))
+    t.add_argument("--kl-weight", type=float)
+    t.add_argument("--cameras", type=_cameras)
+    t.add_argument("--image-size", type=_size, help="HxW the model sees")
+    t.add_argument("--seed", type=int)
+    t.add_argument("--checkpoint-every", type=int)
+    t.add_argument("--device", help="auto (cuda when present), cpu, cuda, cuda:1 ...")
+    t.add_argument("--pretrained", action=argparse.BooleanOptionalAction, default=None,
+                   help="ImageNet weights for ResNet18 (default: the preset's)")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="roll policies out in simulation and compare them (report, t-tests, plots)")
+    e.add_argument("checkpoints", nargs="*", type=Path, help="checkpoint files (.pt)")
+    e.add_argument("--names", type=lambda s: s.split(","), help="comma-separated names for the checkpoints")
+    e.add_argument("--out", type=Path, required=True, help="report folder")
+    e.add_argument("-n", "--episodes", type=int, default=20)
+    e.add_argument("--seed", type=int, default=1000, help="rollout i uses seed + i (held-out block poses)")
+    e.add_argument("--scripted", action=argparse.BooleanOptionalAction, default=True,
+                   help="also roll out the scripted demonstrator on the same seeds")
+    e.add_argument("--demos", type=Path, help="a folder of recorded demonstrations to include as a group")
+    e.add_argument("--temporal-ensemble", type=float, default=None, metavar="M",
+                   help="temporal ensembling with weight exp(-M i) (ACT: 0.01); default: chunk execution")
+    e.add_argument("--query-every", type=int, help="chunk execution: steps between queries (default the chunk)")
+    e.add_argument("--camera-size", type=_size, default=(240, 320))
+    e.add_argument("--device", default="auto")
+    e.set_defaults(func=cmd_eval)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    global _COMMAND
+    argv = sys.argv[1:] if argv is None else argv
+    _COMMAND = ["policy", *argv]
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return a.func(a)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"policy {a.command}: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    from policy.cli import main as _main  # the importable module, whose _COMMAND the other modules read
+
+    sys.exit(_main())

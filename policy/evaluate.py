@@ -1,0 +1,250 @@
+"""`policy eval`: roll policies out in simulation on held-out seeds and compare them as the paper does.
+
+Groups: each checkpoint (ACT, Haptic-ACT, ...), the scripted demonstrator on the same seeds, and optionally a folder
+of recorded demonstrations. Per group: the success rate (with its events), and the fingertip forces during the
+grasp phase (teleserver.analysis.grasp: first sustained contact to release). Force statistics per finger:
+- per episode: the mean force over the episode's grasp phase (one value per episode: independent samples, the
+  primary comparison);
+- per sample: every grasp-phase sample pooled (what box plots of force time series, like the paper's, show; the
+  samples of one episode are not independent, so these p-values overstate significance).
+Student's and Welch's t-tests between every pair of groups, box plots per finger, mean-force curves over the grasp
+and a Markdown + JSON report naming the commands and seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import time
+from dataclasses import asdict, dataclass
+from itertools import combinations
+from pathlib import Path
+
+import numpy as np
+
+from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, run_episode
+from policy.task import TaskConfig
+from teleserver.analysis import plots
+from teleserver.analysis.grasp import grasp_phase
+from teleserver.analysis.report import image_link, markdown_table, write_report
+from teleserver.analysis.stats import compare, summarize
+from teleserver.robot.robot import FINGERS
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 20
+    seed: int = 1000  # rollout i uses seed + i; collection starts at 0, so these block poses are unseen
+    ensemble_m: float | None = None
+    query_every: int | None = None
+    camera_size: tuple[int, int] = (240, 320)
+    device: str = "auto"
+    demos: Path | None = None
+    scripted: bool = True
+    contact_threshold_n: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError("episodes must be >= 1")
+
+
+@dataclass
+class GroupResult:
+    name: str
+    successes: int
+    episodes: int
+    seeds: list[int]
+    events: list[dict]
+    reasons: list[str]
+    episode_means: np.ndarray  # (n_grasped, 5) mean force per finger over each grasp phase [N]
+    samples: np.ndarray  # (k, 5) every grasp-phase sample [N]
+    curves: list[np.ndarray]  # grasp-phase force series (T_i, 5)
+    act_ms_median: float | None = None
+    source: str = ""
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.episodes if self.episodes else float("nan")
+
+
+def grasp_segments(forces: np.ndarray, dt: float, threshold: float) -> np.ndarray | None:
+    t = np.arange(len(forces)) * dt
+    ph = grasp_phase(forces, t, contact_threshold_n=threshold)
+    return None if ph is None else forces[ph[0]:ph[1]]
+
+
+def _group(name: str, forces_list: list[np.ndarray], dt: float, threshold: float, successes: int, seeds,
+           events, reasons, act_ms=None, source="") -> GroupResult:
+    curves = [c for c in (grasp_segments(f, dt, threshold) for f in forces_list) if c is not None and len(c)]
+    means = np.array([c.mean(0) for c in curves]).reshape(-1, len(FINGERS))
+    samples = np.concatenate(curves) if curves else np.zeros((0, len(FINGERS)))
+    return GroupResult(name, successes, len(forces_list), list(seeds), events, reasons, means, samples, curves,
+                       act_ms, source)
+
+
+def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfig, log=print) -> GroupResult:
+    eps: list[EpisodeRollout] = []
+    for i in range(cfg.episodes):
+        ep = run_episode(cfg.seed + i, controller, rollout)
+        eps.append(ep)
+        log(f"{name}: episode {i + 1}/{cfg.episodes} seed {ep.seed}: "
+            f"{'success' if ep.result.success else 'failure'} ({ep.result.reason}) {ep.wall_s:.1f} s")
+    act_ms = float(np.median(np.concatenate([e.act_s for e in eps])) * 1e3)
+    return _group(name, [e.forces_n for e in eps], rollout.task.dt, cfg.contact_threshold_n,
+                  sum(e.result.success for e in eps), [e.seed for e in eps],
+                  [asdict(e.result.events) for e in eps], [e.result.reason for e in eps], act_ms)
+
+
+def demos_group(folder: Path, cfg: EvalConfig, rate_hz: float) -> GroupResult:
+    from policy.dataset import DatasetConfig, load_episodes
+
+    eps = load_episodes(folder, DatasetConfig(rate_hz=rate_hz, cameras=(), labels=None))
+    ok = sum(e.label == "success" for e in eps)
+    return _group("demos", [e.forces for e in eps], 1.0 / rate_hz, cfg.contact_threshold_n, ok,
+                  [e.metadata.get("sim", {}).get("seed", e.episode_id) for e in eps], [], [e.label for e in eps],
+                  source=str(folder))
+
+
+def _fmt_p(p: float) -> str:
+    return "nan" if not np.isfinite(p) else f"{p:.2e}" if p < 1e-3 else f"{p:.3f}"
+
+
+def compare_groups(groups: list[GroupResult]) -> dict:
+    """Per pair and finger: t-tests on per-episode means and on pooled samples."""
+    out = {}
+    for a, b in combinations(groups, 2):
+        key = f"{a.name} vs {b.name}"
+        out[key] = {
+            "per_episode": [compare(a.name, a.episode_means[:, i], b.name, b.episode_means[:, i]).to_dict()
+                            for i in range(len(FINGERS))],
+            "per_sample": [compare(a.name, a.samples[:, i], b.name, b.samples[:, i]).to_dict()
+                           for i in range(len(FINGERS))],
+        }
+    return out
+
+
+def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cfg: EvalConfig = EvalConfig(),
+             log=print) -> dict:
+    from policy.act.inference import InferenceConfig, PolicyController, PolicyRunner
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if names is not None and len(names) != len(checkpoints):
+        raise ValueError(f"{len(names)} names for {len(checkpoints)} checkpoints")
+    t0 = time.perf_counter()
+    groups: list[GroupResult] = []
+    from policy.cli import command_line
+
+    commands = [shlex.join(command_line())]
+    # (the training and collection commands follow, read from the checkpoints and the demonstrations' summary)
+    task = TaskConfig()
+    for i, ck in enumerate(checkpoints):
+        runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device))
+        name = names[i] if names else runner.name
+        meta_cmd = _training_command(ck)
+        if meta_cmd:
+            commands.append(meta_cmd)
+        task = TaskConfig(fps=runner.cfg.rate_hz)
+        rollout = RolloutConfig(task=task, cameras=runner.cameras, camera_size=cfg.camera_size)
+        g = rollouts_group(name, PolicyController(runner), cfg, rollout, log)
+        g.source = f"{ck} (epoch {runner.epoch})"
+        groups.append(g)
+    if cfg.scripted:
+        rollout = RolloutConfig(task=task, cameras=(), camera_size=cfg.camera_size)
+        groups.append(rollouts_group("scripted", ScriptedController(task=task), cfg, rollout, log))
+    if cfg.demos is not None:
+        groups.append(demos_group(cfg.demos, cfg, task.fps))
+        summary = cfg.demos / "summary.json"
+        if summary.exists():
+            commands.append(shlex.join(json.loads(summary.read_text())["command"]))
+    if not groups:
+        raise ValueError("nothing to evaluate: give checkpoints, --scripted or --demos")
+    comparisons = compare_groups(groups)
+    report = _write(groups, comparisons, cfg, out, commands, time.perf_counter() - t0)
+    return report
+
+
+def _training_command(ck: Path) -> str:
+    import torch
+
+    try:
+        meta = torch.load(ck, map_location="cpu", weights_only=False)
+        cmd = meta.get("command") or []
+        return shlex.join(cmd) if cmd else ""
+    except Exception:
+        return ""
+
+
+def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: Path, commands: list[str],
+           seconds: float) -> dict:
+    figs = {}
+    per_ep = {g.name: g.episode_means for g in groups if len(g.episode_means)}
+    samples = {g.name: g.samples for g in groups if len(g.samples)}
+    if per_ep:
+        marks = {}
+        for key, c in comparisons.items():
+            a, b = key.split(" vs ")
+            if a in per_ep and b in per_ep:
+                marks[(a, b)] = [compare(a, per_ep[a][:, i], b, per_ep[b][:, i]) for i in range(len(FINGERS))]
+        figs["bar"] = plots.bar_chart(per_ep, out / "mean_force_per_episode.png",
+                                      "Mean fingertip force during the grasp (per episode)", comparisons=marks)
+        smarks = {}
+        for key in comparisons:
+            a, b = key.split(" vs ")
+            if a in samples and b in samples:
+                smarks[(a, b)] = [compare(a, samples[a][:, i], b, samples[b][:, i]) for i in range(len(FINGERS))]
+        figs["box"] = plots.box_plot_per_finger(samples, out / "force_boxplot.png",
+                                                "Fingertip force during the grasp (all samples)", comparisons=smarks)
+        figs["curves"] = plots.mean_force_curves({g.name: g.curves for g in groups if g.curves},
+                                                 out / "mean_force_curves.png", dt_s=1.0 / TaskConfig().fps,
+                                                 title="Mean fingertip force over the grasp")
+    rows = []
+    for g in groups:
+        means = [summarize(g.episode_means[:, i]).mean if len(g.episode_means) else float("nan")
+                 for i in range(len(FINGERS))]
+        total = float(np.nanmean(g.episode_means.sum(1))) if len(g.episode_means) else float("nan")
+        rows.append([g.name, f"{g.successes}/{g.episodes} ({100 * g.success_rate:.1f} %)", len(g.episode_means),
+                     *[f"{m:.3f}" for m in means], f"{total:.3f}"])
+    table = markdown_table(["group", "success", "grasps", *[f"{f} [N]" for f in FINGERS], "sum [N]"], rows)
+    sections = [("Setup", f"Rollouts: {cfg.episodes} per group, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} "
+                 f"(block pose and size per seed), {TaskConfig().steps} steps at {TaskConfig().fps:g} FPS; "
+                 f"chunk execution" + ("" if cfg.ensemble_m is None else f" with temporal ensembling m={cfg.ensemble_m}")
+                 + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}. Forces: the grasp phase "
+                 f"(first sustained contact, total force > {cfg.contact_threshold_n} N, to release). "
+                 + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source)),
+                ("Success rate and mean fingertip force per finger (mean of per-episode grasp means)", table)]
+    for key, c in comparisons.items():
+        rws = []
+        for i, f in enumerate(FINGERS):
+            e, s = c["per_episode"][i], c["per_sample"][i]
+            rws.append([f, f"{e['mean_a']:.3f}", f"{e['mean_b']:.3f}",
+                        "nan" if not np.isfinite(e["rel_diff"]) else f"{100 * e['rel_diff']:+.1f} %",
+                        _fmt_p(e["p_student"]), _fmt_p(e["p_welch"]), f"{e['cohen_d']:.2f}", e_marks(e["p_welch"]),
+                        _fmt_p(s["p_student"]), _fmt_p(s["p_welch"])])
+        sections.append((f"{key}: t-tests per finger", markdown_table(
+            ["finger", "mean a [N]", "mean b [N]", "b vs a", "p Student (ep)", "p Welch (ep)", "Cohen d", "marks",
+             "p Student (samples)", "p Welch (samples)"], rws)))
+    if figs:
+        sections.append(("Figures", "\n\n".join(image_link(p, out, k) for k, p in figs.items())))
+    data = {"config": asdict(cfg), "seconds": seconds,
+            "groups": [{"name": g.name, "source": g.source, "successes": g.successes, "episodes": g.episodes,
+                        "success_rate": g.success_rate, "seeds": g.seeds, "events": g.events, "reasons": g.reasons,
+                        "act_ms_median": g.act_ms_median,
+                        "episode_mean_force_n": g.episode_means.tolist(),
+                        "per_finger_episode_summary": [summarize(g.episode_means[:, i]).to_dict()
+                                                       for i in range(len(FINGERS))] if len(g.episode_means) else [],
+                        "per_finger_sample_summary": [summarize(g.samples[:, i]).to_dict()
+                                                      for i in range(len(FINGERS))] if len(g.samples) else []}
+                       for g in groups],
+            "comparisons": comparisons, "figures": {k: p.name for k, p in figs.items()}}
+    md, js = write_report(out, "Policy evaluation: pick-and-place in simulation", sections, data, commands)
+    return {"markdown_path": str(md), "json_path": str(js), "data": data}
+
+
+def e_marks(p: float) -> str:
+    from teleserver.analysis.stats import significance_marks
+
+    return significance_marks(p) if np.isfinite(p) else "n.s."
+
+
+__all__ = ["EvalConfig", "GroupResult", "compare_groups", "evaluate", "grasp_segments"]

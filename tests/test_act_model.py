@@ -1,0 +1,170 @@
+"""ACT / Haptic-ACT: shapes, the haptic switch, padding masks, normalisation, checkpoints, overfitting, ensembling."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from policy.act.config import ModelConfig, PolicyConfig, TrainConfig, cpu_small, paper  # noqa: E402
+from policy.act.data import ChunkDataset, normalization_stats  # noqa: E402
+from policy.act.inference import InferenceConfig, PolicyRunner  # noqa: E402
+from policy.act.model import ACTPolicy, count_parameters  # noqa: E402
+from policy.act.train import load_checkpoint, save_checkpoint, train  # noqa: E402
+from policy.dataset import EpisodeData  # noqa: E402
+
+TINY = ModelConfig(image_size=(64, 64), hidden=64, ff=128, heads=4, enc_layers=1, dec_layers=3, latent=8,
+                   chunk=10, pretrained=False)
+
+
+def synthetic_episode(n: int = 40, seed: int = 0, size=(64, 64)) -> EpisodeData:
+    """A smooth joint trajectory, forces that rise mid-episode, images whose brightness encodes time."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 50.0
+    q = np.stack([np.sin(2 * np.pi * (0.3 + 0.05 * j) * t + j) for j in range(13)], axis=1)
+    actions = np.roll(q, -1, axis=0)
+    actions[-1] = q[-1]
+    forces = np.clip(np.sin(np.pi * t / t[-1])[:, None] * np.array([1.0, 0.8, 0.6, 0.0, 0.0]), 0, None)
+    img = np.zeros((n, *size, 3), dtype=np.uint8)
+    img[:] = (np.linspace(0, 255, n).astype(np.uint8))[:, None, None, None]
+    img[:, : size[0] // 2, :, 0] = rng.integers(0, 255)
+    return EpisodeData(f"synthetic-{seed}", Path("synthetic"), "success", "pick_place", "test", t, q, forces,
+                       actions, {"front": img})
+
+
+def batch_of(ds: ChunkDataset, idx) -> dict:
+    return torch.utils.data.default_collate([ds[i] for i in idx])
+
+
+def test_presets_are_the_paper_and_a_small_cpu_configuration():
+    p = paper().model
+    assert (p.hidden, p.ff, p.heads, p.enc_layers, p.dec_layers, p.latent, p.chunk) == (512, 3200, 8, 4, 7, 32, 50)
+    t = paper().train
+    assert (t.lr, t.batch_size, t.epochs, t.loss) == (1e-5, 8, 2000, "mse")
+    assert paper(haptic=False).model.haptic is False and cpu_small().model.image_size == (96, 128)
+    d = cpu_small().to_dict()
+    assert PolicyConfig.from_dict(d) == cpu_small()
+    with pytest.raises(ValueError, match="multiple of heads"):
+        ModelConfig(hidden=100, heads=8)
+    with pytest.raises(ValueError, match="loss"):
+        TrainConfig(loss="huber")
+
+
+def test_shapes_and_the_haptic_switch():
+    torch.manual_seed(0)
+    ep = synthetic_episode()
+    ds = ChunkDataset([ep], ("front",), TINY.chunk, fixed_steps=4)
+    b = batch_of(ds, range(4))
+    assert b["images"].shape == (4, 1, 3, 64, 64) and b["actions"].shape == (4, 10, 13)
+    for haptic in (True, False):
+        policy = ACTPolicy(dataclasses.replace(TINY, haptic=haptic), normalization_stats([ep])).eval()
+        pred, mu, logvar = policy.model(b["state"], b["images"], b["forces"], b["actions"], b["is_pad"])
+        assert pred.shape == (4, 10, 13) and mu.shape == logvar.shape == (4, 8)
+        out = policy.predict(b["state"], b["images"], b["forces"])
+        assert out.shape == (4, 10, 13) and torch.isfinite(out).all()
+        changed = policy.predict(b["state"], b["images"], b["forces"] + 3.0)
+        # Only Haptic-ACT sees the forces.
+        assert (not torch.allclose(out, changed)) if haptic else torch.equal(out, changed)
+    haptic_params = count_parameters(ACTPolicy(TINY))
+    assert haptic_params - count_parameters(ACTPolicy(dataclasses.replace(TINY, haptic=False))) == 5 * 64 + 64 + 64
+    with pytest.raises(ValueError, match="forces"):
+        ACTPolicy(TINY).model(b["state"], b["images"], None)
+
+
+def test_padded_steps_do_not_enter_the_loss_and_every_decoder_layer_learns():
+    torch.manual_seed(0)
+    ep = synthetic_episode(n=30)
+    policy = ACTPolicy(dataclasses.replace(TINY, dropout=0.0), normalization_stats([ep]))
+    ds = ChunkDataset([ep], ("front",), TINY.chunk, fixed_steps=6)
+    b = batch_of(ds, range(6))
+    assert b["is_pad"][-1].sum() == TINY.chunk - 1  # the last step's chunk is all padding but its first action
+    garbage = dict(b, actions=torch.where(b["is_pad"][..., None], torch.full_like(b["actions"], 1e3), b["actions"]))
+    for kind in ("mse", "l1"):
+        torch.manual_seed(1)
+        a = policy.loss(b, kind, 10.0)["recon"]
+        torch.manual_seed(1)
+        g = policy.loss(garbage, kind, 10.0)["recon"]
+        # The CVAE encoder masks padded actions too, so the sampled latent is identical.
+        assert torch.allclose(a, g, atol=1e-6), (kind, a, g)
+    policy.zero_grad()
+    policy.loss(b, "mse", 10.0)["loss"].backward()
+    for i, layer in enumerate(policy.model.decoder.layers):
+        grad = sum(p.grad.abs().sum() for p in layer.parameters() if p.grad is not None)
+        assert grad > 0, f"decoder layer {i} gets no gradient"
+
+
+def test_normalisation_round_trip_and_statistics():
+    eps = [synthetic_episode(seed=s) for s in range(3)]
+    stats = normalization_stats(eps)
+    q = np.concatenate([e.q for e in eps])
+    np.testing.assert_allclose(stats["state_mean"], q.mean(0), atol=1e-6)
+    assert np.all(stats["forces_std"][3:] == 1e-2)  # unused fingers: floored std, not a division by zero
+    policy = ACTPolicy(TINY, stats)
+    x = torch.as_tensor(eps[0].actions, dtype=torch.float32)
+    torch.testing.assert_close(policy.denorm("actions", policy.norm("actions", x)), x)
+    assert abs(float(policy.norm("state", torch.as_tensor(q, dtype=torch.float32)).mean())) < 1e-4
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    torch.manual_seed(0)
+    ep = synthetic_episode()
+    cfg = PolicyConfig(TINY, TrainConfig())
+    policy = ACTPolicy(TINY, normalization_stats([ep])).eval()
+    b = batch_of(ChunkDataset([ep], ("front",), TINY.chunk, fixed_steps=3), range(3))
+    before = policy.predict(b["state"], b["images"], b["forces"])
+    save_checkpoint(tmp_path / "c.pt", policy, cfg, epoch=0)
+    loaded, cfg2, meta = load_checkpoint(tmp_path / "c.pt")
+    assert cfg2 == cfg and meta["epoch"] == 0
+    torch.testing.assert_close(loaded.predict(b["state"], b["images"], b["forces"]), before, rtol=0, atol=0)
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(Exception):
+        load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_overfits_one_short_episode(tmp_path):
+    ep = synthetic_episode(n=40)
+    cfg = PolicyConfig(dataclasses.replace(TINY, dropout=0.0),
+                       TrainConfig(lr=1e-3, lr_backbone=1e-3, batch_size=8, epochs=60, kl_weight=1e-2,
+                                   val_fraction=0.0, checkpoint_every=1000, seed=0, device="cpu"))
+    r = train(None, tmp_path, cfg, progress=False, episodes=[ep] * 8)
+    first, last = r.history[0]["recon"], min(h["recon"] for h in r.history[-5:])
+    assert last < first / 10, (first, last)
+    assert (tmp_path / "last.pt").exists() and (tmp_path / "history.json").exists()
+
+
+def test_resume_continues_where_training_stopped(tmp_path):
+    ep = synthetic_episode(n=30)
+    base = TrainConfig(lr=1e-3, batch_size=4, epochs=2, val_fraction=0.0, checkpoint_every=1, device="cpu")
+    train(None, tmp_path, PolicyConfig(TINY, base), progress=False, episodes=[ep] * 4)
+    r = train(None, tmp_path, PolicyConfig(TINY, dataclasses.replace(base, epochs=4)), resume=True, progress=False,
+              episodes=[ep] * 4)
+    assert [h["epoch"] for h in r.history] == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="model configuration"):
+        train(None, tmp_path, PolicyConfig(dataclasses.replace(TINY, hidden=32), dataclasses.replace(base, epochs=5)),
+              resume=True, progress=False, episodes=[ep] * 4)
+
+
+def test_temporal_ensembling_and_chunk_execution(tmp_path, monkeypatch):
+    ep = synthetic_episode()
+    save_checkpoint(tmp_path / "c.pt", ACTPolicy(TINY, normalization_stats([ep])), PolicyConfig(TINY), epoch=0)
+    chunks = [np.full((10, 13), float(k)) + np.arange(10)[:, None] * 100 for k in range(5)]
+    # chunk k predicts, for step k + i, the value k + 100 i.
+
+    def scripted_query(self, q, f, images):
+        return chunks[self._step - 1]
+
+    monkeypatch.setattr(PolicyRunner, "query", scripted_query)
+    r = PolicyRunner(tmp_path / "c.pt", InferenceConfig(ensemble_m=0.5, device="cpu"))
+    obs = (ep.q[0], ep.forces[0], {"front": ep.images["front"][0]})
+    out = [r.act(*obs)[0] for _ in range(3)]
+    w = np.exp(-0.5 * np.arange(3))
+    # Step 2 averages chunk 0's third action (200), chunk 1's second (101) and chunk 2's first (2).
+    assert out[2] == pytest.approx((w * [200, 101, 2]).sum() / w.sum())
+    assert out[0] == 0.0
+    r = PolicyRunner(tmp_path / "c.pt", InferenceConfig(query_every=2, device="cpu"))
+    out = [r.act(*obs)[0] for _ in range(4)]
+    assert out == [0.0, 100.0, 2.0, 102.0]  # query at steps 0 and 2, play each chunk's first two actions

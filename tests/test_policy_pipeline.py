@@ -1,0 +1,64 @@
+"""collect -> train -> eval through the `policy` command, end to end, small enough for CI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+from policy.dataset import DatasetConfig, load_episodes  # noqa: E402
+
+POLICY = [sys.executable, "-m", "policy.cli"]
+
+
+def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    p = subprocess.run([*POLICY, *args], capture_output=True, text=True, timeout=timeout)
+    assert p.returncode == 0, f"policy {args[0]} failed:\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
+    return p
+
+
+def test_collect_train_eval_end_to_end(tmp_path: Path):
+    demos, ckpt, report = tmp_path / "demos", tmp_path / "ckpt", tmp_path / "report"
+    run("collect", "--out", str(demos), "-n", "2", "--seed", "3", "--camera-size", "64x80")
+    summary = json.loads((demos / "summary.json").read_text())
+    assert summary["episodes"] == 2 and summary["successes"] == 2
+    files = sorted(demos.glob("*.mcap"))
+    assert len(files) == 2
+    # The same reader serves scripted and teleoperated recordings: 400 steps at 50 Hz, images, forces, actions.
+    eps = load_episodes(demos, DatasetConfig(cameras=("front",)))
+    assert [len(e) for e in eps] == [400, 400]
+    assert eps[0].images["front"].shape == (400, 64, 80, 3) and eps[0].forces[:, :3].max() > 0.3
+    assert eps[0].metadata["sim"]["seed"] == "3" and eps[0].operator_id == "scripted"
+
+    run("train", str(demos), "--out", str(ckpt), "--model", "haptic-act", "--preset", "cpu-small", "--epochs", "2",
+        "--image-size", "64x64", "--checkpoint-every", "1", "--no-progress")
+    assert (ckpt / "last.pt").exists() and (ckpt / "best.pt").exists()
+    history = json.loads((ckpt / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [0, 1] and all("val_recon" in h for h in history)
+
+    run("eval", str(ckpt / "last.pt"), "--out", str(report), "-n", "1", "--camera-size", "64x80",
+        "--demos", str(demos), "--query-every", "25")
+    md = (report / "report.md").read_text()
+    data = json.loads((report / "report.json").read_text())
+    for png in ("mean_force_per_episode.png", "force_boxplot.png", "mean_force_curves.png"):
+        assert (report / png).stat().st_size > 1000
+    names = [g["name"] for g in data["data"]["groups"]]
+    assert names == ["haptic-act", "scripted", "demos"]
+    scripted = data["data"]["groups"][1]
+    assert scripted["successes"] == 1 and scripted["seeds"] == [1000]
+    assert "haptic-act vs scripted" in data["data"]["comparisons"]
+    assert "policy eval" in md and "policy train" in md and "policy collect" in md  # the producing commands
+    assert "p Welch" in md and "scripted" in md
+
+
+def test_bad_arguments_are_one_clear_line(tmp_path: Path):
+    p = subprocess.run([*POLICY, "train", str(tmp_path), "--out", str(tmp_path / "c"), "--preset", "cpu-small"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "no successful episodes" in p.stderr
+    p = subprocess.run([*POLICY, "collect", "--camera-size", "big"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "HEIGHTxWIDTH" in p.stderr
