@@ -2,8 +2,9 @@
 
 Each update moves the estimate a fraction `1 - exp(-dt / tau)` of the way to the new reading (positions and
 finger values linearly, the orientation along the shortest arc), so the filter does not depend on the frame rate.
-Its latency cost, stated: a motion at constant velocity is followed `tau` seconds late (a 0.5 m/s hand with
-tau = 30 ms lags by 15 mm); a step reaches 95 % after 3 tau. Tracking jitter above 1 / (2 pi tau) Hz (5 Hz at 30 ms)
+Its latency cost, stated: a motion at constant velocity is followed about `tau` seconds late (exactly tau for
+continuous input; at 72 Hz updates ~half a frame less: 24 ms for tau = 30 ms, so a 0.5 m/s hand trails by ~12 mm);
+a step reaches 95 % after 3 tau (benchmarks/webxr_benchmark.py prints the lags). Tracking jitter above 1 / (2 pi tau) Hz (5 Hz at 30 ms)
 is attenuated. tau = 0 passes readings through unchanged. A gap longer than `max_gap_s` restarts the filter at the
 new reading, so a hand that reappears elsewhere is not dragged across the room.
 """
