@@ -186,7 +186,13 @@ class TeleClient:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleclient", description="operator-side shim: hand source -> Zenoh -> server")
-    p.add_argument("--source", choices=("scripted", "udp", "replay", "webxr"), default="scripted")
+    p.add_argument("--source", choices=("scripted", "udp", "replay", "webxr", "operator"), default="scripted",
+                   help="operator: a simulated operator doing the pick-and-place (clients.sources.operators)")
+    p.add_argument("--operator-model", default="expert", choices=("expert", "intermediate", "beginner"),
+                   help="operator source: skill (tremor, path noise, timing, how hard it grasps)")
+    p.add_argument("--grasp", default="sight", choices=("feel", "sight"),
+                   help="operator source: close until the glove duty reaches a threshold (feel) or to a fixed "
+                        "flexion (sight)")
     p.add_argument("--file", default=None, help="replay source: the recording (.mcap) whose operator to replay")
     p.add_argument("--speed", type=float, default=1.0, help="replay source: speed factor")
     p.add_argument("--loop", action="store_true", help="replay source: start over at the end")
@@ -194,7 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--client-id", default="operator-1")
     p.add_argument("--operator-id", default="", help="who is operating (recorded with demonstrations)")
     p.add_argument("--rate", type=float, default=72.0, help="publish rate [Hz] (headset rate; default 72)")
-    p.add_argument("--seed", type=int, default=0, help="scripted source: trajectory seed")
+    p.add_argument("--seed", type=int, default=0,
+                   help="scripted source: trajectory seed; operator source: its noise and timing")
     p.add_argument("--amplitude", type=float, default=1.0, help="scripted source: motion scale")
     p.add_argument("--udp-bind", default="127.0.0.1:9870", help="udp source: HOST:PORT to receive JSON datagrams")
     p.add_argument("--webxr-bind", default="127.0.0.1:8443",
@@ -254,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
         from clients.sources.scripted import ScriptedConfig, ScriptedSource
 
         source: HandSource = ScriptedSource(ScriptedConfig(seed=args.seed, amplitude=args.amplitude))
+    elif args.source == "operator":
+        from clients.sources.operators import OperatorConfig, OperatorSource
+
+        source = OperatorSource(OperatorConfig(skill=args.operator_model, grasp=args.grasp, seed=args.seed))
     elif args.source == "replay":
         from teleserver.recording.replay import ReplayConfig, ReplaySource
 

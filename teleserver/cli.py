@@ -39,6 +39,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         clutch=ClutchConfig(scale=args.scale),
         sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras),
         recorder=RecorderConfig(directory=args.record_dir),
+        haptics_enabled=args.haptics == "on",
     )
     from teleserver.drivers.composite import make_driver
     from teleserver.drivers.inspire import InspireConfig
@@ -154,13 +155,26 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
     with open_session(transport_from_args(args, "client")) as session:
         reply = request_record(session, Keys(args.robot), args.client_id, args.action, label=args.label,
-                               operator_id=args.operator_id, notes=args.notes or "", task=args.task)
+                               operator_id=args.operator_id, notes=args.notes or "", task=args.task,
+                               operator_group=args.operator_group, haptics=args.haptics)
     if reply is None:
         print("record: no server answered (is `teleserver serve` running on this port / router?)", file=sys.stderr)
         return 2
     state = f"recording {reply.episode_id}" if reply.recording else "not recording"
     print(f"record {args.action}: {'ok' if reply.ok else 'refused'}: {reply.reason} [{state}] {reply.path}")
     return 0 if reply.ok else 1
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from teleserver.analysis.study import AnalysisConfig, StudyError, analyze_main
+
+    try:
+        cfg = AnalysisConfig(contact_threshold_n=args.contact_threshold, min_duration_s=args.min_contact,
+                             labels=None if args.all_labels else tuple(args.labels), per=args.per)
+        return analyze_main(args.recordings, args.output, cfg, sys.argv)
+    except (StudyError, ValueError, OSError) as e:
+        print(f"teleserver analyze: {e}", file=sys.stderr)
+        return 2
 
 
 def _cmd_recover(args: argparse.Namespace) -> int:
@@ -315,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="force profile (name or JSON file) for a real hand (default inspire_rh56_table1)")
     serve.add_argument("--record-dir", type=Path, default=Path("recordings"),
                        help="where episodes are recorded (default ./recordings)")
+    serve.add_argument("--haptics", choices=("on", "off"), default="on",
+                       help="glove feedback (a study condition): off still measures and records the forces but "
+                            "sends the glove nothing; `record ... --haptics on|off` switches it at run time")
     serve.add_argument("--inject", default=None, metavar="SPEC",
                        help="inject latency / loss, e.g. 'operator=150ms+-40ms,loss=5%%' (docs/faults.md)")
     serve.add_argument("--inject-seed", type=int, default=0)
@@ -346,10 +363,29 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--notes", default=None, help="free text stored with the episode")
     record.add_argument("--operator-id", default="", help="who demonstrates (start)")
     record.add_argument("--task", default="pick_place", help="task name (start)")
+    record.add_argument("--operator-group", default=None,
+                        help="the operator's skill group, e.g. beginner | intermediate | expert (start)")
+    record.add_argument("--haptics", choices=("on", "off"), default=None,
+                        help="switch the server's glove feedback first (recorded with the episode on start)")
     record.add_argument("--robot", default="xarm7")
     record.add_argument("--client-id", default="recorder-cli")
     add_transport_args(record)
     record.set_defaults(func=_cmd_record)
+
+    an = sub.add_parser("analyze", help="fingertip force in the grasp phase by haptic condition and operator "
+                                        "group: statistics, t-tests, plots, a Markdown + JSON report")
+    an.add_argument("recordings", type=Path, nargs="+", help=".mcap episodes or folders of them")
+    an.add_argument("-o", "--output", type=Path, required=True, help="the report folder to write")
+    an.add_argument("--contact-threshold", type=float, default=0.05,
+                    help="total fingertip force [N] above which the hand is in contact (default 0.05)")
+    an.add_argument("--min-contact", type=float, default=0.2,
+                    help="the grasp starts at the first contact lasting this long [s] (default 0.2)")
+    an.add_argument("--labels", nargs="+", default=["success", "failure", "unknown"],
+                    help="episode labels to include (default: all)")
+    an.add_argument("--all-labels", action="store_true", help="include every episode whatever its label")
+    an.add_argument("--per", choices=("episode", "sample"), default="episode",
+                    help="unit of the tests: per-episode means (default, independent) or every sample")
+    an.set_defaults(func=_cmd_analyze)
 
     recover = sub.add_parser("recover", help="rewrite a truncated recording (e.g. after a crash) into a valid file")
     recover.add_argument("file", type=Path)

@@ -41,6 +41,7 @@ SOURCES = ("operator", "policy", "hold")
 ACTIONS = ("engage", "disengage", "set_source", "hold", "release_hold")
 RECORD_ACTIONS = ("start", "stop", "label", "status")
 LABELS = ("success", "failure", "unknown")
+HAPTICS_SWITCH = ("on", "off")  # the server's glove feedback switch
 JPEG_SOI = b"\xff\xd8"
 
 
@@ -642,6 +643,10 @@ class RecordRequest(Message, tag="record_request"):
     label; "label": set the label / notes of the current (or, when stopped, the last) episode; "status": ask.
     label: "success" | "failure" | "unknown" (None: leave as is). operator_id / notes: free text, recorded.
     task: a short name of the task being demonstrated (a key-safe name).
+    operator_group: the operator's skill group ("beginner" | "intermediate" | "expert" or free text), recorded in
+    the episode's metadata; optional (absent / None: ""). haptics: "on" | "off" sets the server's glove feedback
+    switch before the action (off: the forces are still measured and recorded, the published duty is 0);
+    optional (absent / None: leave it).
     """
 
     client_id: str = _f(_NAME)
@@ -650,6 +655,8 @@ class RecordRequest(Message, tag="record_request"):
     operator_id: str = _f(_Str(), default="")
     notes: str = _f(_Str(max_len=4096), default="")
     task: str = _f(_NAME, default="pick_place")
+    operator_group: str | None = _f(_Str(max_len=64, optional=True), default=None)
+    haptics: str | None = _f(_choice(HAPTICS_SWITCH, optional=True), default=None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -768,6 +775,6 @@ __all__ = [
     "OutOfRange",
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
     "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "ServerStatus",
-    "RECORD_ACTIONS", "LABELS",
+    "RECORD_ACTIONS", "LABELS", "HAPTICS_SWITCH",
     "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker",
 ]

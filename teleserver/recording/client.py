@@ -10,10 +10,12 @@ from teleserver.protocol.messages import ProtocolError, RecordReply, RecordReque
 
 def request_record(session: zenoh.Session, keys: Keys, client_id: str, action: str, *, label: str | None = None,
                    operator_id: str = "", notes: str = "", task: str = "pick_place",
+                   operator_group: str | None = None, haptics: str | None = None,
                    timeout_s: float = 5.0) -> RecordReply | None:
-    """The server's reply, or None when no server answered within `timeout_s`."""
+    """The server's reply, or None when no server answered within `timeout_s`. `haptics` "on" / "off" switches the
+    glove feedback before the action; `operator_group` goes into a started episode's metadata."""
     req = RecordRequest(client_id=client_id, action=action, label=label, operator_id=operator_id, notes=notes,
-                        task=task)
+                        task=task, operator_group=operator_group, haptics=haptics)
     for reply in session.get(keys.recorder, payload=req.encode(), timeout=timeout_s):
         if reply.ok is None:
             continue

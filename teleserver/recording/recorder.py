@@ -122,8 +122,11 @@ class Recorder:
         except Exception as e:
             return RecorderOutcome(False, f"recorder did not answer: {e!r}", self._recording, None, "", {})
 
-    def start(self, task: str = "pick_place", operator_id: str = "", notes: str = "") -> RecorderOutcome:
-        return self._call("start", task, operator_id, notes)
+    def start(self, task: str = "pick_place", operator_id: str = "", notes: str = "", operator_group: str = "",
+              conditions: dict[str, str] | None = None) -> RecorderOutcome:
+        """`operator_group` (skill group) and `conditions` (e.g. {"haptic_feedback": "on"}) go into the episode's
+        metadata, so an analysis can group episodes by them."""
+        return self._call("start", task, operator_id, notes, operator_group, dict(conditions or {}))
 
     def stop(self, label: str | None = None, notes: str | None = None) -> RecorderOutcome:
         return self._call("stop", label, notes)
@@ -206,7 +209,8 @@ class Recorder:
             return self._outcome(True, f"recording {self._episode.episode_id}")
         return self._outcome(True, self.last_error or "not recording")
 
-    def _do_start(self, task: str, operator_id: str, notes: str) -> RecorderOutcome:
+    def _do_start(self, task: str, operator_id: str, notes: str, operator_group: str = "",
+                  conditions: dict[str, str] | None = None) -> RecorderOutcome:
         if self._episode is not None:
             return self._outcome(False, f"already recording {self._episode.episode_id}; stop it first")
         if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", task):
@@ -227,15 +231,17 @@ class Recorder:
                         raise
             writer = EpisodeWriter(stream, path, self.config.chunk_size, self.config.flush_period_s)
             ep = _Episode(episode_id, path, writer, now, task, operator_id, notes)
-            writer.metadata("episode", {"episode_id": episode_id, "task": task, "operator_id": operator_id,
-                                        "notes": notes, "started_ns": str(now),
+            writer.metadata("episode", {**{k: str(v) for k, v in (conditions or {}).items()},
+                                        "episode_id": episode_id, "task": task, "operator_id": operator_id,
+                                        "operator_group": operator_group, "notes": notes, "started_ns": str(now),
                                         "recording_schema_version": str(RECORDING_SCHEMA_VERSION)})
             for name, data in self._static_metadata().items():
                 writer.metadata(name, data)
             writer.attachment("robot.urdf", "application/xml", self._urdf.encode(), now)
             writer.write(T.ROBOT_DESCRIPTION, now, {"data": self._urdf})
             writer.write(T.EPISODE, now, {"event": "start", "episode_id": episode_id, "task": task,
-                                          "operator_id": operator_id, "notes": notes, "label": "unknown"})
+                                          "operator_id": operator_id, "operator_group": operator_group,
+                                          "notes": notes, "label": "unknown", **(conditions or {})})
             writer.flush()
         except OSError as e:
             self.errors += 1

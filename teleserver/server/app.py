@@ -110,6 +110,7 @@ class TeleServer:
         self.rates = {name: RateMeter() for name in ("tick", "state", "operator_hand", "camera")}
         self.recorder: Recorder | None = None
         self._changes_recorded = 0
+        self.haptics_enabled = config.haptics_enabled  # the glove feedback switch (RecordRequest.haptics flips it)
         self.started = asyncio.Event()
 
     # -- Zenoh callbacks (Zenoh's threads: never block) ------------------------------------------------------
@@ -200,7 +201,11 @@ class TeleServer:
             out, action, why = r.status(), "", f"invalid request: {req}"
         else:
             self.counters.add("received.record")
-            out = {"start": lambda: r.start(req.task, req.operator_id, req.notes),
+            if req.haptics is not None:
+                self.set_haptics(req.haptics == "on", by=req.client_id)
+            conditions = {"haptic_feedback": "on" if self.haptics_enabled else "off"}
+            out = {"start": lambda: r.start(req.task, req.operator_id, req.notes, req.operator_group or "",
+                                            conditions),
                    "stop": lambda: r.stop(req.label, req.notes or None),
                    "label": lambda: r.label(req.label, req.notes or None),
                    "status": r.status}[req.action]()
@@ -208,8 +213,18 @@ class TeleServer:
             log.info("record %s from %s: %s", req.action, req.client_id, out.reason)
         ok = out.ok and not isinstance(req, Exception)
         reply = RecordReply(ok=ok, action=action, recording=out.recording, episode_id=out.episode_id, path=out.path,
-                            counters=out.counters, reason=why[:1000])
+                            counters=out.counters | {"haptics_on": int(self.haptics_enabled)}, reason=why[:1000])
         query.reply(self.keys.recorder, reply.encode())
+
+    def set_haptics(self, enabled: bool, by: str = "") -> None:
+        """Switch the glove feedback on / off (any thread). A change mid-episode is recorded as an episode event."""
+        if enabled == self.haptics_enabled:
+            return
+        self.haptics_enabled = enabled
+        state = "on" if enabled else "off"
+        self.counters.add(f"haptics.switched_{state}")
+        log.info("haptic feedback %s (by %s)", state, by or "server")
+        self._record(topics.EPISODE, {"event": "haptics", "haptic_feedback": state, "by": by})
 
     def _record(self, topic: topics.Topic, item: object, log_time_ns: int | None = None) -> None:
         if self.recorder is not None:
@@ -348,8 +363,12 @@ class TeleServer:
         )
         self._pubs.state.put(state_msg.encode())
         forces = state.fingertip_forces
-        haptic = HapticCommand(forces=forces, duty=force_to_duty(forces), state_t_ns=state.timestamp_ns,
-                               seq=self._seq["haptics"].next())
+        # Feedback off (a study condition): the glove key carries zeros (glove shims brake on forces or duty); the
+        # measured forces stay in the robot state, published and recorded as always.
+        on = self.haptics_enabled
+        haptic = HapticCommand(forces=forces if on else np.zeros(len(forces)),
+                               duty=force_to_duty(forces) if on else np.zeros(len(forces)),
+                               state_t_ns=state.timestamp_ns, seq=self._seq["haptics"].next())
         self._pubs.haptics.put(haptic.encode())
         self._record(topics.ROBOT_STATE, state_msg)
         self._record(topics.HAPTICS, haptic)
@@ -412,6 +431,7 @@ class TeleServer:
                 counters[f"seq.{cid}.reordered"] = tr.reordered
                 counters[f"seq.{cid}.duplicates"] = tr.duplicates
         counters["tick"] = self.tick
+        counters["haptics.enabled"] = int(self.haptics_enabled)
         if self.recorder is not None:
             counters["recorder.recording"] = int(self.recorder.recording)
             counters["recorder.dropped"] = self.recorder.dropped_total

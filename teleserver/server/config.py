@@ -29,6 +29,8 @@ class ServerConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     sim: SimDriverConfig = field(default_factory=SimDriverConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    # Glove feedback switch (a study condition): off still measures and records the forces, publishes duty 0.
+    haptics_enabled: bool = True
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z0-9_-]+", self.robot):
@@ -39,6 +41,8 @@ class ServerConfig:
             raise ValueError(f"state_rate_hz must be in [1, rate_hz], got {self.state_rate_hz}")
         if not 0.1 <= self.status_rate_hz <= 10:
             raise ValueError(f"status_rate_hz must be in [0.1, 10], got {self.status_rate_hz}")
+        if not isinstance(self.haptics_enabled, bool):
+            raise ValueError(f"haptics_enabled must be a bool, got {self.haptics_enabled!r}")
         if not 10 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in [10, 100], got {self.jpeg_quality}")
         if abs(self.twin.rate_hz - self.rate_hz) > 1e-9 or abs(self.safety.rate_hz - self.rate_hz) > 1e-9:

@@ -1,0 +1,151 @@
+"""The demonstration study's dry run: simulated operators record episodes with and without glove feedback through
+the real server (real-time MuJoCo, Zenoh on loopback, MCAP recording), then `teleserver analyze` reads them.
+
+Each episode gets a fresh server (the scene is reset: the block at the pose drawn from the episode's scene seed),
+the condition is switched with the recorder request (`haptics on|off`, recorded in the episode's metadata with the
+operator and skill group), and the operator grasps by feel with feedback on and by sight with feedback off.
+
+    .venv/bin/python benchmarks/simulated_study.py --episodes 6 -o study_out
+    .venv/bin/python benchmarks/simulated_study.py --episodes 2 --skills expert --no-place   # a quick look
+
+Prints the analysis' summary line (means, relative difference, p-values) and where the report is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# Scene seeds whose block the simulated operators' side pinch reaches (block right of the robot's centreline);
+# blocks at y > 0 are often out of the model's reach (a finding of the model, not of the server).
+SCENE_SEEDS = (100, 101, 102, 103, 104, 106, 108, 109, 110, 112, 113, 114, 115, 116, 117, 118)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    path: str
+    skill: str
+    feedback: str
+    scene_seed: int
+    label: str
+    wall_s: float
+    stopped_closure: float | None
+    max_duty: float
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, operator_seed: int,
+                place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None) -> EpisodeResult:
+    """One recorded episode: a fresh server on its own loopback port, one simulated operator."""
+    from clients.sources.operators import OperatorConfig, OperatorSource
+    from clients.teleclient import ClientConfig, TeleClient
+    from teleserver.control.arbitration import ArbiterConfig
+    from teleserver.drivers.sim import SimDriver, SimDriverConfig
+    from teleserver.recording.client import request_record
+    from teleserver.recording.recorder import RecorderConfig
+    from teleserver.server.app import TeleServer
+    from teleserver.server.config import ServerConfig
+    from teleserver.server.runner import ServerThread
+    from teleserver.transport.session import client_default, open_session, server_default
+
+    t0 = time.monotonic()
+    port = _free_port()
+    # A 1 s silence timeout: this shared VM stalls processes for ~300 ms at times (not a study condition).
+    cfg = ServerConfig(transport=server_default(port), publish_cameras=False,
+                       arbiter=ArbiterConfig(silence_timeout_s=1.0),
+                       sim=SimDriverConfig(mode="realtime", seed=scene_seed, cameras=()),
+                       recorder=RecorderConfig(directory=out_dir))
+    server = TeleServer(cfg, SimDriver(cfg.sim))
+    grasp = "feel" if feedback == "on" else "sight"
+    source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place))
+    who = operator_id or f"sim-{skill}"
+    with ServerThread(server):
+        session = open_session(client_default(port))
+        try:
+            r = request_record(session, server.keys, "study", "start", operator_id=who, operator_group=skill,
+                               haptics=feedback, notes=f"simulated {skill}, grasp by {grasp}, scene {scene_seed}")
+            if r is None or not r.ok:
+                raise RuntimeError(f"record start refused: {r.reason if r else 'no answer'}")
+            client = TeleClient(ClientConfig(client_id="operator-1", operator_id=who, print_hz=0,
+                                             transport=client_default(port)), source)
+            stop = threading.Event()
+            th = threading.Thread(target=client.run, args=(stop,), daemon=True)
+            th.start()
+            end = time.monotonic() + timeout_s
+            while not source.done and time.monotonic() < end and th.is_alive():
+                time.sleep(0.05)
+            label = _label(source, place)
+            done = request_record(session, server.keys, "study", "stop", label=label)
+            stop.set()
+            th.join(5)
+        finally:
+            session.close()
+    if done is None or not done.ok:
+        raise RuntimeError(f"record stop failed: {done.reason if done else 'no answer'}")
+    return EpisodeResult(done.path, skill, feedback, scene_seed, label, time.monotonic() - t0,
+                         source.log.stopped_closure, source.log.max_duty)
+
+
+def _label(source, place: bool) -> str:
+    """success: the block ended in the basket (place) or is held up (no place); failure otherwise."""
+    from clients.sources.operators import BASKET_XY
+
+    blk = source._block  # the newest block pose the operator saw
+    if not source.done or blk is None:
+        return "failure"
+    if place:
+        inside = abs(blk[0] - BASKET_XY[0]) < 0.08 and abs(blk[1] - BASKET_XY[1]) < 0.08 and blk[2] < 0.07
+        return "success" if inside else "failure"
+    return "success" if blk[2] > 0.05 else "failure"
+
+
+def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), episodes: int = 3,
+              place: bool = True, seed: int = 0, log=print) -> list[EpisodeResult]:
+    """`episodes` per skill and condition, conditions alternated (off, on, off, ...) like a counterbalanced study."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = []
+    for skill in skills:
+        for k in range(episodes):
+            for feedback in (("off", "on") if k % 2 == 0 else ("on", "off")):
+                scene = SCENE_SEEDS[k % len(SCENE_SEEDS)]
+                r = run_episode(out_dir, skill, feedback, scene, operator_seed=seed * 1000 + k, place=place)
+                log(f"study: {skill:12s} feedback {feedback:3s} scene {scene}: {r.label:7s} "
+                    f"closure {r.stopped_closure or 0:.2f} max duty {r.max_duty:.2f} ({r.wall_s:.1f} s) {r.path}")
+                results.append(r)
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("-o", "--output", type=Path, default=Path("study_out"))
+    p.add_argument("--episodes", type=int, default=4, help="per skill and condition")
+    p.add_argument("--skills", nargs="+", default=["expert", "beginner"])
+    p.add_argument("--no-place", action="store_true", help="lift and hold instead of the full pick-and-place")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
+    from teleserver.analysis.study import AnalysisConfig, analyze_main
+
+    t0 = time.monotonic()
+    rec_dir = args.output / "recordings"
+    results = run_study(rec_dir, tuple(args.skills), args.episodes, not args.no_place, args.seed)
+    walls = [r.wall_s for r in results]
+    print(f"study: {len(results)} episodes in {time.monotonic() - t0:.0f} s (median {np.median(walls):.1f} s each), "
+          f"{sum(r.label == 'success' for r in results)} successes")
+    return analyze_main([rec_dir], args.output / "report", AnalysisConfig(),
+                        ["teleserver", "analyze", str(rec_dir), "-o", str(args.output / "report")])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,386 @@
+"""Simulated operators of different skill for the demonstration study's dry run and its tests.
+
+An `OperatorSource` is a hand source (clients.sources.HandSource) that performs the paper's pick-and-place on the
+simulated robot through the server, like a person watching the scene:
+- it sees the block (RobotStateMsg.objects, robot base frame) and where the twin's flange is when it starts
+  (TwinSetpoint), and plans a side pinch: hand horizontal, fingers pointing forward (+x), thumb opposed, the block
+  between the thumb and the index / middle fingers; reach above it, descend, close, lift, carry over the basket,
+  lower, release, retreat;
+- its skill (`SkillModel`) adds physiological tremor (a sum of sines near 9 Hz on position and flexion), path noise
+  (random offsets of the waypoints, the grasp point included), timing (segment durations scaled and jittered), a
+  closing rate and a reaction time;
+- it grasps either by **feel**: closes until the newest glove duty it received (HapticCommand.duty, max over the
+  fingers) reaches its threshold, then stops closing after its reaction time (only possible with feedback on:
+  with zero duty it closes all the way), or by **sight**: closes to a flexion it judges enough by eye (its own,
+  noisy, fixed level).
+
+Geometry (robot base frame, metres): the clutch maps hand motion 1:1 (`scale`), so a flange goal p becomes the
+OpenXR hand position START + R^T (p - p_flange0) / scale with R = R_XR_TO_ROBOT, and a goal orientation R_g the
+hand rotation R^T (R_g R_flange0^T) R. The anchor (hand at START, flange at p_flange0) is where the server engaged.
+
+Thread model: `on_haptics` / `on_setpoint` / `on_robot_state` run on Zenoh's threads and only store the newest
+value (atomic attribute writes); `sample()` runs on the client's loop thread.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from clients.sources import HandSample
+
+R_XR_TO_ROBOT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # teleserver.twin.mapping
+START_XR = np.array([0.0, 1.10, -0.35])  # m, OpenXR: the hand's rest pose in front of the chest (the anchor)
+# Hand orientation of the side pinch in the base frame: hand x up (+z), thumb side (hand y) to -y, fingers (hand z)
+# forward (+x); then turned about z by the block's yaw so the pinch faces a pair of block faces.
+PINCH_BASE = np.column_stack([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+PINCH_PITCH_RAD = 0.05  # fingers tilted down: keeps the wrist (link5) off the table
+# The pinch point in the hand frame (link_eef): between the opposed thumb and the index / middle pads [m].
+PINCH_POINT_HAND = np.array([-0.01, 0.08, 0.115])
+FINGER_SHARE = 0.82  # finger flexion per unit of grasp closure (the thumb gets 1): 1.2 rad of 1.47 when fully closed
+BASKET_XY = (0.42, 0.26)  # m, teleserver.sim.scene.SceneConfig.basket_center
+BASKET_RELEASE_Z = 0.11  # m, block centre height when releasing over the basket (rim at 0.07)
+LIFT_M = 0.10  # m above the grasp
+
+Grasp = Literal["feel", "sight"]
+_RELEASE = 3  # index of the release segment in _Plan.after (0 lift, 1 carry, 2 lower, 3 release, 4 retreat)
+
+
+@dataclass(frozen=True)
+class SkillModel:
+    """How a (simulated) person moves and grasps. Lengths in m, times in s, flexion / duty in [0, 1]."""
+
+    name: str
+    tremor_m: float  # amplitude of the hand's tremor (per axis)
+    tremor_flexion: float  # amplitude of the fingers' tremor
+    tremor_hz: float  # centre frequency of the tremor
+    path_noise_m: float  # sd of the random offset of each transit waypoint
+    grasp_noise_m: float  # sd of the grasp point's offset (depth and height in the pinch plane)
+    duration_scale: float  # >= 1 slower than the nominal motion
+    timing_jitter: float  # relative sd of each segment's duration
+    close_rate: float  # grasp closure per second
+    reaction_s: float  # feel: from the duty reaching the threshold to the fingers stopping
+    duty_threshold: float  # feel: the duty at which it means to stop closing
+    duty_threshold_sd: float
+    sight_closure: float  # sight: the closure it judges enough by eye
+    sight_closure_sd: float
+
+    def __post_init__(self) -> None:
+        for n in ("tremor_m", "tremor_flexion", "path_noise_m", "grasp_noise_m", "timing_jitter", "reaction_s",
+                  "duty_threshold_sd", "sight_closure_sd"):
+            v = getattr(self, n)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"SkillModel.{n} must be finite and >= 0, got {v!r}")
+        if not 0 < self.tremor_hz <= 30:
+            raise ValueError(f"tremor_hz must be in (0, 30], got {self.tremor_hz}")
+        if not 0.5 <= self.duration_scale <= 5:
+            raise ValueError(f"duration_scale must be in [0.5, 5], got {self.duration_scale}")
+        if not 0 < self.close_rate <= 5:
+            raise ValueError(f"close_rate must be in (0, 5] per s, got {self.close_rate}")
+        if not 0 < self.duty_threshold < 1:
+            raise ValueError(f"duty_threshold must be in (0, 1), got {self.duty_threshold}")
+        if not 0 < self.sight_closure <= 1:
+            raise ValueError(f"sight_closure must be in (0, 1], got {self.sight_closure}")
+
+
+# Experts: steadier, faster to react, a light and consistent touch; beginners: shakier, slower, they press harder
+# and less consistently. The figures are a model, chosen so the simulated study has the paper's shape.
+SKILLS: dict[str, SkillModel] = {
+    "expert": SkillModel("expert", tremor_m=0.0005, tremor_flexion=0.004, tremor_hz=9.0, path_noise_m=0.004,
+                         grasp_noise_m=0.002, duration_scale=1.0, timing_jitter=0.05, close_rate=0.45,
+                         reaction_s=0.15, duty_threshold=0.68, duty_threshold_sd=0.03, sight_closure=0.82,
+                         sight_closure_sd=0.02),
+    "intermediate": SkillModel("intermediate", tremor_m=0.001, tremor_flexion=0.008, tremor_hz=9.0,
+                               path_noise_m=0.007, grasp_noise_m=0.003, duration_scale=1.15, timing_jitter=0.1,
+                               close_rate=0.5, reaction_s=0.2, duty_threshold=0.7, duty_threshold_sd=0.05,
+                               sight_closure=0.85, sight_closure_sd=0.03),
+    "beginner": SkillModel("beginner", tremor_m=0.0015, tremor_flexion=0.012, tremor_hz=8.0, path_noise_m=0.01,
+                           grasp_noise_m=0.003, duration_scale=1.3, timing_jitter=0.15, close_rate=0.5,
+                           reaction_s=0.25, duty_threshold=0.72, duty_threshold_sd=0.06, sight_closure=0.88,
+                           sight_closure_sd=0.04),
+}
+
+
+def get_skill(name: str | SkillModel) -> SkillModel:
+    if isinstance(name, SkillModel):
+        return name
+    try:
+        return SKILLS[name]
+    except KeyError:
+        raise ValueError(f"unknown operator skill {name!r}; known: {sorted(SKILLS)}") from None
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    skill: str | SkillModel = "expert"
+    grasp: Grasp = "sight"
+    seed: int = 0  # this episode's randomness (noise, timing, threshold)
+    settle_s: float = 0.8  # rest at the anchor before moving (the server engages meanwhile)
+    scale: float = 1.0  # the server's clutch scale (robot m per hand m)
+    hold_s: float = 0.4  # keep the closure this long before lifting
+    place: bool = True  # carry the block to the basket and release it; False: lift it and hold (short episodes)
+
+    def __post_init__(self) -> None:
+        get_skill(self.skill)
+        if self.grasp not in ("feel", "sight"):
+            raise ValueError(f"grasp must be 'feel' or 'sight', got {self.grasp!r}")
+        if not 0 < self.scale <= 10:
+            raise ValueError(f"scale must be in (0, 10], got {self.scale}")
+        if self.settle_s < 0 or self.hold_s < 0:
+            raise ValueError("settle_s and hold_s must be >= 0")
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    from teleserver.robot.transforms import matrix_to_quat
+
+    w, x, y, z = matrix_to_quat(R)
+    return np.array([x, y, z, w])
+
+
+def block_yaw(quat_wxyz: np.ndarray) -> float:
+    """The block's yaw about +z [rad], folded into [-pi/4, pi/4) (a cube's faces repeat every quarter turn)."""
+    R = _quat_wxyz_to_matrix(quat_wxyz)
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    return (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+def min_jerk(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return u**3 * (10 - 15 * u + 6 * u * u)
+
+
+@dataclass
+class GraspLog:
+    """What happened in the grasp (for diagnostics and tests)."""
+
+    felt_at_s: float | None = None  # feel: when the duty first reached the threshold (source time)
+    stopped_closure: float | None = None  # where closing stopped
+    threshold: float = float("nan")
+    max_duty: float = 0.0
+    haptics_received: int = 0
+
+
+@dataclass
+class _Plan:
+    t0: float  # source time the motion starts
+    R_goal: np.ndarray  # (3, 3) flange orientation of the pinch, base frame
+    segments: list[tuple[np.ndarray, float]] = field(default_factory=list)  # (flange goal (3,), duration) before
+    after: list[tuple[np.ndarray, float, float]] = field(default_factory=list)  # (goal, duration, closure) after
+
+
+class OperatorSource:
+    """A simulated operator (see the module docstring). `done` turns True once it has retreated after release."""
+
+    def __init__(self, config: OperatorConfig | None = None) -> None:
+        self.config = config or OperatorConfig()
+        self.skill = get_skill(self.config.skill)
+        rng = np.random.default_rng(self.config.seed)
+        self._rng = rng
+        sk = self.skill
+        self._tremor_phase = rng.uniform(0, 2 * math.pi, size=(2, 4))
+        self._tremor_f = sk.tremor_hz * np.array([1.0, 1.37])
+        self.threshold = float(np.clip(rng.normal(sk.duty_threshold, sk.duty_threshold_sd), 0.05, 0.95))
+        self.sight_closure = float(np.clip(rng.normal(sk.sight_closure, sk.sight_closure_sd), 0.5, 1.0))
+        self._duty: np.ndarray | None = None
+        self._flange: tuple[np.ndarray, np.ndarray] | None = None  # (position (3,), quaternion wxyz)
+        self._block: np.ndarray | None = None  # (7,)
+        self._plan: _Plan | None = None
+        self._anchor: tuple[np.ndarray, np.ndarray] | None = None  # flange position, rotation at the start
+        self._closure = 0.0
+        self._close_started: float | None = None
+        self._close_done: float | None = None
+        self._last_t: float | None = None
+        self._first_t: float | None = None
+        self.log = GraspLog(threshold=self.threshold)
+        self.phase = "waiting"
+        self.done = False
+        self.rejected = 0
+        self._subs: list = []
+
+    # -- what the operator perceives (Zenoh threads: store the newest only) -----------------------------------
+    def on_haptics(self, msg) -> None:
+        """A HapticCommand: the glove's duty, what a feel-grasp closes on."""
+        self._duty = np.asarray(msg.duty, dtype=float)
+        self.log.haptics_received += 1
+
+    def on_setpoint(self, msg) -> None:
+        """A TwinSetpoint: where the flange is (the anchor of the plan)."""
+        self._flange = (np.asarray(msg.flange_position, dtype=float), np.asarray(msg.flange_quaternion, dtype=float))
+
+    def on_robot_state(self, msg) -> None:
+        """A RobotStateMsg: the block's pose (what the operator sees)."""
+        if msg.objects and "block" in msg.objects:
+            self._block = np.asarray(msg.objects["block"], dtype=float)
+
+    def attach(self, session, keys) -> None:
+        """teleclient's hook: subscribe to what this operator perceives (glove, robot state, set-point)."""
+        from teleserver.protocol.messages import HapticCommand, ProtocolError, RobotStateMsg, TwinSetpoint
+
+        def feed(cls, fn):
+            def on_sample(sample) -> None:
+                try:
+                    fn(cls.decode(sample.payload.to_bytes()))
+                except ProtocolError:
+                    self.rejected += 1  # a bad message is dropped, never fatal
+            return on_sample
+
+        self._subs = [session.declare_subscriber(keys.haptics, feed(HapticCommand, self.on_haptics)),
+                      session.declare_subscriber(keys.robot_state, feed(RobotStateMsg, self.on_robot_state)),
+                      session.declare_subscriber(keys.setpoint, feed(TwinSetpoint, self.on_setpoint))]
+
+    def detach(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
+
+    # -- planning ------------------------------------------------------------------------------------------
+    def _dur(self, nominal_s: float) -> float:
+        sk = self.skill
+        return max(0.2, nominal_s * sk.duration_scale * (1 + self._rng.normal(0, sk.timing_jitter)))
+
+    def _noisy(self, p: np.ndarray) -> np.ndarray:
+        return p + self._rng.normal(0, self.skill.path_noise_m, 3)
+
+    def _make_plan(self, t: float) -> _Plan:
+        assert self._flange is not None and self._block is not None
+        p_f0, q_f0 = self._flange
+        self._anchor = (p_f0.copy(), _quat_wxyz_to_matrix(q_f0))
+        blk = self._block
+        R_g = _rz(block_yaw(blk[3:])) @ _ry(PINCH_PITCH_RAD) @ PINCH_BASE
+        # Grasp point error: in depth (along the fingers) and height, never sideways into the fingers.
+        err = R_g @ np.array([self._rng.normal(0, self.skill.grasp_noise_m), 0.0,
+                              self._rng.normal(0, self.skill.grasp_noise_m)])
+        grasp = blk[:3] + err - R_g @ PINCH_POINT_HAND
+        above = grasp + np.array([0.0, 0.0, LIFT_M])
+        basket = np.array([BASKET_XY[0], BASKET_XY[1], BASKET_RELEASE_Z]) - R_g @ PINCH_POINT_HAND
+        plan = _Plan(t0=t, R_goal=R_g)
+        plan.segments = [(self._noisy(above), self._dur(1.6)), (grasp, self._dur(1.3))]
+        plan.after = [(above, self._dur(1.1), 1.0)]
+        if self.config.place:
+            plan.after += [(self._noisy(basket + [0, 0, 0.05]), self._dur(1.6), 1.0), (basket, self._dur(0.8), 1.0),
+                           (basket, self._dur(0.7), 0.0), (basket + [0.0, 0.0, 0.10], self._dur(0.9), 0.0)]
+        else:
+            plan.after.append((above, self.config.hold_s, 1.0))  # hold the block up, still grasped
+        return plan
+
+    # -- the hand ------------------------------------------------------------------------------------------
+    def _tremor(self, t: float) -> tuple[np.ndarray, float]:
+        s = np.sin(2 * math.pi * self._tremor_f[:, None] * t + self._tremor_phase)  # (2, 4)
+        w = s.sum(axis=0) / 2
+        return self.skill.tremor_m * w[:3], self.skill.tremor_flexion * float(w[3])
+
+    def _to_hand(self, p_goal: np.ndarray, closure: float, t: float) -> HandSample:
+        assert self._anchor is not None and self._plan is not None
+        p_f0, R_f0 = self._anchor
+        R = R_XR_TO_ROBOT
+        tremor_p, tremor_f = self._tremor(t)
+        pos = START_XR + R.T @ (p_goal - p_f0) / self.config.scale + tremor_p
+        R_xr = R.T @ (self._plan.R_goal @ R_f0.T) @ R
+        c = float(np.clip(closure + (tremor_f if closure > 0 else 0.0), 0.0, 1.0))
+        flexion = np.array([c, FINGER_SHARE * c, FINGER_SHARE * c, FINGER_SHARE * c, FINGER_SHARE * c])
+        return HandSample(pos, _matrix_to_quat_xyzw(R_xr), flexion, thumb_abduction=1.0, engaged=True)
+
+    def _rest(self) -> HandSample:
+        return HandSample(START_XR.copy(), np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(5), thumb_abduction=1.0,
+                          engaged=True)
+
+    def _along(self, segs: list, t: float, start: np.ndarray) -> tuple[np.ndarray, int]:
+        """Position along min-jerk segments t seconds after their start; the index of the current segment."""
+        prev = start
+        for i, seg in enumerate(segs):
+            goal, dur = seg[0], seg[1]
+            if t <= dur:
+                return prev + min_jerk(t / dur) * (goal - prev), i
+            t -= dur
+            prev = goal
+        return prev, len(segs)
+
+    def _close(self, t: float, dt: float) -> bool:
+        """Advance the closure by dt; True when the grasp is complete (closed and held hold_s)."""
+        sk, log = self.skill, self.log
+        duty = self._duty
+        if duty is not None:
+            log.max_duty = max(log.max_duty, float(np.max(duty)))
+        stopping = False
+        if self.config.grasp == "feel":
+            if log.felt_at_s is None and duty is not None and float(np.max(duty)) >= self.threshold:
+                log.felt_at_s = t
+            stopping = log.felt_at_s is not None and t - log.felt_at_s >= sk.reaction_s
+            target = 1.0
+        else:
+            target = self.sight_closure
+        if not stopping and self._closure < target:
+            self._closure = min(target, self._closure + sk.close_rate * dt)
+        elif self._close_done is None:
+            self._close_done = t
+            log.stopped_closure = self._closure
+        return self._close_done is not None and t - self._close_done >= self.config.hold_s
+
+    def sample(self, t: float) -> HandSample:
+        dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
+        self._last_t = t
+        if self._first_t is None:
+            self._first_t = t
+        if self._plan is None:
+            if self._flange is None or self._block is None or t - self._first_t < self.config.settle_s:
+                return self._rest()
+            self._plan = self._make_plan(t)
+            self.phase = "reach"
+        plan = self._plan
+        assert self._anchor is not None
+        start = self._anchor[0]
+        tau = t - plan.t0
+        reach_s = sum(d for _, d in plan.segments)
+        if tau < reach_s:
+            p, _ = self._along(plan.segments, tau, start)
+            return self._to_hand(p, 0.0, t)
+        grasp_p = plan.segments[-1][0]
+        if self.phase in ("reach", "close"):
+            self.phase = "close"
+            if not self._close(t, dt):
+                return self._to_hand(grasp_p, self._closure, t)
+            self.phase = "transport"
+            self._close_started = t  # the transport's start
+        assert self._close_started is not None
+        tau = t - self._close_started
+        p, i = self._along(plan.after, tau, grasp_p)
+        if i >= len(plan.after):
+            self.phase, self.done = "done", True
+            return self._to_hand(p, 0.0 if self.config.place else self._closure, t)
+        # Closure: held while carrying, opened smoothly over the release segment.
+        if plan.after[i][2] > 0:
+            c = self._closure
+        else:
+            u = tau - sum(d for _, d, _ in plan.after[:i])
+            c = self._closure * (1 - min_jerk(u / plan.after[i][1])) if i == _RELEASE else 0.0
+        if i >= _RELEASE:
+            self.phase = "release"
+        return self._to_hand(p, c, t)
+
+    def close(self) -> None:
+        pass
+
+
+def operator_for(skill: str, grasp: Grasp, seed: int, **kw) -> OperatorSource:
+    """Shorthand: an operator of `skill` grasping by `grasp`, episode randomness from `seed`."""
+    return OperatorSource(replace(OperatorConfig(), skill=skill, grasp=grasp, seed=seed, **kw))
