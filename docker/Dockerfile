@@ -1,16 +1,30 @@
-# The simulated robot (until the teleoperation server lands: the simulator demo).
-# Build from the repository root:  docker build -f docker/Dockerfile -t haptic-act .
-# Not built in CI (no container engine there); keep it in step with install.sh.
-FROM python:3.11-slim
-RUN apt-get update \
- && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libosmesa6 \
- && rm -rf /var/lib/apt/lists/*
+# Images of the teleoperation system; see docs/deployment.md and docker/compose.yaml.
+#   docker build -f docker/Dockerfile --target server -t haptic-act-server .    # teleserver (MuJoCo + Mesa)
+#   docker build -f docker/Dockerfile --target client -t haptic-act-client .    # teleclient, router, certs
+# Build from the repository root. Not built in CI (no container engine there); keep it in step with install.sh.
+# Certificates and keys are never baked in: docker/compose.yaml mounts each identity's folder read-only.
+FROM python:3.11-slim AS base
+ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY teleserver teleserver
 COPY clients clients
 COPY policy policy
 COPY web_assets web_assets
-RUN pip install --no-cache-dir .
+RUN pip install . && useradd --create-home --uid 1000 tele && mkdir /data && chown tele /data
+USER tele
+
+# The client shim (and `teleserver router`, `teleserver certs`): no rendering libraries needed.
+FROM base AS client
+CMD ["teleclient", "--source", "scripted"]
+
+# The server on the simulated robot: Mesa for offscreen camera rendering without a GPU (EGL).
+FROM base AS server
+USER root
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libosmesa6 \
+ && rm -rf /var/lib/apt/lists/*
+USER tele
 ENV MUJOCO_GL=egl
-CMD ["teleserver", "sim-demo", "--duration", "60"]
+EXPOSE 8080
+CMD ["teleserver", "serve"]

@@ -159,6 +159,12 @@ def test_certs_command_init_add_show_and_its_errors(tmp_path, capsys):
     assert "exists already" in capsys.readouterr().err
     assert teleserver_main(["certs", "show", str(folder)]) == 0
     assert "viewer1  : role viewer" in capsys.readouterr().out
+    assert teleserver_main(["certs", "remove", str(folder), "alice"]) == 0  # withdrawn: no user, no subject
+    router = _json5(folder / "router" / "router.json5")
+    assert "alice" not in {s["id"] for s in router["access_control"]["subjects"]}
+    assert not any(p["subjects"] == ["alice"] for p in router["access_control"]["policies"])
+    assert "alice:" not in (folder / "router" / "users.txt").read_text() and not (folder / "alice").exists()
+    assert teleserver_main(["certs", "remove", str(folder), "alice"]) == 2
     with pytest.raises(SystemExit):
         teleserver_main(["certs", "init", str(tmp_path / "x"), "--identity", "eve:admin"])
     assert "roles: operator" in capsys.readouterr().err

@@ -1,5 +1,5 @@
-"""`teleserver certs init|add|show`: create a deployment bundle (CA, certificates, passwords, Zenoh configs with
-access control), add an identity to it, or list what it holds."""
+"""`teleserver certs init|add|remove|show`: create a deployment bundle (CA, certificates, passwords, Zenoh configs
+with access control), add an identity to it, withdraw one, or list what it holds."""
 
 from __future__ import annotations
 
@@ -46,9 +46,14 @@ def add_certs_parser(sub) -> argparse.ArgumentParser:
     init.add_argument("--mount-path", default=None, metavar="DIR",
                       help="write paths as seen where this folder is mounted (e.g. /deploy in docker/compose.yaml)")
     init.add_argument("--overwrite", action="store_true", help="replace an existing deployment (a new CA)")
+    init.add_argument("--exist-ok", action="store_true",
+                      help="leave an existing deployment in FOLDER as it is and succeed (scripts, compose)")
     add = csub.add_parser("add", help="add an identity to an existing deployment (restart the router afterwards)")
     add.add_argument("folder", type=Path)
     add.add_argument("identity", type=_identity, metavar="NAME:ROLE")
+    rm = csub.add_parser("remove", help="withdraw an identity: the router then refuses it (restart the router)")
+    rm.add_argument("folder", type=Path)
+    rm.add_argument("name")
     show = csub.add_parser("show", help="list a deployment's identities, roles and files")
     show.add_argument("folder", type=Path)
     return c
@@ -69,7 +74,10 @@ def certs_main(args: argparse.Namespace) -> int:
     from teleserver.security import deployment as dp
 
     try:
-        if args.certs_command == "init":
+        if args.certs_command == "init" and args.exist_ok and (args.folder / dp.MANIFEST).is_file():
+            dep = dp.Deployment(args.folder, dp.load_spec(args.folder))
+            print(f"teleserver certs: {args.folder} already holds a deployment; left as it is")
+        elif args.certs_command == "init":
             kw = {}
             if args.identity:
                 kw["identities"] = tuple(args.identity)
@@ -83,6 +91,9 @@ def certs_main(args: argparse.Namespace) -> int:
         elif args.certs_command == "add":
             dep = dp.add_identity(args.folder, args.identity)
             print(f"added {args.identity.name!r} (role {args.identity.role}); restart the router to load its rules")
+        elif args.certs_command == "remove":
+            dep = dp.remove_identity(args.folder, args.name)
+            print(f"removed {args.name!r}; restart the router to load the new rules")
         else:
             dep = dp.Deployment(args.folder, dp.load_spec(args.folder))
     except (ValueError, FileExistsError, FileNotFoundError) as e:

@@ -231,3 +231,21 @@ def add_identity(folder: Path, ident: Identity) -> Deployment:
     _write_router(folder, spec, ca, passwords)  # a fresh router certificate too: same CA, nodes trust it
     (folder / MANIFEST).write_text(json.dumps(_manifest(spec), indent=2) + "\n")
     return Deployment(folder, spec, passwords)
+
+
+def remove_identity(folder: Path, name: str) -> Deployment:
+    """Withdraw an identity: out of the router's users and rules (its certificate, still signed by the CA, then
+    matches no subject and its password no user, so the router refuses it) and its folder deleted here.
+    The router must be restarted to load the new rules."""
+    folder = Path(folder)
+    spec = load_spec(folder)
+    if name not in {i.name for i in spec.identities}:
+        raise ValueError(f"no identity {name!r} in {folder}; have {[i.name for i in spec.identities]}")
+    spec = DeploymentSpec(**{**asdict(spec), "identities": tuple(i for i in spec.identities if i.name != name)})
+    ca = CertificateAuthority.load(folder / "ca") if spec.tls else None
+    passwords = _read_users(folder / ROUTER_NAME / "users.txt") if spec.usrpwd else {}
+    passwords.pop(name, None)
+    _write_router(folder, spec, ca, passwords)
+    shutil.rmtree(folder / name, ignore_errors=True)
+    (folder / MANIFEST).write_text(json.dumps(_manifest(spec), indent=2) + "\n")
+    return Deployment(folder, spec, passwords)

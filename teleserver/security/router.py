@@ -5,11 +5,13 @@ configuration file (`teleserver certs init` writes one with TLS, authentication 
 Zenoh writes its log to this process's stdout (fd 1). To report denials the router puts a pipe in front of fd 1:
 a reader thread passes warnings and errors through, turns access-control denials into one `router: DENIED ...`
 line per new (identity, message, key) and counts the rest (`DenialLog`); this command's own lines go to the
-original stdout.
+original stdout. Zenoh's log writes are synchronous: the pipe is enlarged to 1 MiB so that a stalled reader
+(this VM stalls processes for 100-300 ms) does not stall routing; `--no-denial-report` takes the pipe away.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import signal
@@ -26,6 +28,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 # TRACE: the interceptor's per-message decisions (denials included); DEBUG: who connects (TLS common name) and why
 # a session was refused (user/password). Both are a few lines per connection.
+PIPE_BYTES = 1 << 20  # ~4000 log lines: several seconds of ACL decisions at full rate
 LOG_FILTER = (f"warn,{ACL_TARGET}=trace,zenoh_link_tls::unicast=debug,"
               "zenoh_transport::unicast::establishment::accept=debug")
 
@@ -91,6 +94,10 @@ class _LogTap:
         self._saved = os.dup(1)
         self.out: TextIO = os.fdopen(os.dup(self._saved), "w", buffering=1)
         r, w = os.pipe()
+        try:  # Zenoh's log writes block when the pipe is full: room for seconds of lines if this reader stalls
+            fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+        except OSError:
+            pass  # the default 64 KiB (pipe-max-size lower, or not Linux)
         os.dup2(w, 1)
         os.close(w)
         self._reader = os.fdopen(r, "r", errors="replace")
