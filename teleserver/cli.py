@@ -171,7 +171,10 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     try:
         cfg = AnalysisConfig(contact_threshold_n=args.contact_threshold, min_duration_s=args.min_contact,
                              labels=None if args.all_labels else tuple(args.labels), per=args.per)
-        return analyze_main(args.recordings, args.output, cfg, sys.argv)
+        argv = ["teleserver", "analyze", *map(str, args.recordings), "-o", str(args.output),
+                "--contact-threshold", f"{args.contact_threshold:g}", "--min-contact", f"{args.min_contact:g}",
+                *(["--all-labels"] if args.all_labels else ["--labels", *args.labels]), "--per", args.per]
+        return analyze_main(args.recordings, args.output, cfg, argv)
     except (StudyError, ValueError, OSError) as e:
         print(f"teleserver analyze: {e}", file=sys.stderr)
         return 2

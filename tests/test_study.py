@@ -1,0 +1,47 @@
+"""A small simulated study end to end: simulated operators grasp the block through the real server (real-time
+MuJoCo, Zenoh on loopback, MCAP recording) with glove feedback on (by feel) and off (by sight); the analysis of
+the recordings shows lower mean force with feedback on, with the p-value computed."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from benchmarks.simulated_study import run_study
+from teleserver.analysis.study import ALL, AnalysisConfig, analyze, load_all, write_study_report
+from teleserver.recording.reader import read_recording
+
+
+def test_simulated_study_shows_lower_force_with_feedback(tmp_path):
+    # 2 episodes per condition, lift-and-hold episodes (~7 s each): the full study is benchmarks/simulated_study.py.
+    results = run_study(tmp_path / "rec", skills=("expert",), episodes=2, place=False, log=lambda *_: None)
+    assert len(results) == 4
+    by = {f: [r for r in results if r.feedback == f] for f in ("off", "on")}
+    # The switch reached the glove: off sends zeros (a feel grasp is impossible), on sends the duty law.
+    assert all(r.max_duty == 0.0 for r in by["off"]) and all(r.max_duty > 0.5 for r in by["on"])
+    assert sum(r.label == "success" for r in results) >= 3, results
+    off_rec = read_recording(by["off"][0].path)
+    meta = off_rec.metadata["episode"]
+    assert meta["haptic_feedback"] == "off" and meta["operator_group"] == "expert"
+    assert meta["operator_id"] == "sim-expert"
+    assert max(max(m.data["duty"]) for m in off_rec.topic("/glove/haptics")) == 0.0
+    assert max(max(m.data["fingertip_forces"]) for m in off_rec.topic("/robot/state")) > 0.3  # still recorded
+    assert read_recording(by["on"][0].path).metadata["episode"]["haptic_feedback"] == "on"
+
+    episodes, skipped = load_all([tmp_path / "rec"])
+    assert not skipped and all(e.phase is not None for e in episodes)
+    result = analyze(episodes)
+    c = result.comparison("condition", ALL)
+    assert (c.n_a, c.n_b) == (2, 2)
+    assert c.mean_b < c.mean_a, c  # lower mean force with feedback on
+    assert math.isfinite(c.p_student) and 0 <= c.p_student <= 1 and math.isfinite(c.p_welch)
+    md, js = write_study_report(result, tmp_path / "report", AnalysisConfig(), ["pytest"])
+    data = json.loads(js.read_text())["data"]["comparisons"]["condition"][ALL]
+    assert data["mean_b"] < data["mean_a"] and data["p_student"] == c.p_student
+    assert "feedback on" in md.read_text()
+    # Index and thumb carry the pinch: their forces drop with feedback too.
+    for finger in ("thumb", "index"):
+        f = result.comparison("condition", finger)
+        assert f.mean_b < f.mean_a and np.isfinite(f.t_student), f
