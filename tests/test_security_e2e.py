@@ -26,7 +26,7 @@ from teleserver.security.deployment import DeploymentSpec, create
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
-from teleserver.transport.session import TransportConfig, open_session
+from teleserver.transport.session import TransportConfig, TransportError, open_session
 
 from test_teleop_e2e import P0, MovableSource, Recorder, free_port, wait_for
 
@@ -186,6 +186,8 @@ def test_clients_without_credentials_or_with_a_foreign_certificate_cannot_connec
             session.close()
             pytest.fail(f"a client with {why} could connect")
         wait_for(lambda: router.saw("REFUSED a connection", why), 5, f"the router's report of {why!r}")
+    with pytest.raises(TransportError, match="refuses wrong certificates"):  # what a client command reports
+        open_session(TransportConfig(config_file=tmp_path / "attempt.json5"))
     ok = _attempt(base, tmp_path / "ok.json5")  # the unmodified operator config connects
     assert ok is not None
     ok.close()

@@ -67,9 +67,20 @@ def zenoh_config(tc: TransportConfig) -> zenoh.Config:
     return conf
 
 
+class TransportError(ConnectionError):
+    """A Zenoh session could not be opened (nothing listening, or a router that refused our credentials)."""
+
+
 def open_session(tc: TransportConfig) -> zenoh.Session:
-    """Open a Zenoh session. Close it (or use `with`) or the interpreter hangs at exit on Zenoh's threads."""
-    return zenoh.open(zenoh_config(tc))
+    """Open a Zenoh session. Close it (or use `with`) or the interpreter hangs at exit on Zenoh's threads.
+    Raises TransportError (a ConnectionError) when it cannot connect."""
+    try:
+        return zenoh.open(zenoh_config(tc))
+    except zenoh.ZError as e:
+        where = ", ".join(tc.connect) or (str(tc.config_file) if tc.config_file else "the configured endpoints")
+        hint = (" (a secured router refuses wrong certificates and passwords: its output says why; "
+                "docs/deployment.md)") if tc.config_file is not None else ""
+        raise TransportError(f"could not open a Zenoh session via {where}: {e}{hint}") from e
 
 
 def add_transport_args(parser: argparse.ArgumentParser) -> None:
