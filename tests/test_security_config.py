@@ -248,3 +248,10 @@ def test_denial_log_reports_refused_connections():
     assert "not signed by this deployment's CA" in log.feed(tls + "invalid peer certificate: BadSignature. Hint: x")
     assert "not TLS" in log.feed(tls + "received corrupt message of type InvalidContentType. Hint: x")
     assert sum(log.refused.values()) == 5 and log.total == 0
+
+
+def test_a_viewer_beyond_loopback_must_be_asked_for(capsys):
+    assert teleserver_main(["serve", "--viewer-host", "0.0.0.0"]) == 2  # refused before anything starts
+    assert "--viewer-expose" in capsys.readouterr().err
+    assert teleserver_main(["view", "--viewer-host", "192.0.2.7", "--duration", "0"]) == 2
+    assert "anyone who reaches the page" in capsys.readouterr().err
