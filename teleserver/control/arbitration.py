@@ -16,6 +16,8 @@ Rules:
 - A hold caused by silence (a network stall) ends by itself when that same source is heard again (the server
   re-anchors the clutch on every change of control, so resuming never jumps). A requested hold, a disengage or a
   vanished token never resumes by itself.
+- `fault_hold(reason)`: the server holds when the active source misbehaves (the policy's actions fail validation
+  or run past their horizon); it never resumes by itself either, `release_hold` resumes that source.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ class Arbiter:
         self._holder: str | None = None
         self._policy: str | None = None
         self._before_hold: str | None = None
-        self._hold_cause = "startup"  # "request" | "silence" | "vanished" | "released" | "startup"
+        self._hold_cause = "startup"  # "request" | "silence" | "vanished" | "released" | "fault" | "startup"
         self._reason = "startup: waiting for an operator to engage"
         self.changes: deque[Change] = deque(maxlen=1000)
         self.change_count = 0  # all changes ever (the deque keeps the last 1000)
@@ -139,6 +141,8 @@ class Arbiter:
         c = self._clients.setdefault(client_id, _Client("operator"))
         c.last_seen_ns = max(c.last_seen_ns, now_ns)
         why = f"{client_id} engaged" if holder in (None, client_id) else f"{client_id} took over from gone {holder}"
+        if self._source == "policy":  # an intervention: the recording marks who took control back from whom
+            why = f"{why}, taking over from policy {self._policy}"
         self._set("operator", client_id, why, now_ns)
         return self._decide(True, action, why)
 
@@ -163,6 +167,18 @@ class Arbiter:
             self._set("policy", self._holder, f"hold released by {client_id}", now_ns)
             return self._decide(True, "release_hold", self._reason)
         return self._decide(False, "release_hold", "nothing to resume: the previous source is gone; engage again")
+
+    def fault_hold(self, reason: str, now_ns: int) -> Change | None:
+        """Hold now because the active source misbehaved (e.g. the policy's actions failed validation or ran past
+        their horizon). Like a requested hold it never resumes by itself; `release_hold` resumes that source.
+        Returns the change (None if already holding)."""
+        with self._lock:
+            if self._source == "hold":
+                return None
+            self._before_hold = self._source
+            self._hold_cause = "fault"
+            self._set("hold", self._holder, reason, now_ns)
+            return self.changes[-1]
 
     # -- watchdog ---------------------------------------------------------------------------------------------
     def check(self, now_ns: int) -> Change | None:
@@ -202,6 +218,12 @@ class Arbiter:
 
     def _decide(self, ok: bool, action: str, reason: str) -> Decision:
         return Decision(ok, action, self._source, self._holder, reason)
+
+    @property
+    def policy(self) -> str | None:
+        """The policy worker chosen by the last `set_source policy` (None before any)."""
+        with self._lock:
+            return self._policy
 
     @property
     def state(self) -> tuple[str, str | None, str]:

@@ -17,12 +17,16 @@ import io
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
 
 from teleserver.control.arbitration import Arbiter
+from teleserver.control.blend import Blend
+from teleserver.control.policy_source import PolicySetpoint, PolicySource
 from teleserver.control.safety import SafetyFilter
 from teleserver.drivers.base import CameraFrame, RobotDriver
 from teleserver.haptics.glove import force_to_duty
@@ -34,6 +38,7 @@ from teleserver.protocol.messages import (
     HapticCommand,
     Heartbeat,
     OperatorHand,
+    PolicyAction,
     ProtocolError,
     RecordReply,
     RecordRequest,
@@ -56,6 +61,20 @@ from teleserver.twin.ik import TwinIK
 from teleserver.twin.mapping import Clutch, fingers_to_hand_q, openxr_to_robot, quat_xyzw_to_matrix
 
 log = logging.getLogger(__name__)
+
+# The policy worker's accepted action chunks (interventions are on topics.CONTROL, the source of every tick on
+# topics.SETPOINT).
+POLICY_ACTION_TOPIC = topics.Topic("/policy/action", "teleop.PolicyAction", "the policy's action chunks as accepted")
+MAX_POLICY_WORKERS = 16  # PolicySource instances kept (one per worker client id)
+
+
+class _Drive(NamedTuple):
+    """What produced this tick's set-point (before the safety filter)."""
+
+    q: np.ndarray  # (13,) rad
+    source: str  # the arbiter's source for this tick ("hold" if a policy fault held it here)
+    drove: str | None  # "operator" | "policy" | None (holding still)
+    first_obs_t_ns: int | None  # a chunk used for the first time: the observation it answers
 
 
 @dataclass
@@ -111,6 +130,16 @@ class TeleServer:
         self.recorder: Recorder | None = None
         self._changes_recorded = 0
         self.haptics_enabled = config.haptics_enabled  # the glove feedback switch (RecordRequest.haptics flips it)
+        # The policy source: chunks per worker (Zenoh's threads offer, the tick reads), the handover blend.
+        self.policy_sources: dict[str, PolicySource] = {}
+        self._policy_lock = threading.Lock()
+        self._blend: Blend | None = None
+        self._drove: str | None = None  # who produced the previous tick's set-point ("operator" | "policy" | None)
+        self._last_driver: str | None = None  # the last one that did (holds in between do not count)
+        self._policy_since_ns: int | None = None  # when the policy got control (the first-chunk timeout)
+        self.policy_obs_to_setpoint_ms = Rolling()  # observation (state_t_ns) -> first set-point from its chunk
+        self.policy_first_setpoints: deque[tuple[int, int]] = deque(maxlen=4096)  # (obs_t_ns, set-point t_ns)
+        self.rates["policy_action"] = RateMeter()
         self.started = asyncio.Event()
 
     # -- Zenoh callbacks (Zenoh's threads: never block) ------------------------------------------------------
@@ -165,6 +194,45 @@ class TeleServer:
         change = self.arbiter.liveliness(client_id, role, alive, time.time_ns())
         self.counters.add("liveliness.appeared" if alive else "liveliness.vanished")
         if change is not None:
+            log.warning("control: %s", change.reason)
+
+    def _on_policy_action(self, sample: zenoh.Sample) -> None:
+        """An action chunk: validated, stale / out-of-order ones ignored; a bad one from the policy in control holds."""
+        now = time.time_ns()
+        try:
+            msg = PolicyAction.decode(sample.payload.to_bytes())
+        except ProtocolError as e:
+            self._reject("policy_action", e)
+            # Only policy workers publish here (access control enforces it in deployments): hold, to be safe.
+            return self._policy_fault(None, f"undecodable action chunk ({e})", now)
+        self.arbiter.seen(msg.client_id, "policy", now)
+        with self._policy_lock:
+            src = self.policy_sources.get(msg.client_id)
+            if src is None:
+                if len(self.policy_sources) >= MAX_POLICY_WORKERS:
+                    return self._reject("policy_action", ValueError(f"more than {MAX_POLICY_WORKERS} policy workers"))
+                src = self.policy_sources[msg.client_id] = PolicySource(self.config.policy)
+        offer = src.offer(msg, now)
+        if offer.kind == "accepted":
+            self.counters.add("received.policy_action")
+            self.rates["policy_action"].tick()
+            self._record(POLICY_ACTION_TOPIC, msg, now)
+        elif offer.kind == "invalid":
+            self.counters.add("rejected.policy_action.invalid")
+            self.counters.add("rejected")
+            log.debug("invalid action chunk from %s: %s", msg.client_id, offer.reason)
+            self._policy_fault(msg.client_id, f"invalid action chunk ({offer.reason})", now)
+        else:
+            self.counters.add(f"dropped.policy_action.{offer.kind}")
+
+    def _policy_fault(self, client_id: str | None, why: str, now_ns: int) -> None:
+        """Hold if the policy in control (or, client_id None, whichever policy is) misbehaved; any thread."""
+        pid = self.arbiter.policy
+        if self.arbiter.state[0] != "policy" or (client_id is not None and client_id != pid):
+            return
+        change = self.arbiter.fault_hold(f"policy {pid}: {why}"[:1000], now_ns)
+        if change is not None:
+            self.counters.add("policy.fault_holds")
             log.warning("control: %s", change.reason)
 
     def _decode_query(self, query: zenoh.Query, cls: type, stream: str):
@@ -288,9 +356,13 @@ class TeleServer:
             self.clutch.disengage()
             self.twin.reset(self.twin.q)
         self._following, self._control_seen = following, control
-        q = self.twin.step(target, hand_q)
-        safe = self.safety.filter(self._cmd, q)
-        if safe.rejected or safe.clamped.any():
+        drive = self._drive(self.twin.step(target, hand_q), source, following, now_ns)
+        source = drive.source
+        safe = self.safety.filter(self._cmd, drive.q)
+        if drive.drove != "operator":
+            if not np.array_equal(self.twin.q, safe.q):  # policy or hold: the twin is what the robot is told,
+                self.twin.reset(safe.q)  # so an operator taking over anchors the clutch there
+        elif safe.rejected or safe.clamped.any():
             # Keep the twin on what the robot is actually told; it keeps tracking the operator's target (a target
             # outside the workspace is simply not followed until the hand comes back).
             self.twin.sync(safe.q)
@@ -306,8 +378,55 @@ class TeleServer:
                            flange_quaternion=matrix_to_quat(T[:3, :3]), seq=self._seq["setpoint"].next())
         self._pubs.setpoint.put(msg.encode())
         self._record(topics.SETPOINT, msg)
+        if drive.first_obs_t_ns is not None:
+            self.policy_obs_to_setpoint_ms.add((msg.t_ns - drive.first_obs_t_ns) / 1e6)
+            self.policy_first_setpoints.append((drive.first_obs_t_ns, msg.t_ns))
         self.tick += 1
         return safe.q
+
+    def _drive(self, q_twin: np.ndarray, source: str, following: bool, now_ns: int) -> _Drive:
+        """The set-point wanted this tick: the twin's while the operator follows, the policy's chunk (interpolated
+        at now) while the policy is the source, else the current set-point (hold still). When the source producing
+        it changes to the policy, or from the policy back to the operator, it is blended from the current
+        set-point over `policy.blend_s`. A policy fault (horizon exceeded, no chunk in time) holds here."""
+        cfg = self.config.policy
+        assert self._cmd is not None
+        q, drove, first_obs = (q_twin, "operator", None) if following else (self._cmd, None, None)
+        if source != "policy":
+            self._policy_since_ns = None
+        else:
+            if self._policy_since_ns is None:
+                self._policy_since_ns = now_ns
+            pid = self.arbiter.policy
+            with self._policy_lock:
+                src = self.policy_sources.get(pid) if pid is not None else None
+            sp = src.setpoint(now_ns) if src is not None else PolicySetpoint(None)
+            fault = sp.fault
+            if sp.q is None and not fault and now_ns - self._policy_since_ns > cfg.first_chunk_timeout_s * 1e9:
+                fault = f"no action chunk covering now within {cfg.first_chunk_timeout_s:g} s of taking control"
+            if fault:
+                self.counters.add("policy.horizon_exceeded" if "horizon" in fault else "policy.no_chunk")
+                change = self.arbiter.fault_hold(f"policy {pid}: {fault}"[:1000], now_ns)
+                if change is not None:
+                    self.counters.add("policy.fault_holds")
+                    log.warning("control: %s", change.reason)
+                self._record_control_changes()
+                source = "hold"
+            elif sp.q is not None:
+                q, drove = sp.q, "policy"
+                first_obs = sp.obs_t_ns if sp.first_use else None
+        if drove is not None and drove != self._drove and (drove == "policy" or self._last_driver == "policy"):
+            # A handover: start from where the robot is told to be now (operator -> policy, policy -> operator,
+            # the policy resuming after a hold). Hold -> operator needs none: the clutch anchors at the set-point.
+            self._blend = Blend(self._cmd, now_ns, cfg.blend_s) if cfg.blend_s > 0 else None
+            self.counters.add(f"policy.handovers_to_{drove}")
+        if drove is None or (self._blend is not None and self._blend.done(now_ns)):
+            self._blend = None
+        if self._blend is not None:
+            q = self._blend.apply(q, now_ns)
+        self._drove = drove
+        self._last_driver = drove or self._last_driver
+        return _Drive(q, source, drove, first_obs)
 
     def _record_control_changes(self) -> None:
         """Every change of control (engage, hold, take-over, ...) goes into the recording: interventions."""
@@ -409,7 +528,8 @@ class TeleServer:
         for name, roll in (("tick_lateness", self.tick_lateness_ms), ("tick_compute", self.tick_compute_ms),
                            ("operator_to_command", self.operator_to_command_ms),
                            ("operator_one_way", self.operator_one_way_ms), ("hand_wait", self.hand_wait_ms),
-                           ("tick_to_command", self.tick_to_command_ms)):
+                           ("tick_to_command", self.tick_to_command_ms),
+                           ("policy_obs_to_setpoint", self.policy_obs_to_setpoint_ms)):
             for k, v in roll.percentiles().items():
                 lat[f"{name}_{k}"] = v
         counters = self.counters.snapshot()
@@ -430,6 +550,10 @@ class TeleServer:
                 counters[f"seq.{cid}.lost"] = tr.lost
                 counters[f"seq.{cid}.reordered"] = tr.reordered
                 counters[f"seq.{cid}.duplicates"] = tr.duplicates
+        with self._policy_lock:
+            for src in self.policy_sources.values():  # summed over workers: the status table is bounded
+                for kind, n in src.counts.items():
+                    counters[f"policy.chunks_{kind}"] = counters.get(f"policy.chunks_{kind}", 0) + n
         counters["tick"] = self.tick
         counters["haptics.enabled"] = int(self.haptics_enabled)
         if self.recorder is not None:
@@ -474,6 +598,7 @@ class TeleServer:
             decls = [
                 s.declare_subscriber(k.operator_hand, self._on_hand),
                 s.declare_subscriber(k.heartbeat_any, self._on_heartbeat),
+                s.declare_subscriber(k.policy_action, self._on_policy_action),
                 s.liveliness().declare_subscriber(k.liveliness_any, self._on_liveliness, history=True),
                 s.declare_queryable(k.control, self._on_control),
                 s.declare_queryable(k.recorder, self._on_record),

@@ -6,6 +6,7 @@ import re
 from dataclasses import dataclass, field
 
 from teleserver.control.arbitration import ArbiterConfig
+from teleserver.control.policy_source import PolicySourceConfig
 from teleserver.control.safety import SafetyConfig
 from teleserver.drivers.sim import SimDriverConfig
 from teleserver.recording.recorder import RecorderConfig
@@ -24,6 +25,7 @@ class ServerConfig:
     publish_cameras: bool = True
     jpeg_quality: int = 80
     arbiter: ArbiterConfig = field(default_factory=ArbiterConfig)
+    policy: PolicySourceConfig = field(default_factory=PolicySourceConfig)  # chunks -> set-points, handover blend
     twin: TwinConfig = field(default_factory=TwinConfig)
     clutch: ClutchConfig = field(default_factory=ClutchConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
