@@ -46,12 +46,10 @@ def test_pinch_bends_thumb_and_index_only():
 
 
 def test_flexion_grows_with_the_bend_and_one_finger_alone_moves_one_reading():
-    prev = -1.0
-    for u in np.linspace(0, 1, 6):
-        f = hand.flexion(_points(synthetic.blend(synthetic.open_hand(), synthetic.fist(), u)))
-        assert np.all(f >= prev - 1e-9) or u == 0
-        assert f[1] > prev
-        prev = f[1]
+    readings = np.array([hand.flexion(_points(synthetic.blend(synthetic.open_hand(), synthetic.fist(), u)))
+                         for u in np.linspace(0, 1, 6)])
+    assert np.all(np.diff(readings, axis=0) >= -1e-9)  # closing the hand never opens a reading
+    assert np.all(np.diff(readings[:, 1]) > 0)  # and the index reading keeps growing
     fingers = np.full((4, 3), 0.05)
     fingers[2] = (1.0, 1.2, 0.6)  # ring finger only
     f = hand.flexion(_points(synthetic.HandShape(fingers=fingers)))
