@@ -126,8 +126,8 @@ def run(cfg: RouterConfig, stop: threading.Event, duration_s: float | None = Non
     log = DenialLog()
     tap = _LogTap(log) if cfg.report_denials else None
     out = tap.out if tap else sys.stdout
-    if cfg.report_denials:
-        zenoh.init_log_from_env_or(LOG_FILTER)
+    # RUST_LOG, when set, replaces the filter (and then decides what the report can see).
+    zenoh.init_log_from_env_or(LOG_FILTER if cfg.report_denials else "warn")
     try:
         conf = zenoh_router_config(cfg)
         with zenoh.open(conf) as session:
