@@ -1,4 +1,5 @@
-"""The `policy` command: collect scripted demonstrations, train ACT / Haptic-ACT, evaluate in simulation."""
+"""The `policy` command: collect scripted demonstrations, train ACT / Haptic-ACT, evaluate in simulation, and serve a
+trained policy to the teleoperation server over Zenoh."""
 
 from __future__ import annotations
 
@@ -64,6 +65,28 @@ def cmd_eval(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(a: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from policy.worker import PolicyWorker, WorkerConfig
+    from teleserver.transport.session import transport_from_args
+
+    if not a.checkpoint.is_file():
+        raise FileNotFoundError(f"no checkpoint at {a.checkpoint}")
+    cfg = WorkerConfig(a.checkpoint, robot=a.robot, client_id=a.client_id, transport=transport_from_args(a, "client"),
+                       max_rate_hz=a.max_rate, threads=a.threads, device=a.device,
+                       print_hz=0.0 if a.quiet else a.print_hz)
+    worker = PolicyWorker(cfg)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        worker.run(stop, a.duration)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="policy", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -115,6 +138,21 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--camera-size", type=_size, default=(240, 320))
     e.add_argument("--device", default="auto")
     e.set_defaults(func=cmd_eval)
+
+    from teleserver.transport.session import add_transport_args
+
+    s = sub.add_parser("serve", help="serve a trained policy to the teleoperation server (docs/policy-worker.md)")
+    s.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint file (.pt) from policy train")
+    s.add_argument("--client-id", default="policy-1", help="this worker's id on the wire (default policy-1)")
+    s.add_argument("--robot", default="xarm7", help="the robot's key prefix tele/<robot>/ (default xarm7)")
+    s.add_argument("--max-rate", type=float, default=30.0, help="forward passes per second at most (default 30)")
+    s.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    s.add_argument("--device", default="cpu", help="cpu (default), cuda, auto ...")
+    s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    s.add_argument("--print-hz", type=float, default=0.2, help="status line rate (default every 5 s)")
+    s.add_argument("--quiet", action="store_true", help="no status line")
+    add_transport_args(s)
+    s.set_defaults(func=cmd_serve)
     return p
 
 

@@ -1,0 +1,289 @@
+"""The policy worker end to end: a tiny trained checkpoint served by `policy serve` (a real process) drives the
+realtime-simulated robot through the server over Zenoh on loopback; the operator takes back control without a
+jump; a killed worker leads to hold. The set-points are compared with the chunks the worker published."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from clients.teleclient import ClientConfig, TeleClient  # noqa: E402
+from policy.act.config import ModelConfig, PolicyConfig, TrainConfig  # noqa: E402
+from policy.act.train import train  # noqa: E402
+from policy.dataset import EpisodeData  # noqa: E402
+from teleserver.control.arbitration import ArbiterConfig  # noqa: E402
+from teleserver.control.blend import smoothstep  # noqa: E402
+from teleserver.control.policy_source import PolicySourceConfig, sample_chunk  # noqa: E402
+from teleserver.drivers.sim import SimDriver, SimDriverConfig  # noqa: E402
+from teleserver.protocol.messages import PolicyAction, TwinSetpoint  # noqa: E402
+from teleserver.recording import topics  # noqa: E402
+from teleserver.recording.reader import read_recording  # noqa: E402
+from teleserver.recording.recorder import RecorderConfig  # noqa: E402
+from teleserver.robot.robot import HOME, joint_limits  # noqa: E402
+from teleserver.server.app import POLICY_ACTION_TOPIC, TeleServer  # noqa: E402
+from teleserver.server.config import ServerConfig  # noqa: E402
+from teleserver.server.runner import ServerThread  # noqa: E402
+from teleserver.sim.scene import SceneConfig  # noqa: E402
+from teleserver.transport.session import client_default, open_session, server_default  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_teleop_e2e import MovableSource, client, free_port, wait_for  # noqa: E402
+
+RATE_HZ = 50.0  # the policy's rate
+CHUNK = 30  # 0.6 s of actions: the horizon the server allows a chunk
+BLEND_S = 0.5
+IMAGE = (48, 64)
+MOVED = np.array([0.35, 0.0, 0.0, -0.25, 0.0, 0.0, 0.0, 0.0, 0.0, 0.8, 0.8, 0.0, 0.0])  # where the demo goes [rad]
+
+
+def demo_episode(n: int = 100) -> EpisodeData:
+    """From HOME toward HOME + MOVED (joint 1, joint 4, index, middle), actions leading the state by 0.1 s: a policy
+    trained on it moves the robot away from HOME."""
+    t = np.arange(n) / RATE_HZ
+    u = smoothstep_array(np.arange(n) / (n - 1))
+    q = HOME + u[:, None] * MOVED
+    actions = q[np.minimum(np.arange(n) + 5, n - 1)]
+    img = np.full((n, *IMAGE, 3), 128, dtype=np.uint8)
+    return EpisodeData("demo", Path("demo"), "success", "pick_place", "test", t, q, np.zeros((n, 5)), actions,
+                       {"front": img})
+
+
+def smoothstep_array(u: np.ndarray) -> np.ndarray:
+    return np.array([smoothstep(x) for x in u])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("policy")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the machine is shared: one core for a model this small
+    model = ModelConfig(image_size=IMAGE, hidden=32, ff=64, heads=2, enc_layers=1, dec_layers=1, latent=4,
+                        chunk=CHUNK, dropout=0.0, pretrained=False)
+    cfg = PolicyConfig(model, TrainConfig(lr=2e-3, lr_backbone=2e-3, batch_size=8, epochs=15, kl_weight=1e-2,
+                                          val_fraction=0.0, checkpoint_every=1000, device="cpu"), rate_hz=RATE_HZ)
+    try:
+        train(None, out, cfg, progress=False, episodes=[demo_episode()] * 8)
+    finally:
+        torch.set_num_threads(threads)
+    return out / "last.pt"
+
+
+@contextmanager
+def policy_server(tmp_path: Path, silence_timeout_s: float = 1.0, **policy_kw):
+    """The server on the realtime simulator with a small front camera (the tiny policy needs no more), recording
+    into tmp_path; silence timeout 1 s as in test_teleop_e2e (the shared VM stalls processes at times)."""
+    port = free_port()
+    sim = SimDriverConfig(mode="realtime", cameras=("front",), scene=SceneConfig(camera_height=96, camera_width=128))
+    cfg = ServerConfig(transport=server_default(port), arbiter=ArbiterConfig(silence_timeout_s=silence_timeout_s),
+                       policy=PolicySourceConfig(blend_s=BLEND_S, **policy_kw), sim=sim,
+                       recorder=RecorderConfig(directory=tmp_path))
+    server = TeleServer(cfg, SimDriver(cfg.sim))
+    with ServerThread(server):
+        session = open_session(client_default(port))
+        wire = Wire(session, server)
+        try:
+            yield server, session, wire, port
+        finally:
+            wire.close()
+            session.close()
+
+
+class Wire:
+    """What the test sees on the wire: set-points (with the test's receive time) and the worker's chunks."""
+
+    def __init__(self, session, server: TeleServer) -> None:
+        import threading
+
+        self.setpoints: list[TwinSetpoint] = []
+        self.chunks: list[PolicyAction] = []
+        self._lock = threading.Lock()
+        k = server.keys
+        self._subs = [session.declare_subscriber(k.setpoint, lambda s: self._add(self.setpoints, TwinSetpoint, s)),
+                      session.declare_subscriber(k.policy_action, lambda s: self._add(self.chunks, PolicyAction, s))]
+
+    def _add(self, lst, cls, sample) -> None:
+        msg = cls.decode(sample.payload.to_bytes())
+        with self._lock:
+            lst.append(msg)
+
+    def since(self, t_ns: int) -> list[TwinSetpoint]:
+        with self._lock:
+            return [m for m in self.setpoints if m.t_ns >= t_ns]
+
+    def last(self) -> TwinSetpoint:
+        return wait_for(lambda: self.setpoints and self.setpoints[-1], what="a set-point")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+@contextmanager
+def worker(checkpoint: Path, port: int, client_id: str = "policy-t"):
+    proc = subprocess.Popen([sys.executable, "-m", "policy.cli", "serve", "--checkpoint", str(checkpoint), "--port",
+                             str(port), "--client-id", client_id, "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+
+
+def wait_for_chunks(server: TeleServer, proc: subprocess.Popen, client_id: str, n: int = 5) -> None:
+    def ready():
+        if proc.poll() is not None:
+            raise AssertionError(f"the worker exited ({proc.returncode}): {proc.stdout.read()}")
+        src = server.policy_sources.get(client_id)
+        return src is not None and src.counts["accepted"] >= n
+    wait_for(ready, timeout_s=90, what="chunks from the worker (it imports torch: slow on a loaded machine)")
+
+
+def tick_steps(sps: list[TwinSetpoint]) -> np.ndarray:
+    """(n, 13) |q change| [rad] between consecutive ticks (set-points lost on the wire are skipped, not diffed)."""
+    return np.array([np.abs(b.q - a.q) for a, b in zip(sps, sps[1:]) if b.tick == a.tick + 1])
+
+
+def follows_a_chunk(prev: TwinSetpoint, sp: TwinSetpoint, chunks: list[PolicyAction], max_step: np.ndarray,
+                    tol: float) -> bool:
+    """The set-point is, within tol [rad], one of the newest chunks (answering observations before it)
+    interpolated at its time, through the safety filter (joint limits, then at most max_step from the previous
+    tick's set-point). The server samples at the tick's start, a few ms before the set-point's t_ns: hence tol."""
+    lim = joint_limits()
+    for c in [c for c in chunks if c.obs_t_ns <= sp.t_ns][-4:]:
+        want = np.clip(sample_chunk(c.actions, c.dt_s, c.obs_t_ns, sp.t_ns), lim.lower, lim.upper)
+        if np.abs(np.clip(want, prev.q - max_step, prev.q + max_step) - sp.q).max() < tol:
+            return True
+    return False
+
+
+def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_jump(checkpoint, tmp_path):
+    limits = joint_limits()
+    with policy_server(tmp_path) as (server, session, wire, port), \
+            client(port, src := MovableSource(), client_id="op-1") as op, worker(checkpoint, port) as proc:
+        wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-1"), timeout_s=10, what="op-1 engaged")
+        wait_for_chunks(server, proc, "policy-t")
+        assert server.recorder.start("pick_place", "tester").ok
+        time.sleep(0.3)
+        # Operator -> policy.
+        r = op.request("set_source", "policy")
+        assert r is not None and r.ok and r.source == "policy", r
+        time.sleep(BLEND_S + 2.0)
+        after = wire.since(0)
+        first = next(i for i, m in enumerate(after) if m.source == "policy")
+        q0 = after[first - 1].q  # the last operator set-point
+        policy_sps = [m for m in after[first:] if m.source == "policy"]
+        # No jump: the first policy tick starts the blend at the current set-point.
+        assert np.abs(policy_sps[0].q - q0).max() < 1e-9
+        assert (tick_steps(after[first - 1:]) <= server.safety.config.max_step() + 1e-9).all()
+        # After the blend the set-points are the policy's chunks, interpolated in time, through the safety filter.
+        t_blended = policy_sps[0].t_ns + int((BLEND_S + 0.05) * 1e9)
+        driven = [m for m in policy_sps if m.t_ns > t_blended]
+        assert len(driven) > 100, len(driven)
+        max_step = server.safety.config.max_step()
+        pairs = [(a, b) for a, b in zip(driven, driven[1:]) if b.tick == a.tick + 1]
+        matched = np.mean([follows_a_chunk(a, b, wire.chunks, max_step, 2e-3) for a, b in pairs])
+        assert matched > 0.9, matched
+        moved = np.abs(driven[-1].q - q0).max()
+        assert moved > 0.03, f"the policy barely moved the set-point ({moved:.3f} rad)"
+        assert (driven[-1].q >= limits.lower - 1e-9).all() and (driven[-1].q <= limits.upper + 1e-9).all()
+        # The measured robot follows the set-point (the arm, within a gross tracking bound).
+        state_q = server.driver.read_state().q
+        assert np.abs(state_q[:7] - driven[-1].q[:7]).max() < 0.05
+        lat = server.status().latencies_ms
+        assert lat.get("policy_obs_to_setpoint_p50", 0) > 0
+
+        # Policy -> operator: the holder engages again, at any moment.
+        t_take = time.time_ns()
+        r = op.request("engage")
+        assert r is not None and r.ok and r.source == "operator" and r.holder == "op-1", r
+        time.sleep(BLEND_S + 0.5)
+        around = wire.since(t_take - int(0.2e9))
+        k = next(i for i, m in enumerate(around) if m.source == "operator")
+        q_hand_over = around[k - 1].q
+        assert np.abs(around[k].q - q_hand_over).max() < 1e-9  # the first operator tick: exactly where it was
+        op_sps = around[k:]
+        assert all(m.source == "operator" for m in op_sps)
+        assert (tick_steps(around[k - 1:]) <= server.safety.config.max_step() + 1e-9).all()
+        # Within the blend the set-point moves at most w(t) of the way to the operator's (the hand slews toward
+        # the glove's flexion at its rated speed v): |q(t) - q_handover| <= w(t) min(d, v t).
+        d = np.abs(op_sps[-1].q - q_hand_over)
+        v = limits.velocity.copy()
+        v[:7] = server.safety.config.max_step()[:7] * 120
+        for m in op_sps:
+            t = (m.t_ns - op_sps[0].t_ns) / 1e9 + 0.005
+            if t > 0.25:
+                break
+            bound = smoothstep(t / BLEND_S) * np.minimum(d, v * t) + 1e-3
+            assert (np.abs(m.q - q_hand_over) <= bound).all(), (t, np.abs(m.q - q_hand_over), bound)
+        assert d[7:].max() > 0.05, "the hand should move from the policy's pose to the glove's"
+        stop = server.recorder.stop("success")
+        assert stop.ok
+
+    # The recording marks the interventions (who had control, when it changed) and holds the policy's chunks.
+    rec = read_recording(stop.path)
+    changes = [m.data for m in rec.topic(topics.CONTROL.name)]
+    sources = [c["source"] for c in changes]
+    assert "policy" in sources and sources[-1] == "operator", changes
+    assert "taking over from policy policy-t" in changes[-1]["reason"]
+    assert len(rec.topic(POLICY_ACTION_TOPIC.name)) > 20
+    assert {m.data["source"] for m in rec.topic(topics.SETPOINT.name)} >= {"operator", "policy"}
+
+
+def test_a_killed_worker_leads_to_hold_within_the_timeout(checkpoint, tmp_path):
+    with policy_server(tmp_path, silence_timeout_s=0.25) as (server, session, wire, port), \
+            worker(checkpoint, port, client_id="policy-k") as proc:
+        wait_for_chunks(server, proc, "policy-k")
+        # Nobody holds control: a tool (here the test, as the viewer would) hands it to the policy.
+        tool = TeleClient(ClientConfig(client_id="tool", print_hz=0, transport=client_default(port)), MovableSource(),
+                          session=session)
+        r = tool.request("set_source", "policy")
+        assert r is not None and r.ok and r.source == "policy", r
+        time.sleep(1.0)
+        assert server.arbiter.state[0] == "policy"
+        t_kill = time.monotonic()
+        os.kill(proc.pid, signal.SIGKILL)
+        wait_for(lambda: server.arbiter.state[0] == "hold", timeout_s=3, what="hold after the kill")
+        assert time.monotonic() - t_kill < 1.5  # liveliness: ms; silence timeout 0.25 s; chunk horizon 0.7 s
+        reason = server.status().message
+        assert "policy-k" in reason and any(w in reason for w in ("vanished", "silent", "horizon")), reason
+        time.sleep(0.2)
+        held = wire.last().q.copy()
+        time.sleep(0.5)
+        np.testing.assert_array_equal(wire.last().q, held)  # hold keeps the last set-point
+        assert wire.last().source == "hold"
+        # It never resumes by itself, and cannot be resumed: the worker is gone.
+        r = tool.request("release_hold")
+        assert r is not None and not r.ok
+
+
+def test_serve_without_a_checkpoint_says_so(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "policy.cli", "serve", "--checkpoint", str(tmp_path / "none.pt")],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "no checkpoint" in out.stderr, out
+
+
+def test_worker_config_validation():
+    from policy.worker import WorkerConfig
+
+    with pytest.raises(ValueError, match="client_id"):
+        WorkerConfig(Path("x.pt"), client_id="bad/id")
+    with pytest.raises(ValueError, match="max_rate_hz"):
+        WorkerConfig(Path("x.pt"), max_rate_hz=0)
+    assert dataclasses.replace(WorkerConfig(Path("x.pt")), threads=2).threads == 2
