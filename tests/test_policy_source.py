@@ -142,3 +142,22 @@ def test_blend_starts_at_the_current_setpoint_and_ends_on_the_new_source():
         Blend(q_from, at(0), -0.1)
     with pytest.raises(ValueError, match="finite"):
         Blend(np.full(13, np.nan), at(0), 0.1)
+
+
+def test_a_fault_hold_never_resumes_by_itself_and_take_overs_name_the_policy():
+    from teleserver.control.arbitration import Arbiter
+
+    arb = Arbiter()
+    arb.seen("op", "operator", at(0))
+    assert arb.request("op", "engage", None, at(0)).ok
+    arb.seen("pol", "policy", at(0))
+    assert arb.request("op", "set_source", "policy", at(1)).ok and arb.policy == "pol"
+    change = arb.fault_hold("policy pol: horizon exceeded", at(2))
+    assert change is not None and arb.state == ("hold", "op", "policy pol: horizon exceeded")
+    assert arb.fault_hold("again", at(3)) is None  # already holding: no second change
+    arb.seen("pol", "policy", at(4))  # heard again: unlike a silence hold, this does not resume
+    assert arb.state[0] == "hold"
+    d = arb.request("op", "release_hold", None, at(5))
+    assert d.ok and d.source == "policy"
+    d = arb.request("op", "engage", None, at(6))  # the operator takes back control at any moment
+    assert d.ok and d.source == "operator" and "taking over from policy pol" in d.reason
