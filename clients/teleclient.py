@@ -296,10 +296,15 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"teleclient: --inject: {e}") from None
         session = ShapedSession(open_session(cfg.transport), links, cfg.robot)
     stop = threading.Event()
+    from teleserver.transport.session import TransportError
+
     try:
         TeleClient(cfg, source, session=session).run(stop, args.duration)
     except KeyboardInterrupt:
         stop.set()
+    except TransportError as e:  # nothing listening, or a router that refused our credentials: one clear line
+        source.close()
+        raise SystemExit(f"teleclient: {e}") from None
     finally:
         if session is not None:
             session.close()
