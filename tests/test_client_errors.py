@@ -1,0 +1,19 @@
+"""The client shim's startup errors are one clear line (no traceback)."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+
+def test_unreachable_router_is_one_clear_line():
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    p = subprocess.run([sys.executable, "-m", "clients.teleclient", "--source", "scripted", "--mode", "client",
+                        "--connect", f"tcp/127.0.0.1:{port}", "--duration", "2", "--quiet"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1
+    assert f"could not open a Zenoh session via tcp/127.0.0.1:{port}" in p.stderr
+    assert "Traceback" not in p.stderr
