@@ -76,7 +76,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
         raise FileNotFoundError(f"no checkpoint at {a.checkpoint}")
     cfg = WorkerConfig(a.checkpoint, robot=a.robot, client_id=a.client_id, transport=transport_from_args(a, "client"),
                        max_rate_hz=a.max_rate, threads=a.threads, device=a.device,
-                       print_hz=0.0 if a.quiet else a.print_hz)
+                       print_hz=0.0 if a.quiet else a.print_hz, answers_path=a.answers_out)
     worker = PolicyWorker(cfg)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -151,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     s.add_argument("--print-hz", type=float, default=0.2, help="status line rate (default every 5 s)")
     s.add_argument("--quiet", action="store_true", help="no status line")
+    s.add_argument("--answers-out", type=Path, default=None,
+                   help="at exit, write the last 10000 answers (observation, frame, publication times) as JSON lines")
     add_transport_args(s)
     s.set_defaults(func=cmd_serve)
     return p

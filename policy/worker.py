@@ -4,17 +4,18 @@ The worker answers every observation the server publishes with an action chunk; 
 chunks drive the robot (`set_source policy`, see teleserver.control.policy_source) and takes control back on any
 fault. Threads (nothing slow runs on Zenoh's threads or the main loop):
 - Zenoh's threads decode robot states and camera JPEG messages into latest-value slots (bad ones are counted and
-  dropped); a new robot state wakes the inference thread.
-- The inference thread takes the newest state and the newest frame of each camera the model uses, decodes the
-  JPEGs, runs one forward pass and publishes a PolicyAction: the chunk (k, 13) [rad], dt_s = 1 / the policy's rate,
-  obs_t_ns = the state's state_t_ns (the server's clock, echoed back). States that arrive while it is busy
-  supersede each other: it always answers the newest.
+  dropped) and wake the inference thread.
+- The inference thread, once a state and a frame of each camera the model uses are all newer than those of its
+  last answer, takes the newest of each, decodes the JPEGs, runs one forward pass and publishes a PolicyAction:
+  the chunk (k, 13) [rad], dt_s = 1 / the policy's rate, obs_t_ns = the state's state_t_ns (the server's clock,
+  echoed back). Observations that arrive while it is busy supersede each other: it always answers the newest.
 - The main thread holds the liveliness token (role "policy": the server holds at once when it vanishes), sends
   the 10 Hz heartbeat and prints a status line.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
 import math
@@ -53,6 +54,7 @@ class WorkerConfig:
     device: str = "cpu"
     max_frame_age_s: float = 0.5
     print_hz: float = 0.0  # status line rate (0: quiet)
+    answers_path: Path | None = None  # at exit, write the last answers here as JSON lines (benchmarks)
 
     def __post_init__(self) -> None:
         validate_name(self.client_id, "client_id")
@@ -104,7 +106,9 @@ class PolicyWorker:
         self._owns_session = session is None
         self._state: LatestSlot[RobotStateMsg] = LatestSlot()
         self._frames: dict[str, LatestSlot[CameraFrameMsg]] = {c: LatestSlot() for c in self.runner.cameras}
-        self._wake = threading.Event()
+        self._wake = threading.Event()  # a state or a frame arrived
+        self._last_obs_ns = -1  # state_t_ns of the last answered state
+        self._last_frame_ns: dict[str, int] = {}  # camera -> capture_t_ns of the frame in the last answer
         self._seq = Sequencer()
         self.counters = Counters()
         self.answers: deque[Answer] = deque(maxlen=10_000)  # the latest ones (benchmarks, tests)
@@ -130,12 +134,18 @@ class PolicyWorker:
         if slot is not None:
             slot.put(frame)
             self.counters.add("received.camera")
+            self._wake.set()
 
     # -- the inference thread ----------------------------------------------------------------------------------
     def _observation(self) -> tuple[RobotStateMsg, dict[str, CameraFrameMsg]] | None:
-        """The newest state and the frames to answer it with; None (counted) when a camera has no fresh frame."""
-        got = self._state.take_new()
-        if got is None:
+        """The newest state and the newest frame of each camera, once all are newer than the last answer's.
+
+        The server publishes each 30 Hz cycle's state before its JPEGs: answering the state at once would use the
+        previous cycle's frames (33 ms older); waiting for the frames that follow answers with the fresh ones.
+        None (nothing to answer yet) otherwise; a missing camera or a frame older than max_frame_age_s is counted.
+        """
+        got = self._state.latest()
+        if got is None or got.value.state_t_ns <= self._last_obs_ns:
             return None
         state = got.value
         frames = {}
@@ -144,10 +154,14 @@ class PolicyWorker:
             if f is None:
                 self.counters.add(f"waiting.camera.{cam}")
                 return None
+            if f.value.capture_t_ns <= self._last_frame_ns.get(cam, -1):
+                return None  # this cycle's frame is on its way
             if state.state_t_ns - f.value.capture_t_ns > self.config.max_frame_age_s * 1e9:
                 self.counters.add(f"waiting.stale_frame.{cam}")
                 return None
             frames[cam] = f.value
+        self._last_obs_ns = state.state_t_ns
+        self._last_frame_ns = {c: f.capture_t_ns for c, f in frames.items()}
         return state, frames
 
     def _answer(self, pub: zenoh.Publisher, state: RobotStateMsg, frames: dict[str, CameraFrameMsg]) -> None:
@@ -233,7 +247,16 @@ class PolicyWorker:
             if self._owns_session and self._session is not None:
                 self._session.close()
                 self._session = None
+            if cfg.answers_path is not None:
+                self.write_answers(cfg.answers_path)
         return self.counters.snapshot()
+
+    def write_answers(self, path: Path) -> None:
+        """The kept answers as JSON lines: obs_t_ns, frame_t_ns {camera: ns}, query_ms, published_ns."""
+        import json
+
+        lines = [json.dumps(dataclasses.asdict(a)) for a in list(self.answers)]
+        Path(path).write_text("".join(f"{line}\n" for line in lines))
 
     def status_line(self) -> str:
         c = self.counters.snapshot()
