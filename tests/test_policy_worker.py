@@ -227,7 +227,7 @@ def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_j
         v = limits.velocity.copy()
         v[:7] = server.safety.config.max_step()[:7] * 120
         for m in op_sps:
-            t = (m.t_ns - op_sps[0].t_ns) / 1e9 + 0.005
+            t = (m.t_ns - op_sps[0].t_ns) / 1e9 + 0.02  # the blend runs on tick-start times: a gross margin
             if t > 0.25:
                 break
             bound = smoothstep(t / BLEND_S) * np.minimum(d, v * t) + 1e-3
