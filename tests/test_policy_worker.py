@@ -31,7 +31,7 @@ from teleserver.recording import topics  # noqa: E402
 from teleserver.recording.reader import read_recording  # noqa: E402
 from teleserver.recording.recorder import RecorderConfig  # noqa: E402
 from teleserver.robot.robot import HOME, joint_limits  # noqa: E402
-from teleserver.server.app import POLICY_ACTION_TOPIC, TeleServer  # noqa: E402
+from teleserver.server.app import TeleServer  # noqa: E402
 from teleserver.server.config import ServerConfig  # noqa: E402
 from teleserver.server.runner import ServerThread  # noqa: E402
 from teleserver.sim.scene import SceneConfig  # noqa: E402
@@ -242,7 +242,7 @@ def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_j
     sources = [c["source"] for c in changes]
     assert "policy" in sources and sources[-1] == "operator", changes
     assert "taking over from policy policy-t" in changes[-1]["reason"]
-    assert len(rec.topic(POLICY_ACTION_TOPIC.name)) > 20
+    assert len(rec.topic(topics.POLICY_ACTION.name)) > 20
     assert {m.data["source"] for m in rec.topic(topics.SETPOINT.name)} >= {"operator", "policy"}
 
 

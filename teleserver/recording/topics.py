@@ -17,6 +17,7 @@ SETPOINT = Topic("/twin/setpoint", "teleop.TwinSetpoint", "the twin's 13-joint s
 ROBOT_STATE = Topic("/robot/state", "teleop.RobotState", "robot feedback: q, dq, motor values, forces (30 Hz)")
 HAPTICS = Topic("/glove/haptics", "teleop.HapticCommand", "fingertip forces and glove duty sent (30 Hz)")
 TF = Topic("/tf", "foxglove.FrameTransforms", "the measured robot's link poses (30 Hz), for the 3D panel")
+POLICY_ACTION = Topic("/policy/action", "teleop.PolicyAction", "the policy's action chunks as accepted")
 CONTROL = Topic("/control/events", "teleop.ControlEvent", "changes of control source and holder (interventions)")
 STATUS = Topic("/server/status", "teleop.ServerStatus", "rates, latencies and counters (1 Hz)")
 EPISODE = Topic("/episode/events", "teleop.EpisodeEvent", "episode start / label / stop")

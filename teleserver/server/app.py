@@ -64,7 +64,6 @@ log = logging.getLogger(__name__)
 
 # The policy worker's accepted action chunks (interventions are on topics.CONTROL, the source of every tick on
 # topics.SETPOINT).
-POLICY_ACTION_TOPIC = topics.Topic("/policy/action", "teleop.PolicyAction", "the policy's action chunks as accepted")
 MAX_POLICY_WORKERS = 16  # PolicySource instances kept (one per worker client id)
 
 
@@ -216,7 +215,7 @@ class TeleServer:
         if offer.kind == "accepted":
             self.counters.add("received.policy_action")
             self.rates["policy_action"].tick()
-            self._record(POLICY_ACTION_TOPIC, msg, now)
+            self._record(topics.POLICY_ACTION, msg, now)
         elif offer.kind == "invalid":
             self.counters.add("rejected.policy_action.invalid")
             self.counters.add("rejected")
