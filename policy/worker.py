@@ -169,7 +169,7 @@ class PolicyWorker:
         t0 = time.perf_counter()
         chunk = self.runner.query(state.q, state.fingertip_forces, images)
         query_ms = (time.perf_counter() - t0) * 1e3
-        self.runner.query_s.clear()  # the runner keeps every timing; a long-running worker must not grow
+        self.runner.query_s.clear()  # only this query's timing is reported
         try:
             msg = PolicyAction(actions=chunk, dt_s=self.dt_s, obs_t_ns=state.state_t_ns,
                                client_id=self.config.client_id, seq=self._seq.next())

@@ -47,7 +47,7 @@ class PolicyRunner:
         self.chunk = m.chunk
         self.query_every = min(config.query_every or m.chunk, m.chunk)
         self.name = "haptic-act" if m.haptic else "act"
-        self.query_s: list[float] = []
+        self.query_s: deque[float] = deque(maxlen=10_000)  # seconds per forward pass, the newest
         self.reset()
 
     @property
