@@ -23,6 +23,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from teleserver.drivers.sim import SimDriverConfig
     from teleserver.recording.recorder import RecorderConfig
     from teleserver.server.app import TeleServer
+    from teleserver.control.policy_source import PolicySourceConfig
     from teleserver.server.config import ServerConfig
     from teleserver.sim.scene import CAMERAS
     from teleserver.transport.session import transport_from_args
@@ -40,6 +41,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras),
         recorder=RecorderConfig(directory=args.record_dir),
         haptics_enabled=args.haptics == "on",
+        policy=PolicySourceConfig(blend_s=args.policy_blend, ensemble_m=args.policy_ensemble),
     )
     from teleserver.drivers.composite import make_driver
     from teleserver.drivers.inspire import InspireConfig
@@ -313,6 +315,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--scale", type=float, default=1.0, help="operator-to-robot translation scale")
     serve.add_argument("--silence-timeout", type=float, default=0.25,
                        help="hold when the controlling source is silent this long [s] (default 0.25)")
+    serve.add_argument("--policy-blend", type=float, default=0.5,
+                       help="handover blend between operator and policy [s] (default 0.5; 0 switches at once)")
+    serve.add_argument("--policy-ensemble", type=float, default=None, metavar="M",
+                       help="temporal ensembling of the policy's chunks, weights exp(-M i) (ACT: 0.01); "
+                            "default: the newest chunk drives")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     serve.add_argument("--print-every", type=float, default=5.0, help="status line period [s]")
     from teleserver.drivers.composite import BACKENDS
@@ -463,7 +470,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except ValueError as e:  # a configuration value out of range (validated by the typed configs): one clear line
+        if getattr(args, "verbose", False):
+            raise
+        print(f"teleserver {args.command}: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

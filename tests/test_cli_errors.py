@@ -1,4 +1,4 @@
-"""The client shim's startup errors are one clear line (no traceback)."""
+"""Startup errors of the commands are one clear line (no traceback)."""
 
 from __future__ import annotations
 
@@ -17,3 +17,12 @@ def test_unreachable_router_is_one_clear_line():
     assert p.returncode == 1
     assert f"could not open a Zenoh session via tcp/127.0.0.1:{port}" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_out_of_range_server_options_are_one_clear_line():
+    for args, text in ((["--scale", "100"], "scale must be in (0, 10]"),
+                       (["--policy-blend", "20"], "blend_s must be in [0.0, 10.0]")):
+        p = subprocess.run([sys.executable, "-m", "teleserver", "serve", "--no-viewer", "--duration", "1", *args],
+                           capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stderr
+        assert text in p.stderr and "Traceback" not in p.stderr
