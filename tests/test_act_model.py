@@ -17,11 +17,14 @@ from policy.act.model import ACTPolicy, count_parameters  # noqa: E402
 from policy.act.train import load_checkpoint, save_checkpoint, train  # noqa: E402
 from policy.dataset import EpisodeData  # noqa: E402
 
-TINY = ModelConfig(image_size=(64, 64), hidden=64, ff=128, heads=4, enc_layers=1, dec_layers=3, latent=8,
+# Tiny models: one thread is as fast as two, and immune to oversubscription when the machine is busy.
+torch.set_num_threads(1)
+
+TINY = ModelConfig(image_size=(32, 32), hidden=64, ff=128, heads=4, enc_layers=1, dec_layers=3, latent=8,
                    chunk=10, pretrained=False)
 
 
-def synthetic_episode(n: int = 40, seed: int = 0, size=(64, 64)) -> EpisodeData:
+def synthetic_episode(n: int = 40, seed: int = 0, size=(32, 32)) -> EpisodeData:
     """A smooth joint trajectory, forces that rise mid-episode, images whose brightness encodes time."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) / 50.0
@@ -59,7 +62,7 @@ def test_shapes_and_the_haptic_switch():
     ep = synthetic_episode()
     ds = ChunkDataset([ep], ("front",), TINY.chunk, fixed_steps=4)
     b = batch_of(ds, range(4))
-    assert b["images"].shape == (4, 1, 3, 64, 64) and b["actions"].shape == (4, 10, 13)
+    assert b["images"].shape == (4, 1, 3, 32, 32) and b["actions"].shape == (4, 10, 13)
     for haptic in (True, False):
         policy = ACTPolicy(dataclasses.replace(TINY, haptic=haptic), normalization_stats([ep])).eval()
         pred, mu, logvar = policy.model(b["state"], b["images"], b["forces"], b["actions"], b["is_pad"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,8 +17,11 @@ from policy.dataset import DatasetConfig, load_episodes  # noqa: E402
 POLICY = [sys.executable, "-m", "policy.cli"]
 
 
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # small models: one thread each, whatever the machine's load
+
+
 def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    p = subprocess.run([*POLICY, *args], capture_output=True, text=True, timeout=timeout)
+    p = subprocess.run([*POLICY, *args], capture_output=True, text=True, timeout=timeout, env=ENV)
     assert p.returncode == 0, f"policy {args[0]} failed:\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
     return p
 

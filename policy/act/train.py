@@ -1,6 +1,6 @@
 """`policy train`: ACT / Haptic-ACT on recorded episodes, with a validation split, checkpoints and resume.
 
-Checkpoints (`last.pt` every `checkpoint_every` epochs and at the end, `best.pt` at the lowest validation loss)
+Checkpoints (`last.pt` every `checkpoint_every` epochs and at the end, `best.pt`: the lowest validation loss so far)
 hold the configuration, the weights with the normalisation statistics, the optimiser, the epoch, the loss history
 and the episodes used, so `--resume` continues exactly and `policy eval` needs nothing else.
 """
@@ -51,9 +51,12 @@ def split(episodes: list[EpisodeData], val_fraction: float, seed: int) -> tuple[
 
 
 def save_checkpoint(path: Path, policy: ACTPolicy, cfg: PolicyConfig, **extra) -> None:
+    _save_state(path, policy.state_dict(), cfg, **extra)
+
+
+def _save_state(path: Path, state_dict: dict, cfg: PolicyConfig, **extra) -> None:
     tmp = path.with_suffix(".tmp")
-    torch.save({"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "state_dict": policy.state_dict(), **extra},
-               tmp)
+    torch.save({"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "state_dict": state_dict, **extra}, tmp)
     tmp.replace(path)  # a crash mid-write never leaves a truncated checkpoint
 
 
@@ -138,6 +141,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         bar = tqdm(total=tc.epochs, initial=start_epoch, desc="epochs", unit="ep", dynamic_ncols=True)
     t0 = time.perf_counter()
     epoch = start_epoch - 1
+    best: tuple[dict, dict] | None = None  # the best weights not yet written
     for epoch in range(start_epoch, tc.epochs):
         policy.train()
         ds.set_epoch(epoch)
@@ -160,11 +164,15 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         val = row.get("val_recon", row["recon"])
         last_epoch = epoch == tc.epochs - 1
         extra = {"epoch": epoch, "history": history, "steps": steps, "torch_rng": torch.get_rng_state(), **meta}
-        if val < best_val:
+        if val < best_val:  # kept in memory; written with the next checkpoint (a write per epoch costs more)
             best_val = val
-            save_checkpoint(out / "best.pt", policy, cfg, best_val=best_val, **extra)
+            best = ({k: v.detach().to("cpu", copy=True) for k, v in policy.state_dict().items()},
+                    dict(extra, history=list(history)))
         if (epoch + 1) % tc.checkpoint_every == 0 or last_epoch:
             save_checkpoint(last, policy, cfg, optimizer=opt.state_dict(), best_val=best_val, **extra)
+            if best is not None:
+                _save_state(out / "best.pt", best[0], cfg, best_val=best_val, **best[1])
+                best = None
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{row['loss']:.4f}", val=f"{val:.4f}")
