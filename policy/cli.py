@@ -59,7 +59,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
     from policy.evaluate import EvalConfig, evaluate
 
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
-                     camera_size=a.camera_size, device=a.device, demos=a.demos, scripted=a.scripted)
+                     camera_size=a.camera_size, device=a.device, threads=a.threads, demos=a.demos,
+                     scripted=a.scripted)
     report = evaluate(a.checkpoints, a.names, a.out, cfg)
     print(report["markdown_path"])
     return 0
@@ -137,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--query-every", type=int, help="chunk execution: steps between queries (default the chunk)")
     e.add_argument("--camera-size", type=_size, default=(240, 320))
     e.add_argument("--device", default="auto")
+    e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
     e.set_defaults(func=cmd_eval)
 
     from teleserver.transport.session import add_transport_args

@@ -39,6 +39,7 @@ class EvalConfig:
     query_every: int | None = None
     camera_size: tuple[int, int] = (240, 320)
     device: str = "auto"
+    threads: int | None = None  # torch CPU threads (None: torch's default; 1 is best on a busy small machine)
     demos: Path | None = None
     scripted: bool = True
     contact_threshold_n: float = 0.05
@@ -139,7 +140,7 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     # (the training and collection commands follow, read from the checkpoints and the demonstrations' summary)
     task = TaskConfig()
     for i, ck in enumerate(checkpoints):
-        runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device))
+        runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads))
         name = names[i] if names else runner.name
         meta_cmd = _training_command(ck)
         if meta_cmd:
