@@ -4,6 +4,7 @@ place: static files, the token, bad messages, replacement, latest-value camera, 
 from __future__ import annotations
 
 import json
+import socket
 import ssl
 import time
 import urllib.error
@@ -131,7 +132,10 @@ def test_abrupt_drop_and_stall(source):
     wait_for(lambda: source.connected, what="connected")
     ws.send(_frame(1))
     wait_for(lambda: source.sample(0), what="sample")
-    ws.socket.close()  # the TCP connection dies under the WebSocket (no close frame)
+    # The TCP connection dies under the WebSocket (no close frame). shutdown, not close: closing the descriptor
+    # under the client's reader thread lets the next connection reuse it, and that thread then steals the next
+    # handshake's response (a flaky timeout of the test itself, seen once in CI).
+    ws.socket.shutdown(socket.SHUT_RDWR)
     wait_for(lambda: not source.connected, timeout_s=15, what="drop seen")
     assert "dropped" in source.stats.last_disconnect or source.stats.last_disconnect.startswith("closed")
     # A stalled page (connected, no frames): not engaged past max_age_s, silent after release_s.
@@ -141,6 +145,7 @@ def test_abrupt_drop_and_stall(source):
         wait_for(lambda: source.sample(0) is not None, what="sample")
         time.sleep(0.3 + 0.4 + 0.2)
         assert source.sample(0) is None
+    ws.close()  # the dead client's descriptor, freed only now
 
 
 def test_a_newer_page_replaces_the_older_one(source):
