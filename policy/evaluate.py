@@ -27,7 +27,7 @@ from policy.task import TaskConfig
 from teleserver.analysis import plots
 from teleserver.analysis.grasp import grasp_phase
 from teleserver.analysis.report import image_link, markdown_table, write_report
-from teleserver.analysis.stats import compare, summarize
+from teleserver.analysis.stats import Comparison, compare, significance_marks, summarize
 from teleserver.robot.robot import FINGERS
 
 
@@ -110,18 +110,13 @@ def _fmt_p(p: float) -> str:
     return "nan" if not np.isfinite(p) else f"{p:.2e}" if p < 1e-3 else f"{p:.3f}"
 
 
-def compare_groups(groups: list[GroupResult]) -> dict:
-    """Per pair and finger: t-tests on per-episode means and on pooled samples."""
-    out = {}
-    for a, b in combinations(groups, 2):
-        key = f"{a.name} vs {b.name}"
-        out[key] = {
-            "per_episode": [compare(a.name, a.episode_means[:, i], b.name, b.episode_means[:, i]).to_dict()
-                            for i in range(len(FINGERS))],
-            "per_sample": [compare(a.name, a.samples[:, i], b.name, b.samples[:, i]).to_dict()
-                           for i in range(len(FINGERS))],
-        }
-    return out
+def compare_groups(groups: list[GroupResult]) -> dict[tuple[str, str], dict[str, list[Comparison]]]:
+    """Per pair (a, b) and finger: t-tests on per-episode means ("per_episode") and on pooled samples."""
+    return {(a.name, b.name): {
+        "per_episode": [compare(a.name, a.episode_means[:, i], b.name, b.episode_means[:, i])
+                        for i in range(len(FINGERS))],
+        "per_sample": [compare(a.name, a.samples[:, i], b.name, b.samples[:, i]) for i in range(len(FINGERS))],
+    } for a, b in combinations(groups, 2)}
 
 
 def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cfg: EvalConfig = EvalConfig(),
@@ -142,9 +137,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     for i, ck in enumerate(checkpoints):
         runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads))
         name = names[i] if names else runner.name
-        meta_cmd = _training_command(ck)
-        if meta_cmd:
-            commands.append(meta_cmd)
+        if runner.training_command:
+            commands.append(shlex.join(runner.training_command))
         task = TaskConfig(fps=runner.cfg.rate_hz)
         rollout = RolloutConfig(task=task, cameras=runner.cameras, camera_size=cfg.camera_size)
         g = rollouts_group(name, PolicyController(runner), cfg, rollout, log)
@@ -165,35 +159,16 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     return report
 
 
-def _training_command(ck: Path) -> str:
-    import torch
-
-    try:
-        meta = torch.load(ck, map_location="cpu", weights_only=False)
-        cmd = meta.get("command") or []
-        return shlex.join(cmd) if cmd else ""
-    except Exception:
-        return ""
-
-
 def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: Path, commands: list[str],
            seconds: float) -> dict:
     figs = {}
     per_ep = {g.name: g.episode_means for g in groups if len(g.episode_means)}
     samples = {g.name: g.samples for g in groups if len(g.samples)}
     if per_ep:
-        marks = {}
-        for key, c in comparisons.items():
-            a, b = key.split(" vs ")
-            if a in per_ep and b in per_ep:
-                marks[(a, b)] = [compare(a, per_ep[a][:, i], b, per_ep[b][:, i]) for i in range(len(FINGERS))]
+        marks = {k: c["per_episode"] for k, c in comparisons.items() if k[0] in per_ep and k[1] in per_ep}
         figs["bar"] = plots.bar_chart(per_ep, out / "mean_force_per_episode.png",
                                       "Mean fingertip force during the grasp (per episode)", comparisons=marks)
-        smarks = {}
-        for key in comparisons:
-            a, b = key.split(" vs ")
-            if a in samples and b in samples:
-                smarks[(a, b)] = [compare(a, samples[a][:, i], b, samples[b][:, i]) for i in range(len(FINGERS))]
+        smarks = {k: c["per_sample"] for k, c in comparisons.items() if k[0] in samples and k[1] in samples}
         figs["box"] = plots.box_plot_per_finger(samples, out / "force_boxplot.png",
                                                 "Fingertip force during the grasp (all samples)", comparisons=smarks)
         figs["curves"] = plots.mean_force_curves({g.name: g.curves for g in groups if g.curves},
@@ -214,15 +189,15 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                  f"(first sustained contact, total force > {cfg.contact_threshold_n} N, to release). "
                  + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source)),
                 ("Success rate and mean fingertip force per finger (mean of per-episode grasp means)", table)]
-    for key, c in comparisons.items():
+    for (a, b), c in comparisons.items():
         rws = []
         for i, f in enumerate(FINGERS):
             e, s = c["per_episode"][i], c["per_sample"][i]
-            rws.append([f, f"{e['mean_a']:.3f}", f"{e['mean_b']:.3f}",
-                        "nan" if not np.isfinite(e["rel_diff"]) else f"{100 * e['rel_diff']:+.1f} %",
-                        _fmt_p(e["p_student"]), _fmt_p(e["p_welch"]), f"{e['cohen_d']:.2f}", e_marks(e["p_welch"]),
-                        _fmt_p(s["p_student"]), _fmt_p(s["p_welch"])])
-        sections.append((f"{key}: t-tests per finger", markdown_table(
+            rws.append([f, f"{e.mean_a:.3f}", f"{e.mean_b:.3f}",
+                        "nan" if not np.isfinite(e.rel_diff) else f"{100 * e.rel_diff:+.1f} %",
+                        _fmt_p(e.p_student), _fmt_p(e.p_welch), f"{e.cohen_d:.2f}", significance_marks(e.p_welch),
+                        _fmt_p(s.p_student), _fmt_p(s.p_welch)])
+        sections.append((f"{a} vs {b}: t-tests per finger", markdown_table(
             ["finger", "mean a [N]", "mean b [N]", "b vs a", "p Student (ep)", "p Welch (ep)", "Cohen d", "marks",
              "p Student (samples)", "p Welch (samples)"], rws)))
     if figs:
@@ -237,15 +212,11 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                         "per_finger_sample_summary": [summarize(g.samples[:, i]).to_dict()
                                                       for i in range(len(FINGERS))] if len(g.samples) else []}
                        for g in groups],
-            "comparisons": comparisons, "figures": {k: p.name for k, p in figs.items()}}
+            "comparisons": {f"{a} vs {b}": {k: [x.to_dict() for x in v] for k, v in c.items()}
+                            for (a, b), c in comparisons.items()},
+            "figures": {k: p.name for k, p in figs.items()}}
     md, js = write_report(out, "Policy evaluation: pick-and-place in simulation", sections, data, commands)
     return {"markdown_path": str(md), "json_path": str(js), "data": data}
-
-
-def e_marks(p: float) -> str:
-    from teleserver.analysis.stats import significance_marks
-
-    return significance_marks(p) if np.isfinite(p) else "n.s."
 
 
 __all__ = ["EvalConfig", "GroupResult", "compare_groups", "evaluate", "grasp_segments"]

@@ -24,7 +24,7 @@ from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.haptics.glove import force_to_duty
 from teleserver.protocol.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
 from teleserver.recording import topics as T
-from teleserver.recording.recorder import Recorder, RecorderConfig, config_metadata, urdf_digest
+from teleserver.recording.recorder import Recorder, RecorderConfig, config_metadata, robot_metadata
 from teleserver.robot.kinematics import link_poses
 from teleserver.robot.robot import FINGERS, FLANGE, JOINT_NAMES, ROBOT, full_joint_positions
 from teleserver.robot.transforms import matrix_to_quat
@@ -102,12 +102,7 @@ def recorder_metadata(config: RolloutConfig, extra: Callable[[], dict[str, dict[
     profile = load_profile(SimDriverConfig().calibration)
 
     def meta() -> dict[str, dict[str, str]]:
-        out = {
-            "robot": {"name": "xarm7", "description": ROBOT.name, "driver": "sim-lockstep",
-                      "joint_names": ",".join(JOINT_NAMES), "urdf_sha256": urdf_digest(to_urdf(ROBOT)),
-                      "calibration_profile": profile.name, "calibration_json": profile.to_json()},
-            "rollout": config_metadata(config),
-        }
+        out = {"robot": robot_metadata("xarm7", "sim-lockstep", profile), "rollout": config_metadata(config)}
         return out | (extra() if extra else {})
 
     return meta

@@ -21,11 +21,11 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from policy.task import TaskConfig, block_yaw_mod_quarter
 from teleserver.robot import inspire_hand
-from teleserver.robot.robot import HOME, N_JOINTS
+from teleserver.robot.robot import ARM_JOINT_NAMES, HOME
 from teleserver.sim.scene import BlockSpec, SceneConfig
 from teleserver.twin.ik import TwinConfig, TwinIK
 
-_N_ARM = 7
+_N_ARM = len(ARM_JOINT_NAMES)
 # Hand DoF order: thumb yaw, thumb pitch, index, middle, ring, pinky (ACTUATED).
 _OPEN = np.array([inspire_hand.THUMB_YAW_RANGE[1], 0.0, 0.0, 0.0, 0.0, 0.0])  # thumb opposed, fingers open
 _CLOSED = np.array([inspire_hand.THUMB_YAW_RANGE[1], inspire_hand.THUMB_PITCH_RANGE[1],
@@ -145,7 +145,5 @@ class ScriptedPickPlace:
             self._hand = _OPEN.copy()
         return self._ik.step(self.target_pose(t), self._hand)
 
-
-assert N_JOINTS == _N_ARM + 6
 
 __all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk"]

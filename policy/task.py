@@ -76,8 +76,7 @@ class TaskResult:
 
 @dataclass
 class _State:
-    grasped: bool = False
-    lifted: bool = False
+    lifted: bool = False  # lifted since the last let-go
     events: TaskEvents = field(default_factory=TaskEvents)
 
 
@@ -147,7 +146,6 @@ class TaskMonitor:
         if grasping and p[2] - self._rest_z >= self.config.lift_height_m and ev.lift is None:
             ev.lift = k
         if grasping:
-            s.grasped = True
             s.lifted = s.lifted or ev.lift is not None
         elif s.lifted and not touch:
             if self.over_basket(p):
@@ -155,7 +153,6 @@ class TaskMonitor:
             elif ev.drop is None:
                 ev.drop = k
             s.lifted = False  # a regrasp must lift again
-        s.grasped = grasping
         self.step += 1
 
     def result(self) -> TaskResult:

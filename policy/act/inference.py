@@ -43,6 +43,7 @@ class PolicyRunner:
         self.config = config
         self.checkpoint = Path(checkpoint)
         self.epoch = ckpt.get("epoch")
+        self.training_command: list[str] = list(ckpt.get("command") or [])
         m = self.cfg.model
         self.chunk = m.chunk
         self.query_every = min(config.query_every or m.chunk, m.chunk)

@@ -80,6 +80,13 @@ def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
     return pos.reshape(h * w, dim)
 
 
+def masked_error(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor, kind: str) -> torch.Tensor:
+    """Mean squared (kind "mse") or absolute ("l1") error over the steps of each chunk that are not padding."""
+    err = F.mse_loss(pred, target, reduction="none") if kind == "mse" else F.l1_loss(pred, target, reduction="none")
+    valid = (~is_pad).unsqueeze(-1).to(pred.dtype)
+    return (err * valid).sum() / (valid.sum() * pred.shape[-1]).clamp(min=1.0)
+
+
 def _encoder(cfg: ModelConfig, layers: int) -> nn.TransformerEncoder:
     layer = nn.TransformerEncoderLayer(cfg.hidden, cfg.heads, cfg.ff, cfg.dropout, batch_first=True)
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
@@ -190,9 +197,7 @@ class ACTPolicy(nn.Module):
         pred, mu, logvar = self.model(self.norm("state", batch["state"]), batch["images"],
                                       self.norm("forces", batch["forces"]) if self.cfg.haptic else None,
                                       target, batch["is_pad"])
-        valid = (~batch["is_pad"]).unsqueeze(-1).to(pred.dtype)
-        err = F.mse_loss(pred, target, reduction="none") if kind == "mse" else F.l1_loss(pred, target, reduction="none")
-        recon = (err * valid).sum() / (valid.sum() * pred.shape[-1]).clamp(min=1.0)
+        recon = masked_error(pred, target, batch["is_pad"], kind)
         kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1).mean()
         return {"loss": recon + kl_weight * kl, "recon": recon, "kl": kl}
 
@@ -208,4 +213,4 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-__all__ = ["ACT", "ACTPolicy", "count_parameters", "resnet18_trunk", "sine_2d", "sine_table"]
+__all__ = ["ACT", "ACTPolicy", "count_parameters", "masked_error", "resnet18_trunk", "sine_2d", "sine_table"]

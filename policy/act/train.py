@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader
 
 from policy.act.config import PolicyConfig
 from policy.act.data import ChunkDataset, normalization_stats
-from policy.act.model import ACTPolicy, count_parameters
+from policy.act.model import ACTPolicy, count_parameters, masked_error
 from policy.cli import command_line
 from policy.dataset import DatasetConfig, EpisodeData, load_episodes
 
@@ -193,10 +193,7 @@ def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, k
     for b in _batches(loader, device):
         pred = policy.model(policy.norm("state", b["state"]), b["images"],
                             policy.norm("forces", b["forces"]) if policy.cfg.haptic else None)[0]
-        target = policy.norm("actions", b["actions"])
-        err = (pred - target) ** 2 if kind == "mse" else (pred - target).abs()
-        valid = (~b["is_pad"]).unsqueeze(-1).to(err.dtype)
-        total += float((err * valid).sum() / (valid.sum() * err.shape[-1]).clamp(min=1.0)) * len(b["state"])
+        total += float(masked_error(pred, policy.norm("actions", b["actions"]), b["is_pad"], kind)) * len(b["state"])
         n += len(b["state"])
     policy.train()
     return total / max(n, 1)

@@ -314,5 +314,15 @@ def config_metadata(config: Any) -> dict[str, str]:
     return {"json": json.dumps(dataclasses.asdict(config), default=str, sort_keys=True)}
 
 
+def robot_metadata(robot: str, driver: str, profile: Any) -> dict[str, str]:
+    """The `robot` entry of a file: key prefix, description, driver, joint order, URDF digest, calibration."""
+    from teleserver.robot.robot import JOINT_NAMES, ROBOT
+    from teleserver.robot.urdf import to_urdf
+
+    return {"name": robot, "description": ROBOT.name, "driver": driver, "joint_names": ",".join(JOINT_NAMES),
+            "urdf_sha256": urdf_digest(to_urdf(ROBOT)), "calibration_profile": getattr(profile, "name", ""),
+            "calibration_json": profile.to_json() if profile is not None else ""}
+
+
 def urdf_digest(urdf: str) -> str:
     return hashlib.sha256(urdf.encode()).hexdigest()

@@ -49,8 +49,8 @@ from teleserver.protocol.messages import (
     TwinSetpoint,
 )
 from teleserver.recording import topics
-from teleserver.recording.recorder import Recorder, config_metadata, urdf_digest
-from teleserver.robot.robot import JOINT_NAMES, ROBOT
+from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
+from teleserver.robot.robot import ROBOT
 from teleserver.robot.transforms import matrix_to_quat
 from teleserver.robot.urdf import to_urdf
 from teleserver.server.config import ServerConfig
@@ -314,11 +314,8 @@ class TeleServer:
 
         versions["protocol_schema_version"] = str(SCHEMA_VERSION)
         return {
-            "robot": {"name": self.config.robot, "description": ROBOT.name,
-                      "driver": getattr(self.driver, "name", type(self.driver).__name__),
-                      "joint_names": ",".join(JOINT_NAMES), "urdf_sha256": urdf_digest(to_urdf(ROBOT)),
-                      "calibration_profile": getattr(profile, "name", ""),
-                      "calibration_json": profile.to_json() if profile is not None else ""},
+            "robot": robot_metadata(self.config.robot, getattr(self.driver, "name", type(self.driver).__name__),
+                                    profile),
             "config": config_metadata(self.config),
             "software": versions,
         }
@@ -405,10 +402,7 @@ class TeleServer:
                 fault = f"no action chunk covering now within {cfg.first_chunk_timeout_s:g} s of taking control"
             if fault:
                 self.counters.add("policy.horizon_exceeded" if "horizon" in fault else "policy.no_chunk")
-                change = self.arbiter.fault_hold(f"policy {pid}: {fault}"[:1000], now_ns)
-                if change is not None:
-                    self.counters.add("policy.fault_holds")
-                    log.warning("control: %s", change.reason)
+                self._policy_fault(pid, fault, now_ns)
                 self._record_control_changes()
                 source = "hold"
             elif sp.q is not None:
