@@ -4,7 +4,6 @@ place: static files, the token, bad messages, replacement, latest-value camera, 
 from __future__ import annotations
 
 import json
-import socket
 import ssl
 import time
 import urllib.error
@@ -13,12 +12,12 @@ import urllib.request
 import numpy as np
 import pytest
 from websockets.exceptions import ConnectionClosed, InvalidStatus
-from websockets.sync.client import connect
 
 from clients.sources.webxr import WebXRSource, WebXRSourceConfig
 from clients.webxr import synthetic
 from clients.webxr.server import WebXRServerConfig
 from clients.webxr.smoothing import SmoothingConfig
+from wss_client import WSSClient
 
 WRIST = [0.02, 1.1, -0.35]
 NO_SMOOTHING = SmoothingConfig(position_tau_s=0, rotation_tau_s=0, fingers_tau_s=0)
@@ -50,7 +49,7 @@ def _tls(source) -> ssl.SSLContext:
 
 def _ws(source, token: str | None = None):
     tok = source.server.token if token is None else token
-    return connect(f"wss://127.0.0.1:{source.server.port}/ws?token={tok}", ssl=_tls(source), open_timeout=10)
+    return WSSClient(f"wss://127.0.0.1:{source.server.port}/ws?token={tok}", _tls(source), open_timeout=10)
 
 
 def _frame(seq: int, t_ms: float | None = None, shape=None, position=WRIST, left=None) -> str:
@@ -132,10 +131,7 @@ def test_abrupt_drop_and_stall(source):
     wait_for(lambda: source.connected, what="connected")
     ws.send(_frame(1))
     wait_for(lambda: source.sample(0), what="sample")
-    # The TCP connection dies under the WebSocket (no close frame). shutdown, not close: closing the descriptor
-    # under the client's reader thread lets the next connection reuse it, and that thread then steals the next
-    # handshake's response (a flaky timeout of the test itself, seen once in CI).
-    ws.socket.shutdown(socket.SHUT_RDWR)
+    ws.drop()  # the TCP connection dies under the WebSocket (no close frame)
     wait_for(lambda: not source.connected, timeout_s=15, what="drop seen")
     assert "dropped" in source.stats.last_disconnect or source.stats.last_disconnect.startswith("closed")
     # A stalled page (connected, no frames): not engaged past max_age_s, silent after release_s.
@@ -145,7 +141,7 @@ def test_abrupt_drop_and_stall(source):
         wait_for(lambda: source.sample(0) is not None, what="sample")
         time.sleep(0.3 + 0.4 + 0.2)
         assert source.sample(0) is None
-    ws.close()  # the dead client's descriptor, freed only now
+    ws.close()  # the dead client's loop thread
 
 
 def test_a_newer_page_replaces_the_older_one(source):
@@ -158,6 +154,7 @@ def test_a_newer_page_replaces_the_older_one(source):
                 old.recv(timeout=5)
         assert e.value.rcvd.code == 4000
         assert source.connected  # the newer one drives
+    old.close()
 
 
 def test_camera_is_latest_value(source):
