@@ -107,3 +107,25 @@ def test_a_vanished_holder_does_not_resume_by_itself():
     a.liveliness("alice", "operator", False, 10 * MS)
     a.seen("alice", "operator", 20 * MS)  # a late message of the dead session
     assert a.state[0] == "hold"
+
+
+def test_a_vanished_operator_is_no_longer_the_holder_and_engages_again_when_back():
+    a = Arbiter()
+    a.liveliness("alice", "operator", True, 0)
+    a.request("alice", "engage", None, 0)
+    a.liveliness("alice", "operator", False, 10 * MS)
+    assert a.state[:2] == ("hold", None)  # the status tells alice's client it lost control
+    a.liveliness("alice", "operator", True, 3000 * MS)  # reconnected
+    assert a.state[:2] == ("hold", None)  # not by itself ...
+    d = a.request("alice", "engage", None, 3010 * MS)  # ... but when it asks
+    assert d.ok and a.state[:2] == ("operator", "alice")
+
+
+def test_a_requested_hold_keeps_the_holder_so_its_client_does_not_re_engage():
+    a = Arbiter()
+    a.liveliness("alice", "operator", True, 0)
+    a.request("alice", "engage", None, 0)
+    a.request("viewer", "hold", None, 10 * MS)
+    assert a.state[:2] == ("hold", "alice")
+    a.liveliness("alice", "operator", False, 20 * MS)  # vanishing while already held changes nothing
+    assert a.state[:2] == ("hold", "alice")

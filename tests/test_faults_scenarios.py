@@ -764,10 +764,6 @@ def run_tcp_cut(name: str = "tcp connection cut while driving", within_s: float 
     return m
 
 
-@pytest.mark.xfail(strict=True, reason="FINDING: a reset TCP link makes the holder's liveliness token vanish at once: "
-                   "hold 'vanished', which never resumes by itself, and the holder field keeps the client's id, so "
-                   "TeleClient (which re-engages only when the status shows another holder or none) never asks "
-                   "again: it reconnects, streams hands, and stays held until restarted")
 def test_a_tcp_cut_while_driving_gives_control_back_after_reconnecting():
     m = run_tcp_cut()
     assert m.passed, m

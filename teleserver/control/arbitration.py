@@ -15,7 +15,8 @@ Rules:
   Hold keeps the last set-point: the server's twin stops moving, nothing jumps.
 - A hold caused by silence (a network stall) ends by itself when that same source is heard again (the server
   re-anchors the clutch on every change of control, so resuming never jumps). A requested hold, a disengage or a
-  vanished token never resumes by itself.
+  vanished token never resumes by itself; a vanished operator also stops being the holder, so its client engages
+  again once it is back (TeleClient re-engages when the status names another holder or none).
 - `fault_hold(reason)`: the server holds when the active source misbehaves (the policy's actions fail validation
   or run past their horizon); it never resumes by itself either, `release_hold` resumes that source.
 """
@@ -201,7 +202,11 @@ class Arbiter:
         else:
             return None
         self._before_hold = self._source
-        self._set("hold", self._holder, why, now_ns)
+        # A vanished operator no longer holds control: its client, once reconnected (a TCP reset, a route flap),
+        # sees the holder cleared in the status and engages again, re-anchored; a stop button's hold keeps the
+        # holder, so that client does not undo it. A vanished policy leaves the operator who chose it as holder.
+        holder = None if self._hold_cause == "vanished" and self._source == "operator" else self._holder
+        self._set("hold", holder, why, now_ns)
         return self.changes[-1]
 
     # -- helpers ------------------------------------------------------------------------------------------------
