@@ -1,5 +1,5 @@
 """The multi-machine topology on loopback: `teleclient` -> `teleserver router` -> server, every node a Zenoh client
-of the router (the commands of docs/deployment.md), with the server restarted in the middle of the run."""
+of the router (the commands of docs/deployment.md), with the server, then the router, restarted in the middle of a run."""
 
 from __future__ import annotations
 
@@ -64,3 +64,35 @@ def test_client_router_server_with_the_server_restarted_mid_run():
         out = client.communicate(timeout=10)[0]
         router.stop()
     assert "engage -> ok" in out
+
+
+def test_the_router_restarted_mid_run_gives_control_back_to_the_operator():
+    """The router restarts (a deploy, a crash) while the operator drives: every liveliness token vanishes at once,
+    the server holds; when the new router is up, every node reconnects by itself and the operator drives again
+    without being restarted (the vanished holder gave up control, so its client engaged again)."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = RouterProcess("--listen", endpoint)
+    client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--mode", "client", "--connect", endpoint,
+                               "--client-id", "op-r", "--quiet"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    observer = open_session(TransportConfig(mode="client", connect=(endpoint,)))
+    server = _server(endpoint)
+    try:
+        with ServerThread(server):
+            rec = Recorder(observer, server.keys)
+            _follows(server, rec, "op-r")
+            router.stop()
+            wait_for(lambda: server.arbiter.state[0] == "hold", 10, "hold once the router is gone")
+            assert "op-r" in server.arbiter.state[2]
+            router = RouterProcess("--listen", endpoint)  # same endpoint: everyone reconnects by themselves
+            _follows(server, rec, "op-r")
+            reasons = [c.reason for c in server.arbiter.changes]
+            assert sum("op-r engaged" in r for r in reasons) >= 2, reasons
+            rec.close()
+    finally:
+        observer.close()
+        client.terminate()
+        out = client.communicate(timeout=10)[0]
+        router.stop()
+    assert out.count("engage -> ok") >= 2, out
