@@ -1,5 +1,5 @@
 """The multi-machine topology on loopback: `teleclient` -> `teleserver router` -> server, every node a Zenoh client
-of the router (the commands of docs/deployment.md), with the server, then the router, restarted in the middle of a run."""
+of the router (the commands of docs/deployment.md), with the server, then the router, restarted mid-run."""
 
 from __future__ import annotations
 
