@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -33,8 +34,11 @@ class ClientConfig:
     operator_id: str = ""
     rate_hz: float = 72.0  # Quest 3 display default
     heartbeat_hz: float = 10.0
-    engage: bool = True  # ask for control at start (and again every retry_s while refused)
+    engage: bool = True  # ask for control once the source gives a hand (and again every retry_s while refused)
     retry_s: float = 1.0
+    # Give control back after the source has given no hand for this long (a headset page closed, a replay ended),
+    # so that another operator or the policy can take over; asked for again with the next hand. 0: never.
+    idle_release_s: float = 5.0
     print_hz: float = 1.0  # 0: quiet
     glove: GloveProfile = NOVA  # applied here, on the operator's side: brakes, gain, dead-band
     transport: TransportConfig = field(default_factory=client_default)
@@ -43,6 +47,8 @@ class ClientConfig:
         validate_name(self.client_id, "client_id")
         if not 1 <= self.rate_hz <= 500:
             raise ValueError(f"rate_hz must be in [1, 500], got {self.rate_hz}")
+        if not (math.isfinite(self.idle_release_s) and self.idle_release_s >= 0):
+            raise ValueError(f"idle_release_s must be >= 0 s, got {self.idle_release_s}")
 
 
 @dataclass
@@ -54,6 +60,7 @@ class ClientStats:
     last_brake: np.ndarray = field(default_factory=lambda: np.zeros(5))  # what this glove's brakes get
     last_reply: ControlReply | None = None
     last_status: ServerStatus | None = None
+    last_status_rx: float = 0.0  # time.perf_counter() when last_status arrived
     haptic_latency_ms: float = float("nan")  # robot state sample -> duty received here
 
 
@@ -81,6 +88,7 @@ class TeleClient:
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
             self.stats.last_status = ServerStatus.decode(sample.payload.to_bytes())
+            self.stats.last_status_rx = time.perf_counter()
         except ProtocolError:
             self.stats.rejected += 1
 
@@ -118,25 +126,39 @@ class TeleClient:
         period, hb_period = 1.0 / cfg.rate_hz, 1.0 / cfg.heartbeat_hz
         t0 = time.perf_counter()
         next_t = next_hb = next_print = next_engage = t0
+        last_hand: float | None = None  # perf_counter of the source's last hand
+        engaged_at = 0.0  # perf_counter of the last engage reply (a status that arrived before it is out of date)
         try:
             while not stop.is_set():
                 now = time.perf_counter()
                 t = now - t0
                 if duration_s is not None and t >= duration_s:
                     break
-                if cfg.engage and not self.engaged_control and now >= next_engage:
+                sample = self.source.sample(t)
+                if sample is not None:
+                    last_hand = now
+                # Control only while somebody drives: not before the first hand (a WebXR page not connected yet),
+                # and given back after idle_release_s without one.
+                idle = last_hand is None or (cfg.idle_release_s > 0 and now - last_hand > cfg.idle_release_s)
+                if cfg.engage and not idle and not self.engaged_control and now >= next_engage:
                     r = self.request("engage")
                     self.engaged_control = bool(r and r.ok)
+                    engaged_at = time.perf_counter()
                     print(f"teleclient: engage -> {'ok' if self.engaged_control else 'refused'}: "
                           f"{r.reason if r else 'no server answered'}", flush=True)
                     next_engage = now + cfg.retry_s
                 status = self.stats.last_status
-                if self.engaged_control and status is not None and status.holder != cfg.client_id:
-                    self.engaged_control = False  # lost control (hold, timeout): ask again
+                if (self.engaged_control and status is not None and self.stats.last_status_rx > engaged_at
+                        and status.holder != cfg.client_id):
+                    self.engaged_control = False  # lost control (taken over, a vanished hold): ask again
+                if self.engaged_control and idle:
+                    r = self.request("disengage", timeout_s=0.5)
+                    self.engaged_control = False
+                    print(f"teleclient: no hand for {cfg.idle_release_s:g} s: disengage -> "
+                          f"{'ok' if r and r.ok else (r.reason if r else 'no server answered')}", flush=True)
                 if now >= next_hb:
                     hb_pub.put(Heartbeat(client_id=cfg.client_id, role="operator", seq=hb_seq.next()).encode())
                     next_hb += hb_period
-                sample = self.source.sample(t)
                 if sample is not None:
                     msg = OperatorHand(
                         client_id=cfg.client_id, operator_id=cfg.operator_id, engaged=sample.engaged,
@@ -217,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="webxr source: low-pass time constant [ms] (the lag it adds to a steady motion; 0: off)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--no-engage", action="store_true", help="do not ask for control")
+    p.add_argument("--idle-release", type=float, default=5.0, metavar="S",
+                   help="give control back after S s without a hand from the source (0: never)")
     p.add_argument("--glove", default="nova", help="glove profile: dk1, nova or a profile JSON file")
     p.add_argument("--inject", default=None, metavar="SPEC",
                    help="inject latency / loss on this client's streams, e.g. 'operator=300ms+-60ms,loss=20%%'")
@@ -281,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         source = UdpSource(host or "127.0.0.1", int(port))
         print(f"teleclient: listening for JSON datagrams on udp {source.address[0]}:{source.address[1]}", flush=True)
     cfg = ClientConfig(robot=args.robot, client_id=args.client_id, operator_id=args.operator_id, rate_hz=args.rate,
-                       engage=not args.no_engage, print_hz=0 if args.quiet else 1.0,
+                       engage=not args.no_engage, idle_release_s=args.idle_release, print_hz=0 if args.quiet else 1.0,
                        glove=get_glove_profile(args.glove),
                        transport=transport_from_args(args, "client"))
     session = None

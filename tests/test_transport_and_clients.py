@@ -174,3 +174,36 @@ def test_serve_and_teleclient_stop_cleanly_on_ctrl_c():
         assert "source=operator holder=operator-1" in out  # it was driven before stopping
     finally:
         server.kill()
+
+
+def test_the_client_asks_for_control_only_while_its_source_gives_hands():
+    """A source without a hand yet (a WebXR page not connected) must not hold control; after idle_release_s without
+    a hand the client gives control back (another operator or the policy may take it), and asks again with the
+    next hand."""
+    from clients.teleclient import ClientConfig, TeleClient
+    from test_teleop_e2e import MovableSource
+
+    with teleop() as (server, session, rec, port):
+        src = MovableSource()
+        src.silent = True
+        c = TeleClient(ClientConfig(client_id="op-idle", print_hz=0, idle_release_s=1.0,
+                                    transport=client_default(port)), src)
+        stop = threading.Event()
+        th = threading.Thread(target=c.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            time.sleep(1.5)  # connected, heartbeating, no hand
+            assert server.arbiter.state[:2] == ("hold", None) and not c.engaged_control
+            src.silent = False  # the page connects
+            wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-idle"), timeout_s=10, what="engaged")
+            src.silent = True  # the page closes
+            wait_for(lambda: server.arbiter.state[:2] == ("hold", None), timeout_s=5,
+                     what=f"control given back {list(server.arbiter.changes)}")
+            assert "op-idle disengaged" in server.arbiter.state[2]
+            src.silent = False  # back
+            wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-idle"), timeout_s=10, what="engaged again")
+        finally:
+            stop.set()
+            th.join(10)
+    with pytest.raises(ValueError, match="idle_release_s"):
+        ClientConfig(idle_release_s=-1)
