@@ -18,8 +18,9 @@ import zenoh
 from clients.sources import HandSource
 from teleserver.haptics.glove_profiles import NOVA, GloveProfile, get_glove_profile, glove_duty
 from teleserver.protocol.keys import Keys, validate_name
-from teleserver.protocol.messages import (ControlReply, ControlRequest, HapticCommand, Heartbeat, OperatorHand,
-                                          ProtocolError, Sequencer, ServerStatus)
+from teleserver.control.client import request_control
+from teleserver.protocol.messages import (ControlReply, HapticCommand, Heartbeat, OperatorHand, ProtocolError,
+                                          Sequencer, ServerStatus)
 from teleserver.robot.robot import FINGERS
 from teleserver.transport.session import (TransportConfig, add_transport_args, client_default, open_session,
                                           transport_from_args)
@@ -95,19 +96,11 @@ class TeleClient:
     def request(self, action: str, source: str | None = None, timeout_s: float = 2.0) -> ControlReply | None:
         """Send a control request; the server's reply (None if no server answered in time)."""
         assert self._session is not None
-        req = ControlRequest(client_id=self.config.client_id, operator_id=self.config.operator_id, action=action,
-                             source=source)
-        for reply in self._session.get(self.keys.control, payload=req.encode(), timeout=timeout_s):
-            if reply.ok is None:
-                continue
-            try:
-                r = ControlReply.decode(reply.ok.payload.to_bytes())
-            except ProtocolError:
-                self.stats.rejected += 1
-                continue
+        r = request_control(self._session, self.keys, self.config.client_id, action, source,
+                            operator_id=self.config.operator_id, timeout_s=timeout_s)
+        if r is not None:
             self.stats.last_reply = r
-            return r
-        return None
+        return r
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> ClientStats:
         cfg, k = self.config, self.keys
@@ -151,7 +144,8 @@ class TeleClient:
                 if (self.engaged_control and status is not None and self.stats.last_status_rx > engaged_at
                         and status.holder != cfg.client_id):
                     self.engaged_control = False  # lost control (taken over, a vanished hold): ask again
-                if self.engaged_control and idle:
+                # (not while the policy drives for this operator: putting the headset down must not stop it)
+                if self.engaged_control and idle and (status is None or status.source == "operator"):
                     r = self.request("disengage", timeout_s=0.5)
                     self.engaged_control = False
                     print(f"teleclient: no hand for {cfg.idle_release_s:g} s: disengage -> "

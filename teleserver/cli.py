@@ -167,6 +167,32 @@ def _cmd_record(args: argparse.Namespace) -> int:
     return 0 if reply.ok else 1
 
 
+def _cmd_control(args: argparse.Namespace) -> int:
+    from teleserver.control.client import VERBS, read_status, request_control
+    from teleserver.protocol.keys import Keys
+    from teleserver.transport.session import open_session, transport_from_args
+
+    keys = Keys(args.robot)
+    with open_session(transport_from_args(args, "client")) as session:
+        if args.action == "status":
+            st = read_status(session, keys, timeout_s=args.timeout)
+            if st is None:
+                print("control: no status from a server (is `teleserver serve` running on this port / router?)",
+                      file=sys.stderr)
+                return 2
+            print(f"source {st.source}, holder {st.holder or '-'}: {st.message}")
+            return 0
+        action, source = VERBS[args.action]
+        reply = request_control(session, keys, args.client_id, action, source, operator_id=args.operator_id,
+                                timeout_s=args.timeout)
+    if reply is None:
+        print("control: no server answered (is `teleserver serve` running on this port / router?)", file=sys.stderr)
+        return 2
+    print(f"control {args.action}: {'ok' if reply.ok else 'refused'}: {reply.reason} "
+          f"[source {reply.source}, holder {reply.holder or '-'}]")
+    return 0 if reply.ok else 1
+
+
 def _cmd_analyze(args: argparse.Namespace) -> int:
     from teleserver.analysis.study import AnalysisConfig, StudyError, analyze_main
 
@@ -381,6 +407,22 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--client-id", default="recorder-cli")
     add_transport_args(record)
     record.set_defaults(func=_cmd_record)
+
+    ctl = sub.add_parser("control", help="switch a running server's source: hand control to the policy worker and "
+                                         "take it back, hold, release the hold; or show who drives",
+                         description="Acts as --client-id (the operator's own id by default, so that a terminal "
+                                     "beside the operator's teleclient can hand its control to the policy and take "
+                                     "it back). policy: the policy worker drives (needs `policy serve`); operator: "
+                                     "the operator drives again (re-anchored); hold / release: stop and resume; "
+                                     "disengage: give control up.")
+    ctl.add_argument("action", choices=("policy", "operator", "hold", "release", "disengage", "status"))
+    ctl.add_argument("--client-id", default="operator-1", help="whose control to switch (default operator-1, "
+                                                               "teleclient's default)")
+    ctl.add_argument("--operator-id", default="")
+    ctl.add_argument("--robot", default="xarm7")
+    ctl.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the server [s]")
+    add_transport_args(ctl)
+    ctl.set_defaults(func=_cmd_control)
 
     an = sub.add_parser("analyze", help="fingertip force in the grasp phase by haptic condition and operator "
                                         "group: statistics, t-tests, plots, a Markdown + JSON report")

@@ -4,6 +4,7 @@ with the reason in the status; release_hold resumes the policy without a jump.""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import threading
 import time
@@ -204,3 +205,49 @@ def test_temporal_ensembling_on_the_server_reaches_the_target():
         finally:
             w.close()
             session.close()
+
+
+def _control_cli(port: int, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "teleserver", "control", *args, "--port", str(port)],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_teleserver_control_hands_the_operators_control_to_the_policy_and_back():
+    """From a terminal beside the operator's running teleclient: `control policy` -> the policy drives (the client
+    keeps running and stays the holder), `control operator` -> the operator drives again; `control status` shows
+    it; with nobody answering, one clear line and exit 2."""
+    with server_and_worker() as (server, session, w, tool, setpoints):
+        port = int(server.config.transport.listen[0].rsplit(":", 1)[1])
+        w.streaming.set()
+        src = MovableSource()
+        op = TeleClient(ClientConfig(client_id="op-1", print_hz=0, idle_release_s=0.5, transport=client_default(port)),
+                        src)
+        stop = threading.Event()
+        th = threading.Thread(target=op.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-1"), timeout_s=10, what="op-1 engaged")
+            r = _control_cli(port, "policy", "--client-id", "op-1")
+            assert r.returncode == 0 and "control policy: ok" in r.stdout, r.stdout + r.stderr
+            wait_for(lambda: setpoints and np.abs(setpoints[-1].q - TARGET).max() < 1e-9, timeout_s=5,
+                     what="the policy driving")
+            assert server.arbiter.state[:2] == ("policy", "op-1") and op.engaged_control
+            src.silent = True  # the operator puts the headset down: the policy goes on
+            time.sleep(1.5)
+            assert server.arbiter.state[:2] == ("policy", "op-1") and op.engaged_control
+            src.silent = False
+            r = _control_cli(port, "status")
+            assert r.returncode == 0 and r.stdout.startswith("source policy, holder op-1"), r.stdout + r.stderr
+            r = _control_cli(port, "policy", "--client-id", "someone-else")  # not the holder: refused
+            assert r.returncode == 1 and "refused" in r.stdout, r.stdout
+            r = _control_cli(port, "operator", "--client-id", "op-1")
+            assert r.returncode == 0 and "control operator: ok" in r.stdout, r.stdout + r.stderr
+            t_back = time.time_ns()
+            time.sleep(0.5)
+            assert server.arbiter.state[:2] == ("operator", "op-1")
+            assert np.abs(q_since(setpoints, t_back) - TARGET).max() > 1e-3  # no longer the policy's target
+        finally:
+            stop.set()
+            th.join(10)
+    r = _control_cli(free_port(), "hold", "--timeout", "1")
+    assert r.returncode == 2 and "no server answered" in r.stderr and "Traceback" not in r.stderr, r.stderr
