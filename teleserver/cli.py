@@ -36,7 +36,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         robot=args.robot,
         transport=transport_from_args(args, "server"),
         publish_cameras=not args.no_cameras,
-        arbiter=ArbiterConfig(silence_timeout_s=args.silence_timeout),
+        arbiter=ArbiterConfig(silence_timeout_s=args.silence_timeout,
+                              policy_silence_timeout_s=args.policy_silence_timeout),
         clutch=ClutchConfig(scale=args.scale),
         sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras),
         recorder=RecorderConfig(directory=args.record_dir),
@@ -340,7 +341,10 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--no-cameras", action="store_true", help="do not render or publish cameras")
     serve.add_argument("--scale", type=float, default=1.0, help="operator-to-robot translation scale")
     serve.add_argument("--silence-timeout", type=float, default=0.25,
-                       help="hold when the controlling source is silent this long [s] (default 0.25)")
+                       help="hold when the controlling operator is silent this long [s] (default 0.25)")
+    serve.add_argument("--policy-silence-timeout", type=float, default=1.0,
+                       help="the same for a policy worker (its chunks' horizon is checked on its own) [s] "
+                            "(default 1.0)")
     serve.add_argument("--policy-blend", type=float, default=0.5,
                        help="handover blend between operator and policy [s] (default 0.5; 0 switches at once)")
     serve.add_argument("--policy-ensemble", type=float, default=None, metavar="M",

@@ -73,8 +73,15 @@ def test_policy_needs_a_live_worker_and_holds_when_it_goes_silent():
     a.seen("act-1", "policy", 0)
     d = a.request("alice", "set_source", "policy", 10 * MS)
     assert d.ok and d.source == "policy"
-    change = a.check(400 * MS)
-    assert change is not None and "policy act-1 silent" in change.reason
+    assert a.check(400 * MS) is None  # a busy worker gets its own, longer timeout (1 s by default) ...
+    change = a.check(1100 * MS)
+    assert change is not None and "policy act-1 silent" in change.reason  # ... but a hung one holds
+    b = Arbiter(ArbiterConfig(policy_silence_timeout_s=0.3))
+    b.seen("act-1", "policy", 0)
+    b.request("alice", "set_source", "policy", 10 * MS)
+    assert b.check(400 * MS) is not None
+    with pytest.raises(ValueError, match="policy_silence_timeout_s"):
+        ArbiterConfig(policy_silence_timeout_s=0)
 
 
 def test_bad_requests_are_refused_with_reasons():

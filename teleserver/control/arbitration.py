@@ -11,7 +11,8 @@ Rules:
   active before, if it is still alive.
 - `disengage` by the holder releases control (hold). `set_source policy` needs a live policy worker and is allowed
   to the holder or when nobody holds control.
-- Watchdog: the active source silent past `silence_timeout_s` or its liveliness token gone -> hold, with the reason.
+- Watchdog: the active source silent past `silence_timeout_s` (`policy_silence_timeout_s` for a policy worker) or
+  its liveliness token gone -> hold, with the reason.
   Hold keeps the last set-point: the server's twin stops moving, nothing jumps.
 - A hold caused by silence (a network stall) ends by itself when that same source is heard again (the server
   re-anchors the clutch on every change of control, so resuming never jumps). A requested hold, a disengage or a
@@ -33,11 +34,17 @@ ACTIONS: tuple[str, ...] = ("engage", "disengage", "set_source", "hold", "releas
 
 @dataclass(frozen=True)
 class ArbiterConfig:
-    silence_timeout_s: float = 0.25
+    silence_timeout_s: float = 0.25  # operators: their hands or heartbeats
+    # Policy workers: heartbeats at 10 Hz from a process busy with inference; their action chunks have a horizon
+    # of their own (the policy source holds when the newest chunk runs out), so this only needs to catch a hung
+    # worker whose token stays up.
+    policy_silence_timeout_s: float = 1.0
 
     def __post_init__(self) -> None:
-        if not 0.01 <= self.silence_timeout_s <= 60:
-            raise ValueError(f"silence_timeout_s must be in [0.01, 60] s, got {self.silence_timeout_s}")
+        for name in ("silence_timeout_s", "policy_silence_timeout_s"):
+            v = getattr(self, name)
+            if not 0.01 <= v <= 60:
+                raise ValueError(f"{name} must be in [0.01, 60] s, got {v}")
 
 
 @dataclass(frozen=True)
@@ -195,7 +202,7 @@ class Arbiter:
         if c is not None and c.had_token and not c.token:
             why = f"{self._source} {active} vanished (liveliness token gone)"
             self._hold_cause = "vanished"
-        elif c is None or now_ns - c.last_seen_ns > self.config.silence_timeout_s * 1e9:
+        elif c is None or now_ns - c.last_seen_ns > self._timeout_ns(c):
             silent_ms = (now_ns - (c.last_seen_ns if c else 0)) / 1e6
             why = f"{self._source} {active} silent for {silent_ms:.0f} ms"
             self._hold_cause = "silence"
@@ -214,7 +221,11 @@ class Arbiter:
         c = self._clients.get(client_id)
         if c is None or (c.had_token and not c.token):
             return False
-        return now_ns - c.last_seen_ns <= self.config.silence_timeout_s * 1e9
+        return now_ns - c.last_seen_ns <= self._timeout_ns(c)
+
+    def _timeout_ns(self, c: _Client) -> float:
+        cfg = self.config
+        return (cfg.policy_silence_timeout_s if c.role == "policy" else cfg.silence_timeout_s) * 1e9
 
     def _set(self, source: str, holder: str | None, reason: str, now_ns: int) -> None:
         self._source, self._holder, self._reason = source, holder, reason
