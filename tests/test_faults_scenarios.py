@@ -390,10 +390,6 @@ def test_commands_stay_within_the_step_bound_when_the_operator_jumps(fast_hand):
     assert m.tick_rate_hz >= MIN_TICK_RATE and m.callback_errors == 0, m
 
 
-@pytest.mark.xfail(strict=True, reason="FINDING: the safety filter lets each finger move at exactly its rated speed "
-                   "(velocity_scale 1.0, no planner-safe margin as the arm has), and the simulated fingers then "
-                   "overshoot it: measured |dq| up to ~1.15 x the limit (thumb pitch) on a fast close / open, ~1.3 x "
-                   "when the command reverses at full speed")
 def test_fast_finger_motion_keeps_measured_speed_within_the_limit(fast_hand):
     m = fast_hand
     assert m.over_speed_rad_s == 0.0, m

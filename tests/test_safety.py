@@ -6,7 +6,7 @@ import pytest
 from teleserver.control.safety import REASON_MALFORMED, REASON_WORKSPACE, SafetyConfig, SafetyFilter
 from teleserver.robot import xarm7
 from teleserver.robot.kinematics import xarm7_dh_flange
-from teleserver.robot.robot import HOME, joint_limits
+from teleserver.robot.robot import HOME, joint_limits, safe_joint_velocity
 
 LIM = joint_limits()
 ARM_STEP = xarm7.SAFE_JOINT_VELOCITY / 120.0
@@ -39,7 +39,7 @@ def test_default_workspace_contains_home_and_zero_pose():
 
 def test_small_step_passes_unchanged():
     f = SafetyFilter()
-    cmd = HOME + 0.005
+    cmd = HOME + 0.004  # within every joint's step (the slowest, thumb pitch, moves 0.0044 rad per tick)
     res = f.filter(HOME, cmd)
     assert not res.rejected and res.reason == ""
     assert np.array_equal(res.q, cmd) and not res.clamped.any()
@@ -66,11 +66,12 @@ def test_step_bound_per_joint():
     cmd = HOME.copy()
     cmd[0] += 1.0  # arm: planner-safe 2.14 rad/s
     cmd[5] -= 1.0
-    cmd[9] += 1.0  # index finger: its rated velocity
+    cmd[9] += 1.0  # index finger: 0.7 x its rated velocity (a servo driven at its limit overshoots it)
     res = f.filter(HOME, cmd)
     assert not res.rejected
     assert np.isclose(res.q[0] - HOME[0], ARM_STEP) and np.isclose(res.q[5] - HOME[5], -ARM_STEP)
-    assert np.isclose(res.q[9] - HOME[9], LIM.velocity[9] / 120.0)
+    assert np.isclose(res.q[9] - HOME[9], 0.7 * LIM.velocity[9] / 120.0)
+    assert np.allclose(f.config.max_step(), safe_joint_velocity() / 120.0)
     assert np.flatnonzero(res.clamped).tolist() == [0, 5, 9]
     # Half the velocity scale, half the step.
     half = SafetyFilter(SafetyConfig(velocity_scale=0.5)).filter(HOME, cmd)

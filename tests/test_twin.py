@@ -176,11 +176,11 @@ def test_bad_target_raises_and_leaves_state_unchanged(twin, bad):
 def test_hand_passes_through_clipped(twin):
     twin.reset(HOME)
     hand = np.array([0.5, 0.3, -0.2, 0.7, 2.0, 1.0])
-    max_step = LIM.velocity[7:] / twin.config.rate_hz
+    max_step = 0.7 * LIM.velocity[7:] / twin.config.rate_hz
     prev = twin.q
-    for _ in range(120):  # 1 s: longer than a full 0.8 s stroke
+    for _ in range(180):  # 1.5 s: longer than a full 0.8 s stroke at 0.7 x the rated speed
         q = twin.step(None, hand_q=hand)
-        assert np.all(np.abs(q[7:] - prev[7:]) <= max_step + 1e-12)  # slews at the rated speed, never jumps
+        assert np.all(np.abs(q[7:] - prev[7:]) <= max_step + 1e-12)  # slews at the safe speed, never jumps
         prev = q
     assert np.allclose(q[7:], np.clip(hand, LIM.lower[7:], LIM.upper[7:]))
     assert np.array_equal(q[:7], HOME[:7])
@@ -199,7 +199,7 @@ def test_hand_open_and_closed_extremes_do_not_break_the_ik(twin):
     target = xarm7_dh_flange(HOME[:7])
     target[:3, 3] += (0.0, 0.05, 0.0)
     for hand in (LIM.lower[7:], LIM.upper[7:]):
-        for _ in range(120):
+        for _ in range(180):
             q = twin.step(target, hand_q=hand)
         assert np.allclose(q[7:], hand, atol=1e-12)
     assert pose_error(twin.flange_pose(), target)[0] < 2e-3

@@ -3,8 +3,8 @@
 Rules, in order (joints [rad], 13-vector order of :data:`teleserver.robot.robot.JOINT_NAMES`):
 1. a command of the wrong shape or with a non-finite entry is rejected: the result is q_prev (hold);
 2. each joint is clamped to its position limits;
-3. each joint's change from q_prev is bounded by velocity * velocity_scale / rate_hz (arm: the vendor's
-   planner-safe xarm7.SAFE_JOINT_VELOCITY; hand: the joint's rated velocity);
+3. each joint's change from q_prev is bounded by velocity * velocity_scale / rate_hz (robot.safe_joint_velocity:
+   arm, the vendor's planner-safe xarm7.SAFE_JOINT_VELOCITY; hand, 0.7 x the joint's rated velocity);
 4. if the flange position (vendor DH forward kinematics, robot base frame) is outside the workspace box, the
    command is rejected: the result is q_prev (hold). Exception: when q_prev's flange is itself outside the box, a
    command that brings it strictly closer to the box is accepted, so the arm can always be brought back.
@@ -17,9 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teleserver.robot import xarm7
 from teleserver.robot.kinematics import xarm7_dh_flange
-from teleserver.robot.robot import N_JOINTS, joint_limits
+from teleserver.robot.robot import N_JOINTS, joint_limits, safe_joint_velocity
 
 _N_ARM = 7
 
@@ -52,9 +51,7 @@ class SafetyConfig:
 
     def max_step(self) -> np.ndarray:
         """(13,) largest change of each joint per call [rad]."""
-        v = joint_limits().velocity.copy()
-        v[:_N_ARM] = xarm7.SAFE_JOINT_VELOCITY
-        return v * self.velocity_scale / self.rate_hz
+        return safe_joint_velocity() * self.velocity_scale / self.rate_hz
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,10 @@ THUMB_INTERMEDIATE_GAIN = 1.334
 THUMB_DISTAL_GAIN = 0.667
 # Full stroke in ~0.8 s at SPEED_SET 1000 (vendor): the joint speed limits of the simulated servos.
 STROKE_TIME = 0.8  # s
+# What the twin and the safety filter command at most, as a fraction of that speed: a servo driven at exactly its
+# limit overshoots it (measured in simulation: up to 1.15 x on a fast close, 1.3 x when the command reverses), as
+# the arm keeps its planner-safe 2.14 of 3.14 rad/s (0.68).
+SAFE_VELOCITY_FRACTION = 0.7
 
 _SKIN = (0.25, 0.25, 0.28, 1.0)
 _PALM = (0.18, 0.18, 0.2, 1.0)

@@ -57,6 +57,15 @@ def joint_limits() -> JointLimits:
     )
 
 
+def safe_joint_velocity() -> np.ndarray:
+    """(13,) the largest speed the twin and the safety filter command [rad/s]: the arm's planner-safe
+    xarm7.SAFE_JOINT_VELOCITY, the hand's rated speed x inspire_hand.SAFE_VELOCITY_FRACTION."""
+    v = joint_limits().velocity.copy()
+    v[: len(ARM_JOINT_NAMES)] = xarm7.SAFE_JOINT_VELOCITY
+    v[len(ARM_JOINT_NAMES):] *= inspire_hand.SAFE_VELOCITY_FRACTION
+    return v
+
+
 HOME = np.array(xarm7.HOME_Q + (0.0,) * 6)  # arm at the vendor's home pose, hand open
 
 

@@ -25,6 +25,7 @@ from teleserver.robot.robot import (
     N_JOINTS,
     full_joint_positions,
     joint_limits,
+    safe_joint_velocity,
 )
 from teleserver.robot.urdf import packaged_urdf_path
 
@@ -107,8 +108,9 @@ class TwinIK:
         self.config = config if config is not None else TwinConfig()
         lim = joint_limits()
         self._lower, self._upper = lim.lower, lim.upper
-        # Hand DoF slew at their rated speed, so a jump in the operator's flexion never becomes a jump in q.
-        self._max_hand_step = self.config.velocity_scale * lim.velocity[_N_ARM:] * self.config.dt
+        # Hand DoF slew at their safe speed (a margin below the rated one), so a jump in the operator's flexion
+        # never becomes a jump in q.
+        self._max_hand_step = self.config.velocity_scale * safe_joint_velocity()[_N_ARM:] * self.config.dt
 
         self._robot = placo.RobotWrapper(str(packaged_urdf_path()), placo.Flags.ignore_collisions)
         names = list(self._robot.joint_names())
@@ -200,7 +202,7 @@ class TwinIK:
         flange_target: 4x4 pose of `link_eef` in the base frame, or None to keep the last target (hold still if
             there is none since the last reset). A target out of reach is tracked as closely as the limits allow.
         hand_q: (6,) actuated hand DoF [rad], clipped to the hand's limits and approached at the hand's rated
-            speed (velocity_scale x joint velocity limit), or None to keep them.
+            safe speed (velocity_scale x robot.safe_joint_velocity), or None to keep them.
         Raises ValueError (state unchanged) on a malformed or non-finite target or hand vector.
         """
         target = None if flange_target is None else _check_pose(flange_target)
