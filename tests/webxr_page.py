@@ -32,7 +32,7 @@ class PageBrowser(HeadlessChromium):
         from websockets.sync.client import connect
 
         if self._ws is None:
-            self._ws = connect(self._page_ws_url(timeout_s), max_size=None, open_timeout=timeout_s)
+            self._ws = connect(self.page_ws_url(timeout_s), max_size=None, open_timeout=timeout_s)
         self._id += 1
         self._ws.send(json.dumps({"id": self._id, "method": "Runtime.evaluate",
                                   "params": {"expression": expression, "returnByValue": True,

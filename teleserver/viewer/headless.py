@@ -111,7 +111,8 @@ class HeadlessChromium:
         self.close()
 
     # -- DevTools protocol -----------------------------------------------------------------------------------------
-    def _page_ws_url(self, timeout_s: float) -> str:
+    def page_ws_url(self, timeout_s: float) -> str:
+        """The DevTools WebSocket URL of the page target (needs devtools=True), for DevTools-protocol commands."""
         if not self._ws_ready.wait(timeout_s) or self._ws_url is None:
             raise TimeoutError(f"Chromium did not open DevTools in {timeout_s} s: {list(self.log)[-5:]}")
         port = int(re.search(r":(\d+)/", self._ws_url).group(1))  # type: ignore[union-attr]
@@ -130,7 +131,7 @@ class HeadlessChromium:
             raise RuntimeError("screenshot() needs HeadlessChromium(..., devtools=True)")
         from websockets.sync.client import connect  # a viser dependency
 
-        with connect(self._page_ws_url(timeout_s), max_size=None, open_timeout=timeout_s) as ws:
+        with connect(self.page_ws_url(timeout_s), max_size=None, open_timeout=timeout_s) as ws:
             ws.send(json.dumps({"id": 1, "method": "Page.captureScreenshot", "params": {"format": "png"}}))
             end = time.monotonic() + timeout_s
             while time.monotonic() < end:
