@@ -94,10 +94,12 @@ def test_page_drives_the_robot_and_a_dropped_link_holds_then_reconnects_without_
             with client(port, src), PageBrowser(_page_url(proxy.port, src), tmp_path / "profile",
                                                 window=(900, 800)) as page:
                 page.wait_js("window.webxrApp && window.webxrApp.state.connected", timeout_s=60, what="page link")
-                wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=10, what="control")
+                time.sleep(0.5)
+                assert server.arbiter.state[:2] == ("hold", None)  # no hand yet: the client has not asked for control
                 # Engage with a left pinch-and-hold; the robot does not move on engaging.
                 before = rec.last_setpoint().flange_position.copy()
                 page.play(pinch_hold(0.0, right0))
+                wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=10, what="control")
                 wait_for(lambda: src.gesture.engaged, timeout_s=10, what="pinch engages")
                 wait_for(lambda: hands.msgs and hands.last().engaged, what="engaged on the wire")
                 time.sleep(0.5)
