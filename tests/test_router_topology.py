@@ -36,33 +36,44 @@ def _follows(server: TeleServer, rec: Recorder, client_id: str) -> None:
     assert np.ptp(pos, axis=0).max() > 0.005  # and the scripted hand moves the twin
 
 
+class Topology:
+    """A router on a fresh loopback port, a `teleclient` subprocess and an observer session, all Zenoh clients of
+    it; `close()` returns the client's output."""
+
+    def __init__(self, client_id: str) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = RouterProcess("--listen", self.endpoint)
+        self.client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--mode", "client", "--connect",
+                                        self.endpoint, "--client-id", client_id, "--quiet"],
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.observer = open_session(TransportConfig(mode="client", connect=(self.endpoint,)))
+
+    def close(self) -> str:
+        self.observer.close()
+        self.client.terminate()
+        out = self.client.communicate(timeout=10)[0]
+        self.router.stop()
+        return out
+
+
 def test_client_router_server_with_the_server_restarted_mid_run():
-    port = free_port()
-    router = RouterProcess("--listen", f"tcp/127.0.0.1:{port}")
-    endpoint = f"tcp/127.0.0.1:{port}"
-    client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--mode", "client", "--connect", endpoint,
-                               "--client-id", "op-remote", "--quiet"],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    observer = open_session(TransportConfig(mode="client", connect=(endpoint,)))
+    top = Topology("op-remote")
     try:
-        first = _server(endpoint)
-        rec = Recorder(observer, first.keys)
+        first = _server(top.endpoint)
+        rec = Recorder(top.observer, first.keys)
         with ServerThread(first):
             _follows(first, rec, "op-remote")
         # The server is gone (a crash, a deploy): nothing on the wire; the client and the router keep running.
         time.sleep(0.5)
         t_gone = time.monotonic()
         time.sleep(0.5)
-        assert not rec.setpoints_since(t_gone) and client.poll() is None
-        second = _server(endpoint)  # a fresh server (new process state), same router
+        assert not rec.setpoints_since(t_gone) and top.client.poll() is None
+        second = _server(top.endpoint)  # a fresh server (new process state), same router
         with ServerThread(second):
             _follows(second, rec, "op-remote")  # the client engages again by itself and drives the new server
         rec.close()
     finally:
-        observer.close()
-        client.terminate()
-        out = client.communicate(timeout=10)[0]
-        router.stop()
+        out = top.close()
     assert "engage -> ok" in out
 
 
@@ -70,29 +81,20 @@ def test_the_router_restarted_mid_run_gives_control_back_to_the_operator():
     """The router restarts (a deploy, a crash) while the operator drives: every liveliness token vanishes at once,
     the server holds; when the new router is up, every node reconnects by itself and the operator drives again
     without being restarted (the vanished holder gave up control, so its client engaged again)."""
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router = RouterProcess("--listen", endpoint)
-    client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--mode", "client", "--connect", endpoint,
-                               "--client-id", "op-r", "--quiet"],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    observer = open_session(TransportConfig(mode="client", connect=(endpoint,)))
-    server = _server(endpoint)
+    top = Topology("op-r")
     try:
+        server = _server(top.endpoint)
         with ServerThread(server):
-            rec = Recorder(observer, server.keys)
+            rec = Recorder(top.observer, server.keys)
             _follows(server, rec, "op-r")
-            router.stop()
+            top.router.stop()
             wait_for(lambda: server.arbiter.state[0] == "hold", 10, "hold once the router is gone")
             assert "op-r" in server.arbiter.state[2]
-            router = RouterProcess("--listen", endpoint)  # same endpoint: everyone reconnects by themselves
+            top.router = RouterProcess("--listen", top.endpoint)  # same endpoint: everyone reconnects by themselves
             _follows(server, rec, "op-r")
             reasons = [c.reason for c in server.arbiter.changes]
             assert sum("op-r engaged" in r for r in reasons) >= 2, reasons
             rec.close()
     finally:
-        observer.close()
-        client.terminate()
-        out = client.communicate(timeout=10)[0]
-        router.stop()
+        out = top.close()
     assert out.count("engage -> ok") >= 2, out
