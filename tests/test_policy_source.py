@@ -72,6 +72,12 @@ def test_invalid_chunks_say_why():
     cfg = PolicySourceConfig()
     bad_limit = chunk(0, [0.0, 7.0], 0)  # joint 0 limit is 2 pi
     assert "outside its limits" in check_chunk(bad_limit, at(10), cfg)
+    # A trained policy's joints a little past their limits (seen: thumb yaw 1.361 of 1.308 rad, the index finger
+    # -0.202 of 0) are accepted; the safety filter clamps them. Past the tolerance (0.5 rad) it is invalid.
+    near = PolicyAction(actions=np.tile(np.r_[HOME[:7], 1.36, 0, -0.21, 0, 0, 0], (20, 1)), dt_s=0.02, obs_t_ns=0,
+                        client_id="pol", seq=0)
+    assert check_chunk(near, at(10), cfg) == ""
+    assert "joint 7" in check_chunk(near, at(10), PolicySourceConfig(limit_tolerance_rad=0.05))
     assert "dt_s" in check_chunk(chunk(0, [0.0, 0.1], 0, dt_s=5.0), at(10), cfg)
     assert "future" in check_chunk(chunk(500, [0.0, 0.1], 0), at(10), cfg)
     src = PolicySource(cfg)

@@ -45,14 +45,17 @@ class PolicySourceConfig:
     first_chunk_timeout_s: how long, after the policy gets control, the server waits (holding still) for a chunk.
     max_future_s: an observation stamped later than now + this is invalid (obs_t_ns is the server's own clock).
     limit_tolerance_rad: an action beyond a joint limit by more than this is invalid (within it the safety filter
-    clamps). min_dt_s / max_dt_s: the accepted spacing of actions [s]. max_chunks: chunks kept for ensembling."""
+    clamps): a learned policy regresses joints that its demonstrations held at a limit to a little past it (a
+    cpu-small Haptic-ACT: at most 0.033 rad in its own task's rollouts, 0.20 rad at the far end of a chunk when
+    driving from a state its demonstrations never saw), while a broken model (wrong units, another robot's joint
+    order) is far outside. min_dt_s / max_dt_s: the accepted spacing of actions [s]. max_chunks: chunks kept for ensembling."""
 
     blend_s: float = 0.5
     ensemble_m: float | None = None
     horizon_slack_s: float = 0.1
     first_chunk_timeout_s: float = 2.0
     max_future_s: float = 0.05
-    limit_tolerance_rad: float = 0.05
+    limit_tolerance_rad: float = 0.5
     min_dt_s: float = 1e-3
     max_dt_s: float = 1.0
     max_chunks: int = 64
