@@ -61,7 +61,8 @@ class ClientStats:
     last_brake: np.ndarray = field(default_factory=lambda: np.zeros(5))  # what this glove's brakes get
     last_reply: ControlReply | None = None
     last_status: ServerStatus | None = None
-    last_status_rx: float = 0.0  # time.perf_counter() when last_status arrived
+    # (time.perf_counter() at arrival, that status): one tuple, so the loop never pairs a status with another's time
+    status_rx: tuple[float, ServerStatus | None] = (0.0, None)
     haptic_latency_ms: float = float("nan")  # robot state sample -> duty received here
 
 
@@ -88,8 +89,8 @@ class TeleClient:
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
-            self.stats.last_status = ServerStatus.decode(sample.payload.to_bytes())
-            self.stats.last_status_rx = time.perf_counter()
+            st = ServerStatus.decode(sample.payload.to_bytes())
+            self.stats.last_status, self.stats.status_rx = st, (time.perf_counter(), st)
         except ProtocolError:
             self.stats.rejected += 1
 
@@ -140,16 +141,18 @@ class TeleClient:
                     print(f"teleclient: engage -> {'ok' if self.engaged_control else 'refused'}: "
                           f"{r.reason if r else 'no server answered'}", flush=True)
                     next_engage = now + cfg.retry_s
-                status = self.stats.last_status
-                if (self.engaged_control and status is not None and self.stats.last_status_rx > engaged_at
+                status_rx, status = self.stats.status_rx
+                if (self.engaged_control and status is not None and status_rx > engaged_at
                         and status.holder != cfg.client_id):
                     self.engaged_control = False  # lost control (taken over, a vanished hold): ask again
-                # (not while the policy drives for this operator: putting the headset down must not stop it)
-                if self.engaged_control and idle and (status is None or status.source == "operator"):
+                # Not while the policy drives for this operator: putting the headset down must not stop it (and if
+                # this status is out of date, the server keeps a driving policy on a disengage anyway).
+                if self.engaged_control and idle and (status is None or status.source != "policy"):
                     r = self.request("disengage", timeout_s=0.5)
-                    self.engaged_control = False
-                    print(f"teleclient: no hand for {cfg.idle_release_s:g} s: disengage -> "
-                          f"{'ok' if r and r.ok else (r.reason if r else 'no server answered')}", flush=True)
+                    if r is not None:  # no answer: still the holder, ask again next time round
+                        self.engaged_control = False
+                        print(f"teleclient: no hand for {cfg.idle_release_s:g} s: disengage -> "
+                              f"{'ok' if r.ok else r.reason}", flush=True)
                 if now >= next_hb:
                     hb_pub.put(Heartbeat(client_id=cfg.client_id, role="operator", seq=hb_seq.next()).encode())
                     next_hb += hb_period

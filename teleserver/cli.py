@@ -418,7 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "beside the operator's teleclient can hand its control to the policy and take "
                                      "it back). policy: the policy worker drives (needs `policy serve`); operator: "
                                      "the operator drives again (re-anchored); hold / release: stop and resume; "
-                                     "disengage: give control up.")
+                                     "disengage: give control up (a policy driving drives on; a running "
+                                     "teleclient whose source gives hands asks for control again).")
     ctl.add_argument("action", choices=("policy", "operator", "hold", "release", "disengage", "status"))
     ctl.add_argument("--client-id", default="operator-1", help="whose control to switch (default operator-1, "
                                                                "teleclient's default)")

@@ -136,3 +136,27 @@ def test_a_requested_hold_keeps_the_holder_so_its_client_does_not_re_engage():
     assert a.state[:2] == ("hold", "alice")
     a.liveliness("alice", "operator", False, 20 * MS)  # vanishing while already held changes nothing
     assert a.state[:2] == ("hold", "alice")
+
+
+def test_a_silent_holder_that_then_vanishes_no_longer_holds_control():
+    """(fault finding 7) Silent past the timeout, then its token gone: like vanishing while driving."""
+    a = Arbiter(ArbiterConfig(silence_timeout_s=0.25))
+    a.liveliness("alice", "operator", True, 0)
+    a.request("alice", "engage", None, 0)
+    assert a.check(300 * MS).source == "hold"  # silence
+    change = a.liveliness("alice", "operator", False, 5000 * MS)
+    assert change is not None and "vanished" in change.reason and a.state[:2] == ("hold", None)
+    a.liveliness("alice", "operator", True, 8000 * MS)
+    a.seen("alice", "operator", 8000 * MS)
+    assert a.state[:2] == ("hold", None)  # not by itself
+    assert a.request("alice", "engage", None, 8010 * MS).ok
+
+
+def test_the_holder_disengaging_while_the_policy_drives_leaves_the_policy_driving():
+    a = Arbiter()
+    a.request("alice", "engage", None, 0)
+    a.seen("act-1", "policy", 0)
+    assert a.request("alice", "set_source", "policy", 10 * MS).ok
+    d = a.request("alice", "disengage", None, 20 * MS)
+    assert d.ok and a.state[:2] == ("policy", None) and "drives on" in d.reason
+    assert a.request("viewer", "hold", None, 30 * MS).ok and a.state[0] == "hold"  # stopping it is hold

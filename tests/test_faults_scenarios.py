@@ -492,7 +492,8 @@ def _expect_hold(r: Rig, m: Metrics, t_cut: float, why: str) -> None:
         m.expect(silent_ms >= timeout * 1e3 - 1, f"held after only {silent_ms:.0f} ms of silence")
     m.expect(why in change.reason, f"hold reason {change.reason!r}")
     time.sleep(0.2)
-    sps = r.rec.setpoints_since(time.monotonic() - 0.15)
+    # The hold's own set-points (a client that reconnects fast, as after a TCP reset, may drive again by now).
+    sps = [s for s in r.rec.setpoints_since(t_cut) if s.source == "hold"]
     m.expect(len(sps) > 5 and np.ptp(np.array([s.q for s in sps]), axis=0).max() < 1e-9,
              "the set-point moved during the hold")
 

@@ -222,10 +222,9 @@ def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_j
         assert all(m.source == "operator" for m in op_sps)
         assert (tick_steps(around[k - 1:]) <= server.safety.config.max_step() + 1e-9).all()
         # Within the blend the set-point moves at most w(t) of the way to the operator's (the hand slews toward
-        # the glove's flexion at its rated speed v): |q(t) - q_handover| <= w(t) min(d, v t).
+        # the glove's flexion at its safe speed v): |q(t) - q_handover| <= w(t) min(d, v t).
         d = np.abs(op_sps[-1].q - q_hand_over)
-        v = limits.velocity.copy()
-        v[:7] = server.safety.config.max_step()[:7] * 120
+        v = server.safety.config.max_step() * 120  # robot.safe_joint_velocity(): arm planner-safe, hand 0.7 x rated
         for m in op_sps:
             t = (m.t_ns - op_sps[0].t_ns) / 1e9 + 0.02  # the blend runs on tick-start times: a gross margin
             if t > 0.25:
@@ -260,7 +259,7 @@ def test_a_killed_worker_leads_to_hold_within_the_timeout(checkpoint, tmp_path):
         t_kill = time.monotonic()
         os.kill(proc.pid, signal.SIGKILL)
         wait_for(lambda: server.arbiter.state[0] == "hold", timeout_s=3, what="hold after the kill")
-        assert time.monotonic() - t_kill < 1.5  # liveliness: ms; silence timeout 0.25 s; chunk horizon 0.7 s
+        assert time.monotonic() - t_kill < 1.5  # liveliness: ms; policy silence timeout 1 s; chunk horizon 0.7 s
         reason = server.status().message
         assert "policy-k" in reason and any(w in reason for w in ("vanished", "silent", "horizon")), reason
         time.sleep(0.2)

@@ -196,6 +196,8 @@ def test_the_client_asks_for_control_only_while_its_source_gives_hands():
             assert server.arbiter.state[:2] == ("hold", None) and not c.engaged_control
             src.silent = False  # the page connects
             wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-idle"), timeout_s=10, what="engaged")
+            time.sleep(2.5)  # a status published before the engage reply must not make the client engage again
+            assert sum("op-idle engaged" in c.reason for c in server.arbiter.changes) == 1, server.arbiter.changes
             src.silent = True  # the page closes
             wait_for(lambda: server.arbiter.state[:2] == ("hold", None), timeout_s=5,
                      what=f"control given back {list(server.arbiter.changes)}")

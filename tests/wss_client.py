@@ -10,6 +10,7 @@ asyncio client on one loop thread, so the TLS session is only ever touched by th
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import ssl
 import threading
 
@@ -35,7 +36,10 @@ class WSSClient:
         return await connect(uri, ssl=ssl_context, open_timeout=open_timeout)
 
     def _call(self, coro, timeout_s: float):
-        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout_s)
+        try:
+            return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout_s)
+        except (asyncio.TimeoutError, concurrent.futures.TimeoutError) as e:  # not the builtin one before 3.11
+            raise TimeoutError(str(e)) from e
 
     def send(self, message: str | bytes) -> None:
         self._call(self._ws.send(message), 10)

@@ -4,7 +4,8 @@
 camera, encoder 4 / decoder 7 layers, hidden 512, feed-forward 3200, 8 heads, latent 32, chunk 50, lr 1e-5,
 batch 8, 2000 epochs, 480x640 images). `cpu_small()` is what fits a 2-core CPU in a few hours: the same
 architecture family, with smaller images, a narrower transformer and fewer epochs; it is documented in
-docs/policy.md with the figures it reached (84 % success for both models at 1200 epochs, 4-12 % at 600). `haptic` is the one switch between ACT and Haptic-ACT.
+docs/policy.md with the figures it reached (84 % success for both models at 1200 epochs, 4-12 % at 600).
+`haptic` is the one switch between ACT and Haptic-ACT.
 """
 
 from __future__ import annotations
@@ -98,8 +99,9 @@ def paper(haptic: bool = True) -> PolicyConfig:
 
 def cpu_small(haptic: bool = True) -> PolicyConfig:
     """Fits a 2-core CPU: 96x128 images, hidden 256 / FF 1024, encoder 2 / decoder 4 layers, 8 heads, chunk 50,
-    lr 1e-4 (fewer steps need a larger rate), 1200 epochs (~2 h per model on one core of this 2-core VM; at 600 the
-    policies touched the block but rarely lifted it). Same inputs, outputs, CVAE and losses as the paper."""
+    lr 1e-4 (fewer steps need a larger rate), 1200 epochs (~2.3 h for ACT and Haptic-ACT trained at once, one
+    thread each, on a 2-core VM; at 600 the policies touched the block but rarely lifted it). Same inputs, outputs,
+    CVAE and losses as the paper."""
     return PolicyConfig(
         ModelConfig(haptic=haptic, image_size=(96, 128), hidden=256, ff=1024, enc_layers=2, dec_layers=4,
                     pretrained=False),

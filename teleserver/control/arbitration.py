@@ -9,8 +9,9 @@ Rules:
   be replaced.
 - `hold` acts at once, from anyone (a stop button must never be refused). `release_hold` resumes the source that was
   active before, if it is still alive.
-- `disengage` by the holder releases control (hold). `set_source policy` needs a live policy worker and is allowed
-  to the holder or when nobody holds control.
+- `disengage` by the holder releases control (hold); while the policy drives, the policy drives on and nobody
+  holds control (stopping it is `hold`). `set_source policy` needs a live policy worker and is allowed to the
+  holder or when nobody holds control.
 - Watchdog: the active source silent past `silence_timeout_s` (`policy_silence_timeout_s` for a policy worker) or
   its liveliness token gone -> hold, with the reason.
   Hold keeps the last set-point: the server's twin stops moving, nothing jumps.
@@ -114,6 +115,13 @@ class Arbiter:
                 c.had_token = True
                 c.last_seen_ns = max(c.last_seen_ns, now_ns)
                 return None
+            if (self._source == "hold" and self._hold_cause == "silence" and self._before_hold == "operator"
+                    and client_id == self._holder):
+                # Silent, then gone: the same as vanishing while driving (no resuming by itself, no holder).
+                self._hold_cause = "vanished"
+                self._set("hold", None, f"operator {client_id} vanished (liveliness token gone) while silent",
+                          now_ns)
+                return self.changes[-1]
             return self._check_locked(now_ns)
 
     # -- requests ---------------------------------------------------------------------------------------------
@@ -132,6 +140,9 @@ class Arbiter:
             if action == "disengage":
                 if self._holder != client_id:
                     return self._decide(False, action, f"{client_id} does not hold control (holder: {self._holder})")
+                if self._source == "policy":  # the holder leaves; the policy it chose drives on (stop = hold)
+                    self._set("policy", None, f"{client_id} disengaged; policy {self._policy} drives on", now_ns)
+                    return self._decide(True, action, self._reason)
                 self._before_hold = None
                 self._hold_cause = "released"
                 self._set("hold", None, f"{client_id} disengaged", now_ns)

@@ -47,8 +47,9 @@ class PolicySourceConfig:
     limit_tolerance_rad: an action beyond a joint limit by more than this is invalid (within it the safety filter
     clamps): a learned policy regresses joints that its demonstrations held at a limit to a little past it (a
     cpu-small Haptic-ACT: at most 0.033 rad in its own task's rollouts, 0.20 rad at the far end of a chunk when
-    driving from a state its demonstrations never saw), while a broken model (wrong units, another robot's joint
-    order) is far outside. min_dt_s / max_dt_s: the accepted spacing of actions [s]. max_chunks: chunks kept for ensembling."""
+    driving from a state its demonstrations never saw). What it catches is gross (degrees for radians, another
+    robot's arm); a wrong joint order within the ranges passes, and the safety filter bounds whatever passes.
+    min_dt_s / max_dt_s: the accepted spacing of actions [s]. max_chunks: chunks kept for ensembling."""
 
     blend_s: float = 0.5
     ensemble_m: float | None = None
