@@ -60,10 +60,13 @@ class ClientStats:
     last_duty: np.ndarray = field(default_factory=lambda: np.zeros(5))  # the server's duty law
     last_brake: np.ndarray = field(default_factory=lambda: np.zeros(5))  # what this glove's brakes get
     last_reply: ControlReply | None = None
-    last_status: ServerStatus | None = None
     # (time.perf_counter() at arrival, that status): one tuple, so the loop never pairs a status with another's time
     status_rx: tuple[float, ServerStatus | None] = (0.0, None)
     haptic_latency_ms: float = float("nan")  # robot state sample -> duty received here
+
+    @property
+    def last_status(self) -> ServerStatus | None:
+        return self.status_rx[1]
 
 
 class TeleClient:
@@ -89,8 +92,7 @@ class TeleClient:
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
-            st = ServerStatus.decode(sample.payload.to_bytes())
-            self.stats.last_status, self.stats.status_rx = st, (time.perf_counter(), st)
+            self.stats.status_rx = (time.perf_counter(), ServerStatus.decode(sample.payload.to_bytes()))
         except ProtocolError:
             self.stats.rejected += 1
 

@@ -12,6 +12,7 @@ import zenoh
 
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import ControlReply, ControlRequest, ProtocolError, ServerStatus
+from teleserver.transport.query import first_reply
 
 # `teleserver control` verbs -> (ControlRequest action, source)
 VERBS: dict[str, tuple[str, str | None]] = {
@@ -27,14 +28,7 @@ def request_control(session: zenoh.Session, keys: Keys, client_id: str, action: 
                     operator_id: str = "", timeout_s: float = 2.0) -> ControlReply | None:
     """The server's reply, or None when no server answered within `timeout_s` (an undecodable reply is skipped)."""
     req = ControlRequest(client_id=client_id, operator_id=operator_id, action=action, source=source)
-    for reply in session.get(keys.control, payload=req.encode(), timeout=timeout_s):
-        if reply.ok is None:
-            continue
-        try:
-            return ControlReply.decode(reply.ok.payload.to_bytes())
-        except ProtocolError:
-            continue
-    return None
+    return first_reply(session, keys.control, req, ControlReply, timeout_s)
 
 
 def read_status(session: zenoh.Session, keys: Keys, timeout_s: float = 3.0) -> ServerStatus | None:

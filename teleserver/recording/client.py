@@ -5,7 +5,8 @@ from __future__ import annotations
 import zenoh
 
 from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import ProtocolError, RecordReply, RecordRequest
+from teleserver.protocol.messages import RecordReply, RecordRequest
+from teleserver.transport.query import first_reply
 
 
 def request_record(session: zenoh.Session, keys: Keys, client_id: str, action: str, *, label: str | None = None,
@@ -16,11 +17,4 @@ def request_record(session: zenoh.Session, keys: Keys, client_id: str, action: s
     glove feedback before the action; `operator_group` goes into a started episode's metadata."""
     req = RecordRequest(client_id=client_id, action=action, label=label, operator_id=operator_id, notes=notes,
                         task=task, operator_group=operator_group, haptics=haptics)
-    for reply in session.get(keys.recorder, payload=req.encode(), timeout=timeout_s):
-        if reply.ok is None:
-            continue
-        try:
-            return RecordReply.decode(reply.ok.payload.to_bytes())
-        except ProtocolError:
-            continue
-    return None
+    return first_reply(session, keys.recorder, req, RecordReply, timeout_s)
