@@ -17,6 +17,16 @@ def lockstep(**kw) -> SimDriver:
     return SimDriver(SimDriverConfig(mode="lockstep", scene=kw.pop("scene", SMALL), **kw))
 
 
+def first_frames(d: SimDriver, timeout_s: float = 20.0) -> dict:
+    """The realtime driver's first frames: the camera thread's first render (EGL / OSMesa context, scene upload)
+    can take well over a second on a loaded CI machine; until then `read_cameras()` returns {}."""
+    deadline = time.monotonic() + timeout_s
+    while not (frames := d.read_cameras()):
+        assert time.monotonic() < deadline, f"no camera frame within {timeout_s} s"
+        time.sleep(0.02)
+    return frames
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [
@@ -137,9 +147,8 @@ def test_realtime_mode_runs_on_its_own_threads():
     d = SimDriver(cfg)
     with d:
         threads = list(d._threads)
-        time.sleep(0.3)
+        before = first_frames(d)
         t0, s0 = time.perf_counter(), d.read_state()
-        before = d.read_cameras()
         target = HOME.copy()
         target[0] = 0.6
         d.send_target(target)
@@ -164,13 +173,12 @@ def test_realtime_mode_runs_on_its_own_threads():
 def test_reconnect_starts_fresh():
     d = SimDriver(SimDriverConfig(mode="realtime", scene=SMALL))
     with d:
-        time.sleep(0.2)
-        assert d.read_cameras()
+        assert first_frames(d)
         d.send_target(HOME + 0.2 * (np.arange(13) == 0))
         time.sleep(0.3)
     t_reconnect = time.time_ns()
     with d:
-        frames = d.read_cameras()
+        frames = first_frames(d)
         assert all(f.timestamp_ns >= t_reconnect for f in frames.values())  # no frame of the old run
         np.testing.assert_allclose(d.read_state().q, HOME, atol=1e-3)  # a new simulation
     d.disconnect()  # twice is harmless
