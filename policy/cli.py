@@ -88,6 +88,25 @@ def cmd_serve(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_live_eval(a: argparse.Namespace) -> int:
+    from policy.live_eval import LiveEvalConfig, LiveEvalError, live_evaluate, write_report
+    from teleserver.transport.session import open_session, transport_from_args
+
+    extra = {} if a.duration is None else {"duration_s": a.duration}
+    cfg = LiveEvalConfig(seeds=tuple(range(a.seed, a.seed + a.episodes)), client_id=a.client_id, robot=a.robot,
+                         **extra)
+    try:
+        with open_session(transport_from_args(a, "client")) as session:
+            result = live_evaluate(session, cfg)
+    except LiveEvalError as e:
+        print(f"policy live-eval: {e}", file=sys.stderr)
+        return 2
+    print(result.summary())
+    if a.out is not None:
+        print(write_report(result, a.out, command_line()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="policy", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -157,6 +176,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="at exit, write the last 10000 answers (observation, frame, publication times) as JSON lines")
     add_transport_args(s)
     s.set_defaults(func=cmd_serve)
+
+    le = sub.add_parser("live-eval", help="score a running policy worker through the live server: scene reset, "
+                                          "hand over, drive, score, hold (docs/policy-worker.md)")
+    le.add_argument("-n", "--episodes", type=int, default=10)
+    le.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i (default 1000: held out)")
+    le.add_argument("--duration", type=float, default=None,
+                    help="seconds the policy drives each episode (default the task's 8: 400 steps at 50 FPS)")
+    le.add_argument("--client-id", default="operator-1", help="act as this client (the holder, if an operator "
+                                                              "holds control; default operator-1)")
+    le.add_argument("--robot", default="xarm7")
+    le.add_argument("--out", type=Path, default=None, help="write report.md and results.json here")
+    add_transport_args(le)
+    le.set_defaults(func=cmd_live_eval)
     return p
 
 
@@ -166,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     _COMMAND = ["policy", *argv]
     a = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL (via mujoco) logs its optional module at INFO
     try:
         return a.func(a)
     except (ValueError, FileNotFoundError) as e:

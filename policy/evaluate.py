@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, run_episode
-from policy.task import TaskConfig
+from teleserver.sim.task import TaskConfig
 from teleserver.analysis import plots
 from teleserver.analysis.grasp import grasp_phase
 from teleserver.analysis.report import image_link, markdown_table, write_report

@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 from PIL import Image
 
-from policy.task import TaskConfig, TaskMonitor, TaskResult
+from teleserver.sim.task import TaskConfig, TaskResult
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.haptics.glove import force_to_duty
 from teleserver.protocol.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
@@ -153,7 +153,8 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
     render = record or controller.needs_images
     cams = config.cameras if render else ()
     task = config.task
-    drv = SimDriver(SimDriverConfig(mode="lockstep", seed=seed, scene=config.scene(), cameras=cams))
+    # The driver scores the task (its monitor is updated after every control period stepped).
+    drv = SimDriver(SimDriverConfig(mode="lockstep", seed=seed, scene=config.scene(), cameras=cams, task=task))
     forces = np.zeros((task.steps, len(FINGERS)))
     qs = np.zeros((task.steps, len(JOINT_NAMES)))
     actions = np.zeros_like(qs)
@@ -162,7 +163,6 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
     t_wall = time.perf_counter()
     with drv:
         sim = drv.sim
-        monitor = TaskMonitor(sim, task)
         controller.reset(sim.block)
         if record:
             recorder.start(seed, sim.block)
@@ -184,8 +184,7 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
                 t_ns = base_ns + k * step_ns
                 _record_step(recorder, t_ns, state, applied.q, jpegs, frames, controller.name, k)
             drv.step(steps=sim_steps)
-            monitor.update()
-        result = monitor.result()
+        result = drv.scene_status().result
     if record:
         path = recorder.stop(result.success, f"seed={seed}; {result.reason}")
     return EpisodeRollout(seed, controller.name, result, forces, qs, actions, path, time.perf_counter() - t_wall,

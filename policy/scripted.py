@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from policy.task import TaskConfig, block_yaw_mod_quarter
+from teleserver.sim.task import TaskConfig, block_yaw_mod_quarter
 from teleserver.robot import inspire_hand
 from teleserver.robot.robot import ARM_JOINT_NAMES, HOME
 from teleserver.sim.scene import BlockSpec, SceneConfig

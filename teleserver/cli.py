@@ -194,6 +194,22 @@ def _cmd_control(args: argparse.Namespace) -> int:
     return 0 if reply.ok else 1
 
 
+def _cmd_scene(args: argparse.Namespace) -> int:
+    from teleserver.protocol.keys import Keys
+    from teleserver.sim.client import describe, request_scene
+    from teleserver.transport.session import open_session, transport_from_args
+
+    with open_session(transport_from_args(args, "client")) as session:
+        reply = request_scene(session, Keys(args.robot), args.client_id, args.action,
+                              seed=args.seed if args.action == "reset" else None, timeout_s=args.timeout)
+    if reply is None:
+        print("scene: no server answered (is `teleserver serve` running on this port / router?)", file=sys.stderr)
+        return 2
+    print(f"scene {args.action}: {'ok' if reply.ok else 'refused'}: "
+          + (f"{reply.reason}; " if reply.ok and args.action == "reset" else "") + describe(reply))
+    return 0 if reply.ok else 1
+
+
 def _cmd_analyze(args: argparse.Namespace) -> int:
     from teleserver.analysis.study import AnalysisConfig, StudyError, analyze_main
 
@@ -242,6 +258,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         stats = replay(session, Keys(args.robot), args.file, config, stop)
     print(f"replay: published {stats.published} messages ({stats.rejected} rejected, {stats.loops} loops)")
     return 0
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
 
 
 def _task_name(text: str) -> tuple[str, str]:
@@ -428,6 +454,21 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the server [s]")
     add_transport_args(ctl)
     ctl.set_defaults(func=_cmd_control)
+
+    scn = sub.add_parser("scene", help="simulation: reset the scene to a new episode of the task (robot at HOME, a "
+                                       "block drawn from a seed) or score the episode so far",
+                         description="reset: holds control, puts the robot at HOME and the block at the pose and size "
+                                     "drawn from --seed (default: the next seed), and starts scoring a new episode "
+                                     "of the pick-and-place task exactly as `policy eval` does (then `teleserver "
+                                     "control policy` or `release`). status: the episode's score so far (success: "
+                                     "the block rests in the basket, released, after a lift).")
+    scn.add_argument("action", choices=("reset", "status"))
+    scn.add_argument("--seed", type=_nonneg_int, default=None, help="the episode's seed (reset; default: next)")
+    scn.add_argument("--client-id", default="operator-1", help="who asks (recorded with the reset)")
+    scn.add_argument("--robot", default="xarm7")
+    scn.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the server [s]")
+    add_transport_args(scn)
+    scn.set_defaults(func=_cmd_scene)
 
     an = sub.add_parser("analyze", help="fingertip force in the grasp phase by haptic condition and operator "
                                         "group: statistics, t-tests, plots, a Markdown + JSON report")

@@ -9,7 +9,7 @@ import pytest
 
 from policy.rollout import RolloutConfig, ScriptedController, run_episode
 from policy.scripted import PHASES, ScriptedConfig
-from policy.task import TaskConfig, TaskMonitor, set_block_pose
+from teleserver.sim.task import TaskConfig, TaskMonitor, set_block_pose
 from teleserver.sim.physics import MujocoSim
 from teleserver.sim.scene import SceneConfig
 

@@ -18,6 +18,8 @@ from teleserver.protocol import (
     MESSAGE_TYPES,
     RecordReply,
     RecordRequest,
+    SceneReply,
+    SceneRequest,
     SCHEMA_VERSION,
     CameraFrameMsg,
     ControlReply,
@@ -84,6 +86,11 @@ def samples() -> list[Message]:
                     counters={"written": 12, "dropped": 0}, reason="recording", **env),
         RecordReply(ok=False, action="stop", recording=False, episode_id=None, path="", counters={},
                     reason="not recording", **env),
+        SceneRequest(client_id="operator-1", action="reset", seed=1000, **env),
+        SceneRequest(client_id="operator-1", action="status", **env),
+        SceneReply(ok=True, action="status", reason="episode in progress", seed=1000,
+                   block=np.array([0.45, -0.05, 0.3, 0.02]), elapsed_s=4.5, success=False,
+                   result="the block was never lifted", events={"grasp": 120}, **env),
     ]
 
 
@@ -251,10 +258,15 @@ def test_other_types_errors() -> None:
         (ServerStatus, wire(SAMPLES[12], rates_hz={"ik": True}), MalformedMessage, "rates_hz['ik']"),
         (ServerStatus, wire(SAMPLES[12], rates_hz=[1.0]), MalformedMessage, "rates_hz"),
         (ServerStatus, wire(SAMPLES[12], latencies_ms={b"ik": 1.0}), MalformedMessage, "latencies_ms"),
-        (RecordRequest, wire(SAMPLES[-4], label="great"), OutOfRange, "label"),
-        (RecordRequest, wire(SAMPLES[-4], action="pause"), OutOfRange, "action"),
-        (RecordRequest, wire(SAMPLES[-4], task="a/b"), OutOfRange, "task"),
-        (RecordReply, wire(SAMPLES[-2], counters={"written": -1}), OutOfRange, "counters['written']"),
+        (RecordRequest, wire(SAMPLES[-7], label="great"), OutOfRange, "label"),
+        (RecordRequest, wire(SAMPLES[-7], action="pause"), OutOfRange, "action"),
+        (RecordRequest, wire(SAMPLES[-7], task="a/b"), OutOfRange, "task"),
+        (RecordReply, wire(SAMPLES[-5], counters={"written": -1}), OutOfRange, "counters['written']"),
+        (SceneRequest, wire(SAMPLES[-3], action="teleport"), OutOfRange, "action"),
+        (SceneRequest, wire(SAMPLES[-3], seed=-1), OutOfRange, "seed"),
+        (SceneRequest, wire(SAMPLES[-3], seed=1.5), MalformedMessage, "seed"),
+        (SceneReply, wire(SAMPLES[-1], block=[0.4, 0.0, math.nan, 0.02]), NonFiniteValue, "block"),
+        (SceneReply, wire(SAMPLES[-1], events={"grasp": -3}), OutOfRange, "events['grasp']"),
     ]
     for cls, payload, error, name in cases:
         with pytest.raises(error) as info:

@@ -8,6 +8,10 @@ Two modes:
 - "lockstep": nothing runs on its own; `step()` advances time deterministically from the seed, as fast as the
   machine allows, and `read_cameras()` renders on the caller's thread. Single-threaded: use it from one thread.
   For data generation and evaluation.
+
+Both modes score the pick-and-place task (teleserver.sim.task) as it happens: the task monitor is updated every
+control period (50 Hz) of simulated time, and `reset_scene(seed)` starts a new episode (robot at HOME, the block
+drawn from the seed), so a policy or an operator driving the live server is scored like `policy eval`'s rollouts.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import mujoco
@@ -28,7 +32,8 @@ from teleserver.robot import inspire_hand
 from teleserver.robot.robot import joint_limits
 from teleserver.sim.physics import MujocoSim, motor_values_from_sim
 from teleserver.sim.render import CameraRig
-from teleserver.sim.scene import CAMERAS, SceneConfig
+from teleserver.sim.scene import CAMERAS, BlockSpec, SceneConfig
+from teleserver.sim.task import TaskConfig, TaskMonitor, TaskResult
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +51,7 @@ class SimDriverConfig:
     # Realtime: after a stall of the process (this VM shows ~150 ms ones), catch up at most this much simulated
     # time in one burst (~2 ms of CPU per 100 ms at 500 Hz); longer stalls are skipped, never raced.
     max_catch_up_s: float = 0.25
+    task: TaskConfig = field(default_factory=TaskConfig)  # its fps is the task monitor's update rate
 
     def __post_init__(self) -> None:
         if self.mode not in ("realtime", "lockstep"):
@@ -55,6 +61,17 @@ class SimDriverConfig:
             raise ValueError(f"unknown cameras {unknown}; available: {list(CAMERAS)}")
         if self.camera_rate_hz <= 0:
             raise ValueError("camera_rate_hz must be > 0")
+
+
+@dataclass(frozen=True)
+class SceneStatus:
+    """The current episode of the task: its seed and block, simulated time since the reset, and the task check
+    evaluated now (TaskResult: success, why not, the events' control steps since the reset)."""
+
+    seed: int
+    block: BlockSpec
+    elapsed_s: float
+    result: TaskResult
 
 
 @dataclass
@@ -82,6 +99,9 @@ class SimDriver(RobotDriver):
         self._rig: CameraRig | None = None  # lockstep: lives on the caller's thread
         self._physics_error: BaseException | None = None  # fatal: state and targets fail
         self._camera_error: BaseException | None = None  # cameras only: read_cameras fails, control goes on
+        self._task: TaskMonitor | None = None  # guarded by _lock, like the physics it reads
+        self._task_t0 = 0.0  # sim time of the episode's start [s]
+        self._task_next = 0.0  # sim time of the monitor's next update [s]
         self.stats = SimStats()
 
     # -- RobotDriver ------------------------------------------------------------------------------------------
@@ -104,37 +124,91 @@ class SimDriver(RobotDriver):
         with self._lifecycle:
             if self._sim is not None:
                 return
-            cfg = self.config
             self._physics_error = self._camera_error = None
-            self._frames = {}
-            sim = MujocoSim(cfg.scene, cfg.seed, cfg.hand_speed)
-            self._sim = sim
-            if cfg.mode == "realtime":
-                stop = self._stop = threading.Event()  # a fresh event: a straggler of an old run stays stopped
-                self._threads = [threading.Thread(target=self._physics_loop, args=(sim, stop), name="sim-physics",
-                                                  daemon=True)]
-                if cfg.cameras:
-                    self._threads.append(threading.Thread(target=self._camera_loop, args=(sim, stop),
-                                                          name="sim-cameras", daemon=True))
-                for t in self._threads:
-                    t.start()
+            self._install(MujocoSim(self.config.scene, self.config.seed, self.config.hand_speed))
 
     def disconnect(self) -> None:
         with self._lifecycle:
-            self._stop.set()
-            stuck = []
-            for t in self._threads:
-                t.join(timeout=5.0)
-                if t.is_alive():
-                    stuck.append(t.name)
-            self._threads = []
+            stuck = self._stop_threads()
             if self._rig is not None:
                 self._rig.close()
                 self._rig = None
             self._sim = None
+            self._task = None
             self._frames = {}
             if stuck:
                 raise DriverError(f"simulation threads did not stop within 5 s: {stuck}")
+
+    def _install(self, sim: MujocoSim) -> None:
+        """Make `sim` the simulation, a new task episode, and (realtime) start its threads. Holds _lifecycle."""
+        with self._lock:
+            self._sim = sim
+            self._frames = {}
+            self._start_task(sim)
+        if self.config.mode == "realtime":
+            stop = self._stop = threading.Event()  # a fresh event: a straggler of an old run stays stopped
+            self._threads = [threading.Thread(target=self._physics_loop, args=(sim, stop), name="sim-physics",
+                                              daemon=True)]
+            if self.config.cameras:
+                self._threads.append(threading.Thread(target=self._camera_loop, args=(sim, stop),
+                                                      name="sim-cameras", daemon=True))
+            for t in self._threads:
+                t.start()
+
+    def _stop_threads(self) -> list[str]:
+        """Stop and join the realtime threads; the names of those that did not stop. Holds _lifecycle."""
+        self._stop.set()
+        stuck = []
+        for t in self._threads:
+            t.join(timeout=5.0)
+            if t.is_alive():
+                stuck.append(t.name)
+        self._threads = []
+        return stuck
+
+    # -- the task's episodes ----------------------------------------------------------------------------------
+    def reset_scene(self, seed: int | None = None) -> SceneStatus:
+        """A new episode: a fresh simulation with the robot at HOME, at rest, and the block drawn from `seed`
+        (None: the current seed + 1). The joints jump there: the caller (the server) holds control and resets its
+        twin to the new state. Until the new simulation is in place `read_state` returns the old, frozen one;
+        a target sent meanwhile is dropped with it. Realtime cameras: the first new frame comes after the
+        renderer's set-up (~0.1-1 s); `read_cameras` returns {} until then."""
+        if seed is not None and seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
+        with self._lifecycle:
+            self._check()
+            seed = self.config.seed + 1 if seed is None else seed
+            stuck = self._stop_threads()
+            if stuck:
+                raise DriverError(f"simulation threads did not stop within 5 s: {stuck}")
+            sim = MujocoSim(self.config.scene, seed, self.config.hand_speed)  # ~0.1 s: the old one still reads
+            self.config = replace(self.config, seed=seed)
+            if self._rig is not None:  # lockstep: built on the old model (another block size)
+                self._rig.close()
+                self._rig = None
+            self._install(sim)
+        return self.scene_status()
+
+    def scene_status(self) -> SceneStatus:
+        """The current episode's score (the block resting in the basket, released, after a lift: success)."""
+        self._check()
+        with self._lock:
+            task, sim = self._task, self.sim
+            assert task is not None
+            return SceneStatus(self.config.seed, sim.block, sim.time - self._task_t0, task.result())
+
+    def _start_task(self, sim: MujocoSim) -> None:
+        self._task = TaskMonitor(sim, self.config.task)
+        self._task_t0 = sim.time
+        self._task_next = sim.time + self.config.task.dt
+
+    def _update_task(self, sim: MujocoSim) -> None:
+        """After physics steps (under _lock): one monitor update per control period passed. A catch-up burst
+        after a stall counts as one update (events inside it are seen at its end)."""
+        if sim.time + 1e-9 >= self._task_next and self._task is not None:
+            self._task.update()
+            dt = self.config.task.dt
+            self._task_next += dt * max(1, int((sim.time + 1e-9 - self._task_next) / dt) + 1)
 
     def send_target(self, q: np.ndarray) -> AppliedTarget:
         self._check()
@@ -185,7 +259,13 @@ class SimDriver(RobotDriver):
             raise ValueError(f"seconds={seconds} is not a whole number of {dt} s physics steps")
         if n < 0:
             raise ValueError(f"cannot step backwards ({n} steps)")
-        self.sim.step(n)
+        # Stepped one control period at a time so that the task monitor sees every one of them.
+        sim, left = self.sim, n
+        while left > 0:
+            k = min(left, max(1, int(round((self._task_next - sim.time) / sim.timestep))))
+            sim.step(k)
+            left -= k
+            self._update_task(sim)
         self.stats.steps += n
 
     # -- internals --------------------------------------------------------------------------------------------
@@ -232,6 +312,7 @@ class SimDriver(RobotDriver):
                     with self._lock:
                         sim.step(n)
                         self.stats.steps += n
+                        self._update_task(sim)
                 # Sleep until the next step is due.
                 wait = (sim.time - sim_t0 + dt) - (time.perf_counter() - t0)
                 if wait > 0:

@@ -30,6 +30,8 @@ from teleserver.protocol.messages import (
     ProtocolError,
     RecordReply,
     RecordRequest,
+    SceneReply,
+    SceneRequest,
     RobotStateMsg,
     SequenceTracker,
     Sequencer,
@@ -49,6 +51,7 @@ __all__ = [
     "ProtocolError", "MalformedMessage", "VersionMismatch", "WrongType", "OversizedMessage", "NonFiniteValue",
     "OutOfRange",
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
-    "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "ServerStatus",
+    "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "SceneRequest", "SceneReply",
+    "ServerStatus",
     "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker",
 ]

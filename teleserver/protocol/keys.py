@@ -38,6 +38,7 @@ _FIXED = {
     "policy/action": "policy_action",
     "control/request": "control_request",  # a queryable: replies carry control_reply
     "recorder/request": "record_request",  # a queryable: replies carry record_reply
+    "scene/request": "scene_request",  # a queryable (simulation only): replies carry scene_reply
     "server/status": "server_status",
 }
 
@@ -103,6 +104,11 @@ class Keys:
     def recorder(self) -> str:
         """The recorder's queryable: query payload RecordRequest, reply payload RecordReply."""
         return f"{self.prefix}/recorder/request"
+
+    @property
+    def scene(self) -> str:
+        """The simulation's scene queryable: query payload SceneRequest, reply payload SceneReply."""
+        return f"{self.prefix}/scene/request"
 
     @property
     def status(self) -> str:

@@ -42,6 +42,8 @@ ACTIONS = ("engage", "disengage", "set_source", "hold", "release_hold")
 RECORD_ACTIONS = ("start", "stop", "label", "status")
 LABELS = ("success", "failure", "unknown")
 HAPTICS_SWITCH = ("on", "off")  # the server's glove feedback switch
+SCENE_ACTIONS = ("reset", "status")
+TASK_EVENTS = ("grasp", "lift", "release", "drop")
 JPEG_SOI = b"\xff\xd8"
 
 
@@ -133,8 +135,11 @@ def _check_range(tag: str, name: str, values: np.ndarray, lo: float | None, hi: 
 class _Int(_Spec):
     lo: int = INT64_MIN
     hi: int = INT64_MAX
+    optional: bool = False
 
-    def check(self, tag: str, name: str, value: Any) -> int:
+    def check(self, tag: str, name: str, value: Any) -> int | None:
+        if value is None and self.optional:
+            return None
         if not _is_int(value):
             _fail(MalformedMessage, tag, name, f"expected an integer, got {_tname(value)}")
         if not self.lo <= int(value) <= self.hi:
@@ -672,6 +677,39 @@ class RecordReply(Message, tag="record_reply"):
     path: str = _f(_Str(max_len=4096))
     counters: dict[str, int] = _f(_Table(_Int(0, UINT64_MAX)))
     reason: str = _f(_Str(max_len=1024))
+
+
+@dataclass(frozen=True, eq=False)
+class SceneRequest(Message, tag="scene_request"):
+    """Client -> server as a Zenoh query on the scene key (simulated robots only); the server replies with a
+    SceneReply.
+
+    action "reset": hold control, put the robot back at HOME and a new block at the pose and size drawn from
+    `seed` (None: the next seed after the current one), reset the twin there (a teleport, not a motion) and start
+    scoring a new episode of the pick-and-place task; "status": the episode's score so far.
+    """
+
+    client_id: str = _f(_NAME)
+    action: str = _f(_choice(SCENE_ACTIONS))
+    seed: int | None = _f(_Int(0, 2**63 - 1, optional=True), default=None)
+
+
+@dataclass(frozen=True, eq=False)
+class SceneReply(Message, tag="scene_reply"):
+    """The server's answer to a SceneRequest: ok and why; the episode's seed and block (x, y [m, robot base
+    frame], yaw [rad], half edge [m]); elapsed_s of simulated time since the reset; the task check evaluated now
+    (success, and result: why not, or "block in the basket, released, at rest"); events: task event -> the
+    50 Hz control step (since the reset) it first happened at (grasp, lift, release, drop; absent: not yet)."""
+
+    ok: bool = _f(_Bool())
+    action: str = _f(_Str(max_len=MAX_NAME_LEN))
+    reason: str = _f(_Str(max_len=1024))
+    seed: int = _f(_Int(0, 2**63 - 1), default=0)
+    block: np.ndarray = _f(_Array((4,), lo=-MAX_POSITION_M, hi=MAX_POSITION_M), default_factory=lambda: np.zeros(4))
+    elapsed_s: float = _f(_Float(lo=0.0), default=0.0)
+    success: bool = _f(_Bool(), default=False)
+    result: str = _f(_Str(max_len=1024), default="")
+    events: dict[str, int] = _f(_Table(_Int(0, INT64_MAX), max_entries=len(TASK_EVENTS)), default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)

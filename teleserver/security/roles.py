@@ -6,14 +6,15 @@ declarations and liveliness); writes are per role:
 
 | role     | may publish / declare                                   | may query                          |
 |----------|---------------------------------------------------------|------------------------------------|
-| operator | operator/hand, heartbeat/*, token alive/operator/*      | control/request, recorder/request  |
+| operator | operator/hand, heartbeat/*, token alive/operator/*      | control/request, recorder/request, |
+|          |                                                         | scene/request                      |
 | policy   | policy/action, heartbeat/*, token alive/policy/*        | -                                  |
 | viewer   | heartbeat/viewer-*, token alive/viewer/*                | -                                  |
 | recorder | token alive/recorder/*                                  | -                                  |
-| server   | twin/setpoint, robot/state, glove/haptics, camera/*,    | answers control and recorder       |
-|          | server/status; queryables control, recorder; replies    | queries                            |
+| server   | twin/setpoint, robot/state, glove/haptics, camera/*,    | answers control, recorder and      |
+|          | server/status; queryables control, recorder, scene      | scene queries                      |
 
-So only an operator identity moves the robot or sends control requests, only a policy identity publishes
+So only an operator identity moves the robot, sends control requests or resets the simulated scene, only a policy identity publishes
 actions, and viewers and recorders only read (a viewer's HOLD button gets no answer). Heartbeats are limited to
 operators and policies (and a viewer's own `viewer-<pid>` ids) because a heartbeat keeps a client "not silent" in
 the arbiter.
@@ -90,7 +91,7 @@ def role_rules(role: Role, keys: Keys) -> tuple[Rule, ...]:
     if role == "operator":
         return (
             Rule("operator.publish", ("put",), ("ingress",), (keys.operator_hand, keys.heartbeat_any)),
-            Rule("operator.request", ("query",), ("ingress",), (keys.control, keys.recorder)),
+            Rule("operator.request", ("query",), ("ingress",), (keys.control, keys.recorder, keys.scene)),
             token,
         )
     if role == "policy":
@@ -103,7 +104,8 @@ def role_rules(role: Role, keys: Keys) -> tuple[Rule, ...]:
         return (
             Rule("server.publish", ("put",), ("ingress",),
                  (keys.setpoint, keys.robot_state, keys.haptics, keys.camera_any, keys.status)),
-            Rule("server.serve", ("declare_queryable", "reply"), ("ingress",), (keys.control, keys.recorder)),
-            Rule("server.requests", ("query",), ("egress",), (keys.control, keys.recorder)),
+            Rule("server.serve", ("declare_queryable", "reply"), ("ingress",),
+                 (keys.control, keys.recorder, keys.scene)),
+            Rule("server.requests", ("query",), ("egress",), (keys.control, keys.recorder, keys.scene)),
         )
     raise ValueError(f"unknown role {role!r}; valid: {', '.join(ROLES)}")

@@ -43,6 +43,8 @@ from teleserver.protocol.messages import (
     RecordReply,
     RecordRequest,
     RobotStateMsg,
+    SceneReply,
+    SceneRequest,
     SequenceTracker,
     Sequencer,
     ServerStatus,
@@ -139,6 +141,8 @@ class TeleServer:
         self.policy_obs_to_setpoint_ms = Rolling()  # observation (state_t_ns) -> first set-point from its chunk
         self.policy_first_setpoints: deque[tuple[int, int]] = deque(maxlen=4096)  # (obs_t_ns, set-point t_ns)
         self.rates["policy_action"] = RateMeter()
+        self._resetting = False  # a scene reset in progress: the tick commands nothing, the state task waits
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.started = asyncio.Event()
 
     # -- Zenoh callbacks (Zenoh's threads: never block) ------------------------------------------------------
@@ -283,6 +287,67 @@ class TeleServer:
                             counters=out.counters | {"haptics_on": int(self.haptics_enabled)}, reason=why[:1000])
         query.reply(self.keys.recorder, reply.encode())
 
+    def _on_scene(self, query: zenoh.Query) -> None:
+        """Scene requests (Zenoh's thread): a reset runs on the event loop, between two ticks; this waits for it."""
+        req = self._decode_query(query, SceneRequest, "scene")
+        reset = getattr(self.driver, "reset_scene", None)
+        if isinstance(req, Exception):
+            reply = SceneReply(ok=False, action="", reason=f"invalid request: {req}"[:1000])
+        elif not callable(reset):
+            reply = SceneReply(ok=False, action=req.action,
+                               reason=f"the {getattr(self.driver, 'name', 'robot')} driver has no scene to reset or "
+                                      "score (a simulation feature)")
+        else:
+            self.counters.add(f"received.scene_{req.action}")
+            try:
+                if req.action == "reset":
+                    assert self._loop is not None
+                    fut = asyncio.run_coroutine_threadsafe(self._reset_scene(req.client_id, req.seed), self._loop)
+                    st, why = fut.result(timeout=30.0), f"scene reset by {req.client_id}; control held"
+                else:
+                    st, why = self.driver.scene_status(), "episode in progress"  # type: ignore[attr-defined]
+                reply = self._scene_reply(req.action, st, why)
+            except Exception as e:  # a bad seed, a driver failure: say so, control stays held
+                self.counters.add("errors.scene")
+                log.exception("scene %s failed", req.action)
+                reply = SceneReply(ok=False, action=req.action, reason=f"scene {req.action} failed: {e}"[:1000])
+        query.reply(self.keys.scene, reply.encode())
+
+    @staticmethod
+    def _scene_reply(action: str, st, why: str) -> SceneReply:
+        b, r = st.block, st.result
+        events = {k: v for k, v in vars(r.events).items() if v is not None}
+        return SceneReply(ok=True, action=action, reason=why, seed=st.seed,
+                          block=np.array([b.x, b.y, b.yaw, b.half_size]), elapsed_s=max(0.0, st.elapsed_s),
+                          success=r.success, result=r.reason[:1000], events=events)
+
+    async def _reset_scene(self, client_id: str, seed: int | None):
+        """On the event loop: hold, reset the simulation, put the twin (and every source's state) where the robot
+        now is. The tick sends nothing meanwhile, so no target of the old scene reaches the new one."""
+        assert self.twin is not None
+        self.arbiter.request(client_id, "hold", None, time.time_ns())
+        self._record_control_changes()
+        self._resetting = True
+        try:
+            st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
+            q0 = (await asyncio.to_thread(self.driver.read_state)).q
+        finally:
+            self._resetting = False
+        self.twin.reset(q0)
+        self.clutch.disengage()
+        self._following, self._control_seen, self._hand = False, None, None
+        self._cmd, self._blend, self._drove = q0.copy(), None, None
+        with self._policy_lock:
+            self.policy_sources.clear()  # chunks answer observations of the old scene
+        self._last_frame_ns.clear()
+        self.counters.add("scene.resets")
+        b = st.block
+        log.info("scene reset by %s: seed %d, block at (%.3f, %.3f) m, yaw %.2f rad, half edge %.3f m", client_id,
+                 st.seed, b.x, b.y, b.yaw, b.half_size)
+        self._record(topics.EPISODE, {"event": "scene_reset", "seed": st.seed, "by": client_id,
+                                      "block": {"x": b.x, "y": b.y, "yaw": b.yaw, "half_size": b.half_size}})
+        return st
+
     def set_haptics(self, enabled: bool, by: str = "") -> None:
         """Switch the glove feedback on / off (any thread). A change mid-episode is recorded as an episode event."""
         if enabled == self.haptics_enabled:
@@ -324,6 +389,8 @@ class TeleServer:
     def step(self, now_ns: int) -> np.ndarray:
         """One control tick: arbitration, mapping, IK, safety, command, set-point. Returns the command (13,)."""
         assert self.twin is not None and self._cmd is not None
+        if self._resetting:  # the scene is being replaced (held): nothing to command, nothing to publish
+            return self._cmd
         change = self.arbiter.check(now_ns)
         if change is not None:
             log.warning("control: %s", change.reason)
@@ -466,6 +533,8 @@ class TeleServer:
             await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
 
     async def _publish_state(self) -> None:
+        if self._resetting:
+            return
         state = await asyncio.to_thread(self.driver.read_state)
         self.rates["state"].tick()
         state_msg = RobotStateMsg(
@@ -573,6 +642,7 @@ class TeleServer:
     # -- lifecycle ----------------------------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
         """Run until `stop` is set; then stop every task, undeclare, close the session and the driver."""
+        self._loop = asyncio.get_running_loop()
         await asyncio.to_thread(self.driver.connect)
         self.recorder = Recorder(self.config.recorder, self._static_metadata, to_urdf(ROBOT))
         try:
@@ -595,6 +665,7 @@ class TeleServer:
                 s.liveliness().declare_subscriber(k.liveliness_any, self._on_liveliness, history=True),
                 s.declare_queryable(k.control, self._on_control),
                 s.declare_queryable(k.recorder, self._on_record),
+                s.declare_queryable(k.scene, self._on_scene),
             ]
             q0 = (await asyncio.to_thread(self.driver.read_state)).q
             self.twin = TwinIK(self.config.twin, q0=q0)

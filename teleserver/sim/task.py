@@ -1,4 +1,5 @@
-"""The paper's simulated task: pick the block from the table and place it into the basket.
+"""The paper's simulated task: pick the block from the table and place it into the basket (scored the same way in
+the lockstep rollouts of `policy eval` and live by the realtime simulation driver, see `teleserver scene`).
 
 One episode is `steps` control steps at `fps` (the paper: 400 steps at 50 FPS = 8 s) from the robot at HOME and
 the block at the pose and size drawn from the episode's seed (teleserver.sim.scene.BlockSpec).

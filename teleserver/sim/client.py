@@ -1,0 +1,28 @@
+"""Asking a running server on the simulated robot to reset its scene (a new episode of the task) or to score the
+episode so far, over the scene queryable (`teleserver scene`, `policy live-eval`)."""
+
+from __future__ import annotations
+
+import zenoh
+
+from teleserver.protocol.keys import Keys
+from teleserver.protocol.messages import SceneReply, SceneRequest
+from teleserver.transport.query import first_reply
+
+
+def request_scene(session: zenoh.Session, keys: Keys, client_id: str, action: str, seed: int | None = None,
+                  timeout_s: float = 10.0) -> SceneReply | None:
+    """The server's reply, or None when no server answered within `timeout_s` (a reset takes ~0.1-1 s)."""
+    req = SceneRequest(client_id=client_id, action=action, seed=seed)
+    return first_reply(session, keys.scene, req, SceneReply, timeout_s)
+
+
+def describe(reply: SceneReply) -> str:
+    """One line: the episode's seed, block, time and score."""
+    if not reply.ok:
+        return reply.reason
+    x, y, yaw, half = reply.block
+    events = ", ".join(f"{k} at step {v}" for k, v in sorted(reply.events.items(), key=lambda kv: kv[1])) or "none"
+    verdict = "SUCCESS" if reply.success else "not done"
+    return (f"seed {reply.seed}, block at ({x:.3f}, {y:.3f}) m, yaw {yaw:.2f} rad, half edge {half * 1e3:.0f} mm; "
+            f"{reply.elapsed_s:.1f} s since the reset; {verdict}: {reply.result}; events: {events}")

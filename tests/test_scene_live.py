@@ -1,0 +1,183 @@
+"""The simulated scene through the live server: `scene reset` (held, robot at HOME, the block drawn from the seed,
+the twin reset without a jump), the live task score, and `policy live-eval` with the scripted demonstrator serving
+as a policy worker over Zenoh: the whole deployed path (chunks at 30 Hz, 120 Hz interpolation, blend, safety filter,
+realtime physics) picks and places the block, and the server's score says so."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from policy.live_eval import LiveEvalConfig, LiveEvalError, live_evaluate, write_report
+from policy.scripted import ScriptedPickPlace
+from teleserver.drivers.sim import SimDriver, SimDriverConfig
+from teleserver.protocol.messages import Heartbeat, PolicyAction, RobotStateMsg, SceneReply, Sequencer
+from teleserver.robot.robot import HOME
+from teleserver.sim.client import request_scene
+from teleserver.sim.scene import BlockSpec, SceneConfig
+from teleserver.sim.task import TaskConfig
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_teleop_e2e import MovableSource, client, teleop, wait_for  # noqa: E402
+
+DT = TaskConfig().dt  # the demonstrator's control period [s]
+
+
+class DemonstratorWorker:
+    """The scripted demonstrator as a policy worker over Zenoh (privileged: told the block at each reset). Per robot
+    state it plans the demonstrator's steps up to that state's time (with the measured joints and forces, as in its
+    lockstep rollouts) and publishes them as a chunk answering that state, padded with the last step to a 0.2 s
+    horizon (a stall then holds the arm where it was going instead of tripping the server's horizon check)."""
+
+    LOOKAHEAD = 2  # steps planned beyond the state's time
+    HORIZON = 10  # actions per chunk
+
+    def __init__(self, session, keys, client_id: str = "demo-pol") -> None:
+        self.session, self.keys, self.client_id = session, keys, client_id
+        self.seq = Sequencer()
+        self.published = 0
+        self._lock = threading.Lock()
+        self._ctrl: ScriptedPickPlace | None = None
+        self._plan: list[np.ndarray] = []
+        self._t0_ns = 0
+        self._stop = threading.Event()
+        self._token = session.liveliness().declare_token(keys.liveliness("policy", client_id))
+        self._sub = session.declare_subscriber(keys.robot_state, self._on_state)
+        self._hb = threading.Thread(target=self._heartbeat, daemon=True)
+        self._hb.start()
+
+    def start(self, reset: SceneReply) -> None:
+        ctrl = ScriptedPickPlace()
+        ctrl.reset(BlockSpec(*(float(v) for v in reset.block)))
+        with self._lock:
+            self._ctrl, self._plan, self._t0_ns = ctrl, [], time.time_ns()
+
+    def _on_state(self, sample) -> None:
+        st = RobotStateMsg.decode(sample.payload.to_bytes())
+        with self._lock:
+            if self._ctrl is None:
+                return
+            k = max(0, int(round((st.state_t_ns - self._t0_ns) / 1e9 / DT)) - 1)  # plan[j] is for t0 + (j+1) DT
+            while len(self._plan) < k + self.LOOKAHEAD:
+                self._plan.append(self._ctrl.act(len(self._plan), st.q, st.fingertip_forces))
+            chunk = self._plan[k:k + self.HORIZON]
+            chunk += [chunk[-1]] * (self.HORIZON - len(chunk))
+        self.session.put(self.keys.policy_action, PolicyAction(
+            actions=np.array(chunk), dt_s=DT, obs_t_ns=st.state_t_ns, client_id=self.client_id,
+            seq=self.seq.next()).encode())
+        self.published += 1
+
+    def _heartbeat(self) -> None:
+        seq = Sequencer()
+        while not self._stop.wait(0.1):
+            self.session.put(self.keys.heartbeat(self.client_id),
+                             Heartbeat(client_id=self.client_id, role="policy", seq=seq.next()).encode())
+
+    def close(self) -> None:
+        self._stop.set()
+        self._hb.join(2)
+        self._sub.undeclare()
+        self._token.undeclare()
+
+
+def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump():
+    seed = 1003
+    block = BlockSpec.sample(seed, SceneConfig().block)
+    with teleop() as (server, session, rec, port):
+        src = MovableSource()
+        with client(port, src) as c:
+            wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=20, what="operator-1 engaged")
+            time.sleep(0.3)
+            src.position = src.position + np.array([0.0, 0.06, -0.05])  # the operator moves the arm away
+            wait_for(lambda: np.abs(rec.last_setpoint().q - HOME).max() > 0.05, what="the arm to move")
+            time.sleep(0.5)
+            t_reset = time.monotonic()
+            reply = request_scene(session, server.keys, "operator-1", "reset", seed)
+            assert reply is not None and reply.ok, reply
+            assert reply.seed == seed and reply.elapsed_s < 0.5 and not reply.success and reply.events == {}
+            np.testing.assert_allclose(reply.block, [block.x, block.y, block.yaw, block.half_size])
+            st = server.arbiter.state
+            assert st[0] == "hold" and "operator-1" in st[2]
+            # The new scene: the robot at HOME, the block where the seed puts it, the set-point at HOME at once.
+            state = wait_for(lambda: rec.states and np.abs(rec.states[-1].q - HOME).max() < 1e-3
+                             and rec.states[-1], what="a state at HOME")
+            np.testing.assert_allclose(state.objects["block"][:2], [block.x, block.y], atol=1e-3)
+            time.sleep(0.3)
+            after = [m.q for m in rec.setpoints_since(t_reset)]
+            moved = [i for i, q in enumerate(after) if np.abs(q - HOME).max() < 1e-9]
+            assert moved, "the set-point never went to HOME"
+            settled = np.array(after[moved[0]:])
+            assert np.abs(settled - HOME).max() < 1e-9  # held there, nothing of the old scene comes back
+            # The operator takes control again: from the new set-point, no jump.
+            t_engage = time.monotonic()
+            reply = server.arbiter.request("operator-1", "release_hold", None, time.time_ns())
+            assert reply.ok, reply
+            time.sleep(0.6)
+            q = np.array([m.q for m in rec.setpoints_since(t_engage)])
+            assert len(q) > 20
+            steps = np.abs(np.diff(q, axis=0)).max()
+            assert steps < 0.05, f"a jump of {steps:.3f} rad after the reset"
+        status = request_scene(session, server.keys, "viewer-1", "status")
+        assert status.ok and status.seed == seed and status.elapsed_s > 0.8
+        assert server.counters.snapshot()["scene.resets"] == 1
+
+
+def test_scene_requests_refused_clearly():
+    class NoScene(SimDriver):  # a driver without a scene (the real robot's)
+        reset_scene = None  # type: ignore[assignment]
+        name = "xarm7+inspire"
+
+    with teleop() as (server, session, rec, port):
+        from teleserver.transport.query import first_reply
+
+        bad = first_reply(session, server.keys.scene, Heartbeat(client_id="x", role="other"), SceneReply, 5.0)
+        assert bad is not None and not bad.ok and "invalid request" in bad.reason
+        assert server.counters.snapshot()["rejected.scene.WrongType"] == 1
+    from teleserver.server.app import TeleServer
+    from teleserver.server.config import ServerConfig
+    from teleserver.server.runner import ServerThread
+    from teleserver.transport.session import client_default, open_session, server_default
+    from test_teleop_e2e import free_port
+
+    p = free_port()
+    cfg = ServerConfig(transport=server_default(p), publish_cameras=False,
+                       sim=SimDriverConfig(mode="realtime", cameras=()))
+    with ServerThread(TeleServer(cfg, NoScene(cfg.sim))) as _, open_session(client_default(p)) as s:
+        reply = request_scene(s, server.keys, "operator-1", "reset", 3)
+        assert reply is not None and not reply.ok and "no scene" in reply.reason
+    with open_session(client_default(free_port())) as s:  # nobody there
+        with pytest.raises(LiveEvalError, match="no server answered"):
+            live_evaluate(s, LiveEvalConfig(seeds=(1,), timeout_s=0.5), log=lambda _: None)
+
+
+def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
+    """The deployed path picks and places the block and the server scores it; then the CLI's report files."""
+    with teleop() as (server, session, rec, port):
+        worker = DemonstratorWorker(session, server.keys)
+        lines: list[str] = []
+        try:
+            result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3), log=lines.append,
+                                   on_reset=worker.start)
+        finally:
+            worker.close()
+        (ep,) = result.episodes
+        assert ep.success, f"{ep.result}; events {ep.events}"
+        assert {"grasp", "lift", "release"} <= set(ep.events) and "drop" not in ep.events
+        assert ep.events["grasp"] < ep.events["lift"] < ep.events["release"] <= 400
+        assert "taking" in ep.control or "policy" in ep.control
+        assert server.arbiter.state[0] == "hold"  # left held
+        assert worker.published > 100
+        assert lines and "SUCCESS" in lines[0]
+        md = write_report(result, tmp_path / "live", ["policy", "live-eval", "-n", "1"])
+        assert "1/1 episodes succeeded" in md.read_text()
+        # The command line: without a policy worker the handover is refused, one line, exit 2.
+        out = subprocess.run([sys.executable, "-m", "policy.cli", "live-eval", "-n", "1", "--port", str(port),
+                              "--out", str(tmp_path / "cli")], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2, out
+        assert "did not hand control to the policy" in out.stderr and len(out.stderr.strip().splitlines()) == 1
