@@ -8,6 +8,8 @@ import logging
 import sys
 from pathlib import Path
 
+from teleserver.cli import image_size
+
 
 _COMMAND: list[str] | None = None  # this process's `policy ...` command line, for reports and checkpoints
 
@@ -15,14 +17,6 @@ _COMMAND: list[str] | None = None  # this process's `policy ...` command line, f
 def command_line() -> list[str]:
     """The command that is running, as a user would type it ("policy train ..."), else sys.argv."""
     return list(_COMMAND) if _COMMAND is not None else list(sys.argv)
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH (e.g. 240x320), got {text!r}") from None
-    return h, w
 
 
 def _cameras(text: str) -> tuple[str, ...]:
@@ -60,7 +54,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
                      camera_size=a.camera_size, device=a.device, threads=a.threads, demos=a.demos,
-                     scripted=a.scripted)
+                     live=tuple(a.live), scripted=a.scripted)
     report = evaluate(a.checkpoints, a.names, a.out, cfg)
     print(report["markdown_path"])
     return 0
@@ -93,8 +87,8 @@ def cmd_live_eval(a: argparse.Namespace) -> int:
     from teleserver.transport.session import open_session, transport_from_args
 
     extra = {} if a.duration is None else {"duration_s": a.duration}
-    cfg = LiveEvalConfig(seeds=tuple(range(a.seed, a.seed + a.episodes)), client_id=a.client_id, robot=a.robot,
-                         **extra)
+    cfg = LiveEvalConfig(name=a.name, seeds=tuple(range(a.seed, a.seed + a.episodes)), client_id=a.client_id,
+                         robot=a.robot, **extra)
     try:
         with open_session(transport_from_args(a, "client")) as session:
             result = live_evaluate(session, cfg)
@@ -117,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-n", "--episodes", type=int, default=50)
     c.add_argument("--seed", type=int, default=0, help="episode i uses seed + i (block pose and size)")
     c.add_argument("--cameras", type=_cameras, default=("front",), help="comma-separated (front,wrist)")
-    c.add_argument("--camera-size", type=_size, default=(240, 320), help="rendered HxW (default 240x320)")
+    c.add_argument("--camera-size", type=image_size, default=(240, 320), help="rendered HxW (default 240x320)")
     c.add_argument("--grasp-force", type=float, default=1.0, help="the demonstrator's grasp force target [N]")
     c.set_defaults(func=cmd_collect)
 
@@ -133,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--loss", choices=("mse", "l1"))
     t.add_argument("--kl-weight", type=float)
     t.add_argument("--cameras", type=_cameras)
-    t.add_argument("--image-size", type=_size, help="HxW the model sees")
+    t.add_argument("--image-size", type=image_size, help="HxW the model sees")
     t.add_argument("--seed", type=int)
     t.add_argument("--checkpoint-every", type=int)
     t.add_argument("--device", help="auto (cuda when present), cpu, cuda, cuda:1 ...")
@@ -152,10 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--scripted", action=argparse.BooleanOptionalAction, default=True,
                    help="also roll out the scripted demonstrator on the same seeds")
     e.add_argument("--demos", type=Path, help="a folder of recorded demonstrations to include as a group")
+    e.add_argument("--live", type=Path, nargs="+", default=[], metavar="RESULTS_JSON",
+                   help="`policy live-eval` results to include, one group each (runs through the live server)")
     e.add_argument("--temporal-ensemble", type=float, default=None, metavar="M",
                    help="temporal ensembling with weight exp(-M i) (ACT: 0.01); default: chunk execution")
     e.add_argument("--query-every", type=int, help="chunk execution: steps between queries (default the chunk)")
-    e.add_argument("--camera-size", type=_size, default=(240, 320))
+    e.add_argument("--camera-size", type=image_size, default=(240, 320))
     e.add_argument("--device", default="auto")
     e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
     e.set_defaults(func=cmd_eval)
@@ -180,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     le = sub.add_parser("live-eval", help="score a running policy worker through the live server: scene reset, "
                                           "hand over, drive, score, hold (docs/policy-worker.md)")
     le.add_argument("-n", "--episodes", type=int, default=10)
+    le.add_argument("--name", default="live", help="the group's name in reports, e.g. haptic-act-live")
     le.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i (default 1000: held out)")
     le.add_argument("--duration", type=float, default=None,
                     help="seconds the policy drives each episode (default the task's 8: 400 steps at 50 FPS)")

@@ -1,7 +1,7 @@
 """`policy eval`: roll policies out in simulation on held-out seeds and compare them as the paper does.
 
-Groups: each checkpoint (ACT, Haptic-ACT, ...), the scripted demonstrator on the same seeds, and optionally a folder
-of recorded demonstrations. Per group: the success rate (with its events), and the fingertip forces during the
+Groups: each checkpoint (ACT, Haptic-ACT, ...), the scripted demonstrator on the same seeds, optionally a folder
+of recorded demonstrations, and optionally live runs through the server (`policy live-eval`'s results.json). Per group: the success rate (with its events), and the fingertip forces during the
 grasp phase (teleserver.analysis.grasp: first sustained contact to release). Force statistics per finger:
 - per episode: the mean force over the episode's grasp phase (one value per episode: independent samples, the
   primary comparison);
@@ -41,6 +41,7 @@ class EvalConfig:
     device: str = "auto"
     threads: int | None = None  # torch CPU threads (None: torch's default; 1 is best on a busy small machine)
     demos: Path | None = None
+    live: tuple[Path, ...] = ()  # `policy live-eval` results.json files, one group each
     scripted: bool = True
     contact_threshold_n: float = 0.05
 
@@ -106,6 +107,21 @@ def demos_group(folder: Path, cfg: EvalConfig, rate_hz: float) -> GroupResult:
                   source=str(folder))
 
 
+def live_group(path: Path, cfg: EvalConfig) -> tuple[GroupResult, str]:
+    """A `policy live-eval` run (its results.json) as a group, and the command that produced it."""
+    data = json.loads(Path(path).read_text())
+    try:
+        rate, results = float(data["force_rate_hz"]), data["results"]
+        forces = [np.array(r["forces_n"], dtype=float).reshape(-1, len(FINGERS)) for r in results]
+        g = _group(data["name"], forces, 1.0 / rate, cfg.contact_threshold_n, sum(bool(r["success"]) for r in results),
+                   [r["seed"] for r in results],
+                   [{k: r["events"].get(k) for k in ("grasp", "lift", "release", "drop")} for r in results],
+                   [r["result"] for r in results], source=f"live through the server: {path}")
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a `policy live-eval` results.json ({e})") from e
+    return g, str(data.get("command", ""))
+
+
 def _fmt_p(p: float) -> str:
     return "nan" if not np.isfinite(p) else f"{p:.2e}" if p < 1e-3 else f"{p:.3f}"
 
@@ -147,13 +163,20 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     if cfg.scripted:
         rollout = RolloutConfig(task=task, cameras=(), camera_size=cfg.camera_size)
         groups.append(rollouts_group("scripted", ScriptedController(task=task), cfg, rollout, log))
+    for path in cfg.live:
+        g, command = live_group(path, cfg)
+        if any(g.name == other.name for other in groups):
+            g.name = f"{g.name}-{len(groups)}"  # two runs under one name: keep both apart
+        groups.append(g)
+        if command:
+            commands.append(command)
     if cfg.demos is not None:
         groups.append(demos_group(cfg.demos, cfg, task.fps))
         summary = cfg.demos / "summary.json"
         if summary.exists():
             commands.append(shlex.join(json.loads(summary.read_text())["command"]))
     if not groups:
-        raise ValueError("nothing to evaluate: give checkpoints, --scripted or --demos")
+        raise ValueError("nothing to evaluate: give checkpoints, --scripted, --live or --demos")
     comparisons = compare_groups(groups)
     report = _write(groups, comparisons, cfg, out, commands, time.perf_counter() - t0)
     return report
@@ -187,7 +210,9 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                  f"chunk execution" + ("" if cfg.ensemble_m is None else f" with temporal ensembling m={cfg.ensemble_m}")
                  + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}. Forces: the grasp phase "
                  f"(first sustained contact, total force > {cfg.contact_threshold_n} N, to release). "
-                 + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source)),
+                 + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source)
+                 + (". Live groups: their own seeds (listed in the JSON), 8 s each through `teleserver serve`"
+                    if cfg.live else "")),
                 ("Success rate and mean fingertip force per finger (mean of per-episode grasp means)", table)]
     for (a, b), c in comparisons.items():
         rws = []
@@ -219,4 +244,4 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
     return {"markdown_path": str(md), "json_path": str(js), "data": data}
 
 
-__all__ = ["EvalConfig", "GroupResult", "compare_groups", "evaluate", "grasp_segments"]
+__all__ = ["EvalConfig", "GroupResult", "compare_groups", "evaluate", "grasp_segments", "live_group"]

@@ -3,7 +3,10 @@
 Per episode (seed s): `scene reset` (control held, robot at HOME, the block drawn from s), hand control to the
 policy worker (`set_source policy`, acting as `client_id`: the operator's id, or nobody's while nobody holds
 control), let it drive for the task's duration (8 s of wall time = simulated time in the realtime simulation),
-score the episode with the server's task monitor (the same check as `policy eval`), and hold. What differs from
+score the episode with the server's task monitor (the same check as `policy eval`), and hold. The fingertip forces
+of the robot states published meanwhile (30 Hz) are kept per episode, resampled to the task's 50 Hz, so that
+`policy eval --live results.json ...` compares live runs with each other and with lockstep rollouts (the same
+grasp-phase statistics, t-tests and plots). What differs from
 `policy eval` is everything a deployment adds: Zenoh, JPEG camera frames at 30 Hz, the policy's inference latency
 against a clock that does not wait, chunk interpolation at 120 Hz, the handover blend and the safety filter.
 
@@ -13,16 +16,18 @@ Needs a running `teleserver serve` on the simulated robot and a `policy serve` (
 from __future__ import annotations
 
 import json
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import zenoh
 
 from teleserver.control.client import request_control
 from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import SceneReply
+from teleserver.protocol.messages import ProtocolError, RobotStateMsg, SceneReply
 from teleserver.sim.client import describe, request_scene
 from teleserver.sim.task import TaskConfig
 
@@ -33,6 +38,7 @@ class LiveEvalError(RuntimeError):
 
 @dataclass(frozen=True)
 class LiveEvalConfig:
+    name: str = "live"  # the group's name in reports (e.g. the checkpoint the worker serves)
     seeds: tuple[int, ...] = tuple(range(1000, 1010))
     duration_s: float = TaskConfig().duration_s  # how long the policy drives each episode [s]
     client_id: str = "operator-1"  # acts as this client (the holder, if an operator holds control)
@@ -58,6 +64,7 @@ class LiveEpisode:
     block: list[float]  # x, y [m], yaw [rad], half edge [m]
     elapsed_s: float  # simulated time from the reset to the score
     control: str  # what the server said when control was handed to the policy
+    forces_n: list[list[float]] = field(default_factory=list)  # (T, 5) fingertip forces at 50 Hz from the reset
 
 
 @dataclass
@@ -74,8 +81,45 @@ class LiveEvalResult:
         return f"{self.successes}/{n} episodes succeeded ({100.0 * self.successes / max(n, 1):.0f} %)"
 
     def to_dict(self) -> dict:
-        return {"config": asdict(self.config), "successes": self.successes, "episodes": len(self.episodes),
+        return {"name": self.config.name, "config": asdict(self.config), "successes": self.successes,
+                "episodes": len(self.episodes), "force_rate_hz": TaskConfig().fps,
                 "results": [asdict(e) for e in self.episodes]}
+
+
+class _ForceLog:
+    """The fingertip forces of the server's robot states, with their timestamps (Zenoh's thread appends)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self._lock = threading.Lock()
+        self._t_ns: list[int] = []
+        self._f: list[np.ndarray] = []
+        self._sub = session.declare_subscriber(keys.robot_state, self._on_state)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            st = RobotStateMsg.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        with self._lock:
+            self._t_ns.append(st.state_t_ns)
+            self._f.append(st.fingertip_forces)
+
+    def since(self, t0_ns: int, rate_hz: float) -> np.ndarray:
+        """(T, 5) forces from t0_ns on, linearly resampled at rate_hz (empty without states); clears the log."""
+        with self._lock:
+            t, f = np.array(self._t_ns, dtype=np.int64), np.array(self._f).reshape(-1, 5)
+            self._t_ns, self._f = [], []
+        keep = t >= t0_ns
+        t, f = (t[keep] - t0_ns) / 1e9, f[keep]
+        if len(t) < 2:
+            return np.zeros((0, 5))
+        order = np.argsort(t)
+        t, f = t[order], f[order]
+        grid = np.arange(0.0, t[-1], 1.0 / rate_hz)
+        return np.stack([np.interp(grid, t, f[:, i]) for i in range(f.shape[1])], axis=1)
+
+    def close(self) -> None:
+        self._sub.undeclare()
 
 
 def _scene(session: zenoh.Session, cfg: LiveEvalConfig, action: str, seed: int | None = None) -> SceneReply:
@@ -94,9 +138,12 @@ def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[st
     episode's start, such as the tests' scripted demonstrator). Holds control at the end, whatever happens."""
     keys = Keys(cfg.robot)
     out = LiveEvalResult(cfg)
+    forces = _ForceLog(session, keys)
+    rate = TaskConfig().fps
     try:
         for seed in cfg.seeds:
             reset = _scene(session, cfg, "reset", seed)
+            t_reset_ns = time.time_ns()
             if on_reset is not None:
                 on_reset(reset)
             time.sleep(cfg.settle_s)
@@ -108,11 +155,13 @@ def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[st
             time.sleep(cfg.duration_s)
             score = _scene(session, cfg, "status")
             request_control(session, keys, cfg.client_id, "hold", timeout_s=cfg.timeout_s)
+            f = forces.since(t_reset_ns, rate)
             ep = LiveEpisode(seed, score.success, score.result, dict(score.events), [float(v) for v in score.block],
-                             score.elapsed_s, ctl.reason)
+                             score.elapsed_s, ctl.reason, np.round(f, 4).tolist())
             out.episodes.append(ep)
             log(f"episode seed {seed}: {describe(score)}")
     finally:
+        forces.close()
         request_control(session, keys, cfg.client_id, "hold", timeout_s=cfg.timeout_s)
     return out
 
@@ -128,7 +177,9 @@ def write_report(result: LiveEvalResult, out_dir: Path, command: list[str]) -> P
     for e in result.episodes:
         ev = [str(e.events.get(k, "-")) for k in ("grasp", "lift", "release", "drop")]
         lines.append(f"| {e.seed} | {'yes' if e.success else 'no'} | {e.result} | " + " | ".join(ev) + " |")
-    lines += ["", "Events: the 50 Hz control step (since the reset) at which each first happened."]
+    lines += ["", "Events: the 50 Hz control step (since the reset) at which each first happened. The fingertip forces "
+              "of each episode are in results.json; `policy eval --live results.json ...` gives their grasp-phase "
+              "statistics and t-tests against other groups."]
     md = out_dir / "report.md"
     md.write_text("\n".join(lines) + "\n")
     return md

@@ -25,13 +25,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from teleserver.server.app import TeleServer
     from teleserver.control.policy_source import PolicySourceConfig
     from teleserver.server.config import ServerConfig
-    from teleserver.sim.scene import CAMERAS
+    from teleserver.sim.scene import SceneConfig
     from teleserver.transport.session import transport_from_args
     from teleserver.twin.mapping import ClutchConfig
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    cameras = () if args.no_cameras else CAMERAS
+    cameras = () if args.no_cameras else args.cameras
+    scene = SceneConfig(camera_height=args.camera_size[0], camera_width=args.camera_size[1])
     config = ServerConfig(
         robot=args.robot,
         transport=transport_from_args(args, "server"),
@@ -39,7 +40,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         arbiter=ArbiterConfig(silence_timeout_s=args.silence_timeout,
                               policy_silence_timeout_s=args.policy_silence_timeout),
         clutch=ClutchConfig(scale=args.scale),
-        sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras),
+        sim=SimDriverConfig(mode="realtime", seed=args.seed, cameras=cameras, scene=scene),
         recorder=RecorderConfig(directory=args.record_dir),
         haptics_enabled=args.haptics == "on",
         policy=PolicySourceConfig(blend_s=args.policy_blend, ensemble_m=args.policy_ensemble),
@@ -260,6 +261,36 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def image_size(text: str) -> tuple[int, int]:
+    """An argparse type: "HEIGHTxWIDTH" in pixels, e.g. 240x320."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH (e.g. 240x320), got {text!r}") from None
+    if h < 16 or w < 16:
+        raise argparse.ArgumentTypeError(f"{text}: at least 16x16")
+    return h, w
+
+
+def _camera_list(text: str) -> tuple[str, ...]:
+    from teleserver.sim.scene import CAMERAS
+
+    names = tuple(c for c in text.split(",") if c)
+    unknown = [c for c in names if c not in CAMERAS]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown cameras {unknown or text!r}; available: {','.join(CAMERAS)}")
+    return names
+
+
+def _ensemble(text: str) -> float | None:
+    if text.lower() in ("off", "none"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a weight M >= 0 or off, got {text!r}") from None
+
+
 def _nonneg_int(text: str) -> int:
     try:
         value = int(text)
@@ -365,6 +396,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--robot", default="xarm7", help="robot name: the key-expression prefix tele/<robot>/")
     serve.add_argument("--seed", type=int, default=0, help="scene seed: block pose and size")
     serve.add_argument("--no-cameras", action="store_true", help="do not render or publish cameras")
+    serve.add_argument("--cameras", type=_camera_list, default=("front", "wrist"),
+                       help="simulation: comma-separated cameras to render and publish (default front,wrist)")
+    serve.add_argument("--camera-size", type=image_size, default=(480, 640),
+                       help="simulation: rendered HxW (default 480x640, the paper's; a policy trained on 240x320 "
+                            "renders sees those best)")
     serve.add_argument("--scale", type=float, default=1.0, help="operator-to-robot translation scale")
     serve.add_argument("--silence-timeout", type=float, default=0.25,
                        help="hold when the controlling operator is silent this long [s] (default 0.25)")
@@ -373,9 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "(default 1.0)")
     serve.add_argument("--policy-blend", type=float, default=0.5,
                        help="handover blend between operator and policy [s] (default 0.5; 0 switches at once)")
-    serve.add_argument("--policy-ensemble", type=float, default=None, metavar="M",
-                       help="temporal ensembling of the policy's chunks, weights exp(-M i) (ACT: 0.01); "
-                            "default: the newest chunk drives")
+    serve.add_argument("--policy-ensemble", type=_ensemble, default=0.01, metavar="M|off",
+                       help="temporal ensembling of the policy's chunks, weights exp(-M i) (default 0.01, ACT's); "
+                            "off: the newest chunk drives")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     serve.add_argument("--print-every", type=float, default=5.0, help="status line period [s]")
     from teleserver.drivers.composite import BACKENDS

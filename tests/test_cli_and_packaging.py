@@ -55,3 +55,35 @@ def test_wheel_ships_the_description_and_profiles(tmp_path):
     assert {"clients/__init__.py", "policy/__init__.py", "web_assets/__init__.py"} <= names
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     assert "teleserver = teleserver.cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
+
+
+def test_serve_renders_the_chosen_cameras_at_the_chosen_size():
+    """`teleserver serve --cameras front --camera-size 120x160`: only that camera, at that size, on the wire."""
+    import socket
+    import time
+
+    from teleserver.protocol.keys import Keys
+    from teleserver.protocol.messages import CameraFrameMsg
+    from teleserver.transport.session import client_default, open_session
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "teleserver", "serve", "--no-viewer", "--duration", "30",
+                             "--port", str(port), "--cameras", "front", "--camera-size", "120x160"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    frames: list[CameraFrameMsg] = []
+    try:
+        with open_session(client_default(port)) as session:
+            sub = session.declare_subscriber(Keys().camera_any,
+                                             lambda smp: frames.append(CameraFrameMsg.decode(smp.payload.to_bytes())))
+            deadline = time.monotonic() + 30
+            while len(frames) < 10 and time.monotonic() < deadline and proc.poll() is None:
+                time.sleep(0.1)
+            sub.undeclare()
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=20)
+    assert len(frames) >= 10, err
+    assert {f.camera for f in frames} == {"front"}
+    assert {(f.height, f.width) for f in frames} == {(120, 160)}

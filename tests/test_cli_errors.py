@@ -26,3 +26,12 @@ def test_out_of_range_server_options_are_one_clear_line():
                            capture_output=True, text=True, timeout=60)
         assert p.returncode == 2, p.stderr
         assert text in p.stderr and "Traceback" not in p.stderr
+
+
+def test_bad_camera_options_are_one_clear_line():
+    for args, text in ((["--camera-size", "10x3"], "at least 16x16"), (["--camera-size", "big"], "HEIGHTxWIDTH"),
+                       (["--cameras", "front,top"], "unknown cameras ['top']")):
+        p = subprocess.run([sys.executable, "-m", "teleserver", "serve", "--no-viewer", "--duration", "1", *args],
+                           capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stderr
+        assert text in p.stderr and "Traceback" not in p.stderr

@@ -22,6 +22,9 @@ def chunk(obs_ms: float, values, seq: int, dt_s: float = 0.02, client: str = "po
                         t_ns=T0 + int(obs_ms * MS) + 30 * MS)
 
 
+QUEUE = PolicySourceConfig(ensemble_m=None)  # the newest chunk alone (the default ensembles, ACT's m = 0.01)
+
+
 def at(ms: float) -> int:
     return T0 + int(ms * MS)
 
@@ -33,7 +36,7 @@ def test_interpolates_in_time_between_the_chunks_actions():
     assert sample_chunk(a, 0.02, at(0), at(30))[0] == pytest.approx(2.0)
     assert sample_chunk(a, 0.02, at(0), at(99))[0] == 3.0  # past the end: the last action
     assert sample_chunk(a, 0.02, at(0), at(-5))[0] == 0.0
-    src = PolicySource()
+    src = PolicySource(QUEUE)
     assert src.offer(chunk(0, [0.0, 0.2, 0.4, 0.6], 0), at(30)).kind == "accepted"
     # A 120 Hz tick between actions 1 and 2 (at 20 and 40 ms): linear in time.
     sp = src.setpoint(at(25))
@@ -42,7 +45,7 @@ def test_interpolates_in_time_between_the_chunks_actions():
 
 
 def test_stale_and_out_of_order_chunks_are_ignored():
-    src = PolicySource()
+    src = PolicySource(QUEUE)
     assert src.offer(chunk(100, [0.1] * 20, seq=5), at(130)).kind == "accepted"
     # Reordered on the wire (older seq), a duplicate, and a fresh seq answering an older observation.
     late = src.offer(chunk(90, [0.9] * 20, seq=4), at(131))
@@ -61,7 +64,7 @@ def test_stale_and_out_of_order_chunks_are_ignored():
 
 
 def test_a_restarted_worker_is_accepted_again():
-    src = PolicySource()
+    src = PolicySource(QUEUE)
     assert src.offer(chunk(100, [0.1] * 20, seq=500), at(130)).kind == "accepted"
     # The worker restarts: its seq starts over, its messages are newer (t_ns) and answer newer observations.
     assert src.offer(chunk(200, [0.2] * 20, seq=0), at(230)).kind == "accepted"
@@ -114,7 +117,7 @@ def test_temporal_ensembling_weights_the_oldest_chunk_most():
     sp = src.setpoint(at(190))
     assert sp.chunks == 2 and sp.q[0] == pytest.approx((w[:2] * [1, 2]).sum() / w[:2].sum())
     # Chunk queue (no ensembling): the newest alone.
-    q = PolicySource()
+    q = PolicySource(QUEUE)
     for k, obs in enumerate((0, 20, 40)):
         q.offer(chunk(obs, [float(k)] * 10, k), at(obs + 1))
     assert q.setpoint(at(50)).q[0] == 2.0 and q.setpoint(at(50)).chunks == 1

@@ -82,7 +82,10 @@ def checkpoint(tmp_path_factory) -> Path:
 @contextmanager
 def policy_server(tmp_path: Path, silence_timeout_s: float = 1.0, **policy_kw):
     """The server on the realtime simulator with a small front camera (the tiny policy needs no more), recording
-    into tmp_path; silence timeout 1 s as in test_teleop_e2e (the shared VM stalls processes at times)."""
+    into tmp_path; silence timeout 1 s as in test_teleop_e2e (the shared VM stalls processes at times). The chunk
+    queue (not the default ensembling), so that each set-point can be traced to one published chunk; the ensembling
+    weights are tested in test_policy_source.py, and test_scene_live.py drives the task with the default."""
+    policy_kw.setdefault("ensemble_m", None)
     port = free_port()
     sim = SimDriverConfig(mode="realtime", cameras=("front",), scene=SceneConfig(camera_height=96, camera_width=128))
     cfg = ServerConfig(transport=server_default(port), arbiter=ArbiterConfig(silence_timeout_s=silence_timeout_s),

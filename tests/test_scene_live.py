@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from policy.evaluate import EvalConfig, evaluate
 from policy.live_eval import LiveEvalConfig, LiveEvalError, live_evaluate, write_report
 from policy.scripted import ScriptedPickPlace
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
@@ -174,8 +175,21 @@ def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
         assert server.arbiter.state[0] == "hold"  # left held
         assert worker.published > 100
         assert lines and "SUCCESS" in lines[0]
+        # The fingertip forces of the episode, at 50 Hz from the reset: contact from the grasp to the release.
+        f = np.array(ep.forces_n)
+        assert f.shape[1] == 5 and 8.0 * 50 <= len(f) <= 9.5 * 50
+        total = f.sum(1)
+        assert total[:ep.events["grasp"] - 30].max() < 0.05  # nothing touched before the grasp (30 steps' slack)
+        assert np.median(total[ep.events["lift"]:ep.events["release"] - 30]) > 0.5  # held while carried
         md = write_report(result, tmp_path / "live", ["policy", "live-eval", "-n", "1"])
         assert "1/1 episodes succeeded" in md.read_text()
+        # The live run as a group of `policy eval`: the same grasp-phase statistics as lockstep rollouts.
+        report = evaluate([], None, tmp_path / "eval", EvalConfig(episodes=1, scripted=False,
+                                                                  live=(tmp_path / "live" / "results.json",)))
+        (g,) = report["data"]["groups"]
+        assert g["name"] == "live" and g["successes"] == 1 and g["episodes"] == 1
+        (means,) = g["episode_mean_force_n"]
+        assert 0.05 < sum(means) < 20 and all(m >= 0 for m in means)
         # The command line: without a policy worker the handover is refused, one line, exit 2.
         out = subprocess.run([sys.executable, "-m", "policy.cli", "live-eval", "-n", "1", "--port", str(port),
                               "--out", str(tmp_path / "cli")], capture_output=True, text=True, timeout=60)

@@ -40,7 +40,10 @@ OfferKind = Literal["accepted", "stale", "expired", "invalid"]
 class PolicySourceConfig:
     """blend_s: handover blend [s] (operator <-> policy, the policy resuming after a hold); 0 switches at once
     (the safety filter's per-tick step bound still applies).
-    ensemble_m: None: chunk queue (newest chunk wins); >= 0: temporal ensembling weight (ACT: 0.01).
+    ensemble_m: >= 0: temporal ensembling weight (ACT's 0.01, the default); None: chunk queue (the newest chunk
+    wins). Measured through the live server (`policy live-eval`, cpu-small Haptic-ACT, seeds 1000-1009): 9/10 with
+    0.01, 0/10 with the chunk queue: a new chunk every ~35 ms restarts the policy's plan from each newest
+    observation, and the arm hesitates at the block.
     horizon_slack_s: how long past the newest chunk's last action the server keeps that action before it holds.
     first_chunk_timeout_s: how long, after the policy gets control, the server waits (holding still) for a chunk.
     max_future_s: an observation stamped later than now + this is invalid (obs_t_ns is the server's own clock).
@@ -52,7 +55,7 @@ class PolicySourceConfig:
     min_dt_s / max_dt_s: the accepted spacing of actions [s]. max_chunks: chunks kept for ensembling."""
 
     blend_s: float = 0.5
-    ensemble_m: float | None = None
+    ensemble_m: float | None = 0.01
     horizon_slack_s: float = 0.1
     first_chunk_timeout_s: float = 2.0
     max_future_s: float = 0.05
