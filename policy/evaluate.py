@@ -178,12 +178,13 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     if not groups:
         raise ValueError("nothing to evaluate: give checkpoints, --scripted, --live or --demos")
     comparisons = compare_groups(groups)
-    report = _write(groups, comparisons, cfg, out, commands, time.perf_counter() - t0)
+    report = _write(groups, comparisons, cfg, out, commands, time.perf_counter() - t0,
+                    rollouts=bool(checkpoints) or cfg.scripted)
     return report
 
 
 def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: Path, commands: list[str],
-           seconds: float) -> dict:
+           seconds: float, rollouts: bool = True) -> dict:
     figs = {}
     per_ep = {g.name: g.episode_means for g in groups if len(g.episode_means)}
     samples = {g.name: g.samples for g in groups if len(g.samples)}
@@ -205,14 +206,20 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         rows.append([g.name, f"{g.successes}/{g.episodes} ({100 * g.success_rate:.1f} %)", len(g.episode_means),
                      *[f"{m:.3f}" for m in means], f"{total:.3f}"])
     table = markdown_table(["group", "success", "grasps", *[f"{f} [N]" for f in FINGERS], "sum [N]"], rows)
-    sections = [("Setup", f"Rollouts: {cfg.episodes} per group, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} "
-                 f"(block pose and size per seed), {TaskConfig().steps} steps at {TaskConfig().fps:g} FPS; "
-                 f"chunk execution" + ("" if cfg.ensemble_m is None else f" with temporal ensembling m={cfg.ensemble_m}")
-                 + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}. Forces: the grasp phase "
-                 f"(first sustained contact, total force > {cfg.contact_threshold_n} N, to release). "
-                 + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source)
-                 + (". Live groups: their own seeds (listed in the JSON), 8 s each through `teleserver serve`"
-                    if cfg.live else "")),
+    setup = []
+    if rollouts:
+        setup.append(f"Rollouts: {cfg.episodes} per group, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} (block pose "
+                     f"and size per seed), {TaskConfig().steps} steps at {TaskConfig().fps:g} FPS; chunk execution"
+                     + ("" if cfg.ensemble_m is None else f" with temporal ensembling m={cfg.ensemble_m}")
+                     + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}.")
+    if cfg.live:
+        setup.append("Live groups (`policy live-eval`): through `teleserver serve` on the realtime simulation, per "
+                     "episode a scene reset, 0.5 s, the handover to the running policy worker, 8 s of driving, the "
+                     "server's score; their seeds and commands are in each results.json (forces: the robot states' "
+                     "30 Hz, resampled to 50 Hz).")
+    setup.append(f"Forces: the grasp phase (first sustained contact, total force > {cfg.contact_threshold_n} N, to "
+                 "release). " + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source))
+    sections = [("Setup", " ".join(setup)),
                 ("Success rate and mean fingertip force per finger (mean of per-episode grasp means)", table)]
     for (a, b), c in comparisons.items():
         rws = []

@@ -170,7 +170,7 @@ def write_report(result: LiveEvalResult, out_dir: Path, command: list[str]) -> P
     """results.json and report.md in `out_dir`; returns the Markdown path."""
     out_dir.mkdir(parents=True, exist_ok=True)
     data = result.to_dict() | {"command": " ".join(command)}
-    (out_dir / "results.json").write_text(json.dumps(data, indent=2) + "\n")
+    (out_dir / "results.json").write_text(json.dumps(data, separators=(",", ":")) + "\n")  # forces: compact
     lines = ["# Live evaluation through the teleoperation server", "", f"Command: `{' '.join(command)}`", "",
              f"**{result.summary()}**, {result.config.duration_s:g} s each.", "",
              "| seed | success | result | grasp | lift | release | drop |", "|---|---|---|---|---|---|---|"]
