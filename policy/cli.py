@@ -67,11 +67,13 @@ def cmd_serve(a: argparse.Namespace) -> int:
     from policy.worker import PolicyWorker, WorkerConfig
     from teleserver.transport.session import transport_from_args
 
-    if not a.checkpoint.is_file():
+    if (a.checkpoint is None) != a.scripted:
+        raise ValueError("give --checkpoint PATH or --scripted (exactly one)")
+    if a.checkpoint is not None and not a.checkpoint.is_file():
         raise FileNotFoundError(f"no checkpoint at {a.checkpoint}")
     cfg = WorkerConfig(a.checkpoint, robot=a.robot, client_id=a.client_id, transport=transport_from_args(a, "client"),
                        max_rate_hz=a.max_rate, threads=a.threads, device=a.device,
-                       print_hz=0.0 if a.quiet else a.print_hz, answers_path=a.answers_out)
+                       print_hz=0.0 if a.quiet else a.print_hz, answers_path=a.answers_out, scripted=a.scripted)
     worker = PolicyWorker(cfg)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -159,7 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     from teleserver.transport.session import add_transport_args
 
     s = sub.add_parser("serve", help="serve a trained policy to the teleoperation server (docs/policy-worker.md)")
-    s.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint file (.pt) from policy train")
+    s.add_argument("--checkpoint", type=Path, help="a checkpoint file (.pt) from policy train")
+    s.add_argument("--scripted", action="store_true",
+                   help="serve the scripted demonstrator instead (simulation: it reads the block from the server's "
+                        "scene): checks the deployed path without a trained model")
     s.add_argument("--client-id", default="policy-1", help="this worker's id on the wire (default policy-1)")
     s.add_argument("--robot", default="xarm7", help="the robot's key prefix tele/<robot>/ (default xarm7)")
     s.add_argument("--max-rate", type=float, default=30.0, help="forward passes per second at most (default 30)")

@@ -132,20 +132,16 @@ def _scene(session: zenoh.Session, cfg: LiveEvalConfig, action: str, seed: int |
     return reply
 
 
-def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[str], None] = print,
-                  on_reset: Callable[[SceneReply], None] | None = None) -> LiveEvalResult:
-    """Run every seed's episode; `on_reset` is called with each reset's reply (for a worker that needs the
-    episode's start, such as the tests' scripted demonstrator). Holds control at the end, whatever happens."""
+def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[str], None] = print) -> LiveEvalResult:
+    """Run every seed's episode; holds control at the end, whatever happens."""
     keys = Keys(cfg.robot)
     out = LiveEvalResult(cfg)
     forces = _ForceLog(session, keys)
     rate = TaskConfig().fps
     try:
         for seed in cfg.seeds:
-            reset = _scene(session, cfg, "reset", seed)
+            _scene(session, cfg, "reset", seed)
             t_reset_ns = time.time_ns()
-            if on_reset is not None:
-                on_reset(reset)
             time.sleep(cfg.settle_s)
             ctl = request_control(session, keys, cfg.client_id, "set_source", "policy", timeout_s=cfg.timeout_s)
             if ctl is None or not ctl.ok:

@@ -1,4 +1,5 @@
-"""`policy serve`: a trained ACT / Haptic-ACT policy as a Zenoh client that can drive the robot.
+"""`policy serve`: a trained ACT / Haptic-ACT policy (or, `--scripted`, the scripted demonstrator) as a Zenoh
+client that can drive the robot.
 
 The worker answers every observation the server publishes with an action chunk; the server decides whether those
 chunks drive the robot (`set_source policy`, see teleserver.control.policy_source) and takes control back on any
@@ -24,6 +25,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import zenoh
@@ -44,7 +46,7 @@ class WorkerConfig:
     shared with the server and its simulator). max_frame_age_s: a camera frame captured longer than this before
     the state is not used (the worker waits for a fresh one rather than act on a stale image)."""
 
-    checkpoint: Path
+    checkpoint: Path | None  # None: `scripted` must be set
     robot: str = "xarm7"
     client_id: str = "policy-1"
     transport: TransportConfig = field(default_factory=client_default)
@@ -55,8 +57,11 @@ class WorkerConfig:
     max_frame_age_s: float = 0.5
     print_hz: float = 0.0  # status line rate (0: quiet)
     answers_path: Path | None = None  # at exit, write the last answers here as JSON lines (benchmarks)
+    scripted: bool = False  # serve the scripted demonstrator instead of a checkpoint (simulation only)
 
     def __post_init__(self) -> None:
+        if (self.checkpoint is None) != self.scripted:
+            raise ValueError("give a checkpoint or scripted=True (exactly one)")
         validate_name(self.client_id, "client_id")
         validate_name(self.robot, "robot name")
         if not (math.isfinite(self.max_rate_hz) and 0.1 <= self.max_rate_hz <= 1000):
@@ -92,20 +97,58 @@ def decode_jpeg(data: bytes) -> np.ndarray:
         raise ValueError(f"undecodable JPEG: {e}") from e
 
 
-class PolicyWorker:
-    def __init__(self, config: WorkerConfig, session: zenoh.Session | None = None) -> None:
+class Planner(Protocol):
+    """What answers an observation with a chunk: a trained checkpoint, or the scripted demonstrator."""
+
+    name: str
+    description: str  # for the log
+    cameras: tuple[str, ...]  # the camera frames an answer needs
+    chunk: int  # actions per chunk
+    dt_s: float  # their spacing [s]
+
+    def attach(self, session: zenoh.Session, keys: Keys) -> None: ...
+
+    def answer(self, state: RobotStateMsg, images: dict[str, np.ndarray]) -> np.ndarray | None: ...
+
+
+class CheckpointPlanner:
+    """A `policy train` checkpoint: one forward pass per answer."""
+
+    def __init__(self, checkpoint: Path, device: str, threads: int) -> None:
         from policy.act.inference import InferenceConfig, PolicyRunner
 
+        self.runner = PolicyRunner(checkpoint, InferenceConfig(device=device, threads=threads))
+        r = self.runner
+        self.name, self.cameras, self.chunk, self.dt_s = r.name, r.cameras, r.chunk, 1.0 / r.cfg.rate_hz
+        self.description = f"{r.checkpoint} ({r.name}, chunk {r.chunk} at {r.cfg.rate_hz:.0f} Hz)"
+
+    def attach(self, session: zenoh.Session, keys: Keys) -> None:
+        pass
+
+    def answer(self, state: RobotStateMsg, images: dict[str, np.ndarray]) -> np.ndarray:
+        chunk = self.runner.query(state.q, state.fingertip_forces, images)
+        self.runner.query_s.clear()  # the worker times each answer itself
+        return chunk
+
+
+class PolicyWorker:
+    def __init__(self, config: WorkerConfig, session: zenoh.Session | None = None) -> None:
         self.config = config
         self.keys = Keys(config.robot)
-        self.runner = PolicyRunner(config.checkpoint, InferenceConfig(device=config.device, threads=config.threads))
-        if self.runner.chunk > MAX_ACTION_CHUNK:
-            raise ValueError(f"the policy's chunk ({self.runner.chunk}) exceeds the protocol's {MAX_ACTION_CHUNK}")
-        self.dt_s = 1.0 / self.runner.cfg.rate_hz
+        if config.scripted:
+            from policy.scripted_planner import ScriptedPlanner
+
+            self.planner: Planner = ScriptedPlanner(client_id=config.client_id)
+        else:
+            assert config.checkpoint is not None
+            self.planner = CheckpointPlanner(config.checkpoint, config.device, config.threads)
+        if self.planner.chunk > MAX_ACTION_CHUNK:
+            raise ValueError(f"the policy's chunk ({self.planner.chunk}) exceeds the protocol's {MAX_ACTION_CHUNK}")
+        self.dt_s = self.planner.dt_s
         self._session = session
         self._owns_session = session is None
         self._state: LatestSlot[RobotStateMsg] = LatestSlot()
-        self._frames: dict[str, LatestSlot[CameraFrameMsg]] = {c: LatestSlot() for c in self.runner.cameras}
+        self._frames: dict[str, LatestSlot[CameraFrameMsg]] = {c: LatestSlot() for c in self.planner.cameras}
         self._wake = threading.Event()  # a state or a frame arrived
         self._last_obs_ns = -1  # state_t_ns of the last answered state
         self._last_frame_ns: dict[str, int] = {}  # camera -> capture_t_ns of the frame in the last answer
@@ -167,9 +210,11 @@ class PolicyWorker:
     def _answer(self, pub: zenoh.Publisher, state: RobotStateMsg, frames: dict[str, CameraFrameMsg]) -> None:
         images = {c: decode_jpeg(f.jpeg) for c, f in frames.items()}
         t0 = time.perf_counter()
-        chunk = self.runner.query(state.q, state.fingertip_forces, images)
+        chunk = self.planner.answer(state, images)
         query_ms = (time.perf_counter() - t0) * 1e3
-        self.runner.query_s.clear()  # only this query's timing is reported
+        if chunk is None:  # the scripted planner without a scene, or past its episode
+            self.counters.add("waiting.no_episode")
+            return
         try:
             msg = PolicyAction(actions=chunk, dt_s=self.dt_s, obs_t_ns=state.state_t_ns,
                                client_id=self.config.client_id, seq=self._seq.next())
@@ -218,14 +263,14 @@ class PolicyWorker:
                                       priority=zenoh.Priority.REAL_TIME, express=True)
             hb_pub = s.declare_publisher(k.heartbeat(cfg.client_id))
             decls += [pub, hb_pub, s.declare_subscriber(k.robot_state, self._on_state)]
-            decls += [s.declare_subscriber(k.camera(c), self._on_frame) for c in self.runner.cameras]
+            decls += [s.declare_subscriber(k.camera(c), self._on_frame) for c in self.planner.cameras]
+            self.planner.attach(s, k)
             inference = threading.Thread(target=self._inference_loop, args=(pub, done), name="policy-inference",
                                          daemon=True)
             inference.start()
             self.ready.set()
-            log.info("policy %s (%s, chunk %d at %.0f Hz, cameras %s) serving as %s on %s", self.runner.checkpoint,
-                     self.runner.name, self.runner.chunk, self.runner.cfg.rate_hz, ",".join(self.runner.cameras),
-                     cfg.client_id, k.prefix)
+            log.info("policy %s, cameras %s, serving as %s on %s", self.planner.description,
+                     ",".join(self.planner.cameras) or "none", cfg.client_id, k.prefix)
             hb_seq = Sequencer()
             t0 = time.monotonic()
             next_print = t0
@@ -269,4 +314,4 @@ class PolicyWorker:
                 f"waiting {waiting} errors {errors}")
 
 
-__all__ = ["Answer", "PolicyWorker", "WorkerConfig", "decode_jpeg"]
+__all__ = ["Answer", "CheckpointPlanner", "Planner", "PolicyWorker", "WorkerConfig", "decode_jpeg"]

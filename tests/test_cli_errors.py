@@ -35,3 +35,11 @@ def test_bad_camera_options_are_one_clear_line():
                            capture_output=True, text=True, timeout=60)
         assert p.returncode == 2, p.stderr
         assert text in p.stderr and "Traceback" not in p.stderr
+
+
+def test_policy_serve_needs_a_checkpoint_or_scripted():
+    for args in ([], ["--scripted", "--checkpoint", "x.pt"]):
+        p = subprocess.run([sys.executable, "-m", "policy.cli", "serve", "--duration", "1", *args],
+                           capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stderr
+        assert "give --checkpoint PATH or --scripted (exactly one)" in p.stderr and "Traceback" not in p.stderr

@@ -1,7 +1,8 @@
 """The simulated scene through the live server: `scene reset` (held, robot at HOME, the block drawn from the seed,
-the twin reset without a jump), the live task score, and `policy live-eval` with the scripted demonstrator serving
-as a policy worker over Zenoh: the whole deployed path (chunks at 30 Hz, 120 Hz interpolation, blend, safety filter,
-realtime physics) picks and places the block, and the server's score says so."""
+the twin reset without a jump), the live task score, and `policy live-eval` with `policy serve --scripted` (the
+scripted demonstrator as a policy worker over Zenoh): the whole deployed path (chunks at 30 Hz, 120 Hz
+interpolation, ensembling, blend, safety filter, realtime physics) picks and places the block, and the server's
+score says so."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -16,75 +18,30 @@ import pytest
 
 from policy.evaluate import EvalConfig, evaluate
 from policy.live_eval import LiveEvalConfig, LiveEvalError, live_evaluate, write_report
-from policy.scripted import ScriptedPickPlace
+from policy.worker import PolicyWorker, WorkerConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
-from teleserver.protocol.messages import Heartbeat, PolicyAction, RobotStateMsg, SceneReply, Sequencer
+from teleserver.protocol.messages import Heartbeat, SceneReply
 from teleserver.robot.robot import HOME
 from teleserver.sim.client import request_scene
 from teleserver.sim.scene import BlockSpec, SceneConfig
-from teleserver.sim.task import TaskConfig
+from teleserver.transport.session import client_default
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_teleop_e2e import MovableSource, client, teleop, wait_for  # noqa: E402
 
-DT = TaskConfig().dt  # the demonstrator's control period [s]
-
-
-class DemonstratorWorker:
-    """The scripted demonstrator as a policy worker over Zenoh (privileged: told the block at each reset). Per robot
-    state it plans the demonstrator's steps up to that state's time (with the measured joints and forces, as in its
-    lockstep rollouts) and publishes them as a chunk answering that state, padded with the last step to a 0.2 s
-    horizon (a stall then holds the arm where it was going instead of tripping the server's horizon check)."""
-
-    LOOKAHEAD = 2  # steps planned beyond the state's time
-    HORIZON = 10  # actions per chunk
-
-    def __init__(self, session, keys, client_id: str = "demo-pol") -> None:
-        self.session, self.keys, self.client_id = session, keys, client_id
-        self.seq = Sequencer()
-        self.published = 0
-        self._lock = threading.Lock()
-        self._ctrl: ScriptedPickPlace | None = None
-        self._plan: list[np.ndarray] = []
-        self._t0_ns = 0
-        self._stop = threading.Event()
-        self._token = session.liveliness().declare_token(keys.liveliness("policy", client_id))
-        self._sub = session.declare_subscriber(keys.robot_state, self._on_state)
-        self._hb = threading.Thread(target=self._heartbeat, daemon=True)
-        self._hb.start()
-
-    def start(self, reset: SceneReply) -> None:
-        ctrl = ScriptedPickPlace()
-        ctrl.reset(BlockSpec(*(float(v) for v in reset.block)))
-        with self._lock:
-            self._ctrl, self._plan, self._t0_ns = ctrl, [], time.time_ns()
-
-    def _on_state(self, sample) -> None:
-        st = RobotStateMsg.decode(sample.payload.to_bytes())
-        with self._lock:
-            if self._ctrl is None:
-                return
-            k = max(0, int(round((st.state_t_ns - self._t0_ns) / 1e9 / DT)) - 1)  # plan[j] is for t0 + (j+1) DT
-            while len(self._plan) < k + self.LOOKAHEAD:
-                self._plan.append(self._ctrl.act(len(self._plan), st.q, st.fingertip_forces))
-            chunk = self._plan[k:k + self.HORIZON]
-            chunk += [chunk[-1]] * (self.HORIZON - len(chunk))
-        self.session.put(self.keys.policy_action, PolicyAction(
-            actions=np.array(chunk), dt_s=DT, obs_t_ns=st.state_t_ns, client_id=self.client_id,
-            seq=self.seq.next()).encode())
-        self.published += 1
-
-    def _heartbeat(self) -> None:
-        seq = Sequencer()
-        while not self._stop.wait(0.1):
-            self.session.put(self.keys.heartbeat(self.client_id),
-                             Heartbeat(client_id=self.client_id, role="policy", seq=seq.next()).encode())
-
-    def close(self) -> None:
-        self._stop.set()
-        self._hb.join(2)
-        self._sub.undeclare()
-        self._token.undeclare()
+@contextmanager
+def scripted_worker(port: int, client_id: str = "demo-pol"):
+    """`policy serve --scripted`'s worker, in a thread of the test."""
+    worker = PolicyWorker(WorkerConfig(None, scripted=True, client_id=client_id, transport=client_default(port)))
+    stop = threading.Event()
+    t = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+    t.start()
+    try:
+        assert worker.ready.wait(20), "the worker did not start"
+        yield worker
+    finally:
+        stop.set()
+        t.join(10)
 
 
 def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump():
@@ -160,20 +117,16 @@ def test_scene_requests_refused_clearly():
 def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
     """The deployed path picks and places the block and the server scores it; then the CLI's report files."""
     with teleop() as (server, session, rec, port):
-        worker = DemonstratorWorker(session, server.keys)
         lines: list[str] = []
-        try:
-            result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3), log=lines.append,
-                                   on_reset=worker.start)
-        finally:
-            worker.close()
+        with scripted_worker(port) as worker:
+            result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3), log=lines.append)
         (ep,) = result.episodes
         assert ep.success, f"{ep.result}; events {ep.events}"
         assert {"grasp", "lift", "release"} <= set(ep.events) and "drop" not in ep.events
         assert ep.events["grasp"] < ep.events["lift"] < ep.events["release"] <= 400
         assert "taking" in ep.control or "policy" in ep.control
         assert server.arbiter.state[0] == "hold"  # left held
-        assert worker.published > 100
+        assert worker.counters.snapshot()["published"] > 100 and worker.planner.episodes >= 1
         assert lines and "SUCCESS" in lines[0]
         # The fingertip forces of the episode, at 50 Hz from the reset: contact from the grasp to the release.
         f = np.array(ep.forces_n)
