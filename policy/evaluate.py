@@ -214,9 +214,9 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                      + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}.")
     if cfg.live:
         setup.append("Live groups (`policy live-eval`): through `teleserver serve` on the realtime simulation, per "
-                     "episode a scene reset, 0.5 s, the handover to the running policy worker, 8 s of driving, the "
-                     "server's score; their seeds and commands are in each results.json (forces: the robot states' "
-                     "30 Hz, resampled to 50 Hz).")
+                     "episode a scene reset, a settling pause, the handover to the running policy worker, driving for "
+                     "the configured duration, the server's score; their seeds, durations and commands are in each "
+                     "results.json (forces: the robot states' 30 Hz, resampled to 50 Hz).")
     setup.append(f"Forces: the grasp phase (first sustained contact, total force > {cfg.contact_threshold_n} N, to "
                  "release). " + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source))
     sections = [("Setup", " ".join(setup)),

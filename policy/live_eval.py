@@ -140,8 +140,8 @@ def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[st
     rate = TaskConfig().fps
     try:
         for seed in cfg.seeds:
-            _scene(session, cfg, "reset", seed)
-            t_reset_ns = time.time_ns()
+            reset = _scene(session, cfg, "reset", seed)
+            t_reset_ns = reset.t_ns - int(reset.elapsed_s * 1e9)  # the server's clock, like the states'
             time.sleep(cfg.settle_s)
             ctl = request_control(session, keys, cfg.client_id, "set_source", "policy", timeout_s=cfg.timeout_s)
             if ctl is None or not ctl.ok:

@@ -4,8 +4,9 @@ It checks a deployment end to end without a trained model: the same worker proce
 interpolation, blend and safety filter as a learned policy, driving a demonstrator that succeeds on every seed it
 was tried on in lockstep. It is privileged like the demonstrations: it reads the episode (seed, block, time since
 the reset) from the server's scene (`scene status`), polled every `poll_s` and at once when the robot's joints jump
-(a scene reset teleports them to HOME). Its episode clock is the server's: t0 = a state's `state_t_ns` minus the
-episode's elapsed time, so no clock synchronisation is needed.
+(a scene reset teleports them to HOME); a new episode number starts a new plan. Its episode clock is the server's:
+t0 = the reply's timestamp minus the episode's elapsed time, both from the server's clock like the states'
+`state_t_ns`, so no clock synchronisation is needed.
 
 Per robot state it extends the demonstrator's plan to that state's time plus `lookahead` steps, with the measured
 joints and fingertip forces (its grasp closes on force, as in its lockstep rollouts), and answers with the plan's
@@ -50,7 +51,7 @@ class ScriptedPlanner:
         self._keys = Keys()
         self._ctrl: ScriptedPickPlace | None = None
         self._plan: list[np.ndarray] = []
-        self._episode: tuple[int, int] | None = None  # (seed, t0_ns on the server's clock)
+        self._episode: tuple[int, int] | None = None  # (episode number, t0_ns on the server's clock)
         self._polled = -float("inf")
         self._last_q: np.ndarray | None = None
         self._no_scene_said = False
@@ -59,7 +60,7 @@ class ScriptedPlanner:
     def attach(self, session: zenoh.Session, keys: Keys) -> None:
         self._session, self._keys = session, keys
 
-    def _poll(self, state: RobotStateMsg) -> None:
+    def _poll(self) -> None:
         self._polled = time.monotonic()
         assert self._session is not None, "attach() first"
         reply = request_scene(self._session, self._keys, self.client_id, "status", timeout_s=2.0)
@@ -70,12 +71,12 @@ class ScriptedPlanner:
                 self._no_scene_said = True
             self._ctrl, self._episode = None, None
             return
-        t0_ns = state.state_t_ns - int(reply.elapsed_s * 1e9)
-        if self._episode is not None and self._episode[0] == reply.seed and abs(self._episode[1] - t0_ns) < 3e8:
+        if self._episode is not None and self._episode[0] == reply.episode and self._ctrl is not None:
             return  # the same episode
         ctrl = ScriptedPickPlace(self.config, self.task)
         ctrl.reset(BlockSpec(*(float(v) for v in reply.block)))
-        self._ctrl, self._plan, self._episode = ctrl, [], (reply.seed, t0_ns)
+        self._ctrl, self._plan = ctrl, []
+        self._episode = (reply.episode, reply.t_ns - int(reply.elapsed_s * 1e9))
         self.episodes += 1
         log.info("scripted planner: episode seed %d, %.1f s in", reply.seed, reply.elapsed_s)
 
@@ -84,7 +85,7 @@ class ScriptedPlanner:
         jumped = self._last_q is not None and float(np.abs(state.q - self._last_q).max()) > JUMP_RAD
         self._last_q = state.q
         if self._ctrl is None or jumped or time.monotonic() - self._polled >= self.poll_s:
-            self._poll(state)
+            self._poll()
         if self._ctrl is None or self._episode is None:
             return None
         # plan[j] is the set-point for t0 + (j + 1) dt

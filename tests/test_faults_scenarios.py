@@ -39,7 +39,8 @@ from teleserver.faults.spec import parse_link
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import (MESSAGE_TYPES, CameraFrameMsg, ControlReply, ControlRequest, HapticCommand,
                                           Heartbeat, Message, OperatorHand, PolicyAction, ProtocolError, RecordReply,
-                                          RecordRequest, RobotStateMsg, ServerStatus, TwinSetpoint, decode_any,
+                                          RecordRequest, RobotStateMsg, SceneReply, SceneRequest, ServerStatus,
+                                          TwinSetpoint, decode_any,
                                           message_class, peek_type)
 from teleserver.recording.recorder import RecorderConfig
 from teleserver.robot.robot import HOME, JOINT_NAMES, joint_limits
@@ -616,6 +617,9 @@ VALID: dict[type[Message], Message] = {
                              reason=""),
     ServerStatus: ServerStatus(source="hold", holder=None, rates_hz={"tick": 120.0}, latencies_ms={"x": -1.0},
                                counters={"rejected": 0}, message=""),
+    SceneRequest: SceneRequest(client_id="op-1", action="reset", seed=7),
+    SceneReply: SceneReply(ok=True, action="status", reason="", seed=7, episode=2, block=np.array([0.4, 0, 0.1, 0.02]),
+                           elapsed_s=1.0, success=False, result="no", events={"grasp": 3}),
 }
 CLASSES = sorted(MESSAGE_TYPES.values(), key=lambda c: c.TYPE)
 NASTY_FLOATS = [math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -0.0]

@@ -88,7 +88,7 @@ def samples() -> list[Message]:
                     reason="not recording", **env),
         SceneRequest(client_id="operator-1", action="reset", seed=1000, **env),
         SceneRequest(client_id="operator-1", action="status", **env),
-        SceneReply(ok=True, action="status", reason="episode in progress", seed=1000,
+        SceneReply(ok=True, action="status", reason="episode in progress", seed=1000, episode=3,
                    block=np.array([0.45, -0.05, 0.3, 0.02]), elapsed_s=4.5, success=False,
                    result="the block was never lifted", events={"grasp": 120}, **env),
     ]
@@ -267,6 +267,7 @@ def test_other_types_errors() -> None:
         (SceneRequest, wire(SAMPLES[-3], seed=1.5), MalformedMessage, "seed"),
         (SceneReply, wire(SAMPLES[-1], block=[0.4, 0.0, math.nan, 0.02]), NonFiniteValue, "block"),
         (SceneReply, wire(SAMPLES[-1], events={"grasp": -3}), OutOfRange, "events['grasp']"),
+        (SceneReply, wire(SAMPLES[-1], events={"wave": 3}), OutOfRange, "events"),
     ]
     for cls, payload, error, name in cases:
         with pytest.raises(error) as info:

@@ -92,11 +92,26 @@ def test_scene_requests_refused_clearly():
         name = "xarm7+inspire"
 
     with teleop() as (server, session, rec, port):
+        from teleserver.protocol.messages import SceneRequest
         from teleserver.transport.query import first_reply
 
-        bad = first_reply(session, server.keys.scene, Heartbeat(client_id="x", role="other"), SceneReply, 5.0)
+        bad = first_reply(session, server.keys.scene_reset, Heartbeat(client_id="x", role="other"), SceneReply, 5.0)
         assert bad is not None and not bad.ok and "invalid request" in bad.reason
         assert server.counters.snapshot()["rejected.scene.WrongType"] == 1
+        # A reset on the status key (the one every role may query) is refused: resets are for operators.
+        wrong = first_reply(session, server.keys.scene_status, SceneRequest(client_id="pol", action="reset"),
+                            SceneReply, 5.0)
+        assert wrong is not None and not wrong.ok and "resets go to" in wrong.reason
+        # Nobody resets the scene under the operator holding control, or in the middle of a recording.
+        with client(port, MovableSource()):
+            wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=20, what="operator-1 engaged")
+            other = request_scene(session, server.keys, "operator-2", "reset", 5)
+            assert not other.ok and "operator-1 holds control" in other.reason
+            assert server.recorder.start("pick_place", "alice", "", "", {}).ok
+            rec_busy = request_scene(session, server.keys, "operator-1", "reset", 5)
+            assert not rec_busy.ok and "being recorded" in rec_busy.reason
+            server.recorder.stop("unknown", None)
+        assert server.counters.snapshot().get("scene.resets", 0) == 0
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.server.runner import ServerThread
@@ -119,14 +134,24 @@ def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
     with teleop() as (server, session, rec, port):
         lines: list[str] = []
         with scripted_worker(port) as worker:
+            # The policy is driving an episode when live-eval resets the scene for the next one: nothing of the
+            # old episode (chunks planned for it) may reach the new one.
+            assert request_scene(session, server.keys, "operator-1", "reset", 999).ok
+            from teleserver.control.client import request_control
+
+            assert request_control(session, server.keys, "operator-1", "set_source", "policy").ok
+            wait_for(lambda: np.abs(rec.last_setpoint().q - HOME).max() > 0.02, timeout_s=10,
+                     what="the scripted worker driving")
+            assert server.arbiter.state[0] == "policy"
             result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3), log=lines.append)
+        assert server.counters.snapshot()["scene.resets"] == 2 and worker.planner.episodes >= 2
         (ep,) = result.episodes
         assert ep.success, f"{ep.result}; events {ep.events}"
         assert {"grasp", "lift", "release"} <= set(ep.events) and "drop" not in ep.events
         assert ep.events["grasp"] < ep.events["lift"] < ep.events["release"] <= 400
-        assert "taking" in ep.control or "policy" in ep.control
+        assert "demo-pol" in ep.control, ep.control  # the handover named the worker that drove
         assert server.arbiter.state[0] == "hold"  # left held
-        assert worker.counters.snapshot()["published"] > 100 and worker.planner.episodes >= 1
+        assert worker.counters.snapshot()["published"] > 100
         assert lines and "SUCCESS" in lines[0]
         # The fingertip forces of the episode, at 50 Hz from the reset: contact from the grasp to the release.
         f = np.array(ep.forces_n)

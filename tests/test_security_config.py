@@ -113,12 +113,12 @@ def test_access_rules_give_each_role_only_its_own_writes():
     }
     queries = {role: _allowed(acl, role, "query", "ingress") for role in ("operator", "policy", "viewer",
                                                                            "recorder", "server")}
-    assert queries == {"operator": {f"{p}/control/request", f"{p}/recorder/request", f"{p}/scene/request"},
-                       "policy": set(),
-                       "viewer": set(), "recorder": set(), "server": set()}
+    status = {f"{p}/scene/status"}  # the simulation's score: a read, open to every role
+    assert queries == {"operator": {f"{p}/control/request", f"{p}/recorder/request", f"{p}/scene/reset"} | status,
+                       "policy": status, "viewer": status, "recorder": status, "server": set()}
     assert _allowed(acl, "server", "declare_queryable", "ingress") == {f"{p}/control/request",
                                                                        f"{p}/recorder/request",
-                                                                       f"{p}/scene/request"}
+                                                                       f"{p}/scene/reset", f"{p}/scene/status"}
     assert _allowed(acl, "viewer", "declare_queryable", "ingress") == set()
     for role in ("operator", "policy", "viewer", "recorder", "server"):  # everyone reads the robot's keys
         assert _allowed(acl, role, "declare_subscriber", "ingress") == {f"{p}/**"}

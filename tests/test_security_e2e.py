@@ -283,3 +283,21 @@ def test_tls_traffic_is_not_readable_on_the_wire(deployment):
         finally:
             tcp_proxy.close()
     assert n > 0 and marker in tcp_proxy.captured
+
+
+def test_scene_status_is_open_to_every_role_and_resets_to_operators_only(deployment):
+    """`policy serve --scripted` reads the simulation's scene as a policy identity; only an operator resets it."""
+    from teleserver.sim.client import request_scene
+
+    dep, router, server, rec, tc = deployment
+    resets = server.counters.snapshot().get("scene.resets", 0)
+    with open_session(tc("policy")) as pol:
+        status = request_scene(pol, server.keys, "policy-1", "status", timeout_s=5.0)
+        assert status is not None and status.ok and status.action == "status"
+        assert request_scene(pol, server.keys, "policy-1", "reset", 3, timeout_s=2.0) is None  # denied: no answer
+    wait_for(lambda: router.saw("DENIED query on tele/xarm7/scene/reset from policy"), 5, "the reset denial")
+    assert server.counters.snapshot().get("scene.resets", 0) == resets
+    with open_session(tc("operator")) as op:
+        reset = request_scene(op, server.keys, "op-scene", "reset", 3, timeout_s=10.0)
+        assert reset is not None and reset.ok and reset.seed == 3, reset
+    assert server.counters.snapshot()["scene.resets"] == resets + 1

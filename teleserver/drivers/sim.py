@@ -37,6 +37,8 @@ from teleserver.sim.task import TaskConfig, TaskMonitor, TaskResult
 
 log = logging.getLogger(__name__)
 
+MAX_SEED = 2**63 - 1  # the protocol's bound (SceneRequest.seed)
+
 
 @dataclass(frozen=True)
 class SimDriverConfig:
@@ -69,8 +71,9 @@ class SceneStatus:
     evaluated now (TaskResult: success, why not, the events' control steps since the reset)."""
 
     seed: int
+    episode: int  # resets since the driver was made (0: the scene of connect())
     block: BlockSpec
-    elapsed_s: float
+    elapsed_s: float  # simulated [s]
     result: TaskResult
 
 
@@ -100,8 +103,9 @@ class SimDriver(RobotDriver):
         self._physics_error: BaseException | None = None  # fatal: state and targets fail
         self._camera_error: BaseException | None = None  # cameras only: read_cameras fails, control goes on
         self._task: TaskMonitor | None = None  # guarded by _lock, like the physics it reads
-        self._task_t0 = 0.0  # sim time of the episode's start [s]
-        self._task_next = 0.0  # sim time of the monitor's next update [s]
+        self._task_every = 1  # physics steps per monitor update (the task's control period)
+        self._task_steps = 0  # physics steps since the episode's start
+        self._episode = 0  # scene resets since the driver was made
         self.stats = SimStats()
 
     # -- RobotDriver ------------------------------------------------------------------------------------------
@@ -173,19 +177,22 @@ class SimDriver(RobotDriver):
         twin to the new state. Until the new simulation is in place `read_state` returns the old, frozen one;
         a target sent meanwhile is dropped with it. Realtime cameras: the first new frame comes after the
         renderer's set-up (~0.1-1 s); `read_cameras` returns {} until then."""
-        if seed is not None and seed < 0:
-            raise ValueError(f"seed must be >= 0, got {seed}")
         with self._lifecycle:
             self._check()
             seed = self.config.seed + 1 if seed is None else seed
+            if not 0 <= seed <= MAX_SEED:
+                raise ValueError(f"seed must be in [0, {MAX_SEED}], got {seed}")
+            # Built first (~0.1 s), while the old simulation runs on: a failure here changes nothing.
+            sim = MujocoSim(self.config.scene, seed, self.config.hand_speed)
             stuck = self._stop_threads()
-            if stuck:
-                raise DriverError(f"simulation threads did not stop within 5 s: {stuck}")
-            sim = MujocoSim(self.config.scene, seed, self.config.hand_speed)  # ~0.1 s: the old one still reads
+            if stuck:  # a thread that will not stop cannot be left running beside a new one: fail for good
+                self._physics_error = DriverError(f"simulation threads did not stop within 5 s: {stuck}")
+                raise self._physics_error
             self.config = replace(self.config, seed=seed)
             if self._rig is not None:  # lockstep: built on the old model (another block size)
                 self._rig.close()
                 self._rig = None
+            self._episode += 1
             self._install(sim)
         return self.scene_status()
 
@@ -195,20 +202,21 @@ class SimDriver(RobotDriver):
         with self._lock:
             task, sim = self._task, self.sim
             assert task is not None
-            return SceneStatus(self.config.seed, sim.block, sim.time - self._task_t0, task.result())
+            return SceneStatus(self.config.seed, self._episode, sim.block, self._task_steps * sim.timestep,
+                               task.result())
 
     def _start_task(self, sim: MujocoSim) -> None:
         self._task = TaskMonitor(sim, self.config.task)
-        self._task_t0 = sim.time
-        self._task_next = sim.time + self.config.task.dt
+        self._task_every = max(1, int(round(self.config.task.dt / sim.timestep)))  # physics steps per update
+        self._task_steps = 0  # physics steps since the episode's start
 
-    def _update_task(self, sim: MujocoSim) -> None:
-        """After physics steps (under _lock): one monitor update per control period passed. A catch-up burst
-        after a stall counts as one update (events inside it are seen at its end)."""
-        if sim.time + 1e-9 >= self._task_next and self._task is not None:
+    def _stepped(self, n: int) -> None:
+        """After n physics steps (under _lock): a monitor update when a control period is complete, indexed by the
+        control periods since the start (after a catch-up burst over several periods: one update, at its end)."""
+        before, self._task_steps = self._task_steps, self._task_steps + n
+        if self._task is not None and self._task_steps // self._task_every > before // self._task_every:
+            self._task.step = self._task_steps // self._task_every - 1
             self._task.update()
-            dt = self.config.task.dt
-            self._task_next += dt * max(1, int((sim.time + 1e-9 - self._task_next) / dt) + 1)
 
     def send_target(self, q: np.ndarray) -> AppliedTarget:
         self._check()
@@ -262,10 +270,10 @@ class SimDriver(RobotDriver):
         # Stepped one control period at a time so that the task monitor sees every one of them.
         sim, left = self.sim, n
         while left > 0:
-            k = min(left, max(1, int(round((self._task_next - sim.time) / sim.timestep))))
+            k = min(left, self._task_every - self._task_steps % self._task_every)
             sim.step(k)
             left -= k
-            self._update_task(sim)
+            self._stepped(k)
         self.stats.steps += n
 
     # -- internals --------------------------------------------------------------------------------------------
@@ -312,7 +320,7 @@ class SimDriver(RobotDriver):
                     with self._lock:
                         sim.step(n)
                         self.stats.steps += n
-                        self._update_task(sim)
+                        self._stepped(n)
                 # Sleep until the next step is due.
                 wait = (sim.time - sim_t0 + dt) - (time.perf_counter() - t0)
                 if wait > 0:

@@ -38,7 +38,8 @@ _FIXED = {
     "policy/action": "policy_action",
     "control/request": "control_request",  # a queryable: replies carry control_reply
     "recorder/request": "record_request",  # a queryable: replies carry record_reply
-    "scene/request": "scene_request",  # a queryable (simulation only): replies carry scene_reply
+    "scene/reset": "scene_request",  # a queryable (simulation only; operators): replies carry scene_reply
+    "scene/status": "scene_request",  # a queryable (simulation only; anyone): replies carry scene_reply
     "server/status": "server_status",
 }
 
@@ -106,9 +107,14 @@ class Keys:
         return f"{self.prefix}/recorder/request"
 
     @property
-    def scene(self) -> str:
-        """The simulation's scene queryable: query payload SceneRequest, reply payload SceneReply."""
-        return f"{self.prefix}/scene/request"
+    def scene_reset(self) -> str:
+        """The simulation's scene queryable for resets (and status): query SceneRequest, reply SceneReply."""
+        return f"{self.prefix}/scene/reset"
+
+    @property
+    def scene_status(self) -> str:
+        """The simulation's scene queryable for the score only (a reset there is refused)."""
+        return f"{self.prefix}/scene/status"
 
     @property
     def status(self) -> str:

@@ -684,9 +684,10 @@ class SceneRequest(Message, tag="scene_request"):
     """Client -> server as a Zenoh query on the scene key (simulated robots only); the server replies with a
     SceneReply.
 
-    action "reset": hold control, put the robot back at HOME and a new block at the pose and size drawn from
-    `seed` (None: the next seed after the current one), reset the twin there (a teleport, not a motion) and start
-    scoring a new episode of the pick-and-place task; "status": the episode's score so far.
+    action "reset" (on the scene/reset key): hold control, put the robot back at HOME and a new block at the pose
+    and size drawn from `seed` (None: the next seed after the current one), reset the twin there (a teleport, not a
+    motion) and start scoring a new episode of the pick-and-place task; refused while another client holds control
+    or an episode is being recorded. "status" (either key): the episode's score so far.
     """
 
     client_id: str = _f(_NAME)
@@ -696,8 +697,8 @@ class SceneRequest(Message, tag="scene_request"):
 
 @dataclass(frozen=True, eq=False)
 class SceneReply(Message, tag="scene_reply"):
-    """The server's answer to a SceneRequest: ok and why; the episode's seed and block (x, y [m, robot base
-    frame], yaw [rad], half edge [m]); elapsed_s of simulated time since the reset; the task check evaluated now
+    """The server's answer to a SceneRequest: ok and why; the episode's seed, its number (resets since the server
+    started: tells two episodes of one seed apart) and block (x, y [m, robot base frame], yaw [rad], half edge [m]); elapsed_s of simulated time since the reset; the task check evaluated now
     (success, and result: why not, or "block in the basket, released, at rest"); events: task event -> the
     50 Hz control step (since the reset) it first happened at (grasp, lift, release, drop; absent: not yet)."""
 
@@ -705,11 +706,17 @@ class SceneReply(Message, tag="scene_reply"):
     action: str = _f(_Str(max_len=MAX_NAME_LEN))
     reason: str = _f(_Str(max_len=1024))
     seed: int = _f(_Int(0, 2**63 - 1), default=0)
+    episode: int = _f(_Int(0, INT64_MAX), default=0)
     block: np.ndarray = _f(_Array((4,), lo=-MAX_POSITION_M, hi=MAX_POSITION_M), default_factory=lambda: np.zeros(4))
     elapsed_s: float = _f(_Float(lo=0.0), default=0.0)
     success: bool = _f(_Bool(), default=False)
     result: str = _f(_Str(max_len=1024), default="")
     events: dict[str, int] = _f(_Table(_Int(0, INT64_MAX), max_entries=len(TASK_EVENTS)), default_factory=dict)
+
+    def _check(self) -> None:
+        unknown = sorted(set(self.events) - set(TASK_EVENTS))
+        if unknown:
+            _fail(OutOfRange, self.TYPE, "events", f"unknown task events {unknown}; known: {TASK_EVENTS}")
 
 
 @dataclass(frozen=True, eq=False)

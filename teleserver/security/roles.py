@@ -7,12 +7,12 @@ declarations and liveliness); writes are per role:
 | role     | may publish / declare                                   | may query                          |
 |----------|---------------------------------------------------------|------------------------------------|
 | operator | operator/hand, heartbeat/*, token alive/operator/*      | control/request, recorder/request, |
-|          |                                                         | scene/request                      |
-| policy   | policy/action, heartbeat/*, token alive/policy/*        | -                                  |
-| viewer   | heartbeat/viewer-*, token alive/viewer/*                | -                                  |
-| recorder | token alive/recorder/*                                  | -                                  |
+|          |                                                         | scene/reset, scene/status          |
+| policy   | policy/action, heartbeat/*, token alive/policy/*        | scene/status                       |
+| viewer   | heartbeat/viewer-*, token alive/viewer/*                | scene/status                       |
+| recorder | token alive/recorder/*                                  | scene/status                       |
 | server   | twin/setpoint, robot/state, glove/haptics, camera/*,    | answers control, recorder and      |
-|          | server/status; queryables control, recorder, scene      | scene queries                      |
+|          | server/status; queryables control, recorder, scene/*    | scene queries                      |
 
 So only an operator identity moves the robot, sends control requests or resets the simulated scene, only a policy identity publishes
 actions, and viewers and recorders only read (a viewer's HOLD button gets no answer). Heartbeats are limited to
@@ -88,24 +88,27 @@ def role_rules(role: Role, keys: Keys) -> tuple[Rule, ...]:
     """The rules a role gets besides read_rules (ids are prefixed with the role)."""
     p = keys.prefix
     token = Rule(f"{role}.token", ("liveliness_token",), ("ingress",), (f"{p}/alive/{role}/*",))
+    status = Rule(f"{role}.scene_status", ("query",), ("ingress",), (keys.scene_status,))  # a read, like the rest
     if role == "operator":
         return (
             Rule("operator.publish", ("put",), ("ingress",), (keys.operator_hand, keys.heartbeat_any)),
-            Rule("operator.request", ("query",), ("ingress",), (keys.control, keys.recorder, keys.scene)),
+            Rule("operator.request", ("query",), ("ingress",),
+                 (keys.control, keys.recorder, keys.scene_reset, keys.scene_status)),
             token,
         )
     if role == "policy":
-        return (Rule("policy.publish", ("put",), ("ingress",), (keys.policy_action, keys.heartbeat_any)), token)
+        return (Rule("policy.publish", ("put",), ("ingress",), (keys.policy_action, keys.heartbeat_any)), status, token)
     if role == "viewer":  # its heartbeats only under its own naming (viewer-<pid>): it cannot keep an operator alive
-        return (Rule("viewer.heartbeat", ("put",), ("ingress",), (f"{p}/heartbeat/viewer-$*",)), token)
+        return (Rule("viewer.heartbeat", ("put",), ("ingress",), (f"{p}/heartbeat/viewer-$*",)), status, token)
     if role == "recorder":
-        return (token,)
+        return (status, token)
     if role == "server":
         return (
             Rule("server.publish", ("put",), ("ingress",),
                  (keys.setpoint, keys.robot_state, keys.haptics, keys.camera_any, keys.status)),
             Rule("server.serve", ("declare_queryable", "reply"), ("ingress",),
-                 (keys.control, keys.recorder, keys.scene)),
-            Rule("server.requests", ("query",), ("egress",), (keys.control, keys.recorder, keys.scene)),
+                 (keys.control, keys.recorder, keys.scene_reset, keys.scene_status)),
+            Rule("server.requests", ("query",), ("egress",),
+                 (keys.control, keys.recorder, keys.scene_reset, keys.scene_status)),
         )
     raise ValueError(f"unknown role {role!r}; valid: {', '.join(ROLES)}")

@@ -142,6 +142,8 @@ class TeleServer:
         self.policy_first_setpoints: deque[tuple[int, int]] = deque(maxlen=4096)  # (obs_t_ns, set-point t_ns)
         self.rates["policy_action"] = RateMeter()
         self._resetting = False  # a scene reset in progress: the tick commands nothing, the state task waits
+        self._reset_lock = asyncio.Lock()  # one reset at a time
+        self._scene_epoch_ns = 0  # the last scene reset: chunks answering older observations are stale
         self._loop: asyncio.AbstractEventLoop | None = None
         self.started = asyncio.Event()
 
@@ -209,6 +211,9 @@ class TeleServer:
             # Only policy workers publish here (access control enforces it in deployments): hold, to be safe.
             return self._policy_fault(None, f"undecodable action chunk ({e})", now)
         self.arbiter.seen(msg.client_id, "policy", now)
+        if msg.obs_t_ns < self._scene_epoch_ns:  # planned for the scene before the last reset
+            self.counters.add("dropped.policy_action.stale")
+            return
         with self._policy_lock:
             src = self.policy_sources.get(msg.client_id)
             if src is None:
@@ -287,59 +292,87 @@ class TeleServer:
                             counters=out.counters | {"haptics_on": int(self.haptics_enabled)}, reason=why[:1000])
         query.reply(self.keys.recorder, reply.encode())
 
-    def _on_scene(self, query: zenoh.Query) -> None:
-        """Scene requests (Zenoh's thread): a reset runs on the event loop, between two ticks; this waits for it."""
+    def _on_scene(self, query: zenoh.Query, resets: bool) -> None:
+        """Scene requests (Zenoh's thread, never blocked): `status` is answered here; a `reset` (on the reset key
+        only) runs on the event loop between two ticks, which replies when it is done."""
+        key = self.keys.scene_reset if resets else self.keys.scene_status
         req = self._decode_query(query, SceneRequest, "scene")
-        reset = getattr(self.driver, "reset_scene", None)
         if isinstance(req, Exception):
-            reply = SceneReply(ok=False, action="", reason=f"invalid request: {req}"[:1000])
-        elif not callable(reset):
-            reply = SceneReply(ok=False, action=req.action,
-                               reason=f"the {getattr(self.driver, 'name', 'robot')} driver has no scene to reset or "
-                                      "score (a simulation feature)")
-        else:
-            self.counters.add(f"received.scene_{req.action}")
-            try:
-                if req.action == "reset":
-                    assert self._loop is not None
-                    fut = asyncio.run_coroutine_threadsafe(self._reset_scene(req.client_id, req.seed), self._loop)
-                    st, why = fut.result(timeout=30.0), f"scene reset by {req.client_id}; control held"
-                else:
-                    st, why = self.driver.scene_status(), "episode in progress"  # type: ignore[attr-defined]
-                reply = self._scene_reply(req.action, st, why)
-            except Exception as e:  # a bad seed, a driver failure: say so, control stays held
-                self.counters.add("errors.scene")
-                log.exception("scene %s failed", req.action)
-                reply = SceneReply(ok=False, action=req.action, reason=f"scene {req.action} failed: {e}"[:1000])
-        query.reply(self.keys.scene, reply.encode())
+            return query.reply(key, SceneReply(ok=False, action="", reason=f"invalid request: {req}"[:1000]).encode())
+        why = self._scene_refusal(req, resets)
+        if why:
+            self.counters.add(f"refused.scene_{req.action}")
+            return query.reply(key, SceneReply(ok=False, action=req.action, reason=why[:1000]).encode())
+        self.counters.add(f"received.scene_{req.action}")
+        if req.action == "status":
+            return query.reply(key, self._scene_reply("status", self.driver.scene_status(),  # type: ignore
+                                                      "episode in progress").encode())
+        assert self._loop is not None
+        # The coroutine holds the query until it replies (a Zenoh query may be answered after its callback).
+        asyncio.run_coroutine_threadsafe(self._reset_and_reply(query, key, req), self._loop)
+
+    def _scene_refusal(self, req: SceneRequest, resets: bool) -> str:
+        """Why a scene request is refused ("" if it is not)."""
+        if not callable(getattr(self.driver, "reset_scene", None)):
+            return (f"the {getattr(self.driver, 'name', 'robot')} driver has no scene to reset or score (a simulation "
+                    "feature)")
+        if req.action != "reset":
+            return ""
+        if not resets:
+            return f"resets go to {self.keys.scene_reset} (operators only); this key answers status"
+        if self.twin is None:
+            return "the server is starting"
+        holder = self.arbiter.state[1]
+        if holder is not None and holder != req.client_id:
+            return f"{holder} holds control: only the holder (or anyone while nobody holds it) may reset the scene"
+        if self.recorder is not None and self.recorder.recording:
+            return "an episode is being recorded: stop it first (a recording must not contain a teleport)"
+        return ""
 
     @staticmethod
     def _scene_reply(action: str, st, why: str) -> SceneReply:
         b, r = st.block, st.result
         events = {k: v for k, v in vars(r.events).items() if v is not None}
-        return SceneReply(ok=True, action=action, reason=why, seed=st.seed,
+        return SceneReply(ok=True, action=action, reason=why, seed=st.seed, episode=st.episode,
                           block=np.array([b.x, b.y, b.yaw, b.half_size]), elapsed_s=max(0.0, st.elapsed_s),
                           success=r.success, result=r.reason[:1000], events=events)
 
-    async def _reset_scene(self, client_id: str, seed: int | None):
-        """On the event loop: hold, reset the simulation, put the twin (and every source's state) where the robot
-        now is. The tick sends nothing meanwhile, so no target of the old scene reaches the new one."""
-        assert self.twin is not None
-        self.arbiter.request(client_id, "hold", None, time.time_ns())
-        self._record_control_changes()
-        self._resetting = True
+    async def _reset_and_reply(self, query: zenoh.Query, key: str, req: SceneRequest) -> None:
         try:
-            st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
-            q0 = (await asyncio.to_thread(self.driver.read_state)).q
-        finally:
-            self._resetting = False
-        self.twin.reset(q0)
-        self.clutch.disengage()
-        self._following, self._control_seen, self._hand = False, None, None
-        self._cmd, self._blend, self._drove = q0.copy(), None, None
-        with self._policy_lock:
-            self.policy_sources.clear()  # chunks answer observations of the old scene
-        self._last_frame_ns.clear()
+            st = await self._reset_scene(req.client_id, req.seed)
+            reply = self._scene_reply("reset", st, f"scene reset by {req.client_id}; control held")
+        except Exception as e:  # a bad seed, a driver failure: say so; control stays held
+            self.counters.add("errors.scene")
+            log.exception("scene reset failed")
+            reply = SceneReply(ok=False, action="reset", reason=f"scene reset failed: {e!r}"[:1000])
+        try:
+            query.reply(key, reply.encode())
+        except Exception as e:  # the client gave up waiting, or the session is closing
+            log.debug("scene reply not sent: %s", e)
+
+    async def _reset_scene(self, client_id: str, seed: int | None):
+        """On the event loop, one at a time: hold, reset the simulation, put the twin (and every source's state)
+        where the robot now is. The tick sends nothing meanwhile, so no target of the old scene reaches the new
+        one, and policy chunks answering an observation from before the reset are dropped as stale."""
+        assert self.twin is not None
+        async with self._reset_lock:
+            self.arbiter.request(client_id, "hold", None, time.time_ns())
+            self._record_control_changes()
+            self._resetting = True
+            try:
+                st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
+                self._scene_epoch_ns = time.time_ns()
+                q0 = (await asyncio.to_thread(self.driver.read_state)).q
+            finally:
+                self._resetting = False
+            self.twin.reset(q0)
+            self.clutch.disengage()
+            self._following, self._control_seen, self._hand = False, None, None
+            self._cmd, self._blend, self._drove = q0.copy(), None, None
+            with self._policy_lock:
+                for src in self.policy_sources.values():
+                    src.reset()  # their chunks answer observations of the old scene
+            self._last_frame_ns.clear()
         self.counters.add("scene.resets")
         b = st.block
         log.info("scene reset by %s: seed %d, block at (%.3f, %.3f) m, yaw %.2f rad, half edge %.3f m", client_id,
@@ -536,6 +569,8 @@ class TeleServer:
         if self._resetting:
             return
         state = await asyncio.to_thread(self.driver.read_state)
+        if self._resetting or state.timestamp_ns < self._scene_epoch_ns:  # read from the scene being replaced
+            return
         self.rates["state"].tick()
         state_msg = RobotStateMsg(
             q=state.q, dq=state.dq, motor_values=state.motor_values, fingertip_forces=state.fingertip_forces,
@@ -665,11 +700,12 @@ class TeleServer:
                 s.liveliness().declare_subscriber(k.liveliness_any, self._on_liveliness, history=True),
                 s.declare_queryable(k.control, self._on_control),
                 s.declare_queryable(k.recorder, self._on_record),
-                s.declare_queryable(k.scene, self._on_scene),
             ]
             q0 = (await asyncio.to_thread(self.driver.read_state)).q
             self.twin = TwinIK(self.config.twin, q0=q0)
             self._cmd = self.twin.q
+            decls += [s.declare_queryable(k.scene_reset, lambda q: self._on_scene(q, resets=True)),
+                      s.declare_queryable(k.scene_status, lambda q: self._on_scene(q, resets=False))]
             tasks = [asyncio.create_task(c, name=n) for n, c in (
                 ("tick", self._tick_loop()), ("state", self._state_loop()), ("status", self._status_loop()))]
             self.started.set()

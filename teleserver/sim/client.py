@@ -12,9 +12,11 @@ from teleserver.transport.query import first_reply
 
 def request_scene(session: zenoh.Session, keys: Keys, client_id: str, action: str, seed: int | None = None,
                   timeout_s: float = 10.0) -> SceneReply | None:
-    """The server's reply, or None when no server answered within `timeout_s` (a reset takes ~0.1-1 s)."""
+    """The server's reply, or None when no server answered within `timeout_s` (a reset takes ~0.1-1 s). Resets go
+    to the reset key (operators only, in a deployment), status requests to the status key (anyone)."""
     req = SceneRequest(client_id=client_id, action=action, seed=seed)
-    return first_reply(session, keys.scene, req, SceneReply, timeout_s)
+    key = keys.scene_reset if action == "reset" else keys.scene_status
+    return first_reply(session, key, req, SceneReply, timeout_s)
 
 
 def describe(reply: SceneReply) -> str:

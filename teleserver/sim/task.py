@@ -18,7 +18,7 @@ rest (speed under `rest_speed_mps`), touched by no part of the robot, and it mus
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -172,7 +172,7 @@ class TaskMonitor:
         else:
             reason = "block in the basket, released, at rest"
         ok = reason.startswith("block in the basket")
-        return TaskResult(ok, reason, ev, tuple(float(x) for x in p), speed, touching, self.step)
+        return TaskResult(ok, reason, replace(ev), tuple(float(x) for x in p), speed, touching, self.step)
 
 
 def block_yaw_mod_quarter(yaw: float) -> float:
