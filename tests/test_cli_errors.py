@@ -6,6 +6,8 @@ import socket
 import subprocess
 import sys
 
+import pytest
+
 
 def test_unreachable_router_is_one_clear_line():
     with socket.socket() as s:  # a loopback port nobody listens on
@@ -19,22 +21,19 @@ def test_unreachable_router_is_one_clear_line():
     assert "Traceback" not in p.stderr
 
 
-def test_out_of_range_server_options_are_one_clear_line():
-    for args, text in ((["--scale", "100"], "scale must be in (0, 10]"),
-                       (["--policy-blend", "20"], "blend_s must be in [0.0, 10.0]")):
-        p = subprocess.run([sys.executable, "-m", "teleserver", "serve", "--no-viewer", "--duration", "1", *args],
-                           capture_output=True, text=True, timeout=60)
-        assert p.returncode == 2, p.stderr
-        assert text in p.stderr and "Traceback" not in p.stderr
-
-
-def test_bad_camera_options_are_one_clear_line():
-    for args, text in ((["--camera-size", "10x3"], "at least 16x16"), (["--camera-size", "big"], "HEIGHTxWIDTH"),
-                       (["--cameras", "front,top"], "unknown cameras ['top']")):
-        p = subprocess.run([sys.executable, "-m", "teleserver", "serve", "--no-viewer", "--duration", "1", *args],
-                           capture_output=True, text=True, timeout=60)
-        assert p.returncode == 2, p.stderr
-        assert text in p.stderr and "Traceback" not in p.stderr
+@pytest.mark.parametrize("args, text", [
+    (["--scale", "100"], "scale must be in (0, 10]"),
+    (["--policy-blend", "20"], "blend_s must be in [0.0, 10.0]"),
+    (["--policy-ensemble", "much"], "a weight M >= 0 or off"),
+    (["--camera-size", "10x3"], "at least 16x16"),
+    (["--camera-size", "big"], "HEIGHTxWIDTH"),
+    (["--cameras", "front,top"], "unknown cameras ['top']"),
+])
+def test_bad_server_options_are_one_clear_line(args, text):
+    p = subprocess.run([sys.executable, "-m", "teleserver", "serve", "--no-viewer", "--duration", "1", *args],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert text in p.stderr and "Traceback" not in p.stderr
 
 
 def test_policy_serve_needs_a_checkpoint_or_scripted():
