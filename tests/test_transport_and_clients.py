@@ -124,7 +124,7 @@ def test_a_udp_fed_client_drives_the_robot():
         udp_port = free_port()
         proc = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--source", "udp", "--udp-bind",
                                  f"127.0.0.1:{udp_port}", "--port", str(port), "--quiet", "--client-id", "unity"],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=ctrl_c_works)
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         stop = threading.Event()
         pos = [0.0, 1.1, -0.35]
@@ -152,15 +152,23 @@ def test_a_udp_fed_client_drives_the_robot():
         wait_for(lambda: server.arbiter.state[1] is None, timeout_s=3, what="disengaged on exit")
 
 
+def ctrl_c_works() -> None:
+    """In the child, before exec: SIGINT back to its default, as in a terminal. A test run started in the
+    background (`nohup ... &`) passes SIGINT on ignored, and a process that ignores it never sees the Ctrl-C
+    that these tests send."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_serve_and_teleclient_stop_cleanly_on_ctrl_c():
     port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "teleserver", "serve", "--no-cameras", "--port", str(port),
-                               "--print-every", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                               "--print-every", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              preexec_fn=ctrl_c_works)
     try:
         line = server.stdout.readline()
         assert "serving robot" in line, line
         client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--port", str(port)],
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=ctrl_c_works)
         assert "engage -> ok" in client.stdout.readline()
         time.sleep(1.0)
         client.send_signal(signal.SIGINT)
