@@ -196,9 +196,15 @@ def test_hold_on_silence_and_on_kill_then_reengage_without_a_jump():
             wait_for(lambda: server.arbiter.state[0] == "hold", timeout_s=2, what="hold on silence")
             assert time.monotonic() - t_freeze < 1.0
             assert "silent" in server.arbiter.state[2]
-            held = rec.last_setpoint().q.copy()
+            # Hold keeps the last set-point. (Read a moment after the switch: the set-point the test saw last when
+            # the arbiter flipped may be a tick or two older than the one the hold froze, and the twin's IK was
+            # still moving it by ~1e-16 rad per tick.)
+            time.sleep(0.1)
+            t_held = time.monotonic()
             time.sleep(0.5)
-            np.testing.assert_array_equal(rec.last_setpoint().q, held)  # hold keeps the last set-point
+            during = np.array([m.q for m in rec.setpoints_since(t_held)])
+            assert len(during) > 20 and server.arbiter.state[0] == "hold"
+            np.testing.assert_array_equal(during, np.broadcast_to(during[0], during.shape))
             # A second client takes over the silent holder's control; op-a wakes up (and is refused), then is
             # killed outright.
             with client(port, src := MovableSource(), client_id="op-b") as c:
