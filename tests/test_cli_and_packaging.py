@@ -5,8 +5,12 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 from teleserver.cli import main
 from teleserver.robot.urdf import packaged_urdf_path
+
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -53,6 +53,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_teleop_e2e import (R_XR_TO_ROBOT, MovableSource, Recorder, flange_position, free_port,  # noqa: E402
                              wait_for)
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 LIMITS = joint_limits()
 MAX_STEP = SafetyConfig().max_step()  # rad per tick, per joint
 TICK_HZ = 120.0

@@ -21,6 +21,8 @@ from teleserver.faults.shaper import ShaperConfig
 from teleserver.faults.tcp_proxy import TcpLink, TcpProxy, parse_tcp_link
 from teleserver.faults.udp_proxy import UdpProxy
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 
 def udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

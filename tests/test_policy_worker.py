@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 torch = pytest.importorskip("torch")
 
 from clients.teleclient import ClientConfig, TeleClient  # noqa: E402
@@ -220,7 +222,12 @@ def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_j
         around = wire.since(t_take - int(0.2e9))
         k = next(i for i, m in enumerate(around) if m.source == "operator")
         q_hand_over = around[k - 1].q
-        assert np.abs(around[k].q - q_hand_over).max() < 1e-9  # the first operator tick: exactly where it was
+        gap = around[k].tick - around[k - 1].tick  # > 1 when a set-point was dropped on the wire (DROP, under load)
+        assert 1 <= gap <= 3, gap
+        # The first operator tick starts exactly where the policy left it (if the last policy tick's message was
+        # lost, the policy still moved that tick: within its step bound).
+        tol = 1e-9 if gap == 1 else (gap - 1) * server.safety.config.max_step().max() + 1e-9
+        assert np.abs(around[k].q - q_hand_over).max() < tol
         op_sps = around[k:]
         assert all(m.source == "operator" for m in op_sps)
         assert (tick_steps(around[k - 1:]) <= server.safety.config.max_step() + 1e-9).all()

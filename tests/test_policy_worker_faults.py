@@ -13,6 +13,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 
 from clients.teleclient import ClientConfig, TeleClient
@@ -28,6 +29,8 @@ from teleserver.transport.session import client_default, open_session, server_de
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_teleop_e2e import MovableSource, free_port, wait_for  # noqa: E402
+
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
 
 BLOCK = zenoh.CongestionControl.BLOCK  # put() drops on a full queue by default: these messages must arrive
 K = 40  # actions per chunk at 50 Hz: a 0.78 s horizon

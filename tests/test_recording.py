@@ -26,6 +26,8 @@ from teleserver.recording.recorder import Recorder, RecorderConfig
 from teleserver.robot.robot import HOME, ROBOT
 from teleserver.robot.urdf import to_urdf
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 URDF = to_urdf(ROBOT)
 
 

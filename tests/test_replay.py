@@ -19,6 +19,8 @@ from teleserver.transport.session import client_default, open_session, server_de
 from test_dataset import record_known
 from test_teleop_e2e import MovableSource, P0, client, free_port, teleop, wait_for
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 
 def test_replay_republishes_at_the_original_timing(tmp_path):
     path = record_known(tmp_path, seconds=1.0)

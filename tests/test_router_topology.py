@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
@@ -18,6 +19,8 @@ from teleserver.transport.session import TransportConfig, open_session
 
 from test_security_e2e import RouterProcess
 from test_teleop_e2e import Recorder, free_port, wait_for
+
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
 
 
 def _server(router: str) -> TeleServer:

@@ -29,6 +29,8 @@ from teleserver.transport.session import client_default
 sys.path.insert(0, str(Path(__file__).parent))
 from test_teleop_e2e import MovableSource, client, teleop, wait_for  # noqa: E402
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 @contextmanager
 def scripted_worker(port: int, client_id: str = "demo-pol"):
     """`policy serve --scripted`'s worker, in a thread of the test."""

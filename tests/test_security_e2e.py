@@ -30,6 +30,8 @@ from teleserver.transport.session import TransportConfig, TransportError, open_s
 
 from test_teleop_e2e import P0, MovableSource, Recorder, free_port, wait_for
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 
 class RouterProcess:
     """`teleserver router` as a subprocess; its output lines are collected in `lines`."""

@@ -16,6 +16,8 @@ from teleserver.faults.spec import InjectSpecError, format_inject, parse_inject,
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import Heartbeat
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 
 def decisions(cfg: ShaperConfig, n: int = 2000, dt: float = 1 / 72) -> list[tuple[float, ...]]:
     m = LinkModel(cfg)

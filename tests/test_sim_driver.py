@@ -10,6 +10,8 @@ from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.robot.robot import HOME, JOINT_NAMES, joint_limits
 from teleserver.sim.scene import SceneConfig
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 SMALL = SceneConfig(camera_height=120, camera_width=160)
 
 

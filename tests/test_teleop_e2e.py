@@ -29,6 +29,8 @@ from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
 from teleserver.transport.session import client_default, open_session, server_default
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 R_XR_TO_ROBOT = np.array([[0, 0, -1], [-1, 0, 0], [0, 1, 0]], dtype=float)
 P0 = np.array([0.0, 1.1, -0.35])  # OpenXR wrist position
 

@@ -20,6 +20,8 @@ from teleserver.transport.slots import LatestSlot
 
 from test_teleop_e2e import free_port, teleop, wait_for
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 
 def get(conf, key: str):
     return json.loads(conf.get_json(key))

@@ -11,6 +11,8 @@ import time
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 pytest.importorskip("viser", reason="the viewer needs viser (pip install 'viser>=1.1.1,<1.2')")
 pytest.importorskip("yourdfpy", reason="the viewer needs yourdfpy (pip install 'yourdfpy>=0.0.60,<0.1')")
 

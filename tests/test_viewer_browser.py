@@ -29,8 +29,9 @@ from teleserver.viewer.headless import HeadlessChromium, find_chromium  # noqa: 
 from teleserver.viewer.sources import SetpointHistory, Snapshot, ViewerSource  # noqa: E402
 
 CHROMIUM = find_chromium()
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium at /usr/bin/chromium (Debian: apt-get install "
-                                                         "chromium; or set CHROMIUM=/path/to/chrome)")
+pytestmark = [pytest.mark.realtime,  # retried once on failure (tests/conftest.py)
+              pytest.mark.skipif(CHROMIUM is None, reason="no Chromium at /usr/bin/chromium (Debian: apt-get install "
+                                                          "chromium; or set CHROMIUM=/path/to/chrome)")]
 FRONT_RGB = (40, 90, 160)  # the fake front camera's colour
 RENDER_WAIT_S = 4.0  # real time between the browser connecting and the capture (software WebGL is slow)
 

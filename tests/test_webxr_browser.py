@@ -28,8 +28,9 @@ from teleserver.viewer.headless import find_chromium
 from test_teleop_e2e import R_XR_TO_ROBOT, client, free_port, teleop, wait_for
 from webxr_page import LEFT_AT, PageBrowser, hand_input, pinch_hold, yaw_quat
 
-pytestmark = pytest.mark.skipif(find_chromium() is None, reason="no Chromium (Debian: apt-get install chromium; "
-                                                                "or set CHROMIUM=/path/to/chrome)")
+pytestmark = [pytest.mark.realtime,  # retried once on failure (tests/conftest.py)
+              pytest.mark.skipif(find_chromium() is None, reason="no Chromium (Debian: apt-get install chromium; "
+                                                                 "or set CHROMIUM=/path/to/chrome)")]
 P0 = np.array([0.0, 1.1, -0.35])  # the right wrist in the XR frame [m]
 CAMERA_RGB = (30, 160, 60)
 

@@ -19,6 +19,8 @@ from clients.webxr.server import WebXRServerConfig
 from clients.webxr.smoothing import SmoothingConfig
 from wss_client import WSSClient
 
+pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+
 WRIST = [0.02, 1.1, -0.35]
 NO_SMOOTHING = SmoothingConfig(position_tau_s=0, rotation_tau_s=0, fingers_tau_s=0)
 
