@@ -42,9 +42,14 @@ class RouterProcess:
         self.lines: list[str] = []
         self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
         self._reader.start()
-        wait_for(lambda: any("listening on" in ln for ln in self.lines) or self.proc.poll() is not None, 30,
-                 "the router to start")
-        assert self.proc.poll() is None, "".join(self.lines)
+        try:
+            wait_for(lambda: any("listening on" in ln for ln in self.lines) or self.proc.poll() is not None, 30,
+                     "the router to start")
+            assert self.proc.poll() is None, "".join(self.lines)
+        except BaseException:  # never leave a router behind (it would outlive the test run)
+            self.proc.kill()
+            self.proc.wait(10)
+            raise
 
     def saw(self, *words: str) -> bool:
         return any(all(w in ln for w in words) for ln in list(self.lines))
