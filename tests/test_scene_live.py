@@ -88,12 +88,14 @@ def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump(
         assert server.counters.snapshot()["scene.resets"] == 1
 
 
-def test_scene_requests_refused_clearly():
+def test_scene_requests_refused_clearly(tmp_path):
     class NoScene(SimDriver):  # a driver without a scene (the real robot's)
         reset_scene = None  # type: ignore[assignment]
         name = "xarm7+inspire"
 
-    with teleop() as (server, session, rec, port):
+    from teleserver.recording.recorder import RecorderConfig
+
+    with teleop(recorder=RecorderConfig(directory=tmp_path)) as (server, session, rec, port):
         from teleserver.protocol.messages import SceneRequest
         from teleserver.transport.query import first_reply
 
