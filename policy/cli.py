@@ -62,6 +62,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
 def cmd_serve(a: argparse.Namespace) -> int:
     import signal
+
+    from teleserver.stop_signals import stop_on
     import threading
 
     from policy.worker import PolicyWorker, WorkerConfig
@@ -76,7 +78,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
                        print_hz=0.0 if a.quiet else a.print_hz, answers_path=a.answers_out, scripted=a.scripted)
     worker = PolicyWorker(cfg)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on(stop, signal.SIGTERM)
     try:
         worker.run(stop, a.duration)
     except KeyboardInterrupt:

@@ -243,6 +243,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
         return replay_viewer_main(args)
     import signal
+
+    from teleserver.stop_signals import stop_on
     import threading
 
     from teleserver.protocol.keys import Keys
@@ -252,7 +254,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     config = ReplayConfig(speed=args.speed, loop=args.loop, start_s=args.start, end_s=args.end,
                           cameras=not args.no_cameras)
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on(stop, signal.SIGINT)
     print(f"replay: {args.file} on tele/{args.robot}/ at {args.speed}x{' (loop)' if args.loop else ''}; Ctrl-C stops",
           flush=True)
     with open_session(transport_from_args(args, "server")) as session:

@@ -255,12 +255,14 @@ def run_proxy_cli(proxy: Any, handlers: dict[str, Callable[[list[str]], Any]], c
     """Run a started proxy until Ctrl-C / SIGTERM / `quit` / `duration_s`; print its counters now and then."""
     import json
     import signal
+
+    from teleserver.stop_signals import stop_on
     import sys
 
     from teleserver.faults import command_loop
 
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on(stop, signal.SIGTERM)
     print(f"ready {proxy.port}", flush=True)
     if commands:
         threading.Thread(target=command_loop, args=(handlers, sys.stdin, sys.stdout, stop), daemon=True).start()

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TextIO
 
 from teleserver.security.denials import DenialLog
+from teleserver.stop_signals import stop_on
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
@@ -165,8 +166,7 @@ def main(config_file: Path | None, listen: list[str] | None, report_denials: boo
         print(f"teleserver router: {e}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on(stop, signal.SIGINT, signal.SIGTERM)
     try:
         run(cfg, stop, duration_s)
     except Exception as e:  # a bad config or a port in use: one clear line

@@ -22,6 +22,7 @@ from typing import Literal
 from teleserver.transport.session import TransportConfig
 from teleserver.viewer.config import DEFAULT_HTTP_PORT, ViewerConfig
 from teleserver.viewer.sources import ViewerSource
+from teleserver.stop_signals import stop_on
 
 
 def add_viewer_args(parser: argparse.ArgumentParser, mode: Literal["view", "serve", "replay"] = "view") -> None:
@@ -107,8 +108,7 @@ def run(config: ViewerConfig, source: ViewerSource, stop: threading.Event, durat
 
 def _stop_on_signals() -> threading.Event:
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on(stop, signal.SIGINT, signal.SIGTERM)
     return stop
 
 
