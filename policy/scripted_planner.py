@@ -36,7 +36,6 @@ JUMP_RAD = 0.25  # a joint moving this much between two 30 Hz states (7.5 rad/s)
 
 
 class ScriptedPlanner:
-    name = "scripted"
     cameras: tuple[str, ...] = ()
 
     def __init__(self, config: ScriptedConfig = ScriptedConfig(), task: TaskConfig = TaskConfig(),

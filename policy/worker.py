@@ -100,7 +100,6 @@ def decode_jpeg(data: bytes) -> np.ndarray:
 class Planner(Protocol):
     """What answers an observation with a chunk: a trained checkpoint, or the scripted demonstrator."""
 
-    name: str
     description: str  # for the log
     cameras: tuple[str, ...]  # the camera frames an answer needs
     chunk: int  # actions per chunk
@@ -119,7 +118,7 @@ class CheckpointPlanner:
 
         self.runner = PolicyRunner(checkpoint, InferenceConfig(device=device, threads=threads))
         r = self.runner
-        self.name, self.cameras, self.chunk, self.dt_s = r.name, r.cameras, r.chunk, 1.0 / r.cfg.rate_hz
+        self.cameras, self.chunk, self.dt_s = r.cameras, r.chunk, 1.0 / r.cfg.rate_hz
         self.description = f"{r.checkpoint} ({r.name}, chunk {r.chunk} at {r.cfg.rate_hz:.0f} Hz)"
 
     def attach(self, session: zenoh.Session, keys: Keys) -> None:
@@ -144,7 +143,6 @@ class PolicyWorker:
             self.planner = CheckpointPlanner(config.checkpoint, config.device, config.threads)
         if self.planner.chunk > MAX_ACTION_CHUNK:
             raise ValueError(f"the policy's chunk ({self.planner.chunk}) exceeds the protocol's {MAX_ACTION_CHUNK}")
-        self.dt_s = self.planner.dt_s
         self._session = session
         self._owns_session = session is None
         self._state: LatestSlot[RobotStateMsg] = LatestSlot()
@@ -216,7 +214,7 @@ class PolicyWorker:
             self.counters.add("waiting.no_episode")
             return
         try:
-            msg = PolicyAction(actions=chunk, dt_s=self.dt_s, obs_t_ns=state.state_t_ns,
+            msg = PolicyAction(actions=chunk, dt_s=self.planner.dt_s, obs_t_ns=state.state_t_ns,
                                client_id=self.config.client_id, seq=self._seq.next())
         except ProtocolError as e:  # e.g. a non-finite output: never send it (the server holds on the horizon)
             self.counters.add("errors.invalid_output")

@@ -9,6 +9,7 @@ driver's own threads. Drivers say in their docstring which methods are thread-sa
 
 from __future__ import annotations
 
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,6 +17,14 @@ from typing import Any
 import numpy as np
 
 from teleserver.robot.robot import FINGERS, HAND_JOINT_NAMES, JOINT_NAMES
+
+
+def join_threads(stop: threading.Event, threads: list[threading.Thread], timeout_s: float) -> list[str]:
+    """Set `stop`, join each of `threads` for up to `timeout_s`; the names of those still alive."""
+    stop.set()
+    for t in threads:
+        t.join(timeout=timeout_s)
+    return [t.name for t in threads if t.is_alive()]
 
 
 class DriverError(RuntimeError):

@@ -25,7 +25,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from teleserver.drivers.base import AppliedTarget, CameraFrame, DriverError, RobotDriver, RobotState
+from teleserver.drivers.base import AppliedTarget, CameraFrame, DriverError, RobotDriver, RobotState, join_threads
 from teleserver.drivers.target import OutOfRange, validate_target
 from teleserver.haptics.calibration import ForceProfile, load_profile
 from teleserver.robot import inspire_hand
@@ -161,12 +161,7 @@ class SimDriver(RobotDriver):
 
     def _stop_threads(self) -> list[str]:
         """Stop and join the realtime threads; the names of those that did not stop. Holds _lifecycle."""
-        self._stop.set()
-        stuck = []
-        for t in self._threads:
-            t.join(timeout=5.0)
-            if t.is_alive():
-                stuck.append(t.name)
+        stuck = join_threads(self._stop, self._threads, 5.0)
         self._threads = []
         return stuck
 

@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from teleserver.drivers.base import DriverError, TargetError
+from teleserver.drivers.base import DriverError, TargetError, join_threads
 from teleserver.robot import xarm7
 from teleserver.robot.kinematics import xarm7_dh_flange
 
@@ -219,12 +219,7 @@ class XArmArm:
 
     def disconnect(self) -> None:
         with self._lifecycle:
-            self._stop.set()
-            stuck = []
-            for t in self._threads:
-                t.join(timeout=2.0)
-                if t.is_alive():
-                    stuck.append(t.name)
+            stuck = join_threads(self._stop, self._threads, 2.0)
             self._threads = []
             self._close_api()
             if stuck:
