@@ -12,7 +12,7 @@ from teleserver.robot.robot import (ARM_JOINT_NAMES, FINGERTIP_SITES, HOME, JOIN
                                     full_joint_positions, joint_limits)
 from teleserver.robot.spec import Joint, Link, RobotDescription
 from teleserver.robot.transforms import matrix_to_rpy
-from teleserver.robot.urdf import packaged_urdf_path, to_urdf
+from teleserver.robot.urdf import format_number, packaged_urdf_path, to_urdf
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +78,75 @@ def test_urdf_matches_dh_and_description_at_random_configurations(placo_robot, r
 
 def test_packaged_urdf_is_the_generated_one():
     assert packaged_urdf_path().read_text() == to_urdf(ROBOT), "regenerate with `teleserver urdf -o <packaged path>`"
+
+
+def test_number_text_does_not_depend_on_the_last_bits():
+    # What differs between CPUs (BLAS kernels, FMA): noise around an exact zero, last-ulp differences, the sign of 0.
+    same = [
+        (-2.76e-19, -3.22e-19, 2.38e-19, 1.66e-22, -0.0, 0.0, 0),
+        (0.1 + 0.2, 0.3, np.nextafter(0.3, 1.0), np.nextafter(0.3, 0.0)),
+        (1.0, 1.0 + 2.2e-16, 1.0 - 1.1e-16, np.float64(1.0), np.float32(1.0)),
+        (0.020354033, 0.020354033 * (1 + 4e-16), 0.020354033 * (1 - 4e-16)),
+        (3.93018519e-06, 3.93018519e-06 + 3e-21),
+        (np.pi / 2, np.nextafter(np.pi / 2, 0.0)),
+        # An exact tie at the 9th digit (the description's short decimals make these): must not round both ways.
+        (0.002436240625, np.nextafter(0.002436240625, 1.0), np.nextafter(0.002436240625, 0.0), 0.0024362406250000004),
+        (1.0000000005, np.nextafter(1.0000000005, 2.0), np.nextafter(1.0000000005, 0.0)),
+    ]
+    for group in same:
+        texts = {format_number(v) for v in group}
+        assert len(texts) == 1, (group, texts)
+    assert format_number(-0.0) == format_number(-1e-19) == format_number(0.0) == "0"
+    assert format_number(0.1 + 0.2) == "0.3" and format_number(np.pi / 2) == "1.57079633"
+    assert format_number(0.002436240625) == "0.00243624062" and format_number(1.0000000005) == "1"  # half to even
+    assert format_number(-1.67700179e-09) == "-1.677e-09"  # absolute resolution 1e-12
+    assert format_number(1e-12) == "1e-12" and format_number(3.61e-07) == "3.61e-07"
+    assert format_number(1234567891234.5) == "1.23456789e+12" and format_number(-50) == "-50"
+    with pytest.raises(ValueError, match="non-finite"):
+        format_number(float("nan"))
+
+
+def test_every_number_in_the_packaged_urdf_is_already_rounded():
+    # Each number is a fixed point of the formatter (reading the file back and writing it gives the same text).
+    root = ET.parse(packaged_urdf_path()).getroot()
+    numeric = {"xyz", "rpy", "value", "ixx", "ixy", "ixz", "iyy", "iyz", "izz", "size", "radius", "length", "rgba",
+               "lower", "upper", "effort", "velocity", "damping", "friction", "multiplier", "offset"}
+    checked = 0
+    for el in root.iter():
+        for key, text in el.attrib.items():
+            if key in numeric:
+                for t in text.split():
+                    assert format_number(float(t)) == t and t != "-0", (el.tag, key, text)
+                    checked += 1
+    assert checked > 1000
+
+
+def test_urdf_and_mjcf_text_survive_last_bit_noise_in_the_description(monkeypatch):
+    """The same description computed on another CPU (inertias, COMs off in their last bits, +-1e-19 where the
+    exact value is 0) gives the same URDF and MJCF text."""
+    from teleserver.robot.mjcf import PositionGains, add_robot
+    from teleserver.robot.spec import Inertial
+
+    def mjcf_text() -> str:
+        root = ET.Element("mujoco")
+        add_robot(root, ROBOT, {n: PositionGains(100.0, 10.0) for n in ARM_JOINT_NAMES})
+        return ET.tostring(root, encoding="unicode")
+
+    urdf, mjcf = to_urdf(ROBOT), mjcf_text()
+    exact = Link.inertial
+    noise = np.random.default_rng(7)
+
+    def noisy(self):
+        i = exact(self)
+        if i is None:
+            return None
+        scale = np.abs(i.inertia).max()
+        d = noise.uniform(-4e-16, 4e-16, (3, 3)) * scale
+        return Inertial(i.mass, np.asarray(i.com) * (1 + noise.uniform(-4e-16, 4e-16, 3)), i.inertia + (d + d.T) / 2)
+
+    monkeypatch.setattr(Link, "inertial", noisy)
+    assert to_urdf(ROBOT) == urdf
+    assert mjcf_text() == mjcf
 
 
 def test_urdf_names_limits_and_couplings():

@@ -10,9 +10,9 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
-
 from teleserver.robot.spec import Box, Capsule, Cylinder, Link, RobotDescription, Shape, Sphere
 from teleserver.robot.transforms import matrix_to_quat, rpy_to_matrix
+from teleserver.robot.urdf import format_number as _f  # same CPU-independent rounding as the URDF
 
 # Contact bits: robot geoms are type 2 / affinity 1, scene geoms type 1 / affinity 3, so robot-robot pairs
 # never collide (no self-collision in sim; the twin handles it) while robot-scene and scene-scene pairs do.
@@ -26,10 +26,6 @@ class PositionGains:
 
     kp: float  # N m / rad
     kv: float  # N m s / rad
-
-
-def _f(v: float) -> str:
-    return f"{float(v):.9g}"
 
 
 def _vec(v) -> str:

@@ -27,7 +27,7 @@
     <inertial>
       <origin xyz="0 0 -0.0275" rpy="0 0 0" />
       <mass value="2.382" />
-      <inertia ixx="0.0056919875" ixy="0" ixz="0" iyy="0.0052354375" iyz="-1.67700179e-09" izz="0.00343405" />
+      <inertia ixx="0.0056919875" ixy="0" ixz="0" iyy="0.0052354375" iyz="-1.677e-09" izz="0.00343405" />
     </inertial>
     <visual>
       <origin xyz="0 0 -0.055" rpy="0 0 0" />
@@ -64,10 +64,10 @@
     <inertial>
       <origin xyz="0 -0.1465 0" rpy="0 0 0" />
       <mass value="1.869" />
-      <inertia ixx="0.020354033" ixy="0" ixz="0" iyy="0.0018923625" iyz="1.13045128e-18" izz="0.020354033" />
+      <inertia ixx="0.020354033" ixy="0" ixz="0" iyy="0.0018923625" iyz="0" izz="0.020354033" />
     </inertial>
     <visual>
-      <origin xyz="0 -0.1465 0" rpy="1.57079633 -0 0" />
+      <origin xyz="0 -0.1465 0" rpy="1.57079633 0 0" />
       <geometry>
         <cylinder radius="0.045" length="0.293" />
       </geometry>
@@ -94,7 +94,7 @@
       </material>
     </visual>
     <collision>
-      <origin xyz="0 -0.1465 0" rpy="1.57079633 -0 0" />
+      <origin xyz="0 -0.1465 0" rpy="1.57079633 0 0" />
       <geometry>
         <cylinder radius="0.045" length="0.293" />
       </geometry>
@@ -183,7 +183,7 @@
     <inertial>
       <origin xyz="0.030227533 -0.133586194 0" rpy="0 0 0" />
       <mass value="1.727" />
-      <inertia ixx="0.0275255217" ixy="0.00584440628" ixz="2.38670368e-19" iyy="0.00301947345" iyz="1.03731872e-18" izz="0.0287237435" />
+      <inertia ixx="0.0275255217" ixy="0.00584440628" ixz="0" iyy="0.00301947345" iyz="0" izz="0.0287237435" />
     </inertial>
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0" />
@@ -272,7 +272,7 @@
     <inertial>
       <origin xyz="0.038 0.0485 0" rpy="0 0 0" />
       <mass value="1.325" />
-      <inertia ixx="0.0028644067" ixy="-0.00141376195" ixz="-3.22150473e-19" iyy="0.00216768977" iyz="-3.94864125e-19" izz="0.00397209647" />
+      <inertia ixx="0.0028644067" ixy="-0.00141376195" ixz="0" iyy="0.00216768977" iyz="0" izz="0.00397209647" />
     </inertial>
     <visual>
       <origin xyz="0.038 0.0485 0" rpy="-1.57079633 0.664601873 -0.664601873" />
@@ -384,7 +384,7 @@
     <inertial>
       <origin xyz="-0.015 0 0" rpy="0 0 0" />
       <mass value="0.02" />
-      <inertia ixx="1.21e-06" ixy="0" ixz="1.66563304e-22" iyy="3.93018519e-06" iyz="0" izz="3.93018519e-06" />
+      <inertia ixx="1.21e-06" ixy="0" ixz="0" iyy="3.930185e-06" iyz="0" izz="3.930185e-06" />
     </inertial>
     <visual>
       <origin xyz="-0.015 0 0" rpy="0 -1.57079633 0" />
@@ -436,7 +436,7 @@
     <inertial>
       <origin xyz="-0.0175 0 0" rpy="0 0 0" />
       <mass value="0.015" />
-      <inertia ixx="6.76875e-07" ixy="0" ixz="1.5318503e-22" iyy="3.17857639e-06" iyz="0" izz="3.17857639e-06" />
+      <inertia ixx="6.76875e-07" ixy="0" ixz="0" iyy="3.178576e-06" iyz="0" izz="3.178576e-06" />
     </inertial>
     <visual>
       <origin xyz="-0.0175 0 0" rpy="0 -1.57079633 0" />
@@ -488,7 +488,7 @@
     <inertial>
       <origin xyz="-0.0125 0 0" rpy="0 0 0" />
       <mass value="0.01" />
-      <inertia ixx="4.5125e-07" ixy="0" ixz="5.8580356e-23" iyy="1.40793981e-06" iyz="0" izz="1.40793981e-06" />
+      <inertia ixx="4.5125e-07" ixy="0" ixz="0" iyy="1.40794e-06" iyz="0" izz="1.40794e-06" />
     </inertial>
     <visual>
       <origin xyz="-0.0125 0 0" rpy="0 -1.57079633 0" />
@@ -540,7 +540,7 @@
     <inertial>
       <origin xyz="-0.0079 0 0" rpy="0 0 0" />
       <mass value="0.008" />
-      <inertia ixx="3.61e-07" ixy="0" ixz="2.20273591e-23" iyy="7.20734074e-07" iyz="0" izz="7.20734074e-07" />
+      <inertia ixx="3.61e-07" ixy="0" ixz="0" iyy="7.20734e-07" iyz="0" izz="7.20734e-07" />
     </inertial>
     <visual>
       <origin xyz="-0.0079 0 0" rpy="0 -1.57079633 0" />
@@ -592,7 +592,7 @@
     <inertial>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="2.10320444e-06" ixy="0" ixz="0" iyy="2.10320444e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="2.103204e-06" ixy="0" ixz="0" iyy="2.103204e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
@@ -644,7 +644,7 @@
     <inertial>
       <origin xyz="0 0 0.0184" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="2.53356778e-06" ixy="0" ixz="0" iyy="2.53356778e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="2.533568e-06" ixy="0" ixz="0" iyy="2.533568e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.0184" rpy="0 0 0" />
@@ -696,7 +696,7 @@
     <inertial>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="2.10320444e-06" ixy="0" ixz="0" iyy="2.10320444e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="2.103204e-06" ixy="0" ixz="0" iyy="2.103204e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
@@ -748,7 +748,7 @@
     <inertial>
       <origin xyz="0 0 0.0199" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="2.83136778e-06" ixy="0" ixz="0" iyy="2.83136778e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="2.831368e-06" ixy="0" ixz="0" iyy="2.831368e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.0199" rpy="0 0 0" />
@@ -800,7 +800,7 @@
     <inertial>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="2.10320444e-06" ixy="0" ixz="0" iyy="2.10320444e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="2.103204e-06" ixy="0" ixz="0" iyy="2.103204e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
@@ -852,7 +852,7 @@
     <inertial>
       <origin xyz="0 0 0.0184" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="2.53356778e-06" ixy="0" ixz="0" iyy="2.53356778e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="2.533568e-06" ixy="0" ixz="0" iyy="2.533568e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.0184" rpy="0 0 0" />
@@ -904,7 +904,7 @@
     <inertial>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="2.10320444e-06" ixy="0" ixz="0" iyy="2.10320444e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="2.103204e-06" ixy="0" ixz="0" iyy="2.103204e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.01605" rpy="0 0 0" />
@@ -956,7 +956,7 @@
     <inertial>
       <origin xyz="0 0 0.0144" rpy="0 0 0" />
       <mass value="0.012" />
-      <inertia ixx="1.82743444e-06" ixy="0" ixz="0" iyy="1.82743444e-06" iyz="0" izz="4.335e-07" />
+      <inertia ixx="1.827434e-06" ixy="0" ixz="0" iyy="1.827434e-06" iyz="0" izz="4.335e-07" />
     </inertial>
     <visual>
       <origin xyz="0 0 0.0144" rpy="0 0 0" />
