@@ -1,9 +1,14 @@
-"""Modbus RTU framing and the Inspire hand driver, against a simulated hand on a pseudo-terminal."""
+"""Modbus RTU framing and the Inspire hand driver, against a simulated hand on a pseudo-terminal.
+
+No test here bounds a wall-clock time: the client's reply timeout is checked on an injected clock, the hand's I/O
+thread is observed through its cycle and failure counters, and "never blocks" is shown with a port held stuck.
+"""
 
 from __future__ import annotations
 
 import threading
 import time
+from types import SimpleNamespace
 
 from fakes import wait_until as _wait_until
 
@@ -12,24 +17,38 @@ import pytest
 
 from fakes.inspire_device import FakeInspireDevice
 from teleserver.drivers import inspire as ih
+from teleserver.drivers import modbus_rtu
 from teleserver.drivers.base import DriverError, TargetError
 from teleserver.drivers.modbus_rtu import (
     CrcError, ModbusClient, ModbusError, ModbusException, ModbusTimeout, crc16, to_int16, with_crc,
 )
 
 
-def wait_until(pred, timeout=5.0, what="condition"):
+def wait_until(pred, timeout=30.0, what="condition"):
     _wait_until(pred, timeout, what)
 
 
-class ScriptedPort:
-    """An in-memory port: records writes, answers each with the next scripted reply (bytes or None = silence)."""
+class FakeClock:
+    """time.monotonic for the Modbus client: moves only when the test (or a ScriptedPort read) moves it."""
 
-    def __init__(self, *replies):
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+
+class ScriptedPort:
+    """An in-memory port: records writes, answers each with the next scripted reply (bytes or None = silence).
+    With a FakeClock, an empty read advances it by 1 ms (a serial read's own short timeout) instead of sleeping."""
+
+    def __init__(self, *replies, clock: FakeClock | None = None):
         self.replies = list(replies)
         self.written = []
         self.pending = b""
         self.flushes = 0
+        self.clock = clock
+        self.empty_reads = 0
 
     def write(self, data):
         self.written.append(bytes(data))
@@ -39,7 +58,11 @@ class ScriptedPort:
     def read(self, n):
         out, self.pending = self.pending[:n], self.pending[n:]
         if not out:
-            time.sleep(0.001)
+            self.empty_reads += 1
+            if self.clock is not None:
+                self.clock.t += 0.001
+            else:
+                time.sleep(0.001)
         return out
 
     def reset_input_buffer(self):
@@ -79,12 +102,15 @@ def test_request_frames_are_byte_exact():
     (with_crc(bytes.fromhex("020304"+"0001"+"0002")), ModbusError, "other_errors"),  # another slave
     (with_crc(bytes.fromhex("010302"+"0001"+"0002"))[:9], ModbusError, "other_errors"),  # wrong byte count
 ])
-def test_bad_replies_raise_typed_errors_and_count(reply, error, counter):
-    c = ModbusClient(ScriptedPort(reply), timeout_s=0.02)
-    t0 = time.monotonic()
+def test_bad_replies_raise_typed_errors_and_count(reply, error, counter, monkeypatch):
+    clock = FakeClock()  # the client's deadline on an injected clock: 20 ms = 20 empty 1 ms reads, whatever the load
+    monkeypatch.setattr(modbus_rtu, "time", SimpleNamespace(monotonic=clock.monotonic))
+    port = ScriptedPort(reply, clock=clock)
+    c = ModbusClient(port, timeout_s=0.02)
     with pytest.raises(error) as e:
         c.read_holding_registers(1, 1546, 2)
-    assert time.monotonic() - t0 < 0.2
+    assert port.empty_reads <= 21  # gave up at its deadline (a client without one would spin here for ever)
+    assert clock.t - 1000.0 <= 0.021
     assert getattr(c.stats, counter) == 1 and c.stats.ok == 0
     if error is ModbusException:
         assert e.value.code == 2 and e.value.function == 0x03 and "illegal data address" in str(e.value)
@@ -145,9 +171,31 @@ def device():
     d.close()
 
 
-def make_hand(device, **kw):
-    cfg = ih.InspireConfig(port=device.port_path, timeout_s=0.02, poll_hz=200, **kw)
-    return ih.InspireHand(cfg, port_factory=device.open_port)
+LINK_TIMEOUT_S = 0.25  # the reply timeout: far above the fake's sub-millisecond answers, so that a process stalled
+# by a loaded machine rarely times a transaction out; the tests that need failures make them (silent, stall_reply)
+
+
+def make_hand(device, port_factory=None, **kw):
+    kw.setdefault("timeout_s", LINK_TIMEOUT_S)
+    cfg = ih.InspireConfig(port=device.port_path, poll_hz=200, **kw)
+    return ih.InspireHand(cfg, port_factory=port_factory or device.open_port)
+
+
+def failures(c: ih.HandComms) -> int:
+    return c.crc_errors + c.timeouts + c.exceptions + c.other_errors
+
+
+def quiet_window(hand, device, cycles: int = 20) -> int:
+    """Wait for `cycles` I/O cycles in a row without a failed transaction and without an ANGLE_SET write; return
+    the number of ANGLE_SET writes. A driver that rewrote an unchanged target would never give such a window
+    (this times out); a failed transaction (a stalled machine) only makes it wait for the next window."""
+    def window() -> bool:
+        c0, n0 = hand.read().comms, len(device.writes_to(ih.ANGLE_SET))
+        wait_until(lambda: hand.read().comms.cycles >= c0.cycles + cycles, what=f"{cycles} I/O cycles")
+        return failures(hand.read().comms) == failures(c0) and len(device.writes_to(ih.ANGLE_SET)) == n0
+
+    wait_until(window, what="a window of I/O cycles without failures and without an ANGLE_SET write")
+    return len(device.writes_to(ih.ANGLE_SET))
 
 
 @pytest.fixture
@@ -176,8 +224,26 @@ def test_target_lands_in_angle_set_pinky_first(hand, device):
     assert device.block(ih.ANGLE_SET) == [0, 500, 1000, 0, 500, 1000]
     wait_until(lambda: abs(hand.read().q[2] - 1.47) < 1e-9, what="ANGLE_ACT read back")
     np.testing.assert_allclose(hand.read().q, [0.0, 0.3, 1.47, 0.0, 0.735, 1.47], atol=1e-12)
-    time.sleep(0.05)
-    assert len(device.writes_to(ih.ANGLE_SET)) == 1  # an unchanged target is not rewritten
+    # An unchanged target is not rewritten. (It is written again only when a write's answer did not come in
+    # time, which a stalled machine can cause: see the next test. Each extra write needs a failed transaction.)
+    n = quiet_window(hand, device)
+    assert 1 <= n <= 1 + failures(hand.read().comms)
+    assert all(w == [0, 500, 1000, 0, 500, 1000] for w in device.writes_to(ih.ANGLE_SET))
+
+
+def test_a_write_answered_too_late_is_sent_again_then_not_rewritten(hand, device):
+    """The hand applies the write, but its answer comes after the reply timeout (what a machine stalled under load
+    does to the driver's I/O thread): the driver cannot know the write landed and sends it again on the next cycle
+    (harmless: the same absolute target); once a write is answered, the target is not rewritten."""
+    device.stall_reply(ih.ANGLE_SET, 2 * LINK_TIMEOUT_S)
+    hand.set_target(np.full(6, 0.4))
+    want = ih.to_register_order(ih.q_to_values(np.full(6, 0.4)))
+    wait_until(lambda: len(device.writes_to(ih.ANGLE_SET)) >= 2, what="the write sent again")
+    assert device.stalled_replies == 1 and hand.read().comms.timeouts >= 1
+    n = quiet_window(hand, device)
+    assert 2 <= n <= 1 + failures(hand.read().comms)
+    assert all(w == want for w in device.writes_to(ih.ANGLE_SET)) and device.block(ih.ANGLE_SET) == want
+    wait_until(lambda: hand.read().healthy, what="healthy after the late answer")
 
 
 def test_readings_decode_signed_forces_currents_errors_status(hand, device):
@@ -213,9 +279,7 @@ def test_silence_makes_the_hand_unhealthy_then_recovers_and_retries_the_target(h
     r = hand.read()
     assert r.comms.timeouts >= 10 and r.comms.consecutive_failures >= 10
     assert "ModbusTimeout" in r.reason and hand.health().startswith("unhealthy")
-    t0 = time.perf_counter()
-    hand.set_target(np.full(6, 0.2))  # never waits for the dead link
-    assert time.perf_counter() - t0 < 0.03  # a blocked call would take >= the 50 ms transaction timeout
+    hand.set_target(np.full(6, 0.2))  # never waits for the dead link (shown with a stuck port in the next test)
     n_writes = len(device.writes_to(ih.ANGLE_SET))
     device.silent = False
     wait_until(lambda: hand.read().healthy, what="healthy again")
@@ -223,6 +287,46 @@ def test_silence_makes_the_hand_unhealthy_then_recovers_and_retries_the_target(h
                what="the pending target written after recovery")
     assert len(device.writes_to(ih.ANGLE_SET)) > n_writes  # retried: the silent attempts got no answer
     assert hand.is_connected
+
+
+class StuckPort:
+    """The device's port, with reads that block while `free` is clear: the I/O thread stuck inside a transaction
+    for as long as the test wants (a hung USB adapter), independent of any timeout."""
+
+    def __init__(self, port) -> None:
+        self.port = port
+        self.free = threading.Event()
+        self.free.set()
+        self.stuck = threading.Event()  # a read is blocked now
+
+    def read(self, n: int = 1) -> bytes:
+        if not self.free.is_set():
+            self.stuck.set()
+            self.free.wait()
+        return self.port.read(n)
+
+    def __getattr__(self, name: str):
+        return getattr(self.port, name)
+
+
+def test_set_target_and_read_never_wait_for_the_serial_port(device):
+    ports: list[StuckPort] = []
+    h = make_hand(device, port_factory=lambda cfg: ports.append(StuckPort(device.open_port())) or ports[-1])
+    h.connect()
+    port = ports[0]
+    try:
+        port.free.clear()
+        wait_until(port.stuck.is_set, what="the I/O thread stuck in a read")
+        calls = threading.Thread(target=lambda: (h.set_target(np.full(6, 0.3)), h.read(), h.health()), daemon=True)
+        calls.start()
+        calls.join(20.0)  # a generous bound: the port stays stuck until after the check
+        assert not calls.is_alive(), "set_target / read / health waited for the stuck serial port"
+        assert not port.free.is_set()  # (still stuck: they returned while the port was busy)
+    finally:
+        port.free.set()
+    want = ih.to_register_order(ih.q_to_values(np.full(6, 0.3)))
+    wait_until(lambda: device.block(ih.ANGLE_SET) == want, what="the target written once the port is free")
+    h.disconnect()
 
 
 def test_device_exceptions_are_counted(hand, device):
@@ -236,7 +340,8 @@ def test_bad_targets_raise_and_send_nothing(hand, device):
     for bad in (np.zeros(5), np.array([0, 0, np.nan, 0, 0, 0])):
         with pytest.raises(TargetError):
             hand.set_target(bad)
-    time.sleep(0.03)
+    c0 = hand.read().comms.cycles
+    wait_until(lambda: hand.read().comms.cycles >= c0 + 3, what="three I/O cycles")  # each would have written it
     assert device.writes_to(ih.ANGLE_SET) == []
 
 

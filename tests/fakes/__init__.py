@@ -3,8 +3,9 @@
 import time
 
 
-def wait_until(pred, timeout: float = 5.0, what: str = "condition") -> None:
-    """Poll `pred` every 5 ms until it is true, or fail after `timeout` seconds naming `what`."""
+def wait_until(pred, timeout: float = 30.0, what: str = "condition") -> None:
+    """Poll `pred` every 5 ms until it is true, or fail after `timeout` seconds naming `what`. The timeout is a
+    generous bound for a loaded machine, never a latency the test checks: a passing test returns at once."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if pred():

@@ -3,8 +3,10 @@
 The device thread reads the pty master, frames Modbus RTU requests (CRC-checked; a bad CRC or another slave id
 is ignored, like a real slave), implements the register map of shared/reference/hardware.md and answers. Faults
 for tests: `corrupt_replies` (that many replies get a wrong CRC), `silent` (no replies), `exception_code` (answer
-every request with that Modbus exception). ANGLE_ACT follows ANGLE_SET at once (-1 leaves a DoF alone);
-CLEAR_ERROR = 1 zeroes the error bytes. Every request is logged in `requests` as (function, address, values).
+every request with that Modbus exception), `stall_reply(address, seconds)` (the next reply to a request at that
+address comes that much later: a hand busy for a moment, or a machine stalled under load). ANGLE_ACT follows
+ANGLE_SET at once (-1 leaves a DoF alone); CLEAR_ERROR = 1 zeroes the error bytes. Every request is logged in
+`requests` as (function, address, values).
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ class FakeInspireDevice:
         self.corrupt_replies = 0
         self.silent = False
         self.exception_code = 0
+        self._stall: tuple[int, float] | None = None  # (address, seconds): see stall_reply
+        self.stalled_replies = 0  # replies sent late by stall_reply
         self.lock = threading.Lock()
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)  # no line discipline: bytes pass unchanged
@@ -70,6 +74,12 @@ class FakeInspireDevice:
         with self.lock:
             return [v for fc, a, v in self.requests if fc in (0x06, 0x10) and a == address]
 
+    def stall_reply(self, address: int, seconds: float) -> None:
+        """The next reply to a request at `address` is sent `seconds` late (once; the request itself is applied
+        at once, as a real hand applies a write before its answer is on the wire)."""
+        with self.lock:
+            self._stall = (address, seconds)
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
@@ -98,7 +108,19 @@ class FakeInspireDevice:
                     break
                 reply = self._handle(frame)
                 if reply is not None:
+                    stall = self._take_stall(int.from_bytes(frame[2:4], "big"))
+                    if stall:
+                        self._stop.wait(stall)
+                        with self.lock:
+                            self.stalled_replies += 1
                     os.write(self._master, reply)
+
+    def _take_stall(self, address: int) -> float:
+        with self.lock:
+            if self._stall is None or self._stall[0] != address:
+                return 0.0
+            seconds, self._stall = self._stall[1], None
+            return seconds
 
     @staticmethod
     def _frame_length(buf: bytes) -> int | None:
