@@ -10,6 +10,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,25 @@ from teleserver.transport.session import (TransportConfig, add_transport_args, c
 
 log = logging.getLogger(__name__)
 
+# The server counts as silent after this many status periods without a ServerStatus: its control state is then
+# shown as unknown (it may have held, another client may have taken over, it may be gone).
+SILENT_PERIODS = 3
+
+
+def describe_control(status: ServerStatus | None, received_at: float, now: float, period_s: float = 1.0) -> str:
+    """The control part of a status line, from the last ServerStatus, its arrival time and now (seconds, one
+    monotonic clock): the control state with the status's age while the server is heard; once no status came for
+    more than SILENT_PERIODS periods of `period_s`, that the server is silent, the last known state only as such."""
+    if status is None:
+        return "control=? (no status from the server yet)"
+    age = max(0.0, now - received_at)
+    known = f"{status.source}/{status.holder or 'nobody'}"
+    if age <= SILENT_PERIODS * period_s:
+        return f"control={known} (status {age:.1f} s old)"
+    return (f"control=? (last known {known}) server silent for {age:.1f} s: no status in over {SILENT_PERIODS} "
+            f"status periods ({SILENT_PERIODS * period_s:g} s); a server that is down commands nothing, one that no "
+            f"longer hears this client holds the robot (silence timeout)")
+
 
 @dataclass(frozen=True)
 class ClientConfig:
@@ -41,6 +61,8 @@ class ClientConfig:
     # so that another operator or the policy can take over; asked for again with the next hand. 0: never.
     idle_release_s: float = 5.0
     print_hz: float = 1.0  # 0: quiet
+    # The server's status period (ServerConfig.status_rate_hz, 1 Hz by default): silent after SILENT_PERIODS of them.
+    status_period_s: float = 1.0
     glove: GloveProfile = NOVA  # applied here, on the operator's side: brakes, gain, dead-band
     transport: TransportConfig = field(default_factory=client_default)
 
@@ -50,6 +72,8 @@ class ClientConfig:
             raise ValueError(f"rate_hz must be in [1, 500], got {self.rate_hz}")
         if not (math.isfinite(self.idle_release_s) and self.idle_release_s >= 0):
             raise ValueError(f"idle_release_s must be >= 0 s, got {self.idle_release_s}")
+        if not (math.isfinite(self.status_period_s) and 0.1 <= self.status_period_s <= 10):
+            raise ValueError(f"status_period_s must be in [0.1, 10] s, got {self.status_period_s}")
 
 
 @dataclass
@@ -60,7 +84,7 @@ class ClientStats:
     last_duty: np.ndarray = field(default_factory=lambda: np.zeros(5))  # the server's duty law
     last_brake: np.ndarray = field(default_factory=lambda: np.zeros(5))  # what this glove's brakes get
     last_reply: ControlReply | None = None
-    # (time.perf_counter() at arrival, that status): one tuple, so the loop never pairs a status with another's time
+    # (the client's clock at arrival, that status): one tuple, so the loop never pairs a status with another's time
     status_rx: tuple[float, ServerStatus | None] = (0.0, None)
     haptic_latency_ms: float = float("nan")  # robot state sample -> duty received here
 
@@ -70,8 +94,10 @@ class ClientStats:
 
 
 class TeleClient:
-    def __init__(self, config: ClientConfig, source: HandSource, session: zenoh.Session | None = None) -> None:
+    def __init__(self, config: ClientConfig, source: HandSource, session: zenoh.Session | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         self.config = config
+        self.clock = clock  # monotonic seconds: the loop's timing and the status's arrival (tests pass a fake)
         self.source = source
         self.keys = Keys(config.robot)
         self._session = session
@@ -92,7 +118,7 @@ class TeleClient:
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
-            self.stats.status_rx = (time.perf_counter(), ServerStatus.decode(sample.payload.to_bytes()))
+            self.stats.status_rx = (self.clock(), ServerStatus.decode(sample.payload.to_bytes()))
         except ProtocolError:
             self.stats.rejected += 1
 
@@ -106,7 +132,7 @@ class TeleClient:
         return r
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> ClientStats:
-        cfg, k = self.config, self.keys
+        cfg, k, clock = self.config, self.keys, self.clock
         if self._session is None:
             self._session = open_session(cfg.transport)
         s = self._session
@@ -120,13 +146,13 @@ class TeleClient:
             attach(s, k)
         hand_seq, hb_seq = Sequencer(), Sequencer()
         period, hb_period = 1.0 / cfg.rate_hz, 1.0 / cfg.heartbeat_hz
-        t0 = time.perf_counter()
+        t0 = clock()
         next_t = next_hb = next_print = next_engage = t0
-        last_hand: float | None = None  # perf_counter of the source's last hand
-        engaged_at = 0.0  # perf_counter of the last engage reply (a status that arrived before it is out of date)
+        last_hand: float | None = None  # clock() at the source's last hand
+        engaged_at = 0.0  # clock() at the last engage reply (a status that arrived before it is out of date)
         try:
             while not stop.is_set():
-                now = time.perf_counter()
+                now = clock()
                 t = now - t0
                 if duration_s is not None and t >= duration_s:
                     break
@@ -139,7 +165,7 @@ class TeleClient:
                 if cfg.engage and not idle and not self.engaged_control and now >= next_engage:
                     r = self.request("engage")
                     self.engaged_control = bool(r and r.ok)
-                    engaged_at = time.perf_counter()
+                    engaged_at = clock()
                     print(f"teleclient: engage -> {'ok' if self.engaged_control else 'refused'}: "
                           f"{r.reason if r else 'no server answered'}", flush=True)
                     next_engage = now + cfg.retry_s
@@ -169,12 +195,12 @@ class TeleClient:
                     hand_pub.put(msg.encode())
                     self.stats.sent += 1
                 if cfg.print_hz > 0 and now >= next_print:
-                    self._print(t)
+                    self._print(t, now)
                     next_print += 1.0 / cfg.print_hz
                 next_t += period
-                if next_t < time.perf_counter() - period:
-                    next_t = time.perf_counter()
-                stop.wait(max(0.0, next_t - time.perf_counter()))
+                if next_t < clock() - period:
+                    next_t = clock()
+                stop.wait(max(0.0, next_t - clock()))
         finally:
             try:
                 if self.engaged_control:
@@ -193,14 +219,14 @@ class TeleClient:
                 self.source.close()
         return self.stats
 
-    def _print(self, t: float) -> None:
+    def _print(self, t: float, now: float) -> None:
         st = self.stats
         brakes = self.config.glove.fingers_with_brakes
         bars = " ".join(f"{f[:2]}:{('#' * int(round(d * 10))) if b else '(none)':<10}"
                         for f, d, b in zip(FINGERS, st.last_brake, brakes))
-        status = st.last_status
-        src = f"{status.source}/{status.holder}" if status else "no status yet"
-        print(f"t={t:6.1f}s sent={st.sent} control={src} {self.config.glove.name} brakes {bars} "
+        received_at, status = st.status_rx
+        control = describe_control(status, received_at, now, self.config.status_period_s)
+        print(f"t={t:6.1f}s sent={st.sent} {control} {self.config.glove.name} brakes {bars} "
               f"haptic_latency={st.haptic_latency_ms:.1f}ms",
               flush=True)
 
