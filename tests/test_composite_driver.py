@@ -21,7 +21,7 @@ from teleserver.robot.robot import HOME, joint_limits
 from teleserver.sim.scene import SceneConfig
 
 
-def wait_until(pred, timeout=3.0, what="condition"):
+def wait_until(pred, timeout=30.0, what="condition"):  # generous: a loaded machine only makes a pass slower
     _wait_until(pred, timeout, what)
 
 
@@ -33,7 +33,9 @@ def device():
 
 
 def real_hand(device):
-    return ih.InspireHand(ih.InspireConfig(port=device.port_path, timeout_s=0.02, poll_hz=200),
+    # A 0.25 s reply timeout: the fake answers in well under a millisecond; a short one would let a machine stalled
+    # by load time transactions out (the hand then reports failures these tests do not expect).
+    return ih.InspireHand(ih.InspireConfig(port=device.port_path, timeout_s=0.25, poll_hz=200),
                           port_factory=device.open_port)
 
 
@@ -97,7 +99,6 @@ def test_targets_are_validated_before_either_part_sees_them(device):
         for bad in (np.zeros(12), np.full(13, np.nan)):
             with pytest.raises(TargetError):
                 d.send_target(bad)
-        time.sleep(0.05)
         assert holder["api"].servo_commands == [] and device.writes_to(ih.ANGLE_SET) == []
         q = HOME.copy()
         q[1] = 5.0
@@ -106,7 +107,16 @@ def test_targets_are_validated_before_either_part_sees_them(device):
         assert applied.clamped_joints() == ["joint2", "index_proximal_joint"]
         assert applied.q[1] == joint_limits().upper[1]
         wait_until(lambda: device.writes_to(ih.ANGLE_SET), what="the hand command")
+        wait_until(lambda: holder["api"].servo_commands, what="the arm command")
         assert device.block(ih.ANGLE_SET)[3] == 1000  # index clamped to 0 rad = open
+        # Neither part ever saw the bad targets (however late a part's thread ran): every hand write is the clamped
+        # target's, every arm command 7 finite angles within the limits.
+        hand_want = ih.to_register_order(ih.q_to_values(applied.q[7:]))
+        assert all(w == hand_want for w in device.writes_to(ih.ANGLE_SET))
+        lim = joint_limits()
+        for _, cmd in list(holder["api"].servo_commands):
+            assert len(cmd) == 7 and np.all(np.isfinite(cmd))
+            assert np.all(np.array(cmd) >= lim.lower[:7] - 1e-9) and np.all(np.array(cmd) <= lim.upper[:7] + 1e-9)
         assert "fault" not in d.health()["arm"]
 
 
