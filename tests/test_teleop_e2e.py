@@ -1,5 +1,11 @@
 """End to end over real Zenoh on loopback: server (real-time simulation) + clients (in-process and separate
-processes). Each test gets its own port."""
+processes). Each test gets its own port.
+
+These tests share a machine with other work: they never sleep a fixed time and then assert, and never bound a
+latency or a rate by the wall clock. They wait (generously) for what must happen, and check what holds however the
+machine schedules them: counts of ticks (from the set-points' tick numbers), set-points that are equal, counters
+that moved. The timing rules themselves (silence timeouts, blends) are unit-tested on injected clocks
+(test_arbitration.py, test_policy_source.py, ...)."""
 
 from __future__ import annotations
 
@@ -41,7 +47,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(cond, timeout_s: float = 5.0, what: str = "condition"):
+WAIT_S = 30.0  # the default wait: a generous bound for a loaded machine, never a latency the test checks
+SPAWN_WAIT_S = 90.0  # a child process (python -m ...) imports numpy, zenoh, ... before it does anything
+
+
+def wait_for(cond, timeout_s: float = WAIT_S, what: str = "condition"):
+    """Poll `cond` every 10 ms until it returns a true value (returned), or fail after `timeout_s` naming `what`."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         value = cond()
@@ -98,6 +109,32 @@ class Recorder:
         with self._lock:
             return [m for (tm, m) in self.setpoints if tm >= t]
 
+    def last_tick(self) -> int:
+        """The tick number of the newest set-point received (waits for one)."""
+        return self.last_setpoint().tick
+
+    def after_tick(self, tick: int) -> list[TwinSetpoint]:
+        """The set-points of ticks after `tick`, in arrival order (lost ones are missing)."""
+        with self._lock:
+            return [m for (_, m) in self.setpoints if m.tick > tick]
+
+    def wait_ticks(self, n: int, after: int | None = None, source: str | None = None,
+                   timeout_s: float = WAIT_S) -> list[TwinSetpoint]:
+        """Wait until set-points of `n` ticks after tick `after` (default: the newest now) have arrived (of that
+        source, if given); return all those received after `after`. Ticks, not seconds: a loaded machine makes
+        the wait longer, not the count smaller."""
+        after = self.last_tick() if after is None else after
+
+        def enough():
+            got = self.after_tick(after)
+            return len([m for m in got if source is None or m.source == source]) >= n and got
+
+        return wait_for(enough, timeout_s, f"{n} set-points{f' from {source}' if source else ''} after tick {after}")
+
+    def wait_source(self, source: str, timeout_s: float = WAIT_S) -> TwinSetpoint:
+        """The first set-point of `source` received after this call."""
+        return self.wait_ticks(1, source=source, timeout_s=timeout_s)[-1]
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
@@ -143,40 +180,38 @@ def flange_position(q: np.ndarray) -> np.ndarray:
 def test_simulated_robot_follows_the_operator(tmp_path):
     with teleop() as (server, session, rec, port), client(port, src := MovableSource()):
         wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
-        time.sleep(0.3)
-        anchor = rec.last_setpoint().flange_position.copy()
+        anchor = rec.wait_source("operator").flange_position.copy()  # the hand has not moved: the clutch's anchor
         delta_xr = np.array([0.05, -0.04, -0.06])  # right, down, forward in OpenXR
-        for u in np.linspace(0, 1, 60):  # 1 s smooth move
+        for u in np.linspace(0, 1, 60):  # a smooth move (the pace of the stimulus: nothing is timed)
             src.position = P0 + (3 * u**2 - 2 * u**3) * delta_xr
             src.flexion = np.full(5, 0.5 * u)
             time.sleep(1 / 60)
-        time.sleep(2.0)  # settle
         expected = anchor + R_XR_TO_ROBOT @ delta_xr  # (0.06 forward, -0.05 right, -0.04 down) in robot axes
-        sp = rec.last_setpoint()
-        state = rec.states[-1]
-        # The twin reaches the mapped target, and the measured robot the twin (after settling).
-        assert np.linalg.norm(sp.flange_position - expected) < 1e-3
-        assert np.linalg.norm(flange_position(state.q) - expected) < 3e-3
+        # The twin reaches the mapped target, and the measured robot the twin (once it has settled).
+        sp = wait_for(lambda: (sp := rec.last_setpoint()).source == "operator"
+                      and np.linalg.norm(sp.flange_position - expected) < 1e-3 and sp, what="the twin on the target")
+        state = wait_for(lambda: rec.states and np.linalg.norm(flange_position((st := rec.states[-1]).q) - expected)
+                         < 3e-3 and abs(st.q[9] - 0.5 * 1.47) < 0.05 and st, what="the robot on the twin")
         assert state.q[9] == pytest.approx(0.5 * 1.47, abs=0.05)  # index flexion 0.5
         assert sp.source == "operator"
 
 
 def test_setpoint_ticks_at_120hz_whatever_the_client_does():
+    """The tick is the server's own: set-points keep coming (tick after tick) with a 30 Hz client and with a stalled
+    one, and never faster than 120 Hz (a paced loop: after a stall it resynchronises, it never bursts). How close
+    to 120 Hz a loaded machine gets is benchmarks/teleop_benchmark.py's business, not a test's."""
     with teleop() as (server, session, rec, port), client(port, src := MovableSource(), rate_hz=30.0):
         wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
+        rec.wait_source("operator")
         for phase in ("30 Hz client", "stalled client"):
             src.silent = phase == "stalled client"
-            t0 = time.monotonic()
-            time.sleep(2.0)
-            msgs = rec.setpoints_since(t0)
+            msgs = rec.wait_ticks(240)
             ticks = msgs[-1].tick - msgs[0].tick
-            wall = 2.0
-            # 120 Hz nominal; a gross check: this shared 2-core VM stalls processes for 100-300 ms at times
-            # (benchmarks/teleop_benchmark.py reports the real rate and lateness).
-            assert ticks / wall > 0.6 * 120, (phase, ticks)
-            assert len(msgs) / wall > 0.6 * 120, (phase, len(msgs))
-        # Stalled: the set-point is frozen, not wandering.
-        qs = np.array([m.q for m in rec.setpoints_since(time.monotonic() - 1.0)])
+            wall_s = (msgs[-1].t_ns - msgs[0].t_ns) / 1e9
+            assert ticks <= 120 * wall_s + 3, (phase, ticks, wall_s)  # paced: at most one catch-up tick or two
+            assert [m.tick for m in msgs] == sorted(m.tick for m in msgs)  # in order
+        # Stalled: the set-point is frozen, not wandering (the last 120 ticks of the stalled phase).
+        qs = np.array([m.q for m in msgs[-120:]])
         assert np.abs(qs - qs[-1]).max() < 1e-9
 
 
@@ -191,61 +226,61 @@ def test_hold_on_silence_and_on_kill_then_reengage_without_a_jump():
     with teleop(silence_timeout_s=0.25) as (server, session, rec, port):
         proc = _spawn_client(port, "--client-id", "op-a")
         try:
-            wait_for(lambda: server.arbiter.state[1] == "op-a", timeout_s=20, what="op-a engaged")
-            time.sleep(1.0)
+            wait_for(lambda: server.arbiter.state[1] == "op-a", timeout_s=SPAWN_WAIT_S, what="op-a engaged")
+            rec.wait_ticks(10, source="operator")  # op-a drives
             os.kill(proc.pid, signal.SIGSTOP)  # frozen: no messages, token still declared
-            t_freeze = time.monotonic()
-            wait_for(lambda: server.arbiter.state[0] == "hold", timeout_s=2, what="hold on silence")
-            assert time.monotonic() - t_freeze < 1.0
+            wait_for(lambda: server.arbiter.state[0] == "hold", what="hold on silence")
             assert "silent" in server.arbiter.state[2]
-            # Hold keeps the last set-point. (Read a moment after the switch: the set-point the test saw last when
-            # the arbiter flipped may be a tick or two older than the one the hold froze, and the twin's IK was
-            # still moving it by ~1e-16 rad per tick.)
-            time.sleep(0.1)
-            t_held = time.monotonic()
-            time.sleep(0.5)
-            during = np.array([m.q for m in rec.setpoints_since(t_held)])
-            assert len(during) > 20 and server.arbiter.state[0] == "hold"
-            np.testing.assert_array_equal(during, np.broadcast_to(during[0], during.shape))
+            # Hold keeps the last set-point: every hold tick publishes exactly the same one.
+            first = rec.wait_source("hold")
+            held = [m for m in rec.wait_ticks(40, after=first.tick, source="hold") if m.source == "hold"]
+            assert server.arbiter.state[0] == "hold"
+            np.testing.assert_array_equal(np.array([m.q for m in held]), np.broadcast_to(first.q, (len(held), 13)))
             # A second client takes over the silent holder's control; op-a wakes up (and is refused), then is
             # killed outright.
             with client(port, src := MovableSource(), client_id="op-b") as c:
-                wait_for(lambda: server.arbiter.state[1] == "op-b", timeout_s=5, what="op-b engaged")
+                wait_for(lambda: server.arbiter.state[1] == "op-b", what="op-b engaged")
+                ignored = server.status().counters.get("ignored.operator_hand_not_holder", 0)
                 os.kill(proc.pid, signal.SIGCONT)
-                time.sleep(0.5)
+                wait_for(lambda: server.status().counters.get("ignored.operator_hand_not_holder", 0) >= ignored + 10,
+                         what="op-a's hands arriving again (ignored: op-b holds control)")
                 assert server.arbiter.state[:2] == ("operator", "op-b")
+                vanished = server.status().counters.get("liveliness.vanished", 0)
                 proc.kill()
                 proc.wait(5)
-                time.sleep(0.5)
+                wait_for(lambda: server.status().counters.get("liveliness.vanished", 0) > vanished,
+                         what="op-a's token vanishing")
+                rec.wait_ticks(2)
                 assert server.arbiter.state[:2] == ("operator", "op-b")  # op-a's death does not affect op-b
                 # op-b: hold, move the hand elsewhere, then re-engage: the set-point must not jump.
                 assert c.request("hold").ok
-                time.sleep(0.2)
-                before = rec.last_setpoint().flange_position.copy()
+                before = rec.wait_source("hold").flange_position.copy()
+                received = server.status().counters.get("received.operator_hand", 0)
                 src.position = P0 + np.array([0.15, -0.1, 0.1])
-                time.sleep(0.2)
-                t_engage = time.monotonic()
+                wait_for(lambda: server.status().counters.get("received.operator_hand", 0) >= received + 10,
+                         what="the moved hand at the server")  # (the test passes either way; this makes it bite)
+                t_engage = rec.last_tick()
                 r = c.request("release_hold")
                 assert r.ok and r.source == "operator", r
-                time.sleep(0.5)
-                after = rec.setpoints_since(t_engage)
-                assert after and max(np.linalg.norm(m.flange_position - before) for m in after) < 1e-3
+                after = rec.wait_ticks(60, after=t_engage, source="operator")
+                assert max(np.linalg.norm(m.flange_position - before) for m in after) < 1e-3
         finally:
             if proc.poll() is None:
                 os.kill(proc.pid, signal.SIGCONT)
                 proc.kill()
 
 
-def test_killed_operator_leads_to_hold_within_a_second():
+def test_killed_operator_leads_to_hold():
+    """A killed client (its token vanishes, its messages stop) makes the server hold. How soon is the arbiter's
+    rule (test_arbitration.py, on injected times); here: it happens, for the right reason, and the robot holds."""
     with teleop(silence_timeout_s=0.25) as (server, session, rec, port):
         proc = _spawn_client(port, "--client-id", "op-k")
         try:
-            wait_for(lambda: server.arbiter.state[1] == "op-k", timeout_s=20, what="op-k engaged")
-            time.sleep(0.5)
-            t_kill = time.monotonic()
+            wait_for(lambda: server.arbiter.state[1] == "op-k", timeout_s=SPAWN_WAIT_S, what="op-k engaged")
+            rec.wait_ticks(10, source="operator")
             proc.kill()
-            wait_for(lambda: server.arbiter.state[0] == "hold", timeout_s=2, what="hold on kill")
-            assert time.monotonic() - t_kill < 1.0
+            wait_for(lambda: server.arbiter.state[0] == "hold", what="hold on kill")
+            rec.wait_source("hold")
             reason = server.arbiter.state[2]
             assert "vanished" in reason or "silent" in reason
         finally:
@@ -269,7 +304,7 @@ def test_arbitration_replies_over_the_wire():
         assert not r.ok and "no policy worker" in r.reason
         r = alice.request("disengage")
         assert r.ok and r.source == "hold" and r.holder is None
-        wait_for(lambda: rec.status and rec.status[-1].source == "hold", timeout_s=3, what="status says hold")
+        wait_for(lambda: rec.status and rec.status[-1].source == "hold", what="status says hold")
 
 
 def test_malformed_messages_are_counted_and_dropped(tmp_path):
@@ -289,7 +324,7 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
             "OutOfRange": [msgpack.packb(dict(good, flexion=[1.5, 0, 0, 0, 0]))],
             "OversizedMessage": [b"\x00" * 200_000],
         }
-        tick0 = server.tick
+        tick0 = rec.last_tick()
         block = zenoh.CongestionControl.BLOCK  # put() drops on a full queue by default: the test needs delivery
         for payloads in bad_payloads.values():
             for p in payloads:
@@ -304,19 +339,18 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         assert not reply.ok and "invalid request" in reply.reason
         n_bad = sum(len(p) for p in bad_payloads.values()) + 2  # + the heartbeat and the control request
         counters = wait_for(lambda: (c := server.status().counters).get("rejected", 0) >= n_bad and c,
-                            timeout_s=10, what="rejections counted")
+                            what="rejections counted")
         for kind, payloads in bad_payloads.items():
             assert counters.get(f"rejected.operator_hand.{kind}", 0) == len(payloads), (kind, counters)
         assert counters.get("rejected.heartbeat.MalformedMessage") == 1, counters
         assert counters.get("rejected.control.MalformedMessage", 0) + counters.get(
             "rejected.control.ValueError", 0) == 1
         # The loops kept running and the operator still drives the robot.
-        time.sleep(0.5)
-        assert server.tick - tick0 > 20
+        rec.wait_ticks(20, after=tick0)
         assert server.arbiter.state[:2] == ("operator", "operator-1")
         before = rec.last_setpoint().flange_position.copy()
         src.position = P0 + np.array([0.0, 0.05, 0.0])  # up 5 cm
-        wait_for(lambda: abs(rec.last_setpoint().flange_position[2] - (before[2] + 0.05)) < 2e-3, timeout_s=5,
+        wait_for(lambda: abs(rec.last_setpoint().flange_position[2] - (before[2] + 0.05)) < 2e-3,
                  what="the set-point 5 cm up")
 
 
@@ -329,7 +363,8 @@ def test_cameras_and_haptics_are_published():
                                            lambda s: frames.append(CameraFrameMsg.decode(s.payload.to_bytes()))),
                 session.declare_subscriber(server.keys.haptics,
                                            lambda s: haptics.append(HapticCommand.decode(s.payload.to_bytes())))]
-        time.sleep(2.0)
+        wait_for(lambda: {f.camera for f in list(frames)} == {"front", "wrist"} and len(haptics) > 30,
+                 what="frames of both cameras and 30 haptic commands")
         for s in subs:
             s.undeclare()
         names = {f.camera for f in frames}
@@ -371,20 +406,23 @@ def test_stale_operator_messages_are_ignored_by_sequence_number():
         t = threading.Thread(target=stream, daemon=True)
         t.start()
         try:
-            time.sleep(0.5)
-            z0 = rec.last_setpoint().flange_position[2]
+            wait_for(lambda: len(sent) >= 20, what="20 hands sent")
+            z0 = rec.wait_ticks(10, source="operator")[-1].flange_position[2]  # following, at y = 1.1
             old = list(sent[-20:-5])  # targets at y = 1.1, held back by the "network"
             state["y"] = 1.15  # up 5 cm from now on
-            time.sleep(0.3)
-            stale_before = server.counters.get("dropped.operator_hand.stale")
+            wait_for(lambda: abs(rec.last_setpoint().flange_position[2] - (z0 + 0.05)) < 2e-3,
+                     what="the newer target applied")
+            stale = lambda: server.status().counters.get("dropped.operator_hand.stale", 0)  # noqa: E731
+            stale_before = stale()
+            block = zenoh.CongestionControl.BLOCK  # put() drops on a full queue by default: these must arrive
             for late in old:  # the late (reordered) copies arrive now, each followed by a duplicate of the newest
-                session.put(keys.operator_hand, late)
-                session.put(keys.operator_hand, sent[-1])
-            time.sleep(1.0)
-            assert server.counters.get("dropped.operator_hand.stale") - stale_before >= 15 + 15
+                session.put(keys.operator_hand, late, congestion_control=block)
+                session.put(keys.operator_hand, sent[-1], congestion_control=block)
+            wait_for(lambda: stale() - stale_before >= 15 + 15, what="the late and duplicated hands dropped")
+            rec.wait_ticks(5)  # set-points from after they were dropped
             assert rec.last_setpoint().flange_position[2] == pytest.approx(z0 + 0.05, abs=2e-3)
             st = server.status().counters
-            assert st["seq.raw-op.reordered"] + st["seq.raw-op.duplicates"] >= 30
+            assert st["seq.holder.reordered"] + st["seq.holder.duplicates"] >= 30
         finally:
             stop.set()
             t.join(2)
