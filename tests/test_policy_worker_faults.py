@@ -204,7 +204,7 @@ def test_temporal_ensembling_on_the_server_reaches_the_target():
             w.streaming.set()
             wait_for(lambda: server.policy_sources.get("raw-pol") is not None, what="chunks")
             assert server.arbiter.request("tool", "set_source", "policy", time.time_ns()).ok
-            wait_for(lambda: np.abs(server._cmd - TARGET).max() < 1e-9, timeout_s=5, what="on the target")
+            wait_for(lambda: np.abs(server.command - TARGET).max() < 1e-9, timeout_s=5, what="on the target")
         finally:
             w.close()
             session.close()

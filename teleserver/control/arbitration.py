@@ -124,6 +124,19 @@ class Arbiter:
                 return self.changes[-1]
             return self._check_locked(now_ns)
 
+    def forget(self, client_id: str) -> bool:
+        """Drop what is known of a client (the control core's peer table evicted it); never the holder or the
+        policy in control. Returns whether it was dropped."""
+        with self._lock:
+            if client_id in (self._holder, self._policy if self._source == "policy" else None):
+                return False
+            return self._clients.pop(client_id, None) is not None
+
+    def protected(self) -> set[str]:
+        """Client ids whose state must be kept: the holder and the chosen policy worker."""
+        with self._lock:
+            return {c for c in (self._holder, self._policy) if c is not None}
+
     # -- requests ---------------------------------------------------------------------------------------------
     def request(self, client_id: str, action: str, source: str | None, now_ns: int) -> Decision:
         with self._lock:

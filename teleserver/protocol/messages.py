@@ -750,22 +750,29 @@ class Sequencer:
 class SequenceTracker:
     """A receiver's bookkeeping for one sender's stream (keep one per sender key / client id).
 
+    Sequence numbers are uint64 and wrap; "newer" is serial-number arithmetic (RFC 1982) modulo 2^64: b is newer
+    than a when 0 < (b - a) mod 2^64 < 2^63, older when (b - a) mod 2^64 > 2^63 (2^63 itself: older). So 0 follows
+    2^64 - 1, and a forged 2^64 - 1 after seq 5 is 6 behind, not far ahead.
+
     `observe(seq)` returns True when seq is newer than the last accepted one (use the message), False for a
-    duplicate or a late (reordered) one (drop it: a newer state was already applied). Counters:
-    received, accepted, lost (skipped seqs not (yet) seen: late arrivals within `window` are taken back off),
-    duplicates, reordered, restarts. A sender restart (its seq starting over) is detected when a seq goes back
-    by `window` or more, or at once when `t_ns` is passed and is newer than the last accepted message's.
+    duplicate or a late (reordered) one (drop it: a newer state was already applied). Counters (each saturates at
+    2^64 - 1): received, accepted, lost (seqs skipped by a jump of less than `window` and not (yet) seen: late
+    arrivals within `window` are taken back off), jumps (a jump ahead of `window` or more: counted once, not as
+    that many losses, so a forged seq cannot inflate `lost`), duplicates, reordered, restarts. A sender restart
+    (its seq starting over) is detected when a seq goes back by `window` or more, or at once when `t_ns` is passed
+    and is newer than the last accepted message's.
     """
 
     def __init__(self, window: int = 1024) -> None:
-        if window < 1:
-            raise ValueError("window must be >= 1")
+        if not 1 <= window < 2**32:
+            raise ValueError("window must be in [1, 2^32)")
         self.window = window
         self._mask_all = (1 << window) - 1
-        self.received = self.accepted = self.lost = self.duplicates = self.reordered = self.restarts = 0
+        self.received = self.accepted = self.lost = self.jumps = self.duplicates = self.reordered = 0
+        self.restarts = 0
         self.last_seq: int | None = None
         self._last_t_ns: int | None = None
-        self._floor = 0  # first seq of the current epoch: nothing below it was expected
+        self._floor = 0  # first seq of the current epoch: nothing older than it was expected
         self._seen = 0  # bit i set: seq (last_seq - i) was received
 
     def reset(self) -> None:
@@ -774,44 +781,58 @@ class SequenceTracker:
 
     def _accept(self, seq: int, t_ns: int | None, seen: int) -> bool:
         self.last_seq, self._last_t_ns, self._seen = seq, t_ns, seen & self._mask_all
-        self.accepted += 1
+        self.accepted = _sat(self.accepted + 1)
         return True
 
     def observe(self, seq: int, t_ns: int | None = None) -> bool:
-        self.received += 1
+        seq &= UINT64_MAX
+        self.received = _sat(self.received + 1)
         last = self.last_seq
         if last is None:
             self._floor = seq
             return self._accept(seq, t_ns, 1)
-        if seq > last:
-            jump = seq - last
-            self.lost = min(self.lost + jump - 1, UINT64_MAX)  # saturates: a forged jump cannot overflow it
-            # Shift only within the window: a forged far-ahead seq must not allocate a huge bitmap.
-            seen = (self._seen << jump) | 1 if jump < self.window else 1
-            return self._accept(seq, t_ns, seen)
-        if seq == last:
-            self.duplicates += 1
+        ahead = (seq - last) & UINT64_MAX
+        if ahead == 0:
+            self.duplicates = _sat(self.duplicates + 1)
             return False
-        age = last - seq
+        if ahead < 2**63:  # newer
+            if ahead < self.window:
+                self.lost = _sat(self.lost + ahead - 1)
+                return self._accept(seq, t_ns, (self._seen << ahead) | 1)
+            # A jump past the window (a long outage or a forged seq): one event, and a bitmap of one bit (a
+            # forged far-ahead seq must not allocate a huge one).
+            self.jumps = _sat(self.jumps + 1)
+            self._floor = seq
+            return self._accept(seq, t_ns, 1)
+        age = 2**64 - ahead  # older by this many
         restarted = t_ns is not None and self._last_t_ns is not None and t_ns > self._last_t_ns
         if restarted or age >= self.window:
-            self.restarts += 1
+            self.restarts = _sat(self.restarts + 1)
             self._floor = seq
             return self._accept(seq, t_ns, 1)
         bit = 1 << age
         if self._seen & bit:
-            self.duplicates += 1
+            self.duplicates = _sat(self.duplicates + 1)
         else:
             self._seen |= bit
-            self.reordered += 1
-            if seq >= self._floor:  # it was counted lost when the gap appeared
+            self.reordered = _sat(self.reordered + 1)
+            if seq_newer_or_equal(seq, self._floor) and self.lost > 0:  # it was counted lost when the gap appeared
                 self.lost -= 1
         return False
 
     def counters(self) -> dict[str, int]:
-        return {"received": self.received, "accepted": self.accepted, "lost": self.lost,
+        return {"received": self.received, "accepted": self.accepted, "lost": self.lost, "jumps": self.jumps,
                 "duplicates": self.duplicates, "reordered": self.reordered, "restarts": self.restarts}
 
+
+def seq_newer_or_equal(b: int, a: int) -> bool:
+    """Serial-number order of uint64 sequence numbers: b == a or b is newer than a (see SequenceTracker)."""
+    return ((b - a) & UINT64_MAX) < 2**63
+
+
+def _sat(n: int) -> int:
+    """A counter saturated at the uint64 range (the status table's type)."""
+    return n if n <= UINT64_MAX else UINT64_MAX
 
 __all__ = [
     "ACTIONS", "CAMERA_MAX_BYTES", "FRAMES", "MAX_ACTION_CHUNK", "MAX_BYTES", "MAX_POSITION_M", "MESSAGE_TYPES",
@@ -821,5 +842,5 @@ __all__ = [
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
     "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "ServerStatus",
     "RECORD_ACTIONS", "LABELS", "HAPTICS_SWITCH",
-    "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker",
+    "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker", "seq_newer_or_equal",
 ]

@@ -1,12 +1,17 @@
 """The teleoperation server: a digital twin at 120 Hz, decoupled from the robot's 30 Hz feedback.
 
+The control logic lives in teleserver.control.core.ControlCore, a deterministic state machine; this module is
+its adapter: Zenoh samples become core events, a clock gives their arrival times, the tick's command goes to the
+driver and its set-point to Zenoh.
+
 Threads and loops (nothing blocking runs on the event loop):
-- Zenoh's threads run the subscriber and queryable callbacks: decode + validate, then hand values over through
-  latest-value slots (operator hand) or the thread-safe arbiter (control, presence). Bad messages are counted and
-  dropped there.
-- The asyncio loop runs three tasks: the 120 Hz tick (arbitration watchdog, clutch mapping, one IK step, safety
-  filter, command to the driver, set-point publish), the 30 Hz state task (robot state, haptics, camera JPEGs;
-  driver reads and JPEG encoding go to worker threads), and the 1 Hz status task.
+- Zenoh's threads run the subscriber and queryable callbacks: each hands the raw sample to the core under one lock
+  (`_core_lock`; decode, validation and the per-peer bookkeeping take microseconds) and returns. Bad messages are
+  counted and dropped by the core.
+- The asyncio loop runs three supervised tasks (a task that fails is logged, counted and restarted): the 120 Hz
+  tick (the core's step under the lock, command to the driver, set-point publish), the 30 Hz state task (robot
+  state, haptics, camera JPEGs; driver reads and JPEG encoding go to worker threads), and the 1 Hz status task.
+  Every periodic loop is paced by teleserver.timing.Pacer.
 - The driver runs its own threads (the simulator's physics and cameras).
 """
 
@@ -16,66 +21,44 @@ import asyncio
 import io
 import logging
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 import zenoh
 
 from teleserver.control.arbitration import Arbiter
-from teleserver.control.blend import Blend
-from teleserver.control.policy_source import PolicySetpoint, PolicySource
-from teleserver.control.safety import SafetyFilter
+from teleserver.control.core import ControlCore, CoreConfig, Record, TickOutput
 from teleserver.drivers.base import CameraFrame, RobotDriver
 from teleserver.haptics.glove import force_to_duty
-from teleserver.protocol.keys import Keys, parse_key
+from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import (
     CameraFrameMsg,
-    ControlReply,
-    ControlRequest,
     HapticCommand,
-    Heartbeat,
-    OperatorHand,
-    PolicyAction,
     ProtocolError,
     RecordReply,
     RecordRequest,
     RobotStateMsg,
     SceneReply,
     SceneRequest,
-    SequenceTracker,
     Sequencer,
     ServerStatus,
-    TwinSetpoint,
+    UINT64_MAX,
 )
 from teleserver.recording import topics
 from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
-from teleserver.robot.robot import ROBOT
-from teleserver.robot.transforms import matrix_to_quat
+from teleserver.robot.robot import HOME, ROBOT
 from teleserver.robot.urdf import to_urdf
 from teleserver.server.config import ServerConfig
 from teleserver.server.stats import RateMeter, Rolling
 from teleserver.transport.session import open_session
-from teleserver.transport.slots import Counters, LatestSlot, Stamped
-from teleserver.twin.ik import TwinIK
-from teleserver.twin.mapping import Clutch, fingers_to_hand_q, openxr_to_robot, quat_xyzw_to_matrix
+from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
+from teleserver.transport.slots import Counters
 
 log = logging.getLogger(__name__)
 
-# The policy worker's accepted action chunks (interventions are on topics.CONTROL, the source of every tick on
-# topics.SETPOINT).
-MAX_POLICY_WORKERS = 16  # PolicySource instances kept (one per worker client id)
-
-
-class _Drive(NamedTuple):
-    """What produced this tick's set-point (before the safety filter)."""
-
-    q: np.ndarray  # (13,) rad
-    source: str  # the arbiter's source for this tick ("hold" if a policy fault held it here)
-    drove: str | None  # "operator" | "policy" | None (holding still)
-    first_obs_t_ns: int | None  # a chunk used for the first time: the observation it answers
+MAX_STATUS_ENTRIES = 256  # per table of ServerStatus (the protocol's bound)
+_STATUS_FIRST = ("rejected", "tick", "errors.", "received.", "dropped.", "safety.", "policy.", "peers.", "seq.")
 
 
 @dataclass
@@ -87,161 +70,105 @@ class _Publishers:
     cameras: dict[str, zenoh.Publisher]
 
 
-def hand_pose_robot(hand: OperatorHand) -> np.ndarray:
-    """The operator's wrist pose as a 4x4 in the robot base frame (change of basis for OpenXR input)."""
-    if hand.frame == "openxr":
-        return openxr_to_robot(hand.wrist_position, hand.wrist_quaternion)
-    T = np.eye(4)
-    T[:3, :3] = quat_xyzw_to_matrix(hand.wrist_quaternion)
-    T[:3, 3] = hand.wrist_position
-    return T
-
-
 class TeleServer:
-    def __init__(self, config: ServerConfig, driver: RobotDriver, session: zenoh.Session | None = None) -> None:
+    def __init__(self, config: ServerConfig, driver: RobotDriver, session: zenoh.Session | None = None,
+                 clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config
         self.driver = driver
         self.keys = Keys(config.robot)
+        self.clock = clock
         self._session = session
         self._owns_session = session is None
-        self.arbiter = Arbiter(config.arbiter)
-        self.safety = SafetyFilter(config.safety)
-        self.clutch = Clutch(config.clutch)
-        self.twin: TwinIK | None = None
-        self.counters = Counters()
-        # One latest-value slot per operator client: a second headset streaming fast can never supersede the
-        # holder's newest target (the tick only reads the holder's slot).
-        self.hand_slots: dict[str, LatestSlot[OperatorHand]] = {}
-        self._hand_seq: dict[str, SequenceTracker] = {}  # per operator client: drop stale (reordered, duplicate)
-        self._hand_seq_lock = threading.Lock()
-        self.tick = 0
-        self._cmd: np.ndarray | None = None  # last command handed to the driver (13,)
-        self._hand: Stamped[OperatorHand] | None = None
-        self._following = False
-        self._control_seen: tuple[str, str | None, str] | None = None
-        self._seq = {name: Sequencer() for name in ("setpoint", "state", "haptics", "status", "camera")}
+        c = config
+        self.core = ControlCore(CoreConfig(rate_hz=c.rate_hz, arbiter=c.arbiter, policy=c.policy, twin=c.twin,
+                                           clutch=c.clutch, safety=c.safety, peers=c.peers), HOME)
+        self._core_lock = threading.Lock()  # every core call: Zenoh's threads and the tick
+        self._started_core = False  # the core's set-point was put where the robot is (run)
+        self.counters: Counters = self.core.counters  # one bounded table: the core's and the adapter's (thread-safe)
+        self._seq = {name: Sequencer() for name in ("state", "haptics", "status", "camera")}
         self._last_frame_ns: dict[str, int] = {}
         self.tick_lateness_ms = Rolling()
         self.tick_compute_ms = Rolling()
         self.operator_to_command_ms = Rolling()  # client timestamp -> command handed to the driver
-        self.operator_one_way_ms = Rolling()  # client timestamp -> decoded in the server's callback
         self.hand_wait_ms = Rolling()  # decoded -> picked up by a tick (the wait for the next tick)
         self.tick_to_command_ms = Rolling()  # tick start -> command handed to the driver
-        self.rates = {name: RateMeter() for name in ("tick", "state", "operator_hand", "camera")}
+        self.rates = {name: RateMeter() for name in ("tick", "state", "operator_hand", "camera", "policy_action")}
         self.recorder: Recorder | None = None
-        self._changes_recorded = 0
         self.haptics_enabled = config.haptics_enabled  # the glove feedback switch (RecordRequest.haptics flips it)
-        # The policy source: chunks per worker (Zenoh's threads offer, the tick reads), the handover blend.
-        self.policy_sources: dict[str, PolicySource] = {}
-        self._policy_lock = threading.Lock()
-        self._blend: Blend | None = None
-        self._drove: str | None = None  # who produced the previous tick's set-point ("operator" | "policy" | None)
-        self._last_driver: str | None = None  # the last one that did (holds in between do not count)
-        self._policy_since_ns: int | None = None  # when the policy got control (the first-chunk timeout)
         self.policy_obs_to_setpoint_ms = Rolling()  # observation (state_t_ns) -> first set-point from its chunk
         self.policy_first_setpoints: deque[tuple[int, int]] = deque(maxlen=4096)  # (obs_t_ns, set-point t_ns)
-        self.rates["policy_action"] = RateMeter()
         self._resetting = False  # a scene reset in progress: the tick commands nothing, the state task waits
         self._reset_lock = asyncio.Lock()  # one reset at a time
-        self._scene_epoch_ns = 0  # the last scene reset: chunks answering older observations are stale
         self._loop: asyncio.AbstractEventLoop | None = None
         self.started = asyncio.Event()
 
+    # -- the core's state, for the status, the viewer and tests ----------------------------------------------
+    @property
+    def arbiter(self) -> Arbiter:
+        return self.core.arbiter
+
+    @property
+    def twin(self):
+        return self.core.twin
+
+    @property
+    def safety(self):
+        return self.core.safety
+
+    @property
+    def tick(self) -> int:
+        return self.core.tick
+
+    @property
+    def command(self) -> np.ndarray:
+        """The last command handed to the driver (13,) [rad]."""
+        return self.core.command
+
+    @property
+    def policy_sources(self) -> dict:
+        """The policy workers' chunk sources by client id (a snapshot)."""
+        with self._core_lock:
+            return {p.client_id: p.policy for p in self.core.peers.peers() if p.policy is not None}
+
+    @property
+    def _scene_epoch_ns(self) -> int:
+        return self.core.scene_epoch_ns
+
     # -- Zenoh callbacks (Zenoh's threads: never block) ------------------------------------------------------
-    def _reject(self, stream: str, err: Exception) -> None:
-        kind = type(err).__name__
-        self.counters.add(f"rejected.{stream}.{kind}")
-        self.counters.add("rejected")
-        log.debug("dropped %s message: %s", stream, err)
-
-    def _on_hand(self, sample: zenoh.Sample) -> None:
+    def _feed(self, fn, *args):
+        """Call the core under the lock, then hand its records to the recorder. A fault of the core is counted
+        and logged, never raised into Zenoh's thread (and never moves the robot: the tick holds on its own)."""
         try:
-            hand = OperatorHand.decode(sample.payload.to_bytes())
-        except ProtocolError as e:
-            return self._reject("operator_hand", e)
-        now = time.time_ns()
-        with self._hand_seq_lock:
-            tracker = self._hand_seq.setdefault(hand.client_id, SequenceTracker())
-            fresh = tracker.observe(hand.seq, hand.t_ns)
-        if not fresh:  # a duplicate, or older than one already applied: a newer target must never be undone
-            self.counters.add("dropped.operator_hand.stale")
-            return
-        self.counters.add("received.operator_hand")
-        self.rates["operator_hand"].tick()
-        self.operator_one_way_ms.add((now - hand.t_ns) / 1e6)
-        self.arbiter.seen(hand.client_id, "operator", now)
-        if hand.client_id != self.arbiter.state[1]:
-            self.counters.add("ignored.operator_hand_not_holder")  # kept in its own slot, never applied
-        slot = self.hand_slots.get(hand.client_id)
-        if slot is None:
-            with self._hand_seq_lock:
-                slot = self.hand_slots.setdefault(hand.client_id, LatestSlot())
-        slot.put(hand)
-        self._record(topics.OPERATOR_HAND, hand, now)
+            with self._core_lock:
+                out = fn(*args)
+                records = self.core.drain()
+        except Exception:
+            self.counters.add("errors.core")
+            log.exception("control core failed on an input")
+            return None
+        self._record_all(records)
+        return out
 
-    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        try:
-            hb = Heartbeat.decode(sample.payload.to_bytes())
-        except ProtocolError as e:
-            return self._reject("heartbeat", e)
-        info = parse_key(str(sample.key_expr))
-        if info is None or not info.args or info.args[0] != hb.client_id:
-            return self._reject("heartbeat", ValueError("client id of key and payload differ"))
-        self.counters.add("received.heartbeat")
-        self.arbiter.seen(hb.client_id, hb.role, time.time_ns())
+    def _on_sample(self, stream: str):
+        rate = self.rates.get(stream)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if rate is not None:
+                rate.tick()
+            self._feed(self.core.receive, stream, str(sample.key_expr), sample.payload.to_bytes(),
+                       self.clock.time_ns())
+
+        return on_sample
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
-        info = parse_key(str(sample.key_expr))
-        if info is None or len(info.args) != 2:
-            return self._reject("liveliness", ValueError(f"unexpected token key {sample.key_expr}"))
-        role, client_id = info.args
-        alive = sample.kind == zenoh.SampleKind.PUT
-        change = self.arbiter.liveliness(client_id, role, alive, time.time_ns())
-        self.counters.add("liveliness.appeared" if alive else "liveliness.vanished")
-        if change is not None:
-            log.warning("control: %s", change.reason)
+        self._feed(self.core.liveliness, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT,
+                   self.clock.time_ns())
 
-    def _on_policy_action(self, sample: zenoh.Sample) -> None:
-        """An action chunk: validated, stale / out-of-order ones ignored; a bad one from the policy in control holds."""
-        now = time.time_ns()
-        try:
-            msg = PolicyAction.decode(sample.payload.to_bytes())
-        except ProtocolError as e:
-            self._reject("policy_action", e)
-            # Only policy workers publish here (access control enforces it in deployments): hold, to be safe.
-            return self._policy_fault(None, f"undecodable action chunk ({e})", now)
-        self.arbiter.seen(msg.client_id, "policy", now)
-        if msg.obs_t_ns < self._scene_epoch_ns:  # planned for the scene before the last reset
-            self.counters.add("dropped.policy_action.stale")
-            return
-        with self._policy_lock:
-            src = self.policy_sources.get(msg.client_id)
-            if src is None:
-                if len(self.policy_sources) >= MAX_POLICY_WORKERS:
-                    return self._reject("policy_action", ValueError(f"more than {MAX_POLICY_WORKERS} policy workers"))
-                src = self.policy_sources[msg.client_id] = PolicySource(self.config.policy)
-        offer = src.offer(msg, now)
-        if offer.kind == "accepted":
-            self.counters.add("received.policy_action")
-            self.rates["policy_action"].tick()
-            self._record(topics.POLICY_ACTION, msg, now)
-        elif offer.kind == "invalid":
-            self.counters.add("rejected.policy_action.invalid")
-            self.counters.add("rejected")
-            log.debug("invalid action chunk from %s: %s", msg.client_id, offer.reason)
-            self._policy_fault(msg.client_id, f"invalid action chunk ({offer.reason})", now)
-        else:
-            self.counters.add(f"dropped.policy_action.{offer.kind}")
-
-    def _policy_fault(self, client_id: str | None, why: str, now_ns: int) -> None:
-        """Hold if the policy in control (or, client_id None, whichever policy is) misbehaved; any thread."""
-        pid = self.arbiter.policy
-        if self.arbiter.state[0] != "policy" or (client_id is not None and client_id != pid):
-            return
-        change = self.arbiter.fault_hold(f"policy {pid}: {why}"[:1000], now_ns)
-        if change is not None:
-            self.counters.add("policy.fault_holds")
-            log.warning("control: %s", change.reason)
+    def _on_control(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        reply = self._feed(self.core.control_request, payload, self.clock.time_ns())
+        if reply is not None:
+            query.reply(self.keys.control, reply.encode())
 
     def _decode_query(self, query: zenoh.Query, cls: type, stream: str):
         """A query's payload decoded as `cls`, or the error (counted) when it cannot be."""
@@ -251,22 +178,9 @@ class TeleServer:
                 raise ValueError(f"{stream} request without payload")
             return cls.decode(payload.to_bytes())
         except (ProtocolError, ValueError) as e:
-            self._reject(stream, e)
+            self.counters.add(f"rejected.{stream}.{type(e).__name__}")
+            self.counters.add("rejected")
             return e
-
-    def _on_control(self, query: zenoh.Query) -> None:
-        req = self._decode_query(query, ControlRequest, "control")
-        if isinstance(req, Exception):
-            source, holder, _ = self.arbiter.state
-            reply = ControlReply(ok=False, action="", source=source, holder=holder,
-                                 reason=f"invalid request: {req}"[:1000])
-        else:
-            self.counters.add("received.control")
-            d = self.arbiter.request(req.client_id, req.action, req.source, time.time_ns())
-            reply = ControlReply(ok=d.ok, action=d.action, source=d.source, holder=d.holder, reason=d.reason)
-            log.info("control request %s/%s from %s: %s (%s)", req.action, req.source, req.client_id,
-                     "ok" if d.ok else "refused", d.reason)
-        query.reply(self.keys.control, reply.encode())
 
     def _on_record(self, query: zenoh.Query) -> None:
         """Recorder requests (Zenoh's thread; waits for the recorder thread, never for the event loop)."""
@@ -320,7 +234,7 @@ class TeleServer:
             return ""
         if not resets:
             return f"resets go to {self.keys.scene_reset} (operators only); this key answers status"
-        if self.twin is None:
+        if not self._started_core:
             return "the server is starting"
         holder = self.arbiter.state[1]
         if holder is not None and holder != req.client_id:
@@ -354,24 +268,17 @@ class TeleServer:
         """On the event loop, one at a time: hold, reset the simulation, put the twin (and every source's state)
         where the robot now is. The tick sends nothing meanwhile, so no target of the old scene reaches the new
         one, and policy chunks answering an observation from before the reset are dropped as stale."""
-        assert self.twin is not None
         async with self._reset_lock:
-            self.arbiter.request(client_id, "hold", None, time.time_ns())
-            self._record_control_changes()
+            self._feed(self.core.hold, client_id, self.clock.time_ns())
             self._resetting = True
             try:
                 st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
-                self._scene_epoch_ns = time.time_ns()
+                epoch_ns = self.clock.time_ns()
                 q0 = (await asyncio.to_thread(self.driver.read_state)).q
+                with self._core_lock:  # before the tick runs again: no target of the old scene reaches the new
+                    self.core.reset(q0, epoch_ns)
             finally:
                 self._resetting = False
-            self.twin.reset(q0)
-            self.clutch.disengage()
-            self._following, self._control_seen, self._hand = False, None, None
-            self._cmd, self._blend, self._drove = q0.copy(), None, None
-            with self._policy_lock:
-                for src in self.policy_sources.values():
-                    src.reset()  # their chunks answer observations of the old scene
             self._last_frame_ns.clear()
         self.counters.add("scene.resets")
         b = st.block
@@ -390,6 +297,10 @@ class TeleServer:
         self.counters.add(f"haptics.switched_{state}")
         log.info("haptic feedback %s (by %s)", state, by or "server")
         self._record(topics.EPISODE, {"event": "haptics", "haptic_feedback": state, "by": by})
+
+    def _record_all(self, records: list[Record]) -> None:
+        for r in records:
+            self._record(r.topic, r.item, r.log_time_ns)
 
     def _record(self, topic: topics.Topic, item: object, log_time_ns: int | None = None) -> None:
         if self.recorder is not None:
@@ -420,150 +331,53 @@ class TeleServer:
 
     # -- the 120 Hz tick -----------------------------------------------------------------------------------------
     def step(self, now_ns: int) -> np.ndarray:
-        """One control tick: arbitration, mapping, IK, safety, command, set-point. Returns the command (13,)."""
-        assert self.twin is not None and self._cmd is not None
+        """One control tick at now_ns (the core's step under the lock), the command to the driver, the set-point
+        published. Returns the command (13,) [rad]."""
         if self._resetting:  # the scene is being replaced (held): nothing to command, nothing to publish
-            return self._cmd
-        change = self.arbiter.check(now_ns)
-        if change is not None:
-            log.warning("control: %s", change.reason)
-        self._record_control_changes()
-        control = self.arbiter.state
-        source, holder, _ = control
-        slot = self.hand_slots.get(holder) if holder is not None else None
-        new = slot.take_new() if slot is not None else None
-        if new is not None:
-            self._hand = new
-        hand = self._hand if self._hand is not None and self._hand.value.client_id == holder else None
-        fresh = hand is not None and now_ns - hand.received_ns <= self.config.arbiter.silence_timeout_s * 1e9
-        following = (source == "operator" and fresh and hand is not None and hand.value.client_id == holder
-                     and hand.value.engaged)
-        target = hand_q = None
-        if following:
-            assert hand is not None
-            pose = hand_pose_robot(hand.value)
-            if not self._following or control != self._control_seen:
-                # Engage (or re-engage after any change of control): anchor at the current set-point: no jump.
-                self.clutch.engage(pose, self.twin.flange_pose())
-            target = self.clutch.target(pose)
-            hand_q = fingers_to_hand_q(hand.value.flexion, hand.value.thumb_abduction)
-        elif self._following:
-            # Clutch released, hold or silence: freeze the set-point where it is (drop the IK target).
-            self.clutch.disengage()
-            self.twin.reset(self.twin.q)
-        self._following, self._control_seen = following, control
-        drive = self._drive(self.twin.step(target, hand_q), source, following, now_ns)
-        source = drive.source
-        safe = self.safety.filter(self._cmd, drive.q)
-        if drive.drove != "operator":
-            if not np.array_equal(self.twin.q, safe.q):  # policy or hold: the twin is what the robot is told,
-                self.twin.reset(safe.q)  # so an operator taking over anchors the clutch there
-        elif safe.rejected or safe.clamped.any():
-            # Keep the twin on what the robot is actually told; it keeps tracking the operator's target (a target
-            # outside the workspace is simply not followed until the hand comes back).
-            self.twin.sync(safe.q)
-        self._cmd = safe.q
-        self.driver.send_target(safe.q)
-        if following and new is not None:
-            sent_ns = time.time_ns()
-            self.operator_to_command_ms.add((sent_ns - new.value.t_ns) / 1e6)
-            self.hand_wait_ms.add((now_ns - new.received_ns) / 1e6)
+            return self.core.command
+        with self._core_lock:
+            out: TickOutput = self.core.step(now_ns)
+            records = self.core.drain()
+        self.driver.send_target(out.q)
+        sent_ns = self.clock.time_ns()
+        if out.hand is not None:
+            self.operator_to_command_ms.add((sent_ns - out.hand.t_ns) / 1e6)
+            self.hand_wait_ms.add((now_ns - out.hand.arrival_ns) / 1e6)
             self.tick_to_command_ms.add((sent_ns - now_ns) / 1e6)
-        T = self.twin.flange_pose()
-        msg = TwinSetpoint(q=safe.q, source=source, tick=self.tick, flange_position=T[:3, 3],
-                           flange_quaternion=matrix_to_quat(T[:3, :3]), seq=self._seq["setpoint"].next())
-        self._pubs.setpoint.put(msg.encode())
-        self._record(topics.SETPOINT, msg)
-        if drive.first_obs_t_ns is not None:
-            self.policy_obs_to_setpoint_ms.add((msg.t_ns - drive.first_obs_t_ns) / 1e6)
-            self.policy_first_setpoints.append((drive.first_obs_t_ns, msg.t_ns))
-        self.tick += 1
-        return safe.q
-
-    def _drive(self, q_twin: np.ndarray, source: str, following: bool, now_ns: int) -> _Drive:
-        """The set-point wanted this tick: the twin's while the operator follows, the policy's chunk (interpolated
-        at now) while the policy is the source, else the current set-point (hold still). When the source producing
-        it changes to the policy, or from the policy back to the operator, it is blended from the current
-        set-point over `policy.blend_s`. A policy fault (horizon exceeded, no chunk in time) holds here."""
-        cfg = self.config.policy
-        assert self._cmd is not None
-        q, drove, first_obs = (q_twin, "operator", None) if following else (self._cmd, None, None)
-        if source != "policy":
-            self._policy_since_ns = None
-        else:
-            if self._policy_since_ns is None:
-                self._policy_since_ns = now_ns
-            pid = self.arbiter.policy
-            with self._policy_lock:
-                src = self.policy_sources.get(pid) if pid is not None else None
-            sp = src.setpoint(now_ns) if src is not None else PolicySetpoint(None)
-            fault = sp.fault
-            if sp.q is None and not fault and now_ns - self._policy_since_ns > cfg.first_chunk_timeout_s * 1e9:
-                fault = f"no action chunk covering now within {cfg.first_chunk_timeout_s:g} s of taking control"
-            if fault:
-                self.counters.add("policy.horizon_exceeded" if "horizon" in fault else "policy.no_chunk")
-                self._policy_fault(pid, fault, now_ns)
-                self._record_control_changes()
-                source = "hold"
-            elif sp.q is not None:
-                q, drove = sp.q, "policy"
-                first_obs = sp.obs_t_ns if sp.first_use else None
-        if drove is not None and drove != self._drove and (drove == "policy" or self._last_driver == "policy"):
-            # A handover: start from where the robot is told to be now (operator -> policy, policy -> operator,
-            # the policy resuming after a hold). Hold -> operator needs none: the clutch anchors at the set-point.
-            self._blend = Blend(self._cmd, now_ns, cfg.blend_s) if cfg.blend_s > 0 else None
-            self.counters.add(f"policy.handovers_to_{drove}")
-        if drove is None or (self._blend is not None and self._blend.done(now_ns)):
-            self._blend = None
-        if self._blend is not None:
-            q = self._blend.apply(q, now_ns)
-        self._drove = drove
-        self._last_driver = drove or self._last_driver
-        return _Drive(q, source, drove, first_obs)
-
-    def _record_control_changes(self) -> None:
-        """Every change of control (engage, hold, take-over, ...) goes into the recording: interventions."""
-        new = self.arbiter.change_count - self._changes_recorded
-        if new <= 0:
-            return
-        for c in list(self.arbiter.changes)[-min(new, len(self.arbiter.changes)):]:
-            self._record(topics.CONTROL, {"t_ns": c.t_ns, "source": c.source, "holder": c.holder, "reason": c.reason},
-                         c.t_ns)
-        self._changes_recorded = self.arbiter.change_count
+        self._pubs.setpoint.put(out.setpoint.encode())
+        self._record_all(records)
+        self._record(topics.SETPOINT, out.setpoint)
+        if out.first_obs_t_ns is not None:
+            self.policy_obs_to_setpoint_ms.add((out.setpoint.t_ns - out.first_obs_t_ns) / 1e6)
+            self.policy_first_setpoints.append((out.first_obs_t_ns, out.setpoint.t_ns))
+        return out.q
 
     async def _tick_loop(self) -> None:
-        period = 1.0 / self.config.rate_hz
-        next_t = time.perf_counter()
+        pacer = Pacer(self.config.rate_hz, self.clock)
         while True:
-            now = time.perf_counter()
-            self.tick_lateness_ms.add((now - next_t) * 1e3)
+            tick = await pacer.await_next()
+            self.tick_lateness_ms.add(tick.lateness_ns / 1e6)
+            if tick.resynced:
+                self.counters.add("tick.resync")
+            t0 = self.clock.monotonic_ns()
             try:
-                self.step(time.time_ns())
+                self.step(self.clock.time_ns())
             except Exception:  # a bug must not kill control silently: count, log, keep ticking (holding)
                 self.counters.add("errors.tick")
                 log.exception("tick failed")
-            self.tick_compute_ms.add((time.perf_counter() - now) * 1e3)
+            self.tick_compute_ms.add((self.clock.monotonic_ns() - t0) / 1e6)
             self.rates["tick"].tick()
-            next_t += period
-            if next_t < time.perf_counter() - period:  # fell a whole period behind: resynchronise
-                self.counters.add("tick.resync")
-                next_t = time.perf_counter()
-            await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
 
     # -- the 30 Hz state task ----------------------------------------------------------------------------------
     async def _state_loop(self) -> None:
-        period = 1.0 / self.config.state_rate_hz
-        next_t = time.perf_counter()
+        pacer = Pacer(self.config.state_rate_hz, self.clock)
         while True:
+            await pacer.await_next()
             try:
                 await self._publish_state()
             except Exception:
                 self.counters.add("errors.state")
                 log.exception("state publishing failed")
-            next_t += period
-            if next_t < time.perf_counter() - period:
-                next_t = time.perf_counter()
-            await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
 
     async def _publish_state(self) -> None:
         if self._resetting:
@@ -620,18 +434,31 @@ class TeleServer:
 
     # -- status ---------------------------------------------------------------------------------------------
     def status(self) -> ServerStatus:
+        """The status (never raises: a part that cannot be built is left out and counted under errors.status)."""
+        try:
+            return self._status()
+        except Exception:
+            self.counters.add("errors.status")
+            log.exception("status could not be built")
+            source, holder, reason = self.arbiter.state
+            return ServerStatus(source=source, holder=holder, rates_hz={}, latencies_ms={},
+                                counters={"errors.status": self.counters.get("errors.status")},
+                                message=f"status incomplete (see the server log) | {reason}"[:4000],
+                                seq=self._seq["status"].next())
+
+    def _status(self) -> ServerStatus:
         source, holder, reason = self.arbiter.state
         lat = {}
         for name, roll in (("tick_lateness", self.tick_lateness_ms), ("tick_compute", self.tick_compute_ms),
                            ("operator_to_command", self.operator_to_command_ms),
-                           ("operator_one_way", self.operator_one_way_ms), ("hand_wait", self.hand_wait_ms),
+                           ("operator_one_way", self.core.operator_one_way_ms),
+                           ("operator_hand_age", self.core.hand_age_ms), ("hand_wait", self.hand_wait_ms),
                            ("tick_to_command", self.tick_to_command_ms),
                            ("policy_obs_to_setpoint", self.policy_obs_to_setpoint_ms)):
             for k, v in roll.percentiles().items():
                 lat[f"{name}_{k}"] = v
-        counters = self.counters.snapshot()
-        sc = self.safety.counters
-        counters |= {f"safety.{k}": int(v) for k, v in vars(sc).items()}
+        with self._core_lock:
+            counters = self.core.status_counters()
         health = getattr(self.driver, "health", None)
         if callable(health):  # hardware parts: comms, error and status bits (non-blocking)
             reason = f"{reason} | " + "; ".join(f"{k}: {v}" for k, v in health().items())
@@ -641,17 +468,6 @@ class TeleServer:
         shaped = getattr(self._session, "counters", None)  # ShapedSession (--inject): faults.<stream>.<counter>
         if callable(shaped):
             counters |= {k: int(v) for k, v in shaped().items()}
-        counters["hand.superseded"] = sum(slot.superseded for slot in list(self.hand_slots.values()))
-        with self._hand_seq_lock:
-            for cid, tr in self._hand_seq.items():
-                counters[f"seq.{cid}.lost"] = tr.lost
-                counters[f"seq.{cid}.reordered"] = tr.reordered
-                counters[f"seq.{cid}.duplicates"] = tr.duplicates
-        with self._policy_lock:
-            for src in self.policy_sources.values():  # summed over workers: the status table is bounded
-                for kind, n in src.counts.items():
-                    counters[f"policy.chunks_{kind}"] = counters.get(f"policy.chunks_{kind}", 0) + n
-        counters["tick"] = self.tick
         counters["haptics.enabled"] = int(self.haptics_enabled)
         if self.recorder is not None:
             counters["recorder.recording"] = int(self.recorder.recording)
@@ -659,13 +475,15 @@ class TeleServer:
             counters["recorder.errors"] = self.recorder.errors
             if self.recorder.last_error and not self.recorder.recording:
                 reason = f"{reason} | recorder: {self.recorder.last_error}"
-        return ServerStatus(source=source, holder=holder, rates_hz={k: r.rate() for k, r in self.rates.items()},
-                            latencies_ms=lat, counters=counters, message=reason[:4000],
-                            seq=self._seq["status"].next())
+        return ServerStatus(source=source, holder=holder,
+                            rates_hz=_bounded({k: r.rate() for k, r in self.rates.items()}),
+                            latencies_ms=_bounded(lat), counters=_bounded(counters, lo=0, hi=UINT64_MAX),
+                            message=reason[:4000], seq=self._seq["status"].next())
 
     async def _status_loop(self) -> None:
+        pacer = Pacer(self.config.status_rate_hz, self.clock)  # the first status one period after the start
         while True:
-            await asyncio.sleep(1.0 / self.config.status_rate_hz)
+            await pacer.await_next()
             try:
                 st = self.status()
                 self._pubs.status.put(st.encode())
@@ -673,6 +491,19 @@ class TeleServer:
             except Exception:
                 self.counters.add("errors.status")
                 log.exception("status publishing failed")
+
+    async def _supervise(self, name: str, loop_fn) -> None:
+        """Run a periodic task for good: one that ends by an exception is logged, counted and restarted."""
+        while True:
+            try:
+                await loop_fn()
+                return
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                self.counters.add(f"errors.task_{name}")
+                log.exception("server task %s failed; restarting it", name)
+                await self.clock.asleep(0.05)
 
     # -- lifecycle ----------------------------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
@@ -693,21 +524,22 @@ class TeleServer:
                 cameras={c: s.declare_publisher(k.camera(c), congestion_control=drop, priority=zenoh.Priority.DATA)
                          for c in self.driver.camera_names},
             )
+            q0 = (await asyncio.to_thread(self.driver.read_state)).q
+            with self._core_lock:
+                self.core.reset(q0, 0)  # the set-point starts where the robot is
+            self._started_core = True
             decls = [
-                s.declare_subscriber(k.operator_hand, self._on_hand),
-                s.declare_subscriber(k.heartbeat_any, self._on_heartbeat),
-                s.declare_subscriber(k.policy_action, self._on_policy_action),
+                s.declare_subscriber(k.operator_hand, self._on_sample("operator_hand")),
+                s.declare_subscriber(k.heartbeat_any, self._on_sample("heartbeat")),
+                s.declare_subscriber(k.policy_action, self._on_sample("policy_action")),
                 s.liveliness().declare_subscriber(k.liveliness_any, self._on_liveliness, history=True),
                 s.declare_queryable(k.control, self._on_control),
                 s.declare_queryable(k.recorder, self._on_record),
+                s.declare_queryable(k.scene_reset, lambda q: self._on_scene(q, resets=True)),
+                s.declare_queryable(k.scene_status, lambda q: self._on_scene(q, resets=False)),
             ]
-            q0 = (await asyncio.to_thread(self.driver.read_state)).q
-            self.twin = TwinIK(self.config.twin, q0=q0)
-            self._cmd = self.twin.q
-            decls += [s.declare_queryable(k.scene_reset, lambda q: self._on_scene(q, resets=True)),
-                      s.declare_queryable(k.scene_status, lambda q: self._on_scene(q, resets=False))]
-            tasks = [asyncio.create_task(c, name=n) for n, c in (
-                ("tick", self._tick_loop()), ("state", self._state_loop()), ("status", self._status_loop()))]
+            tasks = [asyncio.create_task(self._supervise(n, fn), name=n) for n, fn in (
+                ("tick", self._tick_loop), ("state", self._state_loop), ("status", self._status_loop))]
             self.started.set()
             try:
                 await stop.wait()
@@ -726,3 +558,22 @@ class TeleServer:
                 self._session.close()
                 self._session = None
             await asyncio.to_thread(self.driver.disconnect)
+
+
+def _bounded(table: dict, lo: float | None = None, hi: float | None = None) -> dict:
+    """A status table within the protocol's bounds: at most MAX_STATUS_ENTRIES names (the ones of _STATUS_FIRST
+    first, then in name order), values clipped to [lo, hi] and non-finite ones dropped. A status must always be
+    buildable, whatever the number of peers or counters."""
+    items = [(k, v) for k, v in table.items() if isinstance(k, str) and 1 <= len(k) <= 64
+             and isinstance(v, (int, float)) and v == v and abs(v) != float("inf")]
+    if lo is not None or hi is not None:
+        items = [(k, type(v)(min(max(v, lo if lo is not None else v), hi if hi is not None else v))) for k, v in items]
+    if len(items) > MAX_STATUS_ENTRIES:
+        rank = {p: i for i, p in enumerate(_STATUS_FIRST)}
+
+        def key(kv):
+            first = min((rank[p] for p in _STATUS_FIRST if kv[0] == p or kv[0].startswith(p)), default=len(rank))
+            return first, kv[0]
+
+        items = sorted(items, key=key)[:MAX_STATUS_ENTRIES]
+    return dict(items)

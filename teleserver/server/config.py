@@ -6,6 +6,7 @@ import re
 from dataclasses import dataclass, field
 
 from teleserver.control.arbitration import ArbiterConfig
+from teleserver.control.peers import PeerTableConfig
 from teleserver.control.policy_source import PolicySourceConfig
 from teleserver.control.safety import SafetyConfig
 from teleserver.drivers.sim import SimDriverConfig
@@ -31,6 +32,7 @@ class ServerConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     sim: SimDriverConfig = field(default_factory=SimDriverConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    peers: PeerTableConfig = field(default_factory=PeerTableConfig)  # client ids tracked at once, clock offsets
     # Glove feedback switch (a study condition): off still measures and records the forces, publishes duty 0.
     haptics_enabled: bool = True
 

@@ -57,15 +57,24 @@ class LatestSlot(Generic[T]):
 
 
 class Counters:
-    """Named thread-safe counters (messages received, rejected by reason, ...)."""
+    """Named thread-safe counters (messages received, rejected by reason, ...), bounded: at most `max_names`
+    names; an add to a new name beyond that is counted under `counters.overflow` instead (a name built from what a
+    peer sent can never grow the table). Values saturate at 2^64 - 1 (the status table's uint64)."""
 
-    def __init__(self) -> None:
+    OVERFLOW = "counters.overflow"
+
+    def __init__(self, max_names: int = 192) -> None:
+        if max_names < 1:
+            raise ValueError("max_names must be >= 1")
+        self.max_names = max_names
         self._lock = threading.Lock()
         self._c: dict[str, int] = {}
 
     def add(self, name: str, n: int = 1) -> None:
         with self._lock:
-            self._c[name] = self._c.get(name, 0) + n
+            if name not in self._c and len(self._c) >= self.max_names:
+                name = self.OVERFLOW
+            self._c[name] = min(self._c.get(name, 0) + n, _UINT64_MAX)
 
     def get(self, name: str) -> int:
         with self._lock:
@@ -74,3 +83,6 @@ class Counters:
     def snapshot(self) -> dict[str, int]:
         with self._lock:
             return dict(self._c)
+
+
+_UINT64_MAX = 2**64 - 1
