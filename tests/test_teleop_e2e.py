@@ -132,8 +132,9 @@ class Recorder:
         return wait_for(enough, timeout_s, f"{n} set-points{f' from {source}' if source else ''} after tick {after}")
 
     def wait_source(self, source: str, timeout_s: float = WAIT_S) -> TwinSetpoint:
-        """The first set-point of `source` received after this call."""
-        return self.wait_ticks(1, source=source, timeout_s=timeout_s)[-1]
+        """The first set-point of `source` among those received after this call."""
+        got = self.wait_ticks(1, source=source, timeout_s=timeout_s)
+        return next(m for m in got if m.source == source)
 
     def close(self) -> None:
         for s in self._subs:
