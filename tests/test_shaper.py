@@ -1,4 +1,7 @@
-"""The in-software link shaper (teleserver.faults.shaper) and the --inject syntax (teleserver.faults.spec)."""
+"""The in-software link shaper (teleserver.faults.shaper) and the --inject syntax (teleserver.faults.spec).
+
+The shaper runs on the wall clock (its scheduler thread): tests wait for deliveries instead of sleeping, and check
+what holds however late the thread runs: nothing is delivered before its delay, order, counts (seeded: exact)."""
 
 from __future__ import annotations
 
@@ -16,7 +19,13 @@ from teleserver.faults.spec import InjectSpecError, format_inject, parse_inject,
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import Heartbeat
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+pytestmark = pytest.mark.realtime
+
+
+def wait_for(cond, timeout_s: float = 30.0, what: str = "condition"):
+    from test_teleop_e2e import wait_for as wait
+
+    return wait(cond, timeout_s, what)
 
 
 def decisions(cfg: ShaperConfig, n: int = 2000, dt: float = 1 / 72) -> list[tuple[float, ...]]:
@@ -101,14 +110,16 @@ def test_shaper_delays_in_real_time_and_counts():
         sent.append(time.monotonic())
         cb(FakeSample(b"m%d" % k))
         time.sleep(0.005)
-    time.sleep(0.3)
+    wait_for(lambda: len(got) == 40, what="40 deliveries")
     sh.close()
     assert [g[1] for g in got] == [b"m%d" % k for k in range(40)]  # FIFO, nothing lost
     delays = np.array([g[0] for g in got]) - np.array(sent)
-    assert delays.min() >= 0.039 and delays.max() < 0.060 + 0.45  # generous: this shared VM stalls at times
+    # Never early: at least delay - jitter after its submission. (How late a loaded machine runs the scheduler
+    # thread has no bound a test could rely on.)
+    assert delays.min() >= 0.039
     c = sh.counters()
     assert c["submitted"] == c["passed"] == 40 and c["dropped"] == 0 and c["pending"] == 0
-    assert 39 <= c["delayed_max_ms"] < 510
+    assert c["delayed_max_ms"] >= 39
     assert got[0][2] == "tele/xarm7/operator/hand"
 
 
@@ -118,7 +129,7 @@ def test_wrapped_callback_gets_a_stand_in_sample_that_server_callbacks_accept():
     cb = sh.wrap_callback(got.append)
     hb = Heartbeat(client_id="op-1", role="operator")
     cb(FakeSample(hb.encode(), "tele/xarm7/heartbeat/op-1"))
-    time.sleep(0.1)
+    wait_for(lambda: got, what="the delivery")
     sh.close()
     (s,) = got
     assert isinstance(s, ShapedSample)
@@ -148,9 +159,7 @@ def test_loss_duplication_through_put_and_a_failing_delivery_does_not_stop_the_l
     shaped(b"boom")
     for k in range(500):
         shaped(b"%d" % k)
-    deadline = time.monotonic() + 3
-    while sh.counters()["pending"] and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_for(lambda: sh.counters()["pending"] == 0, what="every delivery made")
     c = sh.counters()
     sh.close()
     model = decisions(ShaperConfig(delay_ms=1, loss=0.3, duplicate=0.2, seed=5), 501)
@@ -162,13 +171,14 @@ def test_loss_duplication_through_put_and_a_failing_delivery_does_not_stop_the_l
 
 
 def test_close_discards_pending_and_configure_switches_behaviour():
-    sh = LinkShaper(ShaperConfig(delay_ms=500))
+    sh = LinkShaper(ShaperConfig(delay_ms=60_000))  # a minute: close() certainly comes first, however slow the test
     got = []
     for k in range(10):
         sh.submit(lambda k=k: got.append(k))
-    sh.close()
-    time.sleep(0.6)
-    assert got == [] and sh.counters()["dropped"] == 10
+    sh.close()  # joins the scheduler thread: nothing can be delivered after this
+    assert got == [] and sh.counters()["dropped"] == 10 and sh.counters()["pending"] == 0
+    sh.submit(lambda: got.append("after close"))
+    assert got == [] and sh.counters()["submitted"] == 10
     sh2 = LinkShaper(ShaperConfig(loss=1.0))
     sh2.submit(lambda: got.append("lost"))
     sh2.configure(ShaperConfig())
@@ -182,14 +192,16 @@ def test_wrap_query_drops_or_delays_the_query_object():
         pass
 
     got = []
-    sh = LinkShaper(ShaperConfig(delay_ms=20, loss=0.5, duplicate=0.5, seed=9))
+    cfg = ShaperConfig(delay_ms=20, loss=0.5, duplicate=0.5, seed=9)
+    sh = LinkShaper(cfg)
     wrapped = sh.wrap_query(got.append)
     qs = [Query() for _ in range(200)]
     for q in qs:
         wrapped(q)
-    time.sleep(0.3)
+    wait_for(lambda: sh.counters()["pending"] == 0, what="every delivery made")  # (lost ones are held 30 s)
     sh.close()
-    assert 50 < len(got) < 150
+    kept = sum(1 for x in decisions(cfg, 200) if x)  # seeded: exactly the queries with at least one copy
+    assert 50 < kept < 150 and len(got) == kept
     assert len({id(q) for q in got}) == len(got)  # a duplicated query is answered once
 
 
@@ -218,7 +230,7 @@ def _session(port: int, listen: bool) -> zenoh.Session:
 
 
 def test_shaped_session_over_real_zenoh():
-    from test_teleop_e2e import free_port, wait_for
+    from test_teleop_e2e import free_port
 
     port = free_port()
     keys = Keys()
@@ -230,18 +242,24 @@ def test_shaped_session_over_real_zenoh():
         a.declare_subscriber(keys.operator_hand, lambda s: got_hand.append((time.monotonic(), s)))
         a.declare_queryable(keys.control, lambda q: q.reply(keys.control, b"ok"))
         a.liveliness().declare_subscriber(keys.liveliness_any, alive.append)
-        time.sleep(0.5)
         hand_pub = b.declare_publisher(keys.operator_hand)
+        # Until a's declarations have reached b, b's messages would go nowhere: wait until they match.
+        hb_probe = b_raw.declare_publisher(keys.heartbeat("op-1"))
+        querier = b_raw.declare_querier(keys.control)
+        wait_for(lambda: hand_pub.matching_status.matching and hb_probe.matching_status.matching
+                 and querier.matching_status.matching, what="b sees a's subscribers and queryable")
+        hb_probe.undeclare()
+        querier.undeclare()
         token = b.liveliness().declare_token(keys.liveliness("operator", "op-1"))
         t0 = time.monotonic()
         b.put(keys.heartbeat("op-1"), Heartbeat(client_id="op-1", role="operator").encode())
         hand_pub.put(b"hand")
-        wait_for(lambda: got_hb and got_hand, timeout_s=3, what="both messages")
+        wait_for(lambda: got_hb and got_hand, what="both messages")
         # operator: shaped on b's publisher (60 ms); heartbeat: shaped on a's subscriber (80 ms).
         assert got_hand[0][0] - t0 >= 0.059 and got_hand[0][1].payload.to_bytes() == b"hand"
         assert got_hb[0][0] - t0 >= 0.079 and isinstance(got_hb[0][1], ShapedSample)
         assert str(got_hb[0][1].key_expr) == keys.heartbeat("op-1")
-        wait_for(lambda: alive, timeout_s=3, what="liveliness passes through unshaped")
+        wait_for(lambda: alive, what="liveliness passes through unshaped")
         t1 = time.monotonic()
         replies = list(b.get(keys.control, timeout=0.5))  # a's queryable loses every query: Zenoh's timeout
         assert [r for r in replies if r.ok is not None] == []
@@ -332,7 +350,7 @@ def test_concurrent_submitters_all_delivered_in_release_order():
         t.start()
     for t in ts:
         t.join()
-    time.sleep(0.3)
+    wait_for(lambda: len(got) == 800, what="800 deliveries")
     sh.close()
     assert sorted(got) == sorted(1000 * i + k for i in range(4) for k in range(200))
     for i in range(4):  # FIFO per sender, whatever the interleaving
