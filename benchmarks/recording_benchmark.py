@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
 import subprocess
 import sys
 import tempfile
@@ -33,6 +34,7 @@ from teleserver.robot.urdf import to_urdf
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
+from teleserver.timing import Pacer
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.transport.session import client_default, open_session, server_default
 
@@ -55,8 +57,8 @@ def recorder_alone(seconds: float, directory: Path) -> None:
     jpegs = camera_jpegs()
     r = Recorder(RecorderConfig(directory=directory), lambda: {}, to_urdf(ROBOT))
     r.start()
-    period = 1 / 120
     t0 = time.perf_counter()
+    pacer = Pacer(120.0, max_behind_periods=math.inf)  # the nominal message count, however late
     cpu0 = r.cpu_s
     k = 0
     while (now := time.perf_counter()) - t0 < seconds:
@@ -75,7 +77,7 @@ def recorder_alone(seconds: float, directory: Path) -> None:
                                                    wrist_position=[0, 1.1, -0.3], wrist_quaternion=[0, 0, 0, 1],
                                                    flexion=np.zeros(5), thumb_abduction=0.5))
         k += 1
-        time.sleep(max(0.0, t0 + k * period - time.perf_counter()))
+        pacer.wait()
     wall = time.perf_counter() - t0
     out = r.stop()
     cpu = r.cpu_s - cpu0

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import socket
 import struct
@@ -28,6 +29,7 @@ import numpy as np
 import zenoh
 
 from teleserver.security.deployment import DeploymentSpec, create
+from teleserver.timing import Pacer
 
 KEY = "tele/xarm7/operator/hand"
 
@@ -60,12 +62,11 @@ def _measure(pub_conf: zenoh.Config, sub_conf: zenoh.Config, seconds: float, rat
         pub = pub_s.declare_publisher(KEY, express=True)
         time.sleep(0.5)
         lat.clear()
-        period, t_next, t_end = 1.0 / rate, time.perf_counter(), time.perf_counter() + seconds
+        pacer, t_end = Pacer(rate, max_behind_periods=math.inf), time.perf_counter() + seconds  # the nominal count
         pad = b"x" * 120  # about an OperatorHand message
         while time.perf_counter() < t_end:
             pub.put(struct.pack("<q", time.perf_counter_ns()) + pad)
-            t_next += period
-            time.sleep(max(0.0, t_next - time.perf_counter()))
+            pacer.wait()
         time.sleep(0.2)
         pub.undeclare()
         sub.undeclare()

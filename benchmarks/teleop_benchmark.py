@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import socket
 import subprocess
 import sys
@@ -37,6 +38,7 @@ from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
 from teleserver.server.stats import Rolling
 from teleserver.sim.scene import CAMERAS
+from teleserver.timing import Pacer
 from teleserver.transport.session import client_default, open_session, server_default
 from teleserver.twin.ik import TwinIK
 
@@ -50,15 +52,13 @@ def pct(v: np.ndarray) -> str:
 
 def floor_lateness(seconds: float) -> np.ndarray:
     async def run() -> list[float]:
-        period, nxt, out = 1 / 120, time.perf_counter(), []
-        end = nxt + seconds
-        while nxt < end:
-            out.append((time.perf_counter() - nxt) * 1e3)
-            nxt += period
-            await asyncio.sleep(max(0.0, nxt - time.perf_counter()))
+        pacer = Pacer(120.0, max_behind_periods=math.inf)  # every deadline measured, however late
+        end, out = pacer.anchor_ns + round(seconds * 1e9), []
+        while pacer.next_deadline_ns < end:
+            out.append((await pacer.await_next()).lateness_ns * 1e-6)
         return out
 
-    return np.array(asyncio.run(run())[12:])
+    return np.array(asyncio.run(run())[11:])  # the warm-up left out: the start and the first 11 deadlines
 
 
 def ik_steps(n: int = 3000) -> np.ndarray:

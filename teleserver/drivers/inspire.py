@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass, replace
 from typing import Callable, TypeVar
 
@@ -26,6 +25,7 @@ import numpy as np
 from teleserver.drivers.base import DriverError, TargetError
 from teleserver.drivers.modbus_rtu import ModbusClient, ModbusError, SerialLike, to_int16
 from teleserver.robot import inspire_hand
+from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -142,7 +142,7 @@ class HandReading:
     currents_ma: np.ndarray  # (6,) CURRENT [mA]
     errors: tuple[tuple[str, ...], ...]  # (6,) decoded ERROR bits per DoF; () = none
     status: tuple[str, ...]  # (6,) decoded STATUS per DoF
-    timestamp_ns: int  # wall clock (time.time_ns) when ANGLE_ACT / FORCE_ACT were read
+    timestamp_ns: int  # wall clock (the hand's clock; time.time_ns by default) when ANGLE_ACT / FORCE_ACT were read
     comms: HandComms
     healthy: bool
     reason: str = ""  # why not healthy
@@ -167,10 +167,13 @@ def open_serial(config: InspireConfig) -> SerialLike:
 
 
 class InspireHand:
-    """The hand part: `set_target(hand_q)` / `read()`; see the module docstring for threads and timing."""
+    """The hand part: `set_target(hand_q)` / `read()`; see the module docstring for threads and timing.
+    `clock`: the time source of the I/O thread's pacing and of the readings' timestamps (a FakeClock in tests)."""
 
-    def __init__(self, config: InspireConfig | None = None, port_factory: PortFactory | None = None) -> None:
+    def __init__(self, config: InspireConfig | None = None, port_factory: PortFactory | None = None,
+                 clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config or InspireConfig()
+        self.clock = clock
         self._port_factory = port_factory or open_serial
         self._port: SerialLike | None = None
         self._client: ModbusClient | None = None
@@ -282,10 +285,9 @@ class InspireHand:
 
     # -- the I/O thread ---------------------------------------------------------------------------------------
     def _io_loop(self, stop: threading.Event) -> None:
-        period = 1.0 / self.config.poll_hz
+        pacer = Pacer(self.config.poll_hz, self.clock, max_behind_periods=0.0)  # never burst to catch up
         slow = ("current", "error", "status")
         turn = 0
-        next_t = time.perf_counter()
         while not stop.is_set():
             target = self._pending_target()
             if target is not None:
@@ -301,12 +303,9 @@ class InspireHand:
                     self._reading = self._new_reading(*motion, extra, prev)
                 elif prev is not None:  # keep the last values (and their timestamp): only the counters move on
                     self._reading = replace(prev, comms=self._snapshot_comms(), **self._health())
-            next_t += period
-            now = time.perf_counter()
-            if next_t < now:
+            tick = pacer.wait(stop)
+            if tick is not None and tick.resynced:  # the cycle overran its period: resynchronised
                 self._overruns += 1
-                next_t = now  # resynchronise: never burst to catch up
-            stop.wait(next_t - now)
 
     def _attempt(self, transaction: Callable[[], T]) -> T | None:
         """Run one transaction; a failure is counted (never raised) and the caller retries next cycle."""
@@ -343,7 +342,7 @@ class InspireHand:
     def _read_motion(self) -> tuple[list[int], list[int], int]:
         hid = self.config.hand_id
         angles = self._client.read_holding_registers(hid, ANGLE_ACT, N_DOF)
-        t_ns = time.time_ns()
+        t_ns = self.clock.time_ns()
         forces = self._client.read_holding_registers(hid, FORCE_ACT, N_DOF)
         return angles, forces, t_ns
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -34,6 +33,7 @@ from teleserver.sim.physics import MujocoSim, motor_values_from_sim
 from teleserver.sim.render import CameraRig
 from teleserver.sim.scene import CAMERAS, BlockSpec, SceneConfig
 from teleserver.sim.task import TaskConfig, TaskMonitor, TaskResult
+from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +89,12 @@ class SimStats:
 
 
 class SimDriver(RobotDriver):
-    def __init__(self, config: SimDriverConfig | None = None) -> None:
+    """`clock`: realtime mode's time source (the threads' pacing, the timestamps); a FakeClock makes the realtime
+    threads run in lockstep with it (tests)."""
+
+    def __init__(self, config: SimDriverConfig | None = None, clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config or SimDriverConfig()
+        self.clock = clock
         self.profile: ForceProfile = load_profile(self.config.calibration)
         self._limits = joint_limits()
         self._sim: MujocoSim | None = None
@@ -281,7 +285,7 @@ class SimDriver(RobotDriver):
     def _now_ns(self) -> int:
         if self.config.mode == "lockstep" and self._sim is not None:
             return int(round(self._sim.time * 1e9))
-        return time.time_ns()
+        return self.clock.time_ns()
 
     def _snapshot(self, sim: MujocoSim) -> RobotState:
         """The state of `sim` now; timestamps in realtime mode are the wall clock at the read."""
@@ -298,28 +302,38 @@ class SimDriver(RobotDriver):
         )
 
     def _physics_loop(self, sim: MujocoSim, stop: threading.Event) -> None:
+        """Simulated time follows the clock: each wake-up steps the physics as many whole steps as it is behind
+        (several in one burst after a late wake-up), at most max_catch_up_s of them; the rest of a longer stall is
+        skipped. The Pacer only wakes the thread when the next step is due: its grid is the simulation's (t0 + the
+        simulated time), and after it resynchronises, or the catch-up skipped time, it is put back onto that grid."""
         dt = sim.timestep
         try:
-            t0 = time.perf_counter()
+            pacer = Pacer(1.0 / dt, self.clock)
+            t0 = now = pacer.anchor_ns  # the clock [ns] at simulated time sim_t0
             sim_t0 = sim.time
+            realign = False
             while not stop.is_set():
-                behind = (time.perf_counter() - t0) - (sim.time - sim_t0)
-                n = int(behind / dt)
+                behind = (now - t0) * 1e-9 - (sim.time - sim_t0)  # [s]
+                n = int(behind / dt + 1e-6)  # (the tolerance: a step due exactly now is taken, as under a FakeClock)
                 if n > 0:
                     if behind > self.config.max_catch_up_s:  # a stall: resynchronise instead of racing
                         self.stats.late_bursts += 1
                         skipped = behind - self.config.max_catch_up_s
                         self.stats.dropped_sim_time_s += skipped
-                        t0 += skipped
+                        t0 += round(skipped * 1e9)
                         n = int(self.config.max_catch_up_s / dt)
+                        realign = True
                     with self._lock:
                         sim.step(n)
                         self.stats.steps += n
                         self._stepped(n)
+                if realign:  # the next wake-up: when the next step is due
+                    pacer.restart(t0 + round((sim.time - sim_t0) * 1e9))
                 # Sleep until the next step is due.
-                wait = (sim.time - sim_t0 + dt) - (time.perf_counter() - t0)
-                if wait > 0:
-                    time.sleep(wait)
+                tick = pacer.wait(stop)
+                if tick is None:
+                    break
+                now, realign = tick.deadline_ns + tick.lateness_ns, tick.resynced
         except BaseException as e:  # surfaced to callers by _check()
             log.exception("simulation physics thread failed")
             self._physics_error = e
@@ -333,14 +347,13 @@ class SimDriver(RobotDriver):
             self._camera_error = e
             return
         data = mujoco.MjData(sim.model)
-        period = 1.0 / self.config.camera_rate_hz
-        next_t = time.perf_counter()
+        pacer = Pacer(self.config.camera_rate_hz, self.clock)  # keeps the 30 Hz grid; resyncs a period behind
         try:
             while not stop.is_set():
                 with self._lock:  # copy just what rendering needs; render outside the lock
                     data.qpos[:] = sim.data.qpos
                     data.time = sim.data.time
-                    ts = time.time_ns()
+                    ts = self.clock.time_ns()
                 mujoco.mj_kinematics(sim.model, data)
                 mujoco.mj_camlight(sim.model, data)
                 # Renderer.render() returns a new array each call: no copy needed.
@@ -348,12 +361,7 @@ class SimDriver(RobotDriver):
                 with self._lock:
                     self._frames = frames
                     self.stats.frames += len(frames)
-                next_t += period  # keep the 30 Hz grid after a late frame; resync only when a period behind
-                now = time.perf_counter()
-                if next_t < now - period:
-                    next_t = now
-                if next_t > now:
-                    stop.wait(next_t - now)
+                pacer.wait(stop)
         except BaseException as e:
             log.exception("camera thread failed; control goes on without cameras")
             self._camera_error = e

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -30,6 +29,7 @@ import numpy as np
 from teleserver.drivers.base import DriverError, TargetError, join_threads
 from teleserver.robot import xarm7
 from teleserver.robot.kinematics import xarm7_dh_flange
+from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
 
 log = logging.getLogger(__name__)
 
@@ -154,10 +154,13 @@ def limit_step(q_from: np.ndarray, q_to: np.ndarray, max_joint_step: float, max_
 
 
 class XArmArm:
-    """The arm part: `set_target(q7)` / `read()`; see the module docstring for threads, limits and faults."""
+    """The arm part: `set_target(q7)` / `read()`; see the module docstring for threads, limits and faults.
+    `clock`: the time source of the threads' pacing, the call timing and the timestamps (a FakeClock in tests)."""
 
-    def __init__(self, config: XArmConfig | None = None, api_factory: ApiFactory | None = None) -> None:
+    def __init__(self, config: XArmConfig | None = None, api_factory: ApiFactory | None = None,
+                 clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config or XArmConfig()
+        self.clock = clock
         self._factory = api_factory or sdk_factory
         self._lower, self._upper = arm_limits(self.config.joint4)
         self._api: Any = None
@@ -208,7 +211,8 @@ class XArmArm:
                 self._target, self._cmd, self._fault = None, q0.copy(), ""
                 self._codes, self._epoch = codes, self._epoch + 1
                 self._counts = dict(vars(ArmCounters()))
-                self._reading = ArmReading(q0, np.zeros(N_ARM), 0, 0, time.time_ns(), ArmCounters(), q0.copy(), True)
+                self._reading = ArmReading(q0, np.zeros(N_ARM), 0, 0, self.clock.time_ns(), ArmCounters(), q0.copy(),
+                                           True)
             stop = self._stop = threading.Event()
             self._threads = [threading.Thread(target=self._command_loop, args=(api, stop), name="xarm-command",
                                               daemon=True),
@@ -293,16 +297,17 @@ class XArmArm:
         check(api.motion_enable(enable=True), "motion_enable(True)")
         check(api.set_mode(1), "set_mode(1) (servo mode)")
         check(api.set_state(state=0), "set_state(0)")
+        clock = self.clock
         if self.config.settle_s:
-            time.sleep(self.config.settle_s)
+            clock.sleep(self.config.settle_s)
         # The report may still show the state from before set_state(0): wait for it, or the state thread would
         # take the stale "stopped" for a fault.
-        deadline = time.monotonic() + self.config.ready_timeout_s
+        deadline_ns = clock.monotonic_ns() + round(self.config.ready_timeout_s * 1e9)
         while int(getattr(api, "state", 0) or 0) in STOPPED_STATES:
-            if time.monotonic() > deadline:
+            if clock.monotonic_ns() > deadline_ns:
                 raise DriverError(f"xArm did not become ready within {self.config.ready_timeout_s} s "
                                   f"(state {api.state}, error_code {getattr(api, 'error_code', '?')})")
-            time.sleep(0.01)
+            clock.sleep(0.01)
         code, codes = api.get_err_warn_code()
         check(code, "get_err_warn_code()")
         if codes[0]:
@@ -313,25 +318,25 @@ class XArmArm:
         return np.asarray(angles[:N_ARM], dtype=float), (0, int(codes[1]))
 
     def _command_loop(self, api: Any, stop: threading.Event) -> None:
-        cfg = self.config
-        period = 1.0 / cfg.command_rate_hz
-        max_joint_step = cfg.max_joint_velocity * period
+        cfg, clock = self.config, self.clock
+        pacer = Pacer(cfg.command_rate_hz, clock, max_behind_periods=0.0)  # after a stall: resynchronise, never burst
+        max_joint_step = cfg.max_joint_velocity * pacer.period_s
         failures = 0
-        next_t = time.perf_counter()
+        late = False  # the last wake-up came more than half a period late (a resync is not a late wake-up)
         while not stop.is_set():
-            if time.perf_counter() - next_t > period / 2:
+            if late:
                 self._counts["late_commands"] += 1
             with self._lock:
                 target, cmd, fault = self._target, self._cmd, self._fault
             if not fault and target is not None and not np.array_equal(target, cmd):
                 new, limited = limit_step(cmd, target, max_joint_step, cfg.max_tcp_step_m, cfg.tool_offset_m)
-                t0 = time.perf_counter()
+                t0 = clock.monotonic_ns()
                 try:
                     code = api.set_servo_angle_j(new.tolist(), is_radian=True)
                 except Exception as e:  # the SDK raising is a lost link as far as we can tell: stop commanding
                     code = None
                     self._set_fault(f"set_servo_angle_j raised {e!r}")
-                dt = time.perf_counter() - t0
+                dt = (clock.monotonic_ns() - t0) * 1e-9
                 c = self._counts
                 c["commands_sent"] += 1
                 c["step_limited"] += int(limited)
@@ -350,27 +355,26 @@ class XArmArm:
                         self._set_fault(f"SDK error code {err} (set_servo_angle_j returned {code})")
                     elif failures >= cfg.max_command_failures:
                         self._set_fault(f"set_servo_angle_j returned {code} {failures} times in a row")
-            next_t += period
-            now = time.perf_counter()
-            if next_t < now:  # after a stall: resynchronise, never burst
-                next_t = now
-            stop.wait(next_t - now)
+            tick = pacer.wait(stop)
+            if tick is None:
+                break
+            late = not tick.resynced and tick.lateness_ns > pacer.period_ns / 2
 
     def _state_loop(self, api: Any, stop: threading.Event) -> None:
         """Joints from the report cache every tick; error / warning codes polled at error_poll_hz (the 'real'
         report carries joints, state and mode, not the codes), and at once when the arm leaves the ready state."""
-        cfg = self.config
-        period = 1.0 / cfg.state_rate_hz
+        cfg, clock = self.config, self.clock
+        pacer = Pacer(cfg.state_rate_hz, clock, max_behind_periods=0.0)  # resynchronise after any overrun
+        poll_period_ns = round(1e9 / cfg.error_poll_hz)
         to_rad = 1.0 if getattr(api, "default_is_radian", True) else np.pi / 180.0
         last_q: np.ndarray | None = None
         last_t = 0
         dq = np.zeros(N_ARM)
-        next_poll = 0.0
-        next_t = time.perf_counter()
+        next_poll = clock.monotonic_ns()  # [ns]: at once
         while not stop.is_set():
             try:
                 q = np.asarray(api.angles[:N_ARM], dtype=float) * to_rad
-                t_ns = time.time_ns()
+                t_ns = clock.time_ns()
                 # Velocity by finite differences between report updates (the 'real' report has no speeds).
                 if last_q is None:
                     last_q, last_t = q, t_ns
@@ -380,7 +384,7 @@ class XArmArm:
                 elif t_ns - last_t > 3e7:  # no change for 30 ms (3 report periods): at rest
                     dq = np.zeros(N_ARM)
                 state = int(getattr(api, "state", 0) or 0)
-                now = time.perf_counter()
+                now = clock.monotonic_ns()
                 stopped = state in STOPPED_STATES
                 if now >= next_poll or (stopped and not self._fault):
                     epoch = self._epoch
@@ -388,7 +392,7 @@ class XArmArm:
                     with self._lock:
                         if code == 0 and epoch == self._epoch:
                             self._codes = (int(codes[0]), int(codes[1]))
-                    next_poll = now + 1.0 / cfg.error_poll_hz
+                    next_poll = now + poll_period_ns
                 err, warn = self._codes
                 if err:
                     self._set_fault(f"SDK error code {err}")
@@ -402,11 +406,7 @@ class XArmArm:
             except Exception:
                 self._counts["state_errors"] += 1
                 log.exception("reading the xArm report failed")
-            next_t += period
-            now = time.perf_counter()
-            if next_t < now:
-                next_t = now
-            stop.wait(next_t - now)
+            pacer.wait(stop)
 
     def _set_fault(self, reason: str) -> None:
         with self._lock:

@@ -16,13 +16,13 @@ import contextlib
 import io
 import logging
 import threading
-import time
 from collections import deque
 
 import viser
 
 from teleserver.protocol.messages import ControlReply, Message, ProtocolError, RecordReply, ServerStatus
 from teleserver.server.stats import RateMeter, Rolling
+from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
 from teleserver.transport.slots import Stamped
 from teleserver.viewer.config import ViewerConfig
 from teleserver.viewer.panels import ViewerPanels, format_control_reply, format_record_reply
@@ -43,10 +43,13 @@ def _no_share_url(*_: object, **__: object) -> None:
 
 class Viewer:
     """The browser viewer of one `source`. `server`: an existing ViserServer to draw into (else one is made on
-    config.host:config.port). Use as a context manager, or `start()` / `close()`."""
+    config.host:config.port). Use as a context manager, or `start()` / `close()`. `clock`: the render thread's
+    pacing and the viewer's own rates and update costs (a FakeClock in tests)."""
 
-    def __init__(self, config: ViewerConfig, source: ViewerSource, server: viser.ViserServer | None = None) -> None:
+    def __init__(self, config: ViewerConfig, source: ViewerSource, server: viser.ViserServer | None = None,
+                 clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config
+        self.clock = clock
         self.source = source
         if server is None:
             with contextlib.redirect_stdout(io.StringIO()):  # viser's banner; `url` (and `teleserver view`) say it
@@ -107,17 +110,13 @@ class Viewer:
         self.close()
 
     def _render_loop(self) -> None:
-        period = 1.0 / self.config.update_hz
-        next_t = time.monotonic()
+        pacer = Pacer(self.config.update_hz, self.clock)  # resynchronises when it falls a whole period behind
         while not self._stop.is_set():
             try:
                 self.update()
             except Exception:  # a bad frame must not stop the viewer
                 log.exception("viewer update failed")
-            next_t += period
-            if next_t < time.monotonic() - period:  # fell a whole period behind: resynchronise
-                next_t = time.monotonic()
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            pacer.wait(self._stop)
 
     # -- one render step (the render thread) ----------------------------------------------------------------------
     def _new(self, stream: str, item: Stamped | None) -> bool:
@@ -128,9 +127,9 @@ class Viewer:
 
     def update(self) -> bool:
         """Apply the source's newest values to the scene and GUI (one batch). True if anything was sent."""
-        t0 = time.perf_counter()
+        t0_ns = self.clock.monotonic_ns()
         snap = self.source.snapshot()
-        now = time.monotonic()
+        now = self.clock.monotonic_ns() * 1e-9
         sent = False
         with self.server.atomic():
             sp, st, hp = snap.setpoint, snap.state, snap.haptics
@@ -170,7 +169,7 @@ class Viewer:
         if sent:
             self.updates += 1
             self._update_rate.tick(now)
-            self.update_ms.add((time.perf_counter() - t0) * 1e3)
+            self.update_ms.add((self.clock.monotonic_ns() - t0_ns) * 1e-6)
         return sent
 
     def _order_of(self, camera: str) -> int:
@@ -180,7 +179,7 @@ class Viewer:
 
     def stats(self) -> dict[str, float]:
         """The viewer's own figures: update rate and cost, input rates (2 s window), connected browsers."""
-        now = time.monotonic()
+        now = self.clock.monotonic_ns() * 1e-9
         counts = self.source.counts()
         with self._stats_lock:  # the render thread and a stats printer may both ask
             self._counts.append((now, counts))

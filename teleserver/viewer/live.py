@@ -24,6 +24,7 @@ from teleserver.protocol.messages import (CameraFrameMsg, ControlReply, ControlR
                                           Message, ProtocolError, RecordReply, RobotStateMsg, SequenceTracker,
                                           Sequencer, ServerStatus, TwinSetpoint)
 from teleserver.recording.client import request_record
+from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
 from teleserver.transport.session import open_session
 from teleserver.transport.slots import Counters, LatestSlot
 from teleserver.viewer.config import ViewerConfig
@@ -38,13 +39,15 @@ class LiveSource(ViewerSource):
     """Newest set-point, robot state, haptics, status and camera frames of `tele/<robot>/`, plus control requests.
 
     `session`: an open Zenoh session to share (tests); by default the source opens its own from
-    `config.transport` on `start()` and closes it on `close()`.
+    `config.transport` on `start()` and closes it on `close()`. `clock`: the heartbeat thread's pacing (a FakeClock
+    in tests); reception timestamps stay on the wall clock, like the slots' own.
     """
 
     kind = "live"
 
-    def __init__(self, config: ViewerConfig, session: zenoh.Session | None = None) -> None:
+    def __init__(self, config: ViewerConfig, session: zenoh.Session | None = None, clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config
+        self.clock = clock
         self.client_id = config.client_id
         self.keys = Keys(config.robot)
         self._session = session
@@ -159,17 +162,13 @@ class LiveSource(ViewerSource):
 
     # -- heartbeat (its own thread) ----------------------------------------------------------------------------
     def _heartbeat_loop(self) -> None:
-        seq, period = Sequencer(), 1.0 / self.config.heartbeat_hz
-        next_t = time.monotonic()
+        seq, pacer = Sequencer(), Pacer(self.config.heartbeat_hz, self.clock)
         while not self._stop.is_set():
             try:
                 self._hb_pub.put(Heartbeat(client_id=self.client_id, role="viewer", seq=seq.next()).encode())
             except Exception:  # a closing session: the loop ends with the stop event
                 log.debug("heartbeat failed", exc_info=True)
-            next_t += period
-            if next_t < time.monotonic() - period:
-                next_t = time.monotonic()
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            pacer.wait(self._stop)
 
     # -- render thread ---------------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:
