@@ -1,14 +1,21 @@
-"""The userspace UDP / TCP fault proxies (loopback only) and the netns + netem path (skipped without netem)."""
+"""The userspace UDP / TCP fault proxies (loopback only) and the netns + netem path (skipped without netem).
+
+The proxies run on the wall clock. The tests wait for what must arrive (generously) instead of draining for a
+fixed time, keep only the bounds that hold however late a thread runs (a delayed datagram is never early; a
+blackholed one never arrives), and count the seeded link model's decisions exactly once everything has gone
+through (a marker sent after the data, through the same in-order link, says when)."""
 
 from __future__ import annotations
 
 import json
 import re
+import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +28,19 @@ from teleserver.faults.shaper import ShaperConfig
 from teleserver.faults.tcp_proxy import TcpLink, TcpProxy, parse_tcp_link
 from teleserver.faults.udp_proxy import UdpProxy
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+from test_teleop_e2e import SPAWN_WAIT_S, WAIT_S, wait_for
+
+pytestmark = pytest.mark.realtime
+
+
+@contextmanager
+def proxy_process(kind: str, upstream_port: int, **kw):
+    """A started ProxyProcess (a child interpreter: generous start-up time on a loaded machine), stopped after."""
+    px = ProxyProcess(kind, upstream_port, **kw).start(timeout_s=SPAWN_WAIT_S)
+    try:
+        yield px
+    finally:
+        px.stop()
 
 
 def udp_port() -> int:
@@ -71,14 +90,33 @@ def client_socket() -> socket.socket:
     return s
 
 
-def drain(sock: socket.socket, seconds: float) -> list[tuple[float, bytes]]:
-    out, end = [], time.monotonic() + seconds
+def recv_one(sock: socket.socket, timeout_s: float = WAIT_S) -> tuple[float, bytes]:
+    """The next datagram and its arrival time (fails after a generous timeout)."""
+    end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         try:
-            out.append((time.monotonic(), sock.recv(65535)))
+            data = sock.recv(65535)
         except socket.timeout:
-            pass
-    return out
+            continue
+        return time.monotonic(), data
+    raise AssertionError(f"no datagram within {timeout_s} s")
+
+
+def nothing_waiting(sock: socket.socket) -> bool:
+    """No datagram queued on the socket now (a check after the proxy says everything was sent or dropped)."""
+    sock.setblocking(False)
+    try:
+        sock.recv(65535)
+    except BlockingIOError:
+        return True
+    finally:
+        sock.settimeout(0.05)
+    return False
+
+
+def all_sent(c: dict) -> bool:
+    """Every datagram the direction scheduled is out: sent (or failed), none waiting in the proxy."""
+    return c["sent"] + c["errors"] == c["received"] - c["dropped"] + c["duplicated"]
 
 
 # --------------------------------------------------------------------------------------------------- UDP
@@ -90,9 +128,11 @@ def test_udp_proxy_delays_both_ways_and_keeps_one_upstream_socket_per_client():
             t0 = time.monotonic()
             a.sendto(b"from-a", ("127.0.0.1", px.port))
             b.sendto(b"from-b", ("127.0.0.1", px.port))
-            (ta, da), = drain(a, 0.3)
-            (tb, db), = drain(b, 0.1)
+            ta, da = recv_one(a)
+            tb, db = recv_one(b)
             assert (da, db) == (b"from-a", b"from-b")
+            wait_for(lambda: all_sent(px.counters()["down"]), what="the proxy done")
+            assert nothing_waiting(a) and nothing_waiting(b)  # one answer each
             assert ta - t0 >= 0.049  # 30 ms up + 20 ms down
             arrival_a = next(t for t, d, _ in echo.got if d == b"from-a")
             assert arrival_a - t0 >= 0.029
@@ -107,18 +147,28 @@ def test_udp_proxy_delays_both_ways_and_keeps_one_upstream_socket_per_client():
         echo.close()
 
 
+def _through(px: UdpProxy, echo: UdpEcho, n: int) -> dict:
+    """Wait until the proxy has read all n datagrams and sent what its link model kept, and the echo has them."""
+    wait_for(lambda: px.counters()["up"]["received"] >= n, what=f"the proxy to read {n} datagrams")
+    wait_for(lambda: all_sent(px.counters()["up"]), what="the proxy to send what it kept")
+    c = px.counters()["up"]
+    wait_for(lambda: len(echo.got) >= c["sent"], what="the echo to receive them")
+    return c
+
+
 def test_udp_proxy_loss_duplication_reordering_are_seeded_packet_faults():
     echo = UdpEcho()
     try:
-        up = ShaperConfig(delay_ms=5, loss=0.2, duplicate=0.1, reorder=0.1, reorder_ms=15, seed=11)
+        # A held-back datagram waits 200 ms: every datagram read meanwhile overtakes it, however slowly this
+        # test sends them (the pace below only spares the proxy's socket buffer).
+        up = ShaperConfig(delay_ms=5, loss=0.2, duplicate=0.1, reorder=0.1, reorder_ms=200, seed=11)
         with UdpProxy(echo.port, up=up) as px:
             s = client_socket()
             for k in range(400):
                 s.sendto(b"%04d" % k, ("127.0.0.1", px.port))
                 time.sleep(0.002)
-            drain(s, 0.4)
+            c = _through(px, echo, 400)
             seqs = [int(d) for _, d, _ in echo.got]
-            c = px.counters()["up"]
             assert c["received"] == 400
             assert c["dropped"] == 400 - len(set(seqs))
             assert 0.12 < c["dropped"] / 400 < 0.28
@@ -132,8 +182,9 @@ def test_udp_proxy_loss_duplication_reordering_are_seeded_packet_faults():
             for k in range(400):
                 s.sendto(b"%04d" % k, ("127.0.0.1", px.port))
                 time.sleep(0.002)
-            drain(s, 0.4)
-            assert px.counters()["up"]["dropped"] == c["dropped"]
+            c2 = _through(px, echo, 400)
+            assert (c2["dropped"], c2["duplicated"], c2["reordered"]) == (c["dropped"], c["duplicated"],
+                                                                          c["reordered"])
             s.close()
     finally:
         echo.close()
@@ -146,10 +197,13 @@ def test_udp_proxy_blackhole_and_loopback_only():
             s = client_socket()
             px.blackhole(True)
             s.sendto(b"x", ("127.0.0.1", px.port))
-            assert drain(s, 0.2) == []
+            wait_for(lambda: px.counters()["up"]["received"] == 1, what="the proxy to read it")
+            assert px.counters()["up"]["dropped"] == 1 and px.counters()["up"]["sent"] == 0  # gone for good
             px.blackhole(False)
             s.sendto(b"y", ("127.0.0.1", px.port))
-            assert [d for _, d in drain(s, 0.3)] == [b"y"]
+            assert recv_one(s)[1] == b"y"
+            wait_for(lambda: all_sent(px.counters()["down"]), what="the proxy done")
+            assert nothing_waiting(s) and echo.got and [d for _, d, _ in echo.got] == [b"y"]
             assert px.counters()["up"]["dropped"] == 1
             s.close()
     finally:
@@ -174,35 +228,42 @@ def test_zenoh_peers_talk_over_udp_unicast_through_the_proxy_process():
     """Zenoh 1.x peers over `udp/127.0.0.1:PORT`: pub/sub and queries through a proxy in its own process, the
     proxy's delay visible in the round trip, its loss visible as lost samples."""
     port = udp_port()
-    with ProxyProcess("udp", port, up="20ms", down="20ms") as px, \
+    with proxy_process("udp", port, up="20ms", down="20ms") as px, \
             _zenoh([f"udp/127.0.0.1:{port}"], []) as server:
-        got: list[float] = []
-        server.declare_subscriber("t/data", lambda s: got.append(time.monotonic()))
+        got: list[bytes] = []
+        server.declare_subscriber("t/data", lambda s: got.append(s.payload.to_bytes()))
         server.declare_queryable("t/ping", lambda q: q.reply("t/ping", b"pong"))
         with _zenoh([], [f"udp/127.0.0.1:{px.port}"]) as client:
-            from test_teleop_e2e import wait_for
-
-            wait_for(lambda: list(client.info.peers_zid()), timeout_s=15, what="the UDP session")
-            time.sleep(0.3)
+            wait_for(lambda: list(client.info.peers_zid()), what="the UDP session")
+            pub = client.declare_publisher("t/data")
+            querier = client.declare_querier("t/ping")
+            wait_for(lambda: pub.matching_status.matching and querier.matching_status.matching,
+                     what="the server's subscriber and queryable declared to the client")
+            querier.undeclare()
             t0 = time.monotonic()
-            replies = list(client.get("t/ping", timeout=2.0))
+            replies = list(client.get("t/ping", timeout=WAIT_S))
             rtt = time.monotonic() - t0
             assert replies and replies[0].ok.payload.to_bytes() == b"pong"
-            assert rtt >= 0.039
+            assert rtt >= 0.039  # 20 ms each way, never less
             px.configure(up="loss=30%")
             for _ in range(300):
-                client.put("t/data", b"x")
+                pub.put(b"x")
                 time.sleep(0.004)
-            time.sleep(0.3)
+            # Then markers until one arrives: the link keeps order (loss only), so every data sample that survived
+            # is in by then (a marker may be lost too: hence several).
+            wait_for(lambda: (pub.put(b"end"), time.sleep(0.02), b"end" in got)[2], what="a marker through")
             c = px.counters()
             assert c["up"]["dropped"] > 0 and c["clients"] == 1
-            assert 0.5 < len(got) / 300 < 0.9  # one put per datagram at this pace: ~30 % lost
+            data = got[:got.index(b"end")]
+            assert 0 < len(data) < 300  # the proxy's loss shows as lost samples
+            assert 0.4 < len(data) / 300 < 0.95  # ~30 % of the datagrams, a put each at this pace (a few batched)
+            # Blackholed: nothing goes through any more, however long we look: the proxy drops what it reads.
             px.blackhole(True)
-            n = len(got)
-            for _ in range(50):
-                client.put("t/data", b"x")
-            time.sleep(0.2)
-            assert len(got) == n
+            c1 = px.counters()["up"]
+            blackholed = lambda: px.counters()["up"]["dropped"] >= c1["dropped"] + 20  # noqa: E731
+            wait_for(lambda: (pub.put(b"y"), time.sleep(0.01), blackholed())[2], what="20 datagrams blackholed")
+            c2 = px.counters()["up"]
+            assert c2["sent"] == c1["sent"] and b"y" not in got
             with pytest.raises(RuntimeError, match="unknown command"):
                 px.command("explode")
 
@@ -212,24 +273,29 @@ def test_zenoh_multilink_keeps_declarations_on_tcp_and_best_effort_data_on_lossy
     subscriber that never gets data). With two links (TCP + `udp/...?rel=0`, max_links 2) declarations go over
     TCP and best-effort publications over UDP: every subscription works and the UDP loss shows as sample loss."""
     tport, uport = tcp_port(), udp_port()
-    with ProxyProcess("udp", uport) as px, \
+    with proxy_process("udp", uport) as px, \
             _zenoh([f"tcp/127.0.0.1:{tport}", f"udp/127.0.0.1:{uport}"], [], **{"transport/unicast/max_links": "2"}) \
             as server:
         got: dict[int, int] = {}
+        ended: list[bytes] = []
         for i in range(20):
             server.declare_subscriber(f"t/k{i}", lambda s, i=i: got.__setitem__(i, got.get(i, 0) + 1))
+        server.declare_subscriber("t/end", lambda s: ended.append(s.payload.to_bytes()))
         with _zenoh([], [f"tcp/127.0.0.1:{tport}", f"udp/127.0.0.1:{px.port}?rel=0"],
                     **{"transport/unicast/max_links": "2"}) as client:
-            time.sleep(1.5)
-            assert px.counters()["up"]["sent"] > 0  # the UDP link is up
+            wait_for(lambda: px.counters()["up"]["sent"] > 0, what="the UDP link up")
             px.configure(up="loss=50%", down="loss=50%")
-            pubs = [client.declare_publisher(f"t/k{i}", reliability=zenoh.Reliability.BEST_EFFORT) for i in range(20)]
-            time.sleep(0.5)
+            best = zenoh.Reliability.BEST_EFFORT
+            pubs = [client.declare_publisher(f"t/k{i}", reliability=best) for i in range(20)]
+            end = client.declare_publisher("t/end", reliability=best)
+            wait_for(lambda: all(p.matching_status.matching for p in (*pubs, end)),
+                     what="every subscriber declared to the client (over TCP)")
             for _ in range(40):
                 for p in pubs:
                     p.put(b"x")
                 time.sleep(0.01)
-            time.sleep(0.5)
+            # Markers on the same lossy, in-order link until one arrives: every surviving sample is in by then.
+            wait_for(lambda: (end.put(b"end"), time.sleep(0.02), ended)[2], what="a marker through")
             assert len(got) == 20  # every declaration arrived (over TCP)
             assert 0.2 < sum(got.values()) / 800 < 0.8  # the data went over the lossy UDP link
             assert px.counters()["up"]["dropped"] > 0
@@ -269,7 +335,7 @@ class TcpEcho:
             c.close()
 
 
-def recv_exactly(s: socket.socket, n: int, timeout_s: float = 10.0) -> bytes:
+def recv_exactly(s: socket.socket, n: int, timeout_s: float = WAIT_S) -> bytes:
     s.settimeout(timeout_s)
     buf = b""
     while len(buf) < n:
@@ -306,7 +372,7 @@ def test_tcp_proxy_delay_throttle_stall_cut_refuse():
             assert recv_exactly(s, 4) == b"held"
             # Cut: both ends are reset.
             assert px.cut_all() == 1
-            s.settimeout(2)
+            s.settimeout(WAIT_S)
             with pytest.raises((ConnectionResetError, BrokenPipeError)):
                 s.sendall(b"x")
                 if not s.recv(1):
@@ -314,7 +380,7 @@ def test_tcp_proxy_delay_throttle_stall_cut_refuse():
             # Refuse: new connections die at once.
             px.refuse(True)
             s2 = socket.create_connection(("127.0.0.1", px.port))
-            s2.settimeout(2)
+            s2.settimeout(WAIT_S)
             with pytest.raises((ConnectionResetError, BrokenPipeError)):
                 if not s2.recv(1):
                     raise ConnectionResetError("closed")
@@ -334,19 +400,17 @@ def test_tcp_link_items():
 
 
 def test_zenoh_reconnects_by_itself_after_the_tcp_proxy_cuts_the_link():
-    from test_teleop_e2e import wait_for
-
     port = tcp_port()
-    with _zenoh([f"tcp/127.0.0.1:{port}"], []) as server, ProxyProcess("tcp", port, up="10ms") as px:
+    with _zenoh([f"tcp/127.0.0.1:{port}"], []) as server, proxy_process("tcp", port, up="10ms") as px:
         got: list[float] = []
         server.declare_subscriber("t/data", lambda s: got.append(time.monotonic()))
         with _zenoh([], [f"tcp/127.0.0.1:{px.port}"]) as client:
             pub = client.declare_publisher("t/data")
-            wait_for(lambda: (pub.put(b"x"), got)[1], timeout_s=10, what="data through the proxy")
+            wait_for(lambda: (pub.put(b"x"), time.sleep(0.02), got)[2], what="data through the proxy")
             assert px.cut_all() == 1
             t_cut = time.monotonic()
             n = len(got)
-            wait_for(lambda: (pub.put(b"x"), time.sleep(0.02), len(got) > n)[2], timeout_s=15,
+            wait_for(lambda: (pub.put(b"x"), time.sleep(0.02), len(got) > n)[2], timeout_s=2 * WAIT_S,
                      what="data again after the cut")
             reconnect_s = time.monotonic() - t_cut
             assert px.counters()["accepted"] >= 2
@@ -354,7 +418,7 @@ def test_zenoh_reconnects_by_itself_after_the_tcp_proxy_cuts_the_link():
 
 
 def test_proxy_process_cli_errors_are_reported():
-    with ProxyProcess("udp", udp_port()) as px:
+    with proxy_process("udp", udp_port()) as px:
         with pytest.raises(RuntimeError, match="unknown key"):
             px.configure(up="loss=5%,colour=red")
         assert px.counters()["clients"] == 0
@@ -372,10 +436,11 @@ c.insert_json5("scouting/multicast/enabled", "false")
 with zenoh.open(c) as s:
     if role == "server":
         q = s.declare_queryable("t/ping", lambda q: q.reply("t/ping", b"pong"))
+        print("ready", flush=True)
         time.sleep(float(sys.argv[4]))
     else:
         rtts = []
-        end = time.monotonic() + 10
+        end = time.monotonic() + 60  # generous: until 20 answers (the first may wait for the session)
         while len(rtts) < 20 and time.monotonic() < end:
             t0 = time.monotonic()
             r = [x for x in s.get("t/ping", timeout=1.0) if x.ok is not None]
@@ -386,11 +451,37 @@ with zenoh.open(c) as s:
 """
 
 
+class Lines:
+    """A child's output lines, read on a thread as they come."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
+        self._t.start()
+
+    def wait(self, *words: str, timeout_s: float = SPAWN_WAIT_S) -> str:
+        return wait_for(lambda: next((ln for ln in list(self.lines) if all(w in ln for w in words)), None),
+                        timeout_s, f"a line with {words}: {''.join(self.lines[-5:])}")
+
+    def text(self) -> str:
+        self._t.join(10)
+        return "".join(self.lines)
+
+
+def _sigint_default() -> None:
+    """In the child before exec: SIGINT as in a terminal (a run started in the background passes it ignored)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _pair_rtts(pair: NetnsPair) -> list[float]:
-    server = pair.popen("a", [sys.executable, "-c", PAIR_SCRIPT, "server", pair.addr["a"], pair.addr["b"], "15"])
+    server = pair.popen("a", [sys.executable, "-c", PAIR_SCRIPT, "server", pair.addr["a"], pair.addr["b"], "300"],
+                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        time.sleep(1.0)
-        out = pair.run("b", [sys.executable, "-c", PAIR_SCRIPT, "client", pair.addr["b"], pair.addr["a"]])
+        Lines(server).wait("ready")
+        out = pair.run("b", [sys.executable, "-c", PAIR_SCRIPT, "client", pair.addr["b"], pair.addr["a"]],
+                       timeout_s=2 * SPAWN_WAIT_S)
         assert out.returncode == 0, out.stderr
         return json.loads(out.stdout.strip().splitlines()[-1])
     finally:
@@ -399,23 +490,30 @@ def _pair_rtts(pair: NetnsPair) -> list[float]:
 
 
 def _serve_pair(pair: NetnsPair) -> str:
-    """`teleserver serve` in namespace a, `teleclient` in namespace b connecting across the veth; the server's
-    output (status lines every second)."""
+    """`teleserver serve` in namespace a, `teleclient` in namespace b connecting across the veth, until the
+    server's status line (every second) shows the client driving; the server's output."""
     bindir = Path(sys.executable).parent
+    kw = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=_sigint_default)
     server = pair.popen("a", [str(bindir / "teleserver"), "serve", "--no-cameras", "--listen",
-                              f"tcp/{pair.addr['a']}:7447", "--duration", "9", "--print-every", "1"],
-                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                              f"tcp/{pair.addr['a']}:7447", "--print-every", "1"], **kw)
+    client = None
     try:
-        time.sleep(2.0)
-        client = pair.run("b", [str(bindir / "teleclient"), "--connect", f"tcp/{pair.addr['a']}:7447", "--listen",
-                                f"tcp/{pair.addr['b']}:0", "--duration", "5", "--quiet"], timeout_s=30)
-        assert client.returncode == 0, client.stdout + client.stderr
-        out, _ = server.communicate(timeout=30)
-        return out
+        out = Lines(server)
+        out.wait("serving robot")
+        client = pair.popen("b", [str(bindir / "teleclient"), "--connect", f"tcp/{pair.addr['a']}:7447", "--listen",
+                                  f"tcp/{pair.addr['b']}:0", "--quiet"], **kw)
+        client_out = Lines(client)
+        out.wait("holder=operator-1", "source=operator")
+        client.send_signal(signal.SIGINT)
+        assert client.wait(SPAWN_WAIT_S) == 0, client_out.text()
+        server.send_signal(signal.SIGINT)
+        assert server.wait(SPAWN_WAIT_S) == 0, out.text()
+        return out.text()
     finally:
-        if server.poll() is None:
-            server.kill()
-            server.wait(5)
+        for p in (client, server):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(5)
 
 
 def test_namespaces_and_veth_carry_a_server_client_pair():
@@ -426,7 +524,7 @@ def test_namespaces_and_veth_carry_a_server_client_pair():
     with NetnsPair() as pair:
         rtts = _pair_rtts(pair)
         out = _serve_pair(pair)
-    assert len(rtts) >= 10 and np.median(rtts) < 50
+    assert len(rtts) >= 10  # (how fast loopback answers on a loaded machine is no test's business)
     assert "holder=operator-1" in out and "source=operator" in out, out
 
 
