@@ -1,4 +1,7 @@
-"""Recorder -> MCAP -> reader round trips, Foxglove schemas, crash recovery, write errors."""
+"""Recorder -> MCAP -> reader round trips, Foxglove schemas, crash recovery, write errors.
+
+No fixed sleeps and no rate-times-window counts: the tests wait for what must happen (the recorder's own answers
+come in queue order, after everything recorded before them), and count what was published while recording."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -26,9 +30,18 @@ from teleserver.recording.recorder import Recorder, RecorderConfig
 from teleserver.robot.robot import HOME, ROBOT
 from teleserver.robot.urdf import to_urdf
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+pytestmark = pytest.mark.realtime
 
 URDF = to_urdf(ROBOT)
+
+
+def wait_for(cond, timeout_s: float = 30.0, what: str = "condition"):
+    from test_teleop_e2e import wait_for as wait
+
+    return wait(cond, timeout_s, what)
+
+
+SPAWN_WAIT_S = 90.0  # a child interpreter importing numpy, mcap, ... on a loaded machine
 
 
 def jpeg(color=(200, 30, 30)) -> bytes:
@@ -164,27 +177,30 @@ def test_disk_full_stops_the_recording_cleanly(tmp_path):
         for k in range(200):
             for topic, msg in samples(k):
                 r.record(topic, msg)
-        time.sleep(1.0)
-        out = r.status()
+        out = wait_for(lambda: (st := r.status()).ok and not st.recording and st, what="the recording stopped")
     assert not out.recording
     assert "No space left" in r.last_error and r.errors >= 1
     assert r.status().ok  # the recorder thread is alive and answers
     r.close()
 
 
+# A crash loses what is not in a finished chunk: with 64 KiB chunks and >= 2.2 KiB per sample (samples()), at most
+# 29 samples. The writer prints k once the recorder has written sample k (a status request is answered in queue
+# order, after every message recorded before it), so the bound holds however far the recorder thread lags.
+CHUNK = 64 * 1024
 WRITER_SCRIPT = textwrap.dedent("""
     import sys, time, numpy as np
     from pathlib import Path
     sys.path.insert(0, {tests!r})
-    from test_recording import make_recorder, samples
-    r = make_recorder(Path({dir!r}))
+    from test_recording import CHUNK, make_recorder, samples
+    r = make_recorder(Path({dir!r}), chunk_size=CHUNK)
     r.start()
     k = 0
     t0 = time.monotonic()
     while True:
         for topic, msg in samples(k):
             r.record(topic, msg, log_time_ns=int(1e9 * (time.monotonic() - t0)) + 1)
-        if k % 30 == 0:
+        if k % 30 == 0 and r.status().ok:
             print(k, flush=True)
         k += 1
         time.sleep(1 / 30)
@@ -192,16 +208,19 @@ WRITER_SCRIPT = textwrap.dedent("""
 
 
 def test_kill_9_mid_episode_loses_under_a_second_and_recovers(tmp_path):
+    """Under a second of this test's samples at 30 Hz: at most one 64 KiB chunk (29 samples) is lost."""
     proc = subprocess.Popen([sys.executable, "-c", WRITER_SCRIPT.format(tests=str(Path(__file__).parent),
                                                                         dir=str(tmp_path))],
                             stdout=subprocess.PIPE, text=True)
-    last = 0
-    t_end = time.monotonic() + 3.0
-    while time.monotonic() < t_end:
-        last = int(proc.stdout.readline())
-    time.sleep(0.5)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    written: list[int] = []
+    reader = threading.Thread(target=lambda: written.extend(int(ln) for ln in proc.stdout), daemon=True)
+    reader.start()
+    try:
+        wait_for(lambda: written and written[-1] >= 120, timeout_s=SPAWN_WAIT_S, what="120 samples written")
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    last = written[-1]
     (path,) = tmp_path.glob("*.mcap")
     broken = read_recording(path)
     assert not broken.complete and broken.truncated_error
@@ -209,7 +228,8 @@ def test_kill_9_mid_episode_loses_under_a_second_and_recovers(tmp_path):
     fixed = read_recording(report.output)
     assert fixed.complete and report.messages == len(fixed.messages) - 0
     states = fixed.topic(T.ROBOT_STATE.name)
-    # ~30 Hz for >= 3.5 s were sent; at most about a second may be missing at the end.
+    # Sample `last` was written before the kill: at most one chunk (< 30 samples) before it may be missing. The
+    # writer sleeps 1/30 s a sample, so the 90 or more kept span at least 3 s of its clock.
     duration_s = states[-1].log_time_ns / 1e9
     assert len(states) >= last - 30 and duration_s > 2.5
     ks = [m.data["seq"] for m in states]
@@ -219,36 +239,79 @@ def test_kill_9_mid_episode_loses_under_a_second_and_recovers(tmp_path):
         assert make_reader(f).get_summary() is not None
 
 
+class SlowToClose:
+    """A recording file whose close() waits until the test lets it (`closing` is set meanwhile): finishing the
+    episode takes as long as the test wants, on the recorder's thread."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = open(path, "xb")  # as the recorder's own opener: never overwrite
+        self.closing = threading.Event()
+        self.may_close = threading.Event()
+
+    def close(self) -> None:
+        self.closing.set()
+        self.may_close.wait(30)
+        self._f.close()
+
+    def __getattr__(self, name: str):
+        return getattr(self._f, name)
+
+
 def test_server_records_a_teleoperated_episode(tmp_path):
-    """Server (cameras on) + operator; record start / label / stop over Zenoh, then read the file back."""
-    from test_teleop_e2e import MovableSource, client, teleop, wait_for
+    """Server (cameras on) + operator; record start / label / stop over Zenoh, then read the file back: every
+    set-point, state, frame, hand and status published while recording is in it."""
+    from test_teleop_e2e import MovableSource, client, teleop
 
     from teleserver.recording.client import request_record
     from teleserver.recording.recorder import RecorderConfig
 
-    with teleop(cameras=("front", "wrist"), recorder=RecorderConfig(directory=tmp_path)) as (server, session, _, port):
+    files: list[SlowToClose] = []
+    cfg = RecorderConfig(directory=tmp_path, opener=lambda p: files.append(SlowToClose(p)) or files[-1])
+    with teleop(cameras=("front", "wrist"), recorder=cfg) as (server, session, rec, port):
+        frames: dict[str, int] = {}
+        cams = session.declare_subscriber(server.keys.camera_any, lambda s: frames.__setitem__(
+            str(s.key_expr).rsplit("/", 1)[-1], frames.get(str(s.key_expr).rsplit("/", 1)[-1], 0) + 1))
         with client(port, MovableSource()):
             wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
             r = request_record(session, server.keys, "viewer", "start", operator_id="alice", notes="demo 1")
             assert r is not None and r.ok and r.recording, r
-            time.sleep(2.0)
+            # Published from now on = recorded: wait for enough of each stream (counted, not timed).
+            tick0, states0, status0 = rec.last_tick(), len(rec.states), len(rec.status)
+            hands0 = server.status().counters.get("received.operator_hand", 0)
+            frames0 = dict(frames)
+            rec.wait_ticks(264, after=tick0)
+            wait_for(lambda: len(rec.states) - states0 >= 90 and len(rec.status) > status0
+                     and all(frames.get(c, 0) - frames0.get(c, 0) >= 21 for c in ("front", "wrist"))
+                     and server.status().counters.get("received.operator_hand", 0) - hands0 >= 150,
+                     what="90 states, a status, 21 frames of each camera and 150 hands while recording")
+            hands = server.status().counters.get("received.operator_hand", 0) - hands0
             assert request_record(session, server.keys, "viewer", "label", label="success").ok
             assert server.arbiter.request("viewer", "hold", None, time.time_ns()).ok  # an intervention
-            time.sleep(0.2)
-            ticks0 = server.tick
-            done = request_record(session, server.keys, "viewer", "stop", notes="good")
-            assert done.ok and not done.recording and done.counters["dropped"] == 0, done
-            time.sleep(0.1)
-            assert server.tick - ticks0 >= 6  # the tick keeps running while the file is finished
+            rec.wait_source("hold")
+            # The tick keeps running while the file is finished (on the recorder's thread): held at close().
+            stopping: list = []
+            stopper = threading.Thread(target=lambda: stopping.append(
+                request_record(session, server.keys, "viewer", "stop", notes="good", timeout_s=60.0)), daemon=True)
+            stopper.start()
+            wait_for(files[0].closing.is_set, what="the recorder finishing the file")
+            rec.wait_ticks(6)
+            files[0].may_close.set()
+            stopper.join(60)
+            (done,) = stopping
+            assert done is not None and done.ok and not done.recording and done.counters["dropped"] == 0, done
         refused = request_record(session, server.keys, "viewer", "stop")
         assert not refused.ok and "not recording" in refused.reason
+        cams.undeclare()
     rec = read_recording(done.path)
     assert rec.complete
     n = {t: len(rec.topic(t)) for t in rec.topics}
-    assert n["/twin/setpoint"] > 0.7 * 120 * 2.2  # every tick
-    assert n["/robot/state"] > 0.7 * 30 * 2.2 and abs(n["/glove/haptics"] - n["/robot/state"]) <= 1
-    assert n["/camera/front"] > 20 and n["/camera/wrist"] > 20
-    assert n["/operator/hand"] > 0.7 * 72 * 2.2
+    ticks = [m.data["tick"] for m in rec.topic("/twin/setpoint")]
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks))) and len(ticks) >= 264  # every tick
+    seqs = [m.data["seq"] for m in rec.topic("/robot/state")]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and len(seqs) >= 90  # every state
+    assert abs(n["/glove/haptics"] - n["/robot/state"]) <= 1
+    assert n["/camera/front"] >= 21 and n["/camera/wrist"] >= 21
+    assert n["/operator/hand"] >= hands
     assert n["/tf"] > 20 and n["/server/status"] >= 1 and n["/robot_description"] == 1
     reasons = [m.data["reason"] for m in rec.topic("/control/events")]
     assert any("hold requested by viewer" in x for x in reasons)
@@ -263,19 +326,17 @@ def test_server_records_a_teleoperated_episode(tmp_path):
 
 
 def test_a_failing_disk_stops_recording_and_control_goes_on(tmp_path):
-    from test_teleop_e2e import teleop, wait_for
+    from test_teleop_e2e import teleop
 
     from teleserver.recording.client import request_record
 
     cfg = RecorderConfig(directory=tmp_path, opener=lambda p: open("/dev/full", "wb"), chunk_size=4096)
-    with teleop(recorder=cfg) as (server, session, _, port):
+    with teleop(recorder=cfg) as (server, session, rec, port):
         r = request_record(session, server.keys, "viewer", "start")
         assert r is not None
-        wait_for(lambda: not server.recorder.recording and server.recorder.errors >= 1, timeout_s=5,
+        wait_for(lambda: not server.recorder.recording and server.recorder.errors >= 1,
                  what="the recording to stop on ENOSPC")
         assert "No space left" in server.recorder.last_error
-        t0 = server.tick
-        time.sleep(0.5)
-        assert server.tick - t0 > 30  # control keeps ticking
+        rec.wait_ticks(30)  # control keeps ticking
         st = server.status()
         assert st.counters["recorder.errors"] >= 1 and "No space left" in st.message
