@@ -1,7 +1,10 @@
 """A secured deployment end to end on loopback: `teleserver router` (a subprocess) with mutual TLS, user/password
 and access control from `teleserver certs init`, the server on the simulated robot and clients as Zenoh clients
 of the router, each with its own identity. Checks that only the operator identity moves the robot, that the
-router reports what it refused, and that TLS traffic is not readable on the wire."""
+router reports what it refused, and that TLS traffic is not readable on the wire.
+
+No fixed sleeps: what a refused client does not get is checked once the router has reported the refusal and the
+server has published enough (statuses, ticks) for an allowed client to have had it."""
 
 from __future__ import annotations
 
@@ -28,9 +31,9 @@ from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
 from teleserver.transport.session import TransportConfig, TransportError, open_session
 
-from test_teleop_e2e import P0, MovableSource, Recorder, free_port, wait_for
+from test_teleop_e2e import P0, R_XR_TO_ROBOT, SPAWN_WAIT_S, WAIT_S, MovableSource, Recorder, free_port, wait_for
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+pytestmark = pytest.mark.realtime
 
 
 class RouterProcess:
@@ -43,8 +46,8 @@ class RouterProcess:
         self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
         self._reader.start()
         try:
-            wait_for(lambda: any("listening on" in ln for ln in self.lines) or self.proc.poll() is not None, 30,
-                     "the router to start")
+            wait_for(lambda: any("listening on" in ln for ln in self.lines) or self.proc.poll() is not None,
+                     SPAWN_WAIT_S, "the router to start")
             assert self.proc.poll() is None, "".join(self.lines)
         except BaseException:  # never leave a router behind (it would outlive the test run)
             self.proc.kill()
@@ -97,6 +100,7 @@ def running(client: TeleClient):
 
 
 def _move(src: MovableSource, delta_xr: np.ndarray, seconds: float = 1.0) -> None:
+    """A smooth move of the hand (the pace of the stimulus: nothing is timed)."""
     for u in np.linspace(0.0, 1.0, int(60 * seconds)):
         src.position = P0 + (3 * u**2 - 2 * u**3) * delta_xr
         time.sleep(1 / 60)
@@ -105,23 +109,23 @@ def _move(src: MovableSource, delta_xr: np.ndarray, seconds: float = 1.0) -> Non
 def test_only_the_operator_identity_moves_the_robot_and_the_router_reports_refusals(deployment, tmp_path):
     dep, router, server, rec, tc = deployment
     delta = np.array([0.05, -0.03, -0.05])
+    hands = lambda: server.status().counters.get("received.operator_hand", 0)  # noqa: E731
     # 1) The viewer identity (valid certificate and password, wrong role) acting as an operator: nothing of its
     #    reaches the server, its engage query gets no answer, the robot holds still.
     still = rec.last_setpoint().q.copy()
-    t0 = time.monotonic()
+    t0, hands0 = rec.last_tick(), hands()
     intruder = TeleClient(ClientConfig(client_id="op-viewer-role", print_hz=0, retry_s=0.3, transport=tc("viewer")),
                           src := MovableSource())
     with running(intruder):
         _move(src, delta)
-        time.sleep(0.5)
-        assert intruder.stats.last_status is not None  # it can read...
+        wait_for(lambda: router.saw("DENIED query on tele/xarm7/control/request from viewer")
+                 and router.saw("DENIED put on tele/xarm7/operator/hand from viewer"), what="the router's denials")
+        wait_for(lambda: intruder.stats.last_status is not None, what="a status read by the viewer identity")
         assert not intruder.engaged_control and intruder.stats.last_reply is None  # ...but gets no control
     assert server.arbiter.state[0] == "hold"
-    assert "op-viewer-role" not in server.hand_slots  # not one hand message got through
-    moved = [np.abs(m.q - still).max() for m in rec.setpoints_since(t0)]
-    assert moved and max(moved) < 1e-9
-    wait_for(lambda: router.saw("DENIED query on tele/xarm7/control/request from viewer"), 5, "the query denial")
-    assert router.saw("DENIED put on tele/xarm7/operator/hand from viewer")
+    assert hands() == hands0  # not one hand message got through
+    moved = [np.abs(m.q - still).max() for m in rec.wait_ticks(30, after=t0)]
+    assert max(moved) < 1e-9
 
     # 2) A certificate whose name is not its user name (operator's password, an "intruder" certificate from the
     #    same CA): it matches no identity of the rules, so everything it sends is denied.
@@ -134,24 +138,24 @@ def test_only_the_operator_identity_moves_the_robot_and_the_router_reports_refus
     mismatch = TeleClient(ClientConfig(client_id="op-mismatch", print_hz=0, retry_s=0.3,
                                        transport=TransportConfig(config_file=tmp_path / "mismatch.json5")),
                           MovableSource())
+    hands0 = hands()
     with running(mismatch):
-        time.sleep(1.0)
+        wait_for(lambda: router.saw("matches no identity"), what="the unmatched-identity report")
+        n_status = len(rec.status)
+        wait_for(lambda: len(rec.status) >= n_status + 2, what="two more statuses published (readers got them)")
         assert not mismatch.engaged_control and mismatch.stats.last_status is None  # not even reads
-    assert "op-mismatch" not in server.hand_slots and server.arbiter.state[0] == "hold"
-    wait_for(lambda: router.saw("matches no identity"), 5, "the unmatched-identity report")
+    assert hands() == hands0 and server.arbiter.state[0] == "hold"
 
     # 3) The operator identity engages and moves the robot.
     operator = TeleClient(ClientConfig(client_id="op-right", print_hz=0, transport=tc("operator")),
                           src := MovableSource())
     with running(operator):
-        wait_for(lambda: server.arbiter.state[1] == "op-right", 10, "the operator to engage")
-        time.sleep(0.3)
-        anchor = rec.last_setpoint().flange_position.copy()
+        wait_for(lambda: server.arbiter.state[1] == "op-right", what="the operator to engage")
+        anchor = rec.wait_source("operator").flange_position.copy()
         _move(src, delta)
-        time.sleep(1.0)
-        R = np.array([[0, 0, -1], [-1, 0, 0], [0, 1, 0]], dtype=float)
-        assert np.linalg.norm(rec.last_setpoint().flange_position - (anchor + R @ delta)) < 2e-3
-        assert operator.stats.haptics > 0
+        wait_for(lambda: np.linalg.norm(rec.last_setpoint().flange_position - (anchor + R_XR_TO_ROBOT @ delta))
+                 < 2e-3, what="the set-point on the moved hand")
+        wait_for(lambda: operator.stats.haptics > 0, what="haptics at the operator")
     assert not router.saw("DENIED", "from operator")  # the right identity was never refused anything
 
 
@@ -192,7 +196,7 @@ def test_clients_without_credentials_or_with_a_foreign_certificate_cannot_connec
         if session is not None:
             session.close()
             pytest.fail(f"a client with {why} could connect")
-        wait_for(lambda: router.saw("REFUSED a connection", why), 5, f"the router's report of {why!r}")
+        wait_for(lambda: router.saw("REFUSED a connection", why), what=f"the router's report of {why!r}")
     with pytest.raises(TransportError, match="refuses wrong certificates"):  # what a client command reports
         open_session(TransportConfig(config_file=tmp_path / "attempt.json5"))
     ok = _attempt(base, tmp_path / "ok.json5")  # the unmodified operator config connects
@@ -244,17 +248,17 @@ class CaptureProxy:
 
 
 def _send_through(proxy_endpoint: str, conf: zenoh.Config, receiver: zenoh.Session, marker: bytes) -> int:
-    """Publish `marker` on a key from a session that dials `proxy_endpoint`; how many copies `receiver` got."""
+    """Publish `marker` on a key from a session that dials `proxy_endpoint` until `receiver` has 20 copies (or a
+    generous time has passed); how many copies it got."""
     got: list[bytes] = []
     sub = receiver.declare_subscriber("tele/xarm7/heartbeat/*", lambda s: got.append(s.payload.to_bytes()))
     conf.insert_json5("connect/endpoints", json.dumps([proxy_endpoint]))
     with zenoh.open(conf) as s:
         pub = s.declare_publisher("tele/xarm7/heartbeat/capture-test")
-        for _ in range(200):
+        end = time.monotonic() + WAIT_S
+        while len(got) < 20 and time.monotonic() < end:
             pub.put(marker)
             time.sleep(0.005)
-            if len(got) >= 20:
-                break
         pub.undeclare()
     sub.undeclare()
     return sum(marker in g for g in got)
@@ -299,12 +303,12 @@ def test_scene_status_is_open_to_every_role_and_resets_to_operators_only(deploym
     dep, router, server, rec, tc = deployment
     resets = server.counters.snapshot().get("scene.resets", 0)
     with open_session(tc("policy")) as pol:
-        status = request_scene(pol, server.keys, "policy-1", "status", timeout_s=5.0)
+        status = request_scene(pol, server.keys, "policy-1", "status", timeout_s=WAIT_S)
         assert status is not None and status.ok and status.action == "status"
         assert request_scene(pol, server.keys, "policy-1", "reset", 3, timeout_s=2.0) is None  # denied: no answer
-    wait_for(lambda: router.saw("DENIED query on tele/xarm7/scene/reset from policy"), 5, "the reset denial")
+    wait_for(lambda: router.saw("DENIED query on tele/xarm7/scene/reset from policy"), what="the reset denial")
     assert server.counters.snapshot().get("scene.resets", 0) == resets
     with open_session(tc("operator")) as op:
-        reset = request_scene(op, server.keys, "op-scene", "reset", 3, timeout_s=10.0)
+        reset = request_scene(op, server.keys, "op-scene", "reset", 3, timeout_s=2 * WAIT_S)
         assert reset is not None and reset.ok and reset.seed == 3, reset
     assert server.counters.snapshot()["scene.resets"] == resets + 1
