@@ -1,7 +1,8 @@
 """A userspace TCP proxy on loopback for Zenoh's TCP links: per-direction delay (+ jitter, order kept: it is a
-byte stream), a throttle (bytes/s), a stall (`blackhole`: bytes are held, the connection stays up, as in a
-partition that heals) and cutting every connection on demand (`cut_all`: both ends get a reset, as when a route
-goes away).
+byte stream), a throttle (bytes/s), real segment loss (`segloss`: the kernel drops that share of the TCP segments
+arriving at the proxy's sockets, handshake included, and the sender's TCP retransmits them), a stall (`blackhole`:
+bytes are held, the connection stays up, as in a partition that heals) and cutting every connection on demand
+(`cut_all`: both ends get a reset, as when a route goes away).
 
     server:  listen tcp/127.0.0.1:SERVER
     proxy:   TcpProxy(upstream_port=SERVER, up=TcpLink(delay_ms=50), down=TcpLink(rate_bps=1e6)) -> proxy.port
@@ -9,11 +10,20 @@ goes away).
 
 Each accepted connection gets its own upstream connection and two pumps (a reader and a writer thread per
 direction).
+
+Segment loss without netem: a classic-BPF socket filter (SO_ATTACH_FILTER, no privileges needed) that drops a
+random share of the incoming packets runs in the kernel's TCP receive path before TCP sees them, so a dropped
+segment is lost for TCP exactly as on a lossy network: the peer's kernel retransmits it (RTO >= 200 ms, fast
+retransmit / RACK when later segments arrive), and the byte stream waits for it. Up loss is applied on the
+listening socket (inherited by every accepted connection: client -> proxy segments, the client's SYN included),
+down loss on each upstream socket before it connects (server -> proxy segments, the server's SYN-ACK included).
+The kernel's random numbers decide: the loss is not seeded and not counted per segment.
 """
 
 from __future__ import annotations
 
 import collections
+import ctypes
 import logging
 import math
 import random
@@ -31,12 +41,15 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TcpLink:
     """One direction: delay_ms [ms] plus a uniform jitter in [-jitter_ms, +jitter_ms] [ms] per read chunk (bytes
-    never overtake each other); rate_bps: throttle in bytes per second (None: unlimited)."""
+    never overtake each other); rate_bps: throttle in bytes per second (None: unlimited); segment_loss: probability
+    [0, 1] that a TCP segment of this direction is dropped by the kernel on arrival at the proxy (retransmitted by
+    the sender's TCP, so no byte is lost: see the module docstring)."""
 
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
     rate_bps: float | None = None
     seed: int = 0
+    segment_loss: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("delay_ms", "jitter_ms"):
@@ -45,6 +58,33 @@ class TcpLink:
                 raise ValueError(f"{name} must be in [0, 60000] ms, got {v}")
         if self.rate_bps is not None and not (math.isfinite(self.rate_bps) and self.rate_bps >= 100):
             raise ValueError(f"rate_bps must be >= 100 bytes/s (or None), got {self.rate_bps}")
+        if not (math.isfinite(self.segment_loss) and 0.0 <= self.segment_loss <= 1.0):
+            raise ValueError(f"segment_loss is a probability in [0, 1], got {self.segment_loss}")
+
+
+SO_ATTACH_FILTER, SO_DETACH_FILTER = 26, 27  # Linux <asm-generic/socket.h>
+_SKF_AD_RANDOM = (-0x1000 + 56) & 0xFFFFFFFF  # SKF_AD_OFF + SKF_AD_RANDOM: "ld rand" (a random u32)
+_BPF_LD_W_ABS, _BPF_JGE_K, _BPF_RET_K = 0x20, 0x35, 0x06
+
+
+def set_segment_loss(sock: socket.socket, loss: float) -> None:
+    """Drop `loss` of the packets arriving at `sock` in the kernel (a random-drop socket filter); 0 removes it.
+    On a TCP socket that is real segment loss: the peer retransmits. Raises OSError where the kernel has no
+    socket filters (not Linux)."""
+    if loss <= 0.0:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_DETACH_FILTER, 0)
+        except OSError:
+            pass  # none attached
+        return
+    keep_from = min(int(loss * 2**32), 2**32 - 1)  # keep the packet when rand >= keep_from
+    prog = [(_BPF_LD_W_ABS, 0, 0, _SKF_AD_RANDOM),
+            (_BPF_JGE_K, 0, 1, keep_from),  # jt: next (keep), jf: skip one (drop)
+            (_BPF_RET_K, 0, 0, 0xFFFFFFFF),
+            (_BPF_RET_K, 0, 0, 0)]
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in prog))
+    fprog = struct.pack("HL", len(prog), ctypes.addressof(code))  # struct sock_fprog; the kernel copies it
+    sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)
 
 
 @dataclass
@@ -160,6 +200,8 @@ class TcpProxy:
         self._srv = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
         self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._srv.bind((host, port))
+        if self._links[True].segment_loss:
+            set_segment_loss(self._srv, self._links[True].segment_loss)  # before listen: the first SYN can be lost too
         self._srv.listen(64)
         self.port: int = self._srv.getsockname()[1]
         self._stop = threading.Event()
@@ -183,12 +225,20 @@ class TcpProxy:
         self._thread.join(2.0)
 
     def configure(self, up: TcpLink | None = None, down: TcpLink | None = None) -> None:
-        """New delay / rate from now on (chunks already queued keep their release times)."""
+        """New delay / rate / loss from now on (chunks already queued keep their release times; a new loss
+        applies to the open connections too)."""
         with self._lock:
             if up is not None:
                 self._links[True] = up
             if down is not None:
                 self._links[False] = down
+            conns = list(self._conns)
+        if up is not None:
+            for sock in (self._srv, *(c.client for c in conns)):
+                set_segment_loss(sock, up.segment_loss)
+        if down is not None:
+            for c in conns:
+                set_segment_loss(c.upstream, down.segment_loss)
 
     def blackhole(self, on: bool = True) -> None:
         """Hold every byte (both ways) while on; the connections stay open and the bytes flow when it ends."""
@@ -238,6 +288,22 @@ class TcpProxy:
                 self.stats.bytes_down += n
             self.stats.delayed_max_ms = max(self.stats.delayed_max_ms, waited_ms)
 
+    def _connect_upstream(self) -> socket.socket:
+        """A connection to the server, its down loss attached before the handshake (a lost SYN-ACK costs the
+        kernel's 1 s SYN retry, hence the long timeout)."""
+        sock = socket.socket(self._srv.family, socket.SOCK_STREAM)
+        try:
+            loss = self._links[False].segment_loss
+            if loss:
+                set_segment_loss(sock, loss)
+            sock.settimeout(10.0 if loss else 2.0)
+            sock.connect(self.upstream)
+            sock.settimeout(None)
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
     def _accept(self) -> None:
         while not self._stop.is_set():
             try:
@@ -248,8 +314,7 @@ class TcpProxy:
                 _reset(client)
                 continue
             try:
-                upstream = socket.create_connection(self.upstream, timeout=2.0)
-                upstream.settimeout(None)
+                upstream = self._connect_upstream()
             except OSError as e:
                 log.debug("tcp proxy %d: upstream connect failed: %s", self.port, e)
                 with self._lock:
@@ -269,8 +334,9 @@ class TcpProxy:
 
 
 def parse_tcp_link(items: str, where: str = "link", seed: int = 0) -> TcpLink:
-    """`DELAY[+-JITTER][,rate=N[k|M]]` (rate in bytes/s), e.g. `50ms+-5ms,rate=1M`."""
-    from teleserver.faults.spec import InjectSpecError, _delay_item
+    """`DELAY[+-JITTER][,rate=N[k|M]][,segloss=P]` (rate in bytes/s; segloss: kernel segment loss, 5% or 0.05,
+    retransmitted by TCP), e.g. `50ms+-5ms,rate=1M` or `segloss=20%`."""
+    from teleserver.faults.spec import InjectSpecError, _delay_item, _probability
 
     fields: dict[str, object] = {"seed": seed}
     for item in (i.strip() for i in items.split(",") if i.strip()):
@@ -284,9 +350,12 @@ def parse_tcp_link(items: str, where: str = "link", seed: int = 0) -> TcpLink:
                 fields["rate_bps"] = float(v[:-1] if mult != 1.0 else v) * mult
             except ValueError:
                 raise InjectSpecError(f"{where} rate: {value!r} is not bytes/s (e.g. 200k, 1M)") from None
+        elif key.strip() == "segloss":
+            fields["segment_loss"] = _probability(value, f"{where} segloss")
         else:
-            raise InjectSpecError(f"{where}: TCP links take DELAY[+-JITTER] and rate=BYTES_PER_S only, got {item!r}"
-                                  " (loss, duplication and reordering need the UDP proxy)")
+            raise InjectSpecError(f"{where}: TCP links take DELAY[+-JITTER], rate=BYTES_PER_S and segloss=P only, "
+                                  f"got {item!r} (TCP loses no bytes: message loss, duplication and reordering "
+                                  "need the UDP proxy; segloss=P drops segments that TCP then retransmits)")
     try:
         return TcpLink(**fields)  # type: ignore[arg-type]
     except ValueError as e:
