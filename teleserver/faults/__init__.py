@@ -6,9 +6,13 @@
 - `udp_proxy`, `tcp_proxy`: userspace proxies on loopback for real packet faults below Zenoh; run them in their own
   process (`ProxyProcess` here, or `python -m teleserver.faults.udp_proxy ...`).
 - `netns`: the tc-netem + veth path, where the kernel has netem.
+- `harness`, `scenarios`, `garbage`: the fault scenarios against a real server (rig, checks, `Metrics`; the
+  `run_*` scenarios and their registry `SCENARIOS`; bad input), run by `benchmarks/faults.py` and by
+  `tests/test_faults_scenarios.py`. They need neither pytest nor the tests.
 
 Proxy processes read one command per line on stdin and answer one JSON object per line on stdout:
-`counters`, `blackhole 1|0`, `configure up|down ITEMS`, `cut` and `refuse 1|0` (TCP), `quit`.
+`counters`, `blackhole 1|0`, `configure up|down ITEMS`, `cut` and `refuse 1|0` (TCP), `quit`. TCP ITEMS take
+`segloss=P` (kernel segment loss, retransmitted by TCP) besides delay and rate.
 """
 
 from __future__ import annotations
