@@ -14,8 +14,8 @@ Rules enforced here:
 3. Freshness by the sender's clock: a message's send time on the server's clock is its `t_ns` plus the peer's
    clock-offset estimate (min of arrival - t_ns over a window, peers.ClockOffset). A hand older than the operator
    silence timeout (the freshness window) is never applied, and after a gap in a peer's hand stream longer than
-   that window no hand sent before the gap's end (the first arrival after it) is applied: a backlog delivered at
-   once is never replayed, and a late message never ends a hold on silence.
+   that window no hand sent before the gap's end (the first arrival after it), nor at that instant, is applied: a
+   backlog delivered at once is never replayed, and a late message never ends a hold on silence.
 4. No clutch slip from loss: while the holder's newest hand is fresh the clutch keeps its anchor, so after a loss
    burst shorter than the window the robot goes to where the operator's hand maps now. A longer gap releases the
    clutch; it re-anchors at the current set-point on the first fresh hand (resuming never moves toward where the
@@ -37,7 +37,7 @@ import numpy as np
 
 from teleserver.control.arbitration import Arbiter, ArbiterConfig, Change
 from teleserver.control.blend import Blend
-from teleserver.control.peers import Peer, PeerTable, PeerTableConfig
+from teleserver.control.peers import HandSample, Peer, PeerTable, PeerTableConfig
 from teleserver.control.policy_source import PolicySetpoint, PolicySource, PolicySourceConfig
 from teleserver.control.safety import SafetyConfig, SafetyFilter
 from teleserver.protocol.keys import parse_key
@@ -191,7 +191,7 @@ class ControlCore:
                 self._on_policy_action(payload, arrival_ns)
             else:
                 raise ValueError(f"unknown stream {stream!r}; valid: {', '.join(STREAMS)}")
-        except ProtocolError as e:
+        except (ProtocolError, ValueError) as e:
             self._reject(stream if stream in STREAMS else "unknown", e)
 
     def liveliness(self, key: str, alive: bool, arrival_ns: int) -> None:
@@ -277,21 +277,37 @@ class ControlCore:
         window = self.config.freshness_ns
         if peer.last_hand_arrival_ns is None or arrival_ns - peer.last_hand_arrival_ns > window:
             peer.gap_end_ns = arrival_ns  # a gap ended: nothing sent before now is ever applied
+            peer.late_since_ns = None
         peer.last_hand_arrival_ns = arrival_ns
         self.counters.add("received.operator_hand")
         self.operator_one_way_ms.add((arrival_ns - hand.t_ns) / 1e6)
         self.hand_age_ms.add((arrival_ns - sent) / 1e6)
         self._outbox.append(Record(topics.OPERATOR_HAND, hand, arrival_ns))
-        if sent < peer.gap_end_ns or arrival_ns - sent > window:
-            # Sent before a gap ended, or waited longer than the window: what the hand did then is not what it
-            # does now. Not applied, and not a sign of life (a late message never ends a hold).
-            return self.counters.add("dropped.operator_hand.late")
+        # Sent before (or at) the end of a gap in this stream, or waited longer than the window: what the hand did
+        # then is not what it does now. Not applied, and not a sign of life (a late message never ends a hold).
+        if sent <= peer.gap_end_ns:
+            return self.counters.add("dropped.operator_hand.before_gap_end")
+        if arrival_ns - sent > window:
+            return self._late(peer, "operator_hand", arrival_ns)
+        peer.late_since_ns = None
         self.arbiter.seen(hand.client_id, "operator", sent)
         if hand.client_id != self.arbiter.state[1]:
             self.counters.add("ignored.operator_hand_not_holder")  # kept as that peer's newest, never applied
         if peer.hand is not None and not peer.hand.taken:
             self.counters.add("hand.superseded")
         peer.hand = _hand_sample(hand, sent, arrival_ns)
+
+    def _late(self, peer: Peer, stream: str, arrival_ns: int) -> None:
+        """A late message (counted, dropped). Late without a break for `relearn_s` while arriving steadily is not
+        a backlog (that comes at once, after a gap) but a sender clock stepped back or a slower link for good:
+        the offset is learnt anew."""
+        self.counters.add(f"dropped.{stream}.late")
+        if peer.late_since_ns is None:
+            peer.late_since_ns = arrival_ns
+        elif arrival_ns - peer.late_since_ns > self.config.peers.relearn_s * 1e9:
+            peer.offset.reset()
+            peer.late_since_ns = None
+            self.counters.add("clock.offset_relearnt")
 
     def _on_heartbeat(self, hb: Heartbeat, key: str, arrival_ns: int) -> None:
         info = parse_key(str(key))
@@ -303,7 +319,8 @@ class ControlCore:
         sent = self._sent_ns(peer, hb.t_ns, arrival_ns)
         self.counters.add("received.heartbeat")
         if arrival_ns - sent > self.config.freshness_ns:
-            return self.counters.add("dropped.heartbeat.late")
+            return self._late(peer, "heartbeat", arrival_ns)
+        peer.late_since_ns = None
         self.arbiter.seen(hb.client_id, hb.role, sent)
         self._record_control_changes()
 
@@ -360,7 +377,7 @@ class ControlCore:
         new = hs is not None and not hs.taken
         if hs is not None:
             hs.taken = True
-        fresh = (peer is not None and hs is not None and hs.sent_ns >= peer.gap_end_ns
+        fresh = (peer is not None and hs is not None and hs.sent_ns > peer.gap_end_ns
                  and now_ns - hs.sent_ns <= self.config.freshness_ns)
         following = source == "operator" and fresh and hs is not None and hs.hand.engaged
         target = hand_q = None
@@ -471,20 +488,8 @@ class ControlCore:
         return out
 
 
-@dataclass
-class _HandSample:
-    """The newest applicable hand of a peer (pose and hand joints computed once)."""
-
-    hand: OperatorHand
-    sent_ns: int
-    arrival_ns: int
-    pose: np.ndarray
-    hand_q: np.ndarray
-    taken: bool = False
-
-
-def _hand_sample(hand: OperatorHand, sent_ns: int, arrival_ns: int) -> _HandSample:
-    return _HandSample(hand, sent_ns, arrival_ns, hand_pose_robot(hand),
+def _hand_sample(hand: OperatorHand, sent_ns: int, arrival_ns: int) -> HandSample:
+    return HandSample(hand, sent_ns, arrival_ns, hand_pose_robot(hand),
                        fingers_to_hand_q(hand.flexion, hand.thumb_abduction))
 
 

@@ -15,73 +15,100 @@ from collections import deque
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from teleserver.control.policy_source import PolicySource
 from teleserver.protocol.messages import UINT64_MAX, OperatorHand, SequenceTracker
 
 
 @dataclass(frozen=True)
 class PeerTableConfig:
-    """max_peers: client ids tracked at once. offset_window: samples (and offset_window_s seconds) over which a
-    peer's clock offset is the minimum of (arrival - sender t_ns)."""
+    """max_peers: client ids tracked at once. offset_window_s: the span [s] over which a peer's clock offset is the
+    minimum of (arrival - sender t_ns). relearn_s: messages that keep arriving steadily (no gap longer than the
+    freshness window) yet all late for this long mean the sender's clock was stepped back or the link's delay grew
+    for good: the offset is learnt anew from them."""
 
     max_peers: int = 64
-    offset_window: int = 256
-    offset_window_s: float = 10.0
+    offset_window_s: float = 30.0
+    relearn_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not 2 <= self.max_peers <= 4096:
             raise ValueError(f"max_peers must be in [2, 4096], got {self.max_peers}")
-        if not 1 <= self.offset_window <= 100_000:
-            raise ValueError(f"offset_window must be in [1, 100000], got {self.offset_window}")
-        if not 0.1 <= self.offset_window_s <= 3600:
-            raise ValueError(f"offset_window_s must be in [0.1, 3600] s, got {self.offset_window_s}")
+        if not 1.0 <= self.offset_window_s <= 3600:
+            raise ValueError(f"offset_window_s must be in [1, 3600] s, got {self.offset_window_s}")
+        if not 0.5 <= self.relearn_s <= self.offset_window_s:
+            raise ValueError(f"relearn_s must be in [0.5, offset_window_s] s, got {self.relearn_s}")
 
 
 class ClockOffset:
-    """A sender's clock offset: min over a sliding window of (arrival_ns - sent_t_ns).
+    """A sender's clock offset: the minimum of (arrival_ns - sent_t_ns) over the last `window_ns` of arrivals.
 
     The minimum is the offset between the two clocks plus the smallest one-way delay seen lately, so
     `sent_t_ns + offset` is when the message would have arrived on the fastest path: a message that waited in a
-    stalled link or a backlog shows its true age, one that came the fastest way shows age 0. Skew between the
-    clocks changes the offset slowly and the window follows it; a sender clock stepped back makes its messages look
-    older until the window has passed (the safe direction: they are not applied), one stepped forward is followed
-    at once. O(1) amortised per sample (a monotonic queue of candidate minima).
+    stalled link or a backlog shows its true age, one that came the fastest way shows age 0. The window is long in
+    time (30 s by default) and not counted in messages, so a backlog of any size delivered at once cannot push the
+    fast samples from before the stall out of it. Skew between the clocks changes the offset slowly and the window
+    follows it; a sender clock stepped forward is followed at once, one stepped back makes its messages look older
+    (the safe direction: they are not applied) until `reset` (the core relearns after steady late arrivals).
+    Memory is bounded: minima are kept per 1/32 of the window (at most 33 buckets).
     """
 
-    def __init__(self, window: int = 256, window_ns: int = 10_000_000_000) -> None:
-        self.window = window
-        self.window_ns = window_ns
-        self._n = 0  # samples added so far
-        self._mins: deque[tuple[int, int, int]] = deque()  # (sample index, arrival_ns, offset_ns), offsets rising
+    BUCKETS = 32
+
+    def __init__(self, window_ns: int = 30_000_000_000) -> None:
+        if window_ns < self.BUCKETS:
+            raise ValueError(f"window_ns must be >= {self.BUCKETS}")
+        self.window_ns = int(window_ns)
+        self._width = self.window_ns // self.BUCKETS
+        self._buckets: deque[list[int]] = deque()  # [bucket index by arrival, min offset in it], oldest first
+        self._min: int | None = None
+        self.samples = 0
+
+    def reset(self) -> None:
+        self._buckets.clear()
+        self._min = None
 
     def add(self, arrival_ns: int, sent_t_ns: int) -> int:
         """Add one sample; returns the current estimate [ns] (this sample included)."""
         off = int(arrival_ns) - int(sent_t_ns)
-        while self._mins and self._mins[-1][2] >= off:
-            self._mins.pop()
-        self._mins.append((self._n, arrival_ns, off))
-        self._n += 1
-        while self._mins[0][0] <= self._n - 1 - self.window or arrival_ns - self._mins[0][1] > self.window_ns:
-            self._mins.popleft()  # never the sample just added (index n-1, arrival now)
-        return self._mins[0][2]
+        b = int(arrival_ns) // self._width
+        self.samples += 1
+        if self._buckets and self._buckets[-1][0] >= b:  # same bucket (or an arrival clock that went back)
+            last = self._buckets[-1]
+            if off < last[1]:
+                last[1] = off
+        else:
+            self._buckets.append([b, off])
+        expired = False
+        while self._buckets[0][0] < b - self.BUCKETS:
+            self._buckets.popleft()
+            expired = True
+        if expired or self._min is None:
+            self._min = min(x[1] for x in self._buckets)
+        elif off < self._min:
+            self._min = off
+        return self._min
 
     @property
     def offset_ns(self) -> int | None:
-        return self._mins[0][2] if self._mins else None
+        return self._min
 
     def to_server(self, sent_t_ns: int) -> int | None:
         """A sender timestamp on the server's clock (None before any sample)."""
-        off = self.offset_ns
-        return None if off is None else int(sent_t_ns) + off
+        return None if self._min is None else int(sent_t_ns) + self._min
 
 
 @dataclass
 class HandSample:
-    """The newest accepted hand of a peer. sent_ns: its t_ns on the server's clock (offset-corrected)."""
+    """The newest applicable hand of a peer. sent_ns: its t_ns on the server's clock (offset-corrected);
+    pose: (4, 4) wrist pose in the robot base frame; hand_q: (6,) the hand's joints [rad] (computed once)."""
 
     hand: OperatorHand
     sent_ns: int
     arrival_ns: int
+    pose: np.ndarray
+    hand_q: np.ndarray
     taken: bool = False  # a tick has used it
 
 
@@ -98,6 +125,7 @@ class Peer:
     # sent before it (a backlog delivered at once) is ever applied.
     gap_end_ns: int = 0
     last_hand_arrival_ns: int | None = None
+    late_since_ns: int | None = None  # arrival of the first of an unbroken run of late hands
     policy: PolicySource | None = None
 
     @property
@@ -146,7 +174,7 @@ class PeerTable:
                 return None
             cfg = self.config
             p = Peer(client_id, role or "operator", arrival_ns, arrival_ns,
-                     offset=ClockOffset(cfg.offset_window, int(cfg.offset_window_s * 1e9)))
+                     offset=ClockOffset(int(cfg.offset_window_s * 1e9)))
             self._peers[client_id] = p
         if role is not None:
             p.role = role

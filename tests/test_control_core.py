@@ -1,0 +1,263 @@
+"""The control core's behaviour in lockstep: the test owns every clock (the server's and each operator's), so
+follow, hold on silence, take-over, handover, reset and the network faults are exact, on any machine and load."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from core_rig import KEYS, MS, Operator, Rig, chunk, flange
+
+from teleserver.control.arbitration import ArbiterConfig
+from teleserver.control.core import CoreConfig
+from teleserver.control.peers import ClockOffset, PeerTableConfig
+from teleserver.control.policy_source import PolicySourceConfig
+from teleserver.protocol.messages import UINT64_MAX
+from teleserver.robot.robot import HOME
+
+SKEWS_NS = (0, 3_000 * MS, -5_000 * MS)  # operator clocks ahead / behind the server's
+
+
+def engaged(skew_ns: int = 0) -> tuple[Rig, Operator]:
+    r, op = Rig(), Operator("op-1", clock_offset_ns=skew_ns)
+    assert r.request("op-1", "engage").ok
+    r.drive(op, 0.5)
+    assert r.core.following and r.core.arbiter.state[:2] == ("operator", "op-1")
+    return r, op
+
+
+def max_arm_step(r: Rig, since: int) -> float:
+    qs = np.array([o.q for o in r.outputs[since - 1:]])
+    return float(np.abs(np.diff(qs[:, :7], axis=0)).max()) if len(qs) > 1 else 0.0
+
+
+@pytest.mark.parametrize("skew_ns", SKEWS_NS)
+def test_the_set_point_follows_the_relative_hand_motion(skew_ns):
+    r, op = engaged(skew_ns)
+    f0, p0 = flange(r.q), op.position.copy()
+    r.drive(op, 1.0, velocity=[0.0, 0.05, -0.03])
+    r.drive(op, 0.5)  # settle
+    np.testing.assert_allclose(flange(r.q) - f0, op.position - p0, atol=1e-3)
+    assert r.core.clutch_anchors == 1
+
+
+def test_silence_holds_and_the_hold_is_still():
+    r, op = engaged()
+    r.tick(round(0.3 * 120))  # nothing from the operator for 300 ms > 250 ms
+    assert r.core.arbiter.state[0] == "hold" and "silent" in r.core.arbiter.state[2]
+    held = r.q
+    r.tick(120)
+    assert all(np.array_equal(o.q, held) for o in r.outputs[-120:])
+    assert all(o.source == "hold" for o in r.outputs[-120:])
+
+
+@pytest.mark.parametrize("skew_ns", SKEWS_NS)
+@pytest.mark.parametrize("sending_s", [1.0, 1.5])
+def test_a_stall_backlog_is_never_replayed(skew_ns, sending_s):
+    """The issue's measurement: a 1.5 s stall of the operator's link (shorter than a liveliness lease); the hands
+    sent meanwhile (for the whole stall, or for its first second only) arrive within one tick. The arm must not
+    catch up toward where the hand went, and messages older than the window are no sign of life."""
+    r, op = engaged(skew_ns)
+    stalled_from = r.now_ns
+    backlog = []
+    n = round(sending_s * 90)
+    for i in range(n):  # at 90 Hz, the hand moving 0.2 m/s meanwhile
+        t = stalled_from + i * round(1e9 / 90)
+        op.position = op.position + np.array([0.2, 0.0, 0.0]) / 90
+        backlog.append((op.hand(t), op.heartbeat(t)))
+    r.tick(180)  # the stall, seen from the server: silence, hold
+    assert r.core.arbiter.state[0] == "hold"
+    f_before = flange(r.q)
+    for h, hb in backlog:  # the link resumes: everything at once
+        r.core.receive("operator_hand", KEYS.operator_hand, h, r.now_ns)
+        r.core.receive("heartbeat", KEYS.heartbeat("op-1"), hb, r.now_ns)
+    first = len(r.outputs)
+    r.tick(3)
+    if sending_s < 1.5:  # the newest is 0.5 s old: no sign of life
+        assert r.core.arbiter.state[0] == "hold"
+    np.testing.assert_allclose(flange(r.q), f_before, atol=1e-9)
+    c = r.core.counters
+    assert c.get("dropped.operator_hand.late") + c.get("dropped.operator_hand.before_gap_end") >= n
+    r.drive(op, 0.5)  # fresh hands, the hand still
+    assert r.core.arbiter.state[0] == "operator"
+    np.testing.assert_allclose(flange(r.q), f_before, atol=2e-4)  # re-anchored: no motion toward the old hands
+    assert max_arm_step(r, first) < 1e-3
+    p0 = op.position.copy()
+    r.drive(op, 0.5, velocity=[0.0, 0.0, 0.04])
+    r.drive(op, 0.5)
+    np.testing.assert_allclose(flange(r.q) - f_before, op.position - p0, atol=1e-3)  # and it follows again
+
+
+def test_a_loss_burst_shorter_than_the_window_leaves_no_clutch_slip():
+    """20 hands lost at 90 Hz (222 ms < the 250 ms window) while the hand moves: the robot ends where the
+    operator's hand maps, exactly as without the loss."""
+    ends = []
+    for lose in (set(), set(range(30, 50))):
+        r, op = engaged()
+        f0, p0 = flange(r.q), op.position.copy()
+        r.drive(op, 1.0, velocity=[0.1, 0.0, 0.0], lose=lose, heartbeats=False)
+        r.drive(op, 0.5)
+        assert r.core.arbiter.state[0] == "operator" and r.core.clutch_anchors == 1
+        np.testing.assert_allclose(flange(r.q) - f0, op.position - p0, atol=1e-3)
+        ends.append(flange(r.q))
+    np.testing.assert_allclose(ends[0], ends[1], atol=1e-6)
+
+
+def test_a_gap_longer_than_the_window_reanchors_without_moving():
+    """Hands stop for 0.6 s while heartbeats flow (tracking lost): the clutch releases; the next hands anchor at the
+    current set-point wherever the hand is now."""
+    r, op = engaged()
+    f0 = flange(r.q)
+    for _ in range(72):  # 0.6 s of heartbeats only
+        r.tick()
+        if r.core.tick % 12 == 0:
+            r.heartbeat(op)
+    assert r.core.arbiter.state[0] == "operator" and not r.core.following
+    op.position = op.position + np.array([0.0, 0.15, 0.0])  # the hand came back elsewhere
+    r.drive(op, 0.5)
+    assert r.core.following and r.core.clutch_anchors == 2
+    np.testing.assert_allclose(flange(r.q), f0, atol=2e-4)
+
+
+def test_take_over_only_from_a_silent_holder_and_from_the_current_set_point():
+    r, a = engaged()
+    b = Operator("op-b", position=np.array([-0.2, 0.4, 0.9]))
+    r.hand(b)
+    assert not r.request("op-b", "engage").ok  # a is alive
+    r.drive(a, 0.2, velocity=[0.05, 0.0, 0.0])
+    r.tick(40)  # a silent: hold where it was
+    f_a = flange(r.q)
+    d = r.request("op-b", "engage")
+    assert d.ok and "took over" in d.reason
+    first = len(r.outputs)
+    r.drive(b, 0.3)
+    assert r.core.arbiter.state[:2] == ("operator", "op-b") and r.core.following
+    np.testing.assert_allclose(flange(r.q), f_a, atol=2e-4)  # b starts where a left it
+    assert max_arm_step(r, first) < 1e-3
+
+
+def test_hands_before_engage_and_from_others_are_not_applied():
+    r, op = Rig(), Operator("op-1")
+    r.drive(op, 0.3, velocity=[0.1, 0.0, 0.0])
+    np.testing.assert_allclose(r.q, HOME, atol=1e-12)
+    assert r.core.counters.get("ignored.operator_hand_not_holder") > 0
+
+
+def test_handover_to_the_policy_blends_from_the_current_set_point_and_back():
+    cfg = CoreConfig(policy=PolicySourceConfig(blend_s=0.3))
+    r, op = Rig(cfg), Operator("op-1")
+    assert r.request("op-1", "engage").ok
+    r.drive(op, 0.3)
+    target = HOME.copy()
+    target[0] += 0.1
+    r.core.receive("policy_action", KEYS.policy_action, chunk("pol", target, r.now_ns, 0, n=200), r.now_ns)
+    r.core.receive("heartbeat", KEYS.heartbeat("pol"), _hb("pol", r.now_ns), r.now_ns)
+    assert r.request("op-1", "set_source", "policy").ok
+    first = len(r.outputs)
+    for _ in range(60):
+        r.heartbeat(op)
+        r.tick()
+    np.testing.assert_allclose(r.q[:7], target[:7], atol=1e-9)
+    step = cfg.safety.max_step()
+    qs = np.array([o.q for o in r.outputs[first - 1:]])
+    assert (np.abs(np.diff(qs, axis=0)) <= step + 1e-12).all()
+    assert np.abs(qs[1] - qs[0]).max() < 1e-3  # the blend starts at the current set-point
+    f_policy = flange(r.q)
+    assert r.request("op-1", "set_source", "operator").ok
+    r.drive(op, 0.1)
+    assert np.abs(flange(r.q) - f_policy).max() < 1e-3  # and back: from where the policy left it
+
+
+def test_a_reset_drops_every_hand_and_chunk_from_before():
+    r, op = engaged()
+    r.core.hold("op-1", r.now_ns)
+    q0 = HOME.copy()
+    q0[1] -= 0.2
+    r.hand(op)  # in flight during the reset
+    r.core.reset(q0, r.now_ns)
+    assert r.request("op-1", "release_hold").ok
+    out = r.tick()
+    np.testing.assert_allclose(out.q, q0, atol=1e-12)
+    r.drive(op, 0.3, velocity=[0.05, 0.0, 0.0])
+    assert r.core.following and r.core.clutch_anchors == 2
+
+
+def test_a_flood_of_client_ids_keeps_state_and_status_bounded():
+    """The issue's measurement: one valid hand from each of 80 (here 3000) client ids stopped the server."""
+    cfg = CoreConfig(peers=PeerTableConfig(max_peers=32))
+    r, op = Rig(cfg), Operator("op-1")
+    assert r.request("op-1", "engage").ok
+    for i in range(3000):
+        r.hand(Operator(f"flood-{i}"))
+        r.core.receive("heartbeat", KEYS.heartbeat(f"hb-{i}"), _hb(f"hb-{i}", r.now_ns), r.now_ns)
+        r.core.liveliness(KEYS.liveliness("operator", f"tok-{i}"), True, r.now_ns)
+        if i % 10 == 0:
+            r.hand(op)
+            r.tick()
+    assert len(r.core.peers) <= 32 and "op-1" in r.core.peers
+    assert len(r.core.arbiter._clients) <= 32
+    assert r.core.arbiter.state[:2] == ("operator", "op-1") and r.core.following
+    st = r.core.status_counters()
+    assert len(st) < 200 and all(0 <= v <= UINT64_MAX for v in st.values())
+    assert st["peers.evicted"] > 8000 and st["received.operator_hand"] >= 3000
+
+
+def test_a_forged_seq_does_not_take_over_the_stream_or_overflow_counters():
+    r, op = engaged()
+    r.hand(op, seq=UINT64_MAX)  # 2^64 - 1 after a few hundred: older, in serial-number arithmetic
+    assert r.core.counters.get("dropped.operator_hand.stale") == 1
+    r.hand(op, seq=op.seq + 2**62)  # far ahead: accepted once, counted as a jump, not as 2^62 losses
+    op.seq += 2**62 + 1
+    r.drive(op, 0.2)
+    tr = r.core.peers.get("op-1").hand_seq
+    assert tr.jumps == 1 and tr.lost < 10 and r.core.following
+
+
+def test_arbitrary_bytes_on_every_stream_are_counted_and_dropped(rng):
+    r, _ = engaged()
+    q = r.q
+    for _ in range(2000):
+        payload = rng.bytes(int(rng.integers(0, 300)))
+        stream = ("operator_hand", "heartbeat", "policy_action", "nonsense")[int(rng.integers(0, 4))]
+        r.core.receive(stream, "tele/xarm7/x/y", payload, r.now_ns)
+        r.core.liveliness("tele/" + payload.hex()[:20], bool(rng.integers(2)), r.now_ns)
+        r.core.control_request(payload, r.now_ns)
+    assert r.core.counters.get("rejected") >= 2000
+    np.testing.assert_allclose(r.q, q)
+
+
+def test_clock_offset_follows_the_fastest_path_and_forgets_after_its_window():
+    c = ClockOffset(window_ns=32_000)
+    assert c.add(1000, 900) == 100 and c.add(2000, 1950) == 50 and c.add(3000, 2800) == 50
+    for t in range(0, 20_000, 10):  # a backlog of any size cannot push the fast sample out of the window
+        c.add(4000 + t // 1000, 3000)
+    assert c.offset_ns == 50
+    assert c.add(40_000, 39_000) == 1000  # 33+ buckets later the fast sample has expired
+    assert c.add(40_001, 39_991) == 10  # a clock stepped forward: followed at once
+
+
+def test_steadily_late_hands_relearn_the_offset_after_a_clock_step_back():
+    r, op = engaged()
+    op.clock_offset_ns -= 800 * MS  # the operator's clock is stepped back 0.8 s (an NTP step)
+    r.drive(op, 1.0)
+    assert not r.core.following  # its hands look 0.8 s old: not applied, the robot holds still
+    r.drive(op, 2.5)  # arriving steadily and late for relearn_s (2 s): a clock step, not a backlog
+    assert r.core.counters.get("clock.offset_relearnt") == 1
+    assert r.core.following and r.core.arbiter.state[0] == "operator"
+
+
+def test_silence_timeout_is_the_freshness_window():
+    cfg = CoreConfig(arbiter=ArbiterConfig(silence_timeout_s=0.5))
+    r, op = Rig(cfg), Operator("op-1")
+    assert r.request("op-1", "engage").ok
+    r.drive(op, 1.0)
+    r.hand(op, delay_ns=400 * MS)  # 400 ms in a queue: fresh within a 500 ms window
+    assert r.core.counters.get("dropped.operator_hand.late") == 0
+    r.hand(op, delay_ns=600 * MS)
+    assert r.core.counters.get("dropped.operator_hand.late") == 1
+
+
+def _hb(client_id: str, t_ns: int) -> bytes:
+    from teleserver.protocol.messages import Heartbeat
+
+    return Heartbeat(client_id=client_id, role="policy" if client_id.startswith("pol") else "operator",
+                     t_ns=t_ns).encode()
