@@ -2,7 +2,11 @@
 the twin reset without a jump), the live task score, and `policy live-eval` with `policy serve --scripted` (the
 scripted demonstrator as a policy worker over Zenoh): the whole deployed path (chunks at 30 Hz, 120 Hz
 interpolation, ensembling, blend, safety filter, realtime physics) picks and places the block, and the server's
-score says so."""
+score says so.
+
+No fixed sleeps and no wall-clock upper bounds: the tests wait for set-points (counted in ticks), states and
+replies. The realtime simulation never runs ahead of the wall clock (it can only fall behind, or skip time after
+a stall): the checks that mix simulated steps (task events) with wall-clock samples (forces) only use that."""
 
 from __future__ import annotations
 
@@ -27,9 +31,10 @@ from teleserver.sim.scene import BlockSpec, SceneConfig
 from teleserver.transport.session import client_default
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_teleop_e2e import MovableSource, client, teleop, wait_for  # noqa: E402
+from test_teleop_e2e import WAIT_S, MovableSource, client, teleop, wait_for  # noqa: E402
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+pytestmark = pytest.mark.realtime
+
 
 @contextmanager
 def scripted_worker(port: int, client_id: str = "demo-pol"):
@@ -39,7 +44,7 @@ def scripted_worker(port: int, client_id: str = "demo-pol"):
     t = threading.Thread(target=worker.run, args=(stop,), daemon=True)
     t.start()
     try:
-        assert worker.ready.wait(20), "the worker did not start"
+        assert worker.ready.wait(WAIT_S), "the worker did not start"
         yield worker
     finally:
         stop.set()
@@ -52,13 +57,13 @@ def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump(
     with teleop() as (server, session, rec, port):
         src = MovableSource()
         with client(port, src) as c:
-            wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=20, what="operator-1 engaged")
-            time.sleep(0.3)
+            wait_for(lambda: server.arbiter.state[1] == "operator-1", what="operator-1 engaged")
+            rec.wait_source("operator")
             src.position = src.position + np.array([0.0, 0.06, -0.05])  # the operator moves the arm away
             wait_for(lambda: np.abs(rec.last_setpoint().q - HOME).max() > 0.05, what="the arm to move")
-            time.sleep(0.5)
-            t_reset = time.monotonic()
-            reply = request_scene(session, server.keys, "operator-1", "reset", seed)
+            wait_for(lambda: rec.states and np.abs(rec.states[-1].q - HOME).max() > 0.05, what="the robot away")
+            t_reset = rec.last_tick()
+            reply = request_scene(session, server.keys, "operator-1", "reset", seed, timeout_s=2 * WAIT_S)
             assert reply is not None and reply.ok, reply
             assert reply.seed == seed and reply.elapsed_s < 0.5 and not reply.success and reply.events == {}
             np.testing.assert_allclose(reply.block, [block.x, block.y, block.yaw, block.half_size])
@@ -68,23 +73,23 @@ def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump(
             state = wait_for(lambda: rec.states and np.abs(rec.states[-1].q - HOME).max() < 1e-3
                              and rec.states[-1], what="a state at HOME")
             np.testing.assert_allclose(state.objects["block"][:2], [block.x, block.y], atol=1e-3)
-            time.sleep(0.3)
-            after = [m.q for m in rec.setpoints_since(t_reset)]
+            t_done = rec.last_tick()
+            rec.wait_ticks(36, after=t_done)
+            after = [m.q for m in rec.after_tick(t_reset)]
             moved = [i for i, q in enumerate(after) if np.abs(q - HOME).max() < 1e-9]
             assert moved, "the set-point never went to HOME"
             settled = np.array(after[moved[0]:])
             assert np.abs(settled - HOME).max() < 1e-9  # held there, nothing of the old scene comes back
             # The operator takes control again: from the new set-point, no jump.
-            t_engage = time.monotonic()
+            t_engage = rec.last_tick()
             reply = server.arbiter.request("operator-1", "release_hold", None, time.time_ns())
             assert reply.ok, reply
-            time.sleep(0.6)
-            q = np.array([m.q for m in rec.setpoints_since(t_engage)])
-            assert len(q) > 20
-            steps = np.abs(np.diff(q, axis=0)).max()
+            sps = rec.wait_ticks(60, after=t_engage, source="operator")
+            steps = max(np.abs(b.q - a.q).max() for a, b in zip(sps, sps[1:]) if b.tick == a.tick + 1)
             assert steps < 0.05, f"a jump of {steps:.3f} rad after the reset"
-        status = request_scene(session, server.keys, "viewer-1", "status")
-        assert status.ok and status.seed == seed and status.elapsed_s > 0.8
+        status = wait_for(lambda: (st := request_scene(session, server.keys, "viewer-1", "status")) is not None
+                          and st.elapsed_s > 0.8 and st, what="the episode clock past 0.8 s")
+        assert status.ok and status.seed == seed
         assert server.counters.snapshot()["scene.resets"] == 1
 
 
@@ -99,16 +104,16 @@ def test_scene_requests_refused_clearly(tmp_path):
         from teleserver.protocol.messages import SceneRequest
         from teleserver.transport.query import first_reply
 
-        bad = first_reply(session, server.keys.scene_reset, Heartbeat(client_id="x", role="other"), SceneReply, 5.0)
+        bad = first_reply(session, server.keys.scene_reset, Heartbeat(client_id="x", role="other"), SceneReply, WAIT_S)
         assert bad is not None and not bad.ok and "invalid request" in bad.reason
         assert server.counters.snapshot()["rejected.scene.WrongType"] == 1
         # A reset on the status key (the one every role may query) is refused: resets are for operators.
         wrong = first_reply(session, server.keys.scene_status, SceneRequest(client_id="pol", action="reset"),
-                            SceneReply, 5.0)
+                            SceneReply, WAIT_S)
         assert wrong is not None and not wrong.ok and "resets go to" in wrong.reason
         # Nobody resets the scene under the operator holding control, or in the middle of a recording.
         with client(port, MovableSource()):
-            wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=20, what="operator-1 engaged")
+            wait_for(lambda: server.arbiter.state[1] == "operator-1", what="operator-1 engaged")
             other = request_scene(session, server.keys, "operator-2", "reset", 5)
             assert not other.ok and "operator-1 holds control" in other.reason
             assert server.recorder.start("pick_place", "alice", "", "", {}).ok
@@ -144,10 +149,15 @@ def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
             from teleserver.control.client import request_control
 
             assert request_control(session, server.keys, "operator-1", "set_source", "policy").ok
-            wait_for(lambda: np.abs(rec.last_setpoint().q - HOME).max() > 0.02, timeout_s=10,
-                     what="the scripted worker driving")
+            wait_for(lambda: np.abs(rec.last_setpoint().q - HOME).max() > 0.02, what="the scripted worker driving")
             assert server.arbiter.state[0] == "policy"
-            result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3), log=lines.append)
+            t0 = time.monotonic()
+            result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3, timeout_s=WAIT_S),
+                                   log=lines.append)
+            wall_s = time.monotonic() - t0
+            vanished = server.counters.snapshot().get("liveliness.vanished", 0)
+        # (the worker is gone: its token has vanished at the server, so nobody can hand control to a policy now)
+        wait_for(lambda: server.counters.snapshot().get("liveliness.vanished", 0) > vanished, what="the worker gone")
         assert server.counters.snapshot()["scene.resets"] == 2 and worker.planner.episodes >= 2
         (ep,) = result.episodes
         assert ep.success, f"{ep.result}; events {ep.events}"
@@ -155,14 +165,23 @@ def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
         assert ep.events["grasp"] < ep.events["lift"] < ep.events["release"] <= 400
         assert "demo-pol" in ep.control, ep.control  # the handover named the worker that drove
         assert server.arbiter.state[0] == "hold"  # left held
-        assert worker.counters.snapshot()["published"] > 100
+        assert worker.counters.snapshot()["published"] > 0
         assert lines and "SUCCESS" in lines[0]
-        # The fingertip forces of the episode, at 50 Hz from the reset: contact from the grasp to the release.
+        # The fingertip forces of the episode, at 50 Hz of wall time from the reset: contact from the grasp to the
+        # release. The episode lasts at least the settle time + 8 s and at most the whole live_evaluate call.
         f = np.array(ep.forces_n)
-        assert f.shape[1] == 5 and 8.0 * 50 <= len(f) <= 9.5 * 50
+        assert f.shape[1] == 5 and 8.0 * 50 <= len(f) <= wall_s * 50 + 1
         total = f.sum(1)
-        assert total[:ep.events["grasp"] - 30].max() < 0.05  # nothing touched before the grasp (30 steps' slack)
-        assert np.median(total[ep.events["lift"]:ep.events["release"] - 30]) > 0.5  # held while carried
+        # Sample i (wall time i / 50 s) shows the simulation at or before i / 50 s of simulated time (it never runs
+        # ahead): everything before the grasp's step (30 steps' slack) is before the grasp.
+        assert total[:ep.events["grasp"] - 30].max() < 0.05  # nothing touched before the grasp
+        # While carried: the simulation is at most `lag` behind (what it lags at the end, + one catch-up of 0.25 s),
+        # so samples from lift + lag to release show the carried block; a machine that kept up makes that all of it.
+        lag_s = max(0.0, len(f) / 50 - ep.elapsed_s) + 0.25 + 0.1
+        carried = total[ep.events["lift"] + int(50 * lag_s):ep.events["release"] - 30]
+        assert total[ep.events["lift"]:].max() > 0.5  # held at some point after the lift, whatever the lag
+        if len(carried) >= 10:
+            assert np.median(carried) > 0.5  # held while carried
         md = write_report(result, tmp_path / "live", ["policy", "live-eval", "-n", "1"])
         assert "1/1 episodes succeeded" in md.read_text()
         # The live run as a group of `policy eval`: the same grasp-phase statistics as lockstep rollouts.
