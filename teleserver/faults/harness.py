@@ -508,15 +508,22 @@ def measure_window(r: Rig, m: Metrics, t0: float, tick0: int) -> None:
 
 
 def follow_move(r: Rig, src: MovableSource, m: Metrics, delta_xr: np.ndarray = DELTA_XR, move_s: float = 0.8,
-                settle_timeout_s: float = 8.0, drive_timeout_s: float = 20.0) -> None:
+                settle_timeout_s: float = 8.0, drive_timeout_s: float = 20.0, gaps_may_reanchor: bool = False) -> None:
     """The operator moves by delta_xr (and closes the fingers to 0.6) in move_s; the twin must reach the mapped
-    target within TWIN_TOL_M and the measured robot within MEASURED_TOL_M, with no re-anchoring of the clutch."""
+    target within TWIN_TOL_M and the measured robot within MEASURED_TOL_M, with no re-anchoring of the clutch.
+
+    gaps_may_reanchor (needs the rig's log_hands): the control core's rule for loss bursts. A gap in the hands
+    reaching the server shorter than the freshness window (the silence timeout) must leave no slip; a longer one
+    releases the clutch, which re-anchors on the next hand without moving (documented: resuming never moves
+    toward where the hand went meanwhile). Then each re-anchor must be explained by such a gap, and the end point
+    is not judged (the operator's hand moved while nothing arrived)."""
     if not wait_driving(r, m, drive_timeout_s):
         return
     anchor = wait_static(r)
     expected = anchor + R_XR_TO_ROBOT @ delta_xr
     start = src.position.copy()
     anchors0 = r.anchors
+    n_arrivals0 = len(r.hand_arrivals)
     t0, tick0 = time.monotonic(), r.server.tick
     n = max(2, int(move_s * 100))
     t_start = time.monotonic()
@@ -536,6 +543,18 @@ def follow_move(r: Rig, src: MovableSource, m: Metrics, delta_xr: np.ndarray = D
     m.twin_err_mm = twin_err() * 1e3
     m.measured_err_mm = meas_err() * 1e3
     m.reanchors = r.anchors - anchors0
+    if gaps_may_reanchor:
+        arrivals = [t for t, _ in r.hand_arrivals[n_arrivals0:]]
+        gaps_ms = np.diff(arrivals) * 1e3 if len(arrivals) > 1 else np.zeros(0)
+        window_ms = r.server.config.arbiter.silence_timeout_s * 1e3
+        long_gaps = int((gaps_ms >= window_ms - 5.0).sum())  # 5 ms: the server's tick sees a gap a tick late
+        m.note(f"hand gaps at the server: longest {gaps_ms.max() if len(gaps_ms) else 0:.0f} ms, {long_gaps} >= "
+               f"the {window_ms:.0f} ms window; {m.reanchors} re-anchor(s)")
+        if m.reanchors:
+            m.expect(m.reanchors <= long_gaps, f"{m.reanchors} re-anchors but only {long_gaps} gaps longer than the "
+                                               f"window: a shorter burst slipped the clutch")
+            measure_window(r, m, t0, tick0)
+            return
     m.expect(m.twin_err_mm < TWIN_TOL_M * 1e3, f"twin {m.twin_err_mm:.2f} mm from the operator's target")
     m.expect(m.measured_err_mm < MEASURED_TOL_M * 1e3, f"robot {m.measured_err_mm:.2f} mm from the target")
     if m.reanchors:

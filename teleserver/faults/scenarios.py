@@ -77,7 +77,7 @@ def _counter(r: Rig, name: str) -> int:
 
 # ------------------------------------------------------------------------------------------ operator links
 def run_operator_link(name: str, link: str, via: str = "shaper",
-                      silence_timeout_s: float = STALL_TOLERANT_S) -> Metrics:
+                      silence_timeout_s: float = STALL_TOLERANT_S, gaps_may_reanchor: bool = False) -> Metrics:
     """Delay / jitter / loss on the operator's link: via="shaper" shapes what the server receives of the
     client's hands and heartbeats (its link carries both: the server learns the link's delay from them together);
     via="udp" puts the UDP proxy process between the client and the server, both directions shaped (faults
@@ -88,8 +88,9 @@ def run_operator_link(name: str, link: str, via: str = "shaper",
     if via == "shaper":
         inject = {"operator": parse_link(link, "operator", seed=1),
                   "heartbeat": parse_link(link, "heartbeat", seed=2)} if link else None
-        with rig(inject, silence_timeout_s=silence_timeout_s) as r, operator(client_default(r.port), src):
-            follow_move(r, src, m)
+        with rig(inject, silence_timeout_s=silence_timeout_s, log_hands=gaps_may_reanchor) as r, \
+                operator(client_default(r.port), src):
+            follow_move(r, src, m, gaps_may_reanchor=gaps_may_reanchor)
         return m
     with rig(None, silence_timeout_s=silence_timeout_s, udp=True) as r:
         assert r.udp_port is not None
@@ -745,7 +746,9 @@ def _registry() -> dict[str, Scenario]:
                             suite=lname == "5%", quick=lname == "5%"))
     for name, lk in {"operator 50ms burst 5x1%": "50ms,burst=5x1%",
                      "operator 50ms burst 20x1%": "50ms,burst=20x1%"}.items():
-        out.append(Scenario(name, _named(run_operator_link, name, lk, "shaper", DEFAULT_SILENCE_S),
+        # Gilbert bursts of mean length 5 or 20 hands (72 Hz: 69 / 278 ms, geometric: some longer than the
+        # 250 ms window): shorter gaps must leave no slip, longer ones may only re-anchor (follow_move).
+        out.append(Scenario(name, _named(run_operator_link, name, lk, "shaper", DEFAULT_SILENCE_S, True),
                             quick="20x" in name))
     tcp_name = f"tcp {LOSSY_START} segment loss from the start, then healed (default link)"
     multi_name = f"tcp + udp multilink, {LOSSY_START} loss on both from the start (lossy-link profile)"
