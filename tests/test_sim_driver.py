@@ -1,4 +1,7 @@
-"""The simulation driver through the RobotDriver contract: bad input, lockstep determinism, cameras, real time."""
+"""The simulation driver through the RobotDriver contract: bad input, lockstep determinism, cameras, real time.
+
+Real time without timing bounds: on the wall clock, the tests wait for what must happen and check that simulated
+time never runs ahead of the clock; how exactly it follows the clock is checked on an injected FakeClock."""
 
 import time
 
@@ -9,8 +12,11 @@ from teleserver.drivers.base import DriverError, TargetError
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.robot.robot import HOME, JOINT_NAMES, joint_limits
 from teleserver.sim.scene import SceneConfig
+from teleserver.timing import FakeClock
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+from test_teleop_e2e import wait_for
+
+pytestmark = pytest.mark.realtime
 
 SMALL = SceneConfig(camera_height=120, camera_width=160)
 
@@ -19,7 +25,7 @@ def lockstep(**kw) -> SimDriver:
     return SimDriver(SimDriverConfig(mode="lockstep", scene=kw.pop("scene", SMALL), **kw))
 
 
-def first_frames(d: SimDriver, timeout_s: float = 20.0) -> dict:
+def first_frames(d: SimDriver, timeout_s: float = 60.0) -> dict:
     """The realtime driver's first frames: the camera thread's first render (EGL / OSMesa context, scene upload)
     can take well over a second on a loaded CI machine; until then `read_cameras()` returns {}."""
     deadline = time.monotonic() + timeout_s
@@ -154,22 +160,45 @@ def test_realtime_mode_runs_on_its_own_threads():
         target = HOME.copy()
         target[0] = 0.6
         d.send_target(target)
-        time.sleep(1.5)
+        wait_for(lambda: abs(d.read_state().q[0] - 0.6) < 0.01, what="the arm on its target")
         s1, wall = d.read_state(), time.perf_counter() - t0
-        frames = d.read_cameras()
+
+        def changed():  # the cameras follow the simulation: the arm turned, so both views changed
+            f = d.read_cameras()
+            return all(f[n].timestamp_ns > s1.timestamp_ns and np.abs(f[n].rgb.astype(int) - before[n].rgb.astype(
+                int)).mean() > 1.0 for n in ("front", "wrist")) and f
+
+        frames = wait_for(changed, what="frames of the turned arm")
         with pytest.raises(DriverError, match="lockstep"):
             d.step(steps=1)
     advanced = s1.sim_time - s0.sim_time
-    assert 0.5 * wall < advanced < 1.1 * wall  # paced to the wall clock (loose: shared CI machines stall)
+    # Paced by the wall clock: never ahead of it (a loaded machine only makes it fall behind; the exact pacing is
+    # the FakeClock test's).
+    assert 0 < advanced <= wall + 2 * cfg.scene.timestep
     assert s1.timestamp_ns > s0.timestamp_ns
     assert s1.q[0] == pytest.approx(0.6, abs=0.01)
     assert set(frames) == {"front", "wrist"} and frames["front"].rgb.shape == (120, 160, 3)
-    # The cameras follow the simulation: the arm turned, so both views changed.
-    for name in ("front", "wrist"):
-        assert frames[name].timestamp_ns > before[name].timestamp_ns
-        assert np.abs(frames[name].rgb.astype(int) - before[name].rgb.astype(int)).mean() > 1.0
     assert not d.is_connected
     assert len(threads) == 2 and all(not t.is_alive() for t in threads)
+
+
+def test_realtime_simulated_time_follows_an_injected_clock():
+    """On a FakeClock the physics thread runs in lockstep with the clock (as fast as the CPU allows): simulated
+    time equals the clock's, within one physics step, however the machine schedules the thread."""
+    clock = FakeClock()
+    cfg = SimDriverConfig(mode="realtime", cameras=())
+    dt = cfg.scene.timestep
+    with SimDriver(cfg, clock=clock) as d:
+        s0 = d.read_state()
+        target = HOME.copy()
+        target[0] = 0.3
+        d.send_target(target)
+        wait_for(lambda: d.read_state().sim_time - s0.sim_time >= 2.0, what="2 s of the fake clock simulated")
+        s1 = d.read_state()
+    elapsed = (s1.timestamp_ns - s0.timestamp_ns) / 1e9  # the fake clock's time between the two reads
+    assert abs((s1.sim_time - s0.sim_time) - elapsed) <= dt + 1e-6, (s1.sim_time - s0.sim_time, elapsed)
+    assert d.stats.late_bursts == 0 and d.stats.dropped_sim_time_s == 0.0  # the fake clock never stalls
+    assert s1.q[0] == pytest.approx(0.3, abs=0.01)
 
 
 def test_reconnect_starts_fresh():
@@ -177,7 +206,7 @@ def test_reconnect_starts_fresh():
     with d:
         assert first_frames(d)
         d.send_target(HOME + 0.2 * (np.arange(13) == 0))
-        time.sleep(0.3)
+        wait_for(lambda: d.read_state().q[0] > HOME[0] + 0.05, what="the arm moving away from HOME")
     t_reconnect = time.time_ns()
     with d:
         frames = first_frames(d)
@@ -194,14 +223,19 @@ def test_a_camera_failure_leaves_control_running(monkeypatch):
 
     monkeypatch.setattr(simmod, "CameraRig", broken)
     with SimDriver(SimDriverConfig(mode="realtime", scene=SMALL)) as d:
-        time.sleep(0.3)
-        with pytest.raises(DriverError, match="camera rendering failed"):
-            d.read_cameras()
+        def camera_failed() -> bool:
+            try:
+                d.read_cameras()
+            except DriverError as e:
+                assert "camera rendering failed" in str(e)
+                return True
+            return False
+
+        wait_for(camera_failed, what="the camera thread's failure")
         target = HOME.copy()
         target[0] = 0.3
         d.send_target(target)
-        time.sleep(0.8)
-        assert d.read_state().q[0] == pytest.approx(0.3, abs=0.02)
+        wait_for(lambda: abs(d.read_state().q[0] - 0.3) < 0.02, what="the arm on its target")
 
 
 def test_lockstep_steps_whole_physics_steps_only():
