@@ -1,4 +1,7 @@
-"""Transport configuration, the latest-value slot, the client shim's sources, and clean shutdown of both commands."""
+"""Transport configuration, the latest-value slot, the client shim's sources, and clean shutdown of both commands.
+
+No fixed sleeps before asserting what happens, no wall-clock bounds: the tests wait (generously) for it; what must
+not happen is checked once the client's heartbeats show its loop has gone round enough times for it to have."""
 
 from __future__ import annotations
 
@@ -15,12 +18,45 @@ import pytest
 
 from clients.sources.scripted import ScriptedConfig, ScriptedSource
 from clients.sources.udp import DatagramError, UdpSource, parse_datagram
+from teleserver.protocol.messages import Heartbeat
 from teleserver.transport.session import TransportConfig, client_default, server_default, zenoh_config
 from teleserver.transport.slots import LatestSlot
 
-from test_teleop_e2e import free_port, teleop, wait_for
+from test_teleop_e2e import SPAWN_WAIT_S, free_port, teleop, wait_for
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+pytestmark = pytest.mark.realtime
+
+
+class Beats:
+    """A client's heartbeats on the wire (each sent by its loop after that round's control checks)."""
+
+    def __init__(self, session, keys, client_id: str) -> None:
+        self.got: list[Heartbeat] = []
+        self._sub = session.declare_subscriber(keys.heartbeat(client_id),
+                                               lambda s: self.got.append(Heartbeat.decode(s.payload.to_bytes())))
+
+    def after(self, t_ns: int) -> int:
+        return sum(b.t_ns > t_ns for b in list(self.got))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Lines:
+    """A child's output lines, read on a thread as they come."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
+        self._t.start()
+
+    def wait(self, *words: str, timeout_s: float = SPAWN_WAIT_S) -> str:
+        return wait_for(lambda: next((ln for ln in list(self.lines) if all(w in ln for w in words)), None),
+                        timeout_s, f"a line with {words}: {''.join(self.lines[-5:])}")
+
+    def text(self) -> str:
+        self._t.join(10)
+        return "".join(self.lines)
 
 
 def get(conf, key: str):
@@ -111,11 +147,13 @@ def test_udp_source_receives_rejects_and_expires():
     try:
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         tx.sendto(b"garbage", src.address)
-        tx.sendto(_datagram(flexion=[2, 0, 0, 0, 0]), src.address)
-        s = wait_for(lambda: src.sample(0.0), what="a sample")
+        wait_for(lambda: src.rejected == 1, what="the garbage rejected")
+        # (sent again while waiting: a sample older than max_age_s is not given, and a stalled test may be late)
+        s = wait_for(lambda: (tx.sendto(_datagram(flexion=[2, 0, 0, 0, 0]), src.address), time.sleep(0.01),
+                              src.sample(0.0))[2], what="a sample")
         assert s.flexion[0] == 1.0 and s.t_ns is not None  # clipped to [0, 1], stamped on arrival
         assert src.rejected == 1 and "JSON" in src.last_error
-        time.sleep(0.4)
+        time.sleep(0.4)  # (at least 0.4 s, however the machine runs: longer than max_age_s)
         assert src.sample(0.0) is None  # a silent app is not republished
     finally:
         src.close()
@@ -139,19 +177,17 @@ def test_a_udp_fed_client_drives_the_robot():
         feeder = threading.Thread(target=feed, daemon=True)
         feeder.start()
         try:
-            wait_for(lambda: server.arbiter.state[1] == "unity", timeout_s=20, what="unity engaged")
-            time.sleep(0.5)
-            z0 = rec.last_setpoint().flange_position[2]
+            wait_for(lambda: server.arbiter.state[1] == "unity", timeout_s=SPAWN_WAIT_S, what="unity engaged")
+            z0 = rec.wait_source("operator").flange_position[2]  # (the clutch anchors at the set-point)
             pos[1] = 1.14  # hand up 4 cm (OpenXR +Y) -> robot up 4 cm
-            time.sleep(1.5)
-            assert rec.last_setpoint().flange_position[2] == pytest.approx(z0 + 0.04, abs=2e-3)
+            wait_for(lambda: abs(rec.last_setpoint().flange_position[2] - (z0 + 0.04)) < 2e-3, what="4 cm up")
         finally:
             stop.set()
             feeder.join(2)
             proc.send_signal(signal.SIGINT)
-            out, _ = proc.communicate(timeout=10)
+            out, _ = proc.communicate(timeout=SPAWN_WAIT_S)
         assert proc.returncode == 0, out
-        wait_for(lambda: server.arbiter.state[1] is None, timeout_s=3, what="disengaged on exit")
+        wait_for(lambda: server.arbiter.state[1] is None, what="disengaged on exit")
 
 
 def ctrl_c_works() -> None:
@@ -167,21 +203,22 @@ def test_serve_and_teleclient_stop_cleanly_on_ctrl_c():
                                "--print-every", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               preexec_fn=ctrl_c_works)
     try:
-        line = server.stdout.readline()
-        assert "serving robot" in line, line
+        server_out = Lines(server)
+        server_out.wait("serving robot")
         client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--port", str(port)],
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=ctrl_c_works)
-        assert "engage -> ok" in client.stdout.readline()
-        time.sleep(1.0)
-        client.send_signal(signal.SIGINT)
-        out, _ = client.communicate(timeout=10)
-        assert client.returncode == 0, out
-        t0 = time.monotonic()
+        client_out = Lines(client)
+        try:
+            assert "engage -> ok" in client_out.wait("engage ->")
+            server_out.wait("source=operator holder=operator-1")  # it is driven before stopping
+        finally:
+            client.send_signal(signal.SIGINT)
+            client.wait(SPAWN_WAIT_S)
+        assert client.returncode == 0, client_out.text()
         server.send_signal(signal.SIGINT)
-        out, _ = server.communicate(timeout=15)
+        server.wait(SPAWN_WAIT_S)  # (a generous bound: stopping takes well under a second when the machine is idle)
+        out = server_out.text()
         assert server.returncode == 0 and "teleserver: stopped" in out, out
-        assert time.monotonic() - t0 < 10
-        assert "source=operator holder=operator-1" in out  # it was driven before stopping
     finally:
         server.kill()
 
@@ -198,24 +235,34 @@ def test_the_client_asks_for_control_only_while_its_source_gives_hands():
         src.silent = True
         c = TeleClient(ClientConfig(client_id="op-idle", print_hz=0, idle_release_s=1.0,
                                     transport=client_default(port)), src)
+        beats = Beats(session, server.keys, "op-idle")
         stop = threading.Event()
         th = threading.Thread(target=c.run, args=(stop,), daemon=True)
         th.start()
         try:
-            time.sleep(1.5)  # connected, heartbeating, no hand
+            # Connected, heartbeating, no hand: 5 rounds of its loop (a heartbeat each) have not asked for control.
+            wait_for(lambda: beats.after(0) >= 5, what="op-idle's heartbeats")
             assert server.arbiter.state[:2] == ("hold", None) and not c.engaged_control
             src.silent = False  # the page connects
-            wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-idle"), timeout_s=10, what="engaged")
-            time.sleep(2.5)  # a status published before the engage reply must not make the client engage again
+            wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-idle"), what="engaged")
+            # A status published before the engage reply must not make the client engage again: wait until three
+            # statuses have come since and the client's newest says it holds control, then for the client's loop
+            # to run past its retry_s (1 s) after that (heartbeats stamped 1.5 s later), as a re-engage would.
+            n0 = len(rec.status)
+            wait_for(lambda: len(rec.status) >= n0 + 3 and (st := c.stats.last_status) is not None
+                     and st.holder == "op-idle", what="three statuses since the engage")
+            t = time.time_ns()
+            wait_for(lambda: beats.after(t + int(1.5e9)) >= 2, what="op-idle's loop 1.5 s on")
             assert sum("op-idle engaged" in c.reason for c in server.arbiter.changes) == 1, server.arbiter.changes
             src.silent = True  # the page closes
-            wait_for(lambda: server.arbiter.state[:2] == ("hold", None), timeout_s=5,
+            wait_for(lambda: server.arbiter.state[:2] == ("hold", None),
                      what=f"control given back {list(server.arbiter.changes)}")
             assert "op-idle disengaged" in server.arbiter.state[2]
             src.silent = False  # back
-            wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-idle"), timeout_s=10, what="engaged again")
+            wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-idle"), what="engaged again")
         finally:
             stop.set()
             th.join(10)
+            beats.close()
     with pytest.raises(ValueError, match="idle_release_s"):
         ClientConfig(idle_release_s=-1)
