@@ -10,7 +10,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +23,7 @@ from teleserver.control.client import request_control
 from teleserver.protocol.messages import (ControlReply, HapticCommand, Heartbeat, OperatorHand, ProtocolError,
                                           Sequencer, ServerStatus)
 from teleserver.robot.robot import FINGERS
+from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
 from teleserver.transport.session import (TransportConfig, add_transport_args, client_default, open_session,
                                           transport_from_args)
 
@@ -95,15 +96,19 @@ class ClientStats:
 
 class TeleClient:
     def __init__(self, config: ClientConfig, source: HandSource, session: zenoh.Session | None = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config
-        self.clock = clock  # monotonic seconds: the loop's timing and the status's arrival (tests pass a fake)
+        self._clock = clock  # the loop's pacing and the status's arrival (tests pass a teleserver.timing.FakeClock)
         self.source = source
         self.keys = Keys(config.robot)
         self._session = session
         self._owns_session = session is None
         self.stats = ClientStats()
         self.engaged_control = False
+
+    def clock(self) -> float:
+        """Monotonic seconds on the client's clock."""
+        return self._clock.monotonic_ns() / 1e9
 
     def _on_haptics(self, sample: zenoh.Sample) -> None:
         try:
@@ -132,6 +137,8 @@ class TeleClient:
         return r
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> ClientStats:
+        """Stream until `stop` is set (or for duration_s). Paced by a Pacer at rate_hz; control requests go out on
+        a worker thread, so a lost query or reply (a lossy link) never stalls the hands and heartbeats."""
         cfg, k, clock = self.config, self.keys, self.clock
         if self._session is None:
             self._session = open_session(cfg.transport)
@@ -145,11 +152,14 @@ class TeleClient:
         if callable(attach):
             attach(s, k)
         hand_seq, hb_seq = Sequencer(), Sequencer()
-        period, hb_period = 1.0 / cfg.rate_hz, 1.0 / cfg.heartbeat_hz
+        hb_period = 1.0 / cfg.heartbeat_hz
+        pacer = Pacer(cfg.rate_hz, self._clock)
         t0 = clock()
-        next_t = next_hb = next_print = next_engage = t0
+        next_hb = next_print = next_engage = t0
         last_hand: float | None = None  # clock() at the source's last hand
         engaged_at = 0.0  # clock() at the last engage reply (a status that arrived before it is out of date)
+        requests = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teleclient-control")
+        inflight: tuple[str, Future] | None = None  # one control request at a time
         try:
             while not stop.is_set():
                 now = clock()
@@ -162,12 +172,21 @@ class TeleClient:
                 # Control only while somebody drives: not before the first hand (a WebXR page not connected yet),
                 # and given back after idle_release_s without one.
                 idle = last_hand is None or (cfg.idle_release_s > 0 and now - last_hand > cfg.idle_release_s)
-                if cfg.engage and not idle and not self.engaged_control and now >= next_engage:
-                    r = self.request("engage")
-                    self.engaged_control = bool(r and r.ok)
-                    engaged_at = clock()
-                    print(f"teleclient: engage -> {'ok' if self.engaged_control else 'refused'}: "
-                          f"{r.reason if r else 'no server answered'}", flush=True)
+                if inflight is not None and inflight[1].done():
+                    action, r = inflight[0], inflight[1].result()
+                    inflight = None
+                    if action == "engage":
+                        self.engaged_control = bool(r and r.ok)
+                        engaged_at = clock()
+                        print(f"teleclient: engage -> {'ok' if self.engaged_control else 'refused'}: "
+                              f"{r.reason if r else 'no server answered'}", flush=True)
+                    elif r is not None:  # disengage; no answer: still the holder, ask again next time round
+                        self.engaged_control = False
+                        print(f"teleclient: no hand for {cfg.idle_release_s:g} s: disengage -> "
+                              f"{'ok' if r.ok else r.reason}", flush=True)
+                if (cfg.engage and not idle and not self.engaged_control and now >= next_engage
+                        and inflight is None):
+                    inflight = ("engage", requests.submit(self.request, "engage"))
                     next_engage = now + cfg.retry_s
                 status_rx, status = self.stats.status_rx
                 if (self.engaged_control and status is not None and status_rx > engaged_at
@@ -175,12 +194,9 @@ class TeleClient:
                     self.engaged_control = False  # lost control (taken over, a vanished hold): ask again
                 # Not while the policy drives for this operator: putting the headset down must not stop it (and if
                 # this status is out of date, the server keeps a driving policy on a disengage anyway).
-                if self.engaged_control and idle and (status is None or status.source != "policy"):
-                    r = self.request("disengage", timeout_s=0.5)
-                    if r is not None:  # no answer: still the holder, ask again next time round
-                        self.engaged_control = False
-                        print(f"teleclient: no hand for {cfg.idle_release_s:g} s: disengage -> "
-                              f"{'ok' if r.ok else r.reason}", flush=True)
+                if (self.engaged_control and idle and (status is None or status.source != "policy")
+                        and inflight is None):
+                    inflight = ("disengage", requests.submit(self.request, "disengage", None, 0.5))
                 if now >= next_hb:
                     hb_pub.put(Heartbeat(client_id=cfg.client_id, role="operator", seq=hb_seq.next()).encode())
                     next_hb += hb_period
@@ -197,11 +213,12 @@ class TeleClient:
                 if cfg.print_hz > 0 and now >= next_print:
                     self._print(t, now)
                     next_print += 1.0 / cfg.print_hz
-                next_t += period
-                if next_t < clock() - period:
-                    next_t = clock()
-                stop.wait(max(0.0, next_t - clock()))
+                pacer.wait(stop)
         finally:
+            requests.shutdown(wait=True)  # an engage still in flight ends first: its answer decides below
+            if inflight is not None and inflight[0] == "engage" and inflight[1].done():
+                r = inflight[1].result()
+                self.engaged_control = self.engaged_control or bool(r and r.ok)
             try:
                 if self.engaged_control:
                     self.request("disengage", timeout_s=0.5)

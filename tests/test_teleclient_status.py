@@ -10,6 +10,8 @@ import time
 
 import pytest
 
+from teleserver import timing
+
 from clients.teleclient import SILENT_PERIODS, ClientConfig, TeleClient, describe_control
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import ServerStatus
@@ -19,9 +21,19 @@ def status(source: str = "operator", holder: str | None = "operator-1", seq: int
     return ServerStatus(source=source, holder=holder, rates_hz={}, latencies_ms={}, counters={}, message="", seq=seq)
 
 
-class FakeClock:
+class FakeClock(timing.FakeClock):
+    """teleserver.timing.FakeClock at t seconds, with a settable `t` and calls giving seconds (the tests' view)."""
+
     def __init__(self, t: float = 100.0) -> None:
-        self.t = t
+        super().__init__(start_ns=round(t * 1e9))
+
+    @property
+    def t(self) -> float:
+        return self.monotonic_ns() / 1e9
+
+    @t.setter
+    def t(self, value: float) -> None:
+        self.advance_ns(round(value * 1e9) - self.monotonic_ns())
 
     def __call__(self) -> float:
         return self.t
@@ -161,5 +173,42 @@ def test_end_to_end_a_stopped_status_stream_turns_the_line_silent(capsys):
         th.join(10)
         pub_thread.join(5)
         pub.undeclare()
+        server.close()
+    assert not th.is_alive()
+
+
+def test_an_unanswered_control_request_does_not_stall_the_hand_stream():
+    """A lossy link loses a control query's reply: the request waits out its timeout on a worker thread while the
+    hands and heartbeats keep flowing (they used to stop for the 2 s timeout, and the server held on silence)."""
+    from clients.sources.scripted import ScriptedConfig, ScriptedSource
+    from teleserver.transport.session import client_default, open_session, server_default
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = open_session(server_default(port))
+    keys = Keys()
+    hands: list[float] = []
+    queries: list[float] = []
+    held = []  # the queries, never answered (a reply lost on the way)
+    sub = server.declare_subscriber(keys.operator_hand, lambda s: hands.append(time.monotonic()))
+    qbl = server.declare_queryable(keys.control, lambda q: (queries.append(time.monotonic()), held.append(q)))
+    c = TeleClient(ClientConfig(print_hz=0, transport=client_default(port)), ScriptedSource(ScriptedConfig()))
+    stop = threading.Event()
+    th = threading.Thread(target=c.run, args=(stop,), daemon=True)
+    th.start()
+    try:
+        wait_for(lambda: queries, timeout_s=30, what="the engage query")
+        t_query = queries[0]
+        # Hands sent while that query waits for its answer (the client gives up after 2 s): 20 of them must come.
+        wait_for(lambda: sum(t_query < t < t_query + 1.8 for t in hands) >= 20 or time.monotonic() > t_query + 1.8,
+                 timeout_s=30, what="hands while the query is unanswered")
+        assert sum(t_query < t < t_query + 1.8 for t in hands) >= 20, "the hand stream stalled behind the request"
+        assert not c.engaged_control
+    finally:
+        stop.set()
+        th.join(10)
+        qbl.undeclare()
+        sub.undeclare()
         server.close()
     assert not th.is_alive()

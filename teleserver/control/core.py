@@ -295,7 +295,7 @@ class ControlCore:
             self.counters.add("ignored.operator_hand_not_holder")  # kept as that peer's newest, never applied
         if peer.hand is not None and not peer.hand.taken:
             self.counters.add("hand.superseded")
-        peer.hand = _hand_sample(hand, sent, arrival_ns)
+        peer.hand = HandSample(hand, sent, arrival_ns)
 
     def _late(self, peer: Peer, stream: str, arrival_ns: int) -> None:
         """A late message (counted, dropped). Late without a break for `relearn_s` while arriving steadily is not
@@ -384,6 +384,9 @@ class ControlCore:
         applied = None
         if following:
             assert hs is not None
+            if hs.pose is None or hs.hand_q is None:
+                hs.pose = hand_pose_robot(hs.hand)
+                hs.hand_q = fingers_to_hand_q(hs.hand.flexion, hs.hand.thumb_abduction)
             pose = hs.pose
             if not self._following or control != self._control_seen:
                 # Engage (or re-engage after a gap or any change of control): anchor at the current set-point.
@@ -486,11 +489,6 @@ class ControlCore:
                     out[f"policy.chunks_{kind}"] = out.get(f"policy.chunks_{kind}", 0) + n
         out["tick"] = self.tick
         return out
-
-
-def _hand_sample(hand: OperatorHand, sent_ns: int, arrival_ns: int) -> HandSample:
-    return HandSample(hand, sent_ns, arrival_ns, hand_pose_robot(hand),
-                       fingers_to_hand_q(hand.flexion, hand.thumb_abduction))
 
 
 __all__ = ["AppliedHand", "ControlCore", "CoreConfig", "Record", "STREAMS", "TickOutput", "hand_pose_robot"]

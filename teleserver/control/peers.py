@@ -102,13 +102,14 @@ class ClockOffset:
 @dataclass
 class HandSample:
     """The newest applicable hand of a peer. sent_ns: its t_ns on the server's clock (offset-corrected);
-    pose: (4, 4) wrist pose in the robot base frame; hand_q: (6,) the hand's joints [rad] (computed once)."""
+    pose: (4, 4) wrist pose in the robot base frame and hand_q: (6,) the hand's joints [rad], computed by the
+    core when a tick first uses the sample (a flood of hands nobody follows costs no mapping)."""
 
     hand: OperatorHand
     sent_ns: int
     arrival_ns: int
-    pose: np.ndarray
-    hand_q: np.ndarray
+    pose: np.ndarray | None = None
+    hand_q: np.ndarray | None = None
     taken: bool = False  # a tick has used it
 
 
