@@ -33,6 +33,7 @@ import zenoh
 from teleserver.protocol.keys import Keys, validate_name
 from teleserver.protocol.messages import (MAX_ACTION_CHUNK, CameraFrameMsg, Heartbeat, PolicyAction, ProtocolError,
                                           RobotStateMsg, Sequencer)
+from teleserver.timing import Pacer
 from teleserver.transport.session import TransportConfig, client_default, open_session
 from teleserver.transport.slots import Counters, LatestSlot
 
@@ -272,6 +273,7 @@ class PolicyWorker:
             hb_seq = Sequencer()
             t0 = time.monotonic()
             next_print = t0
+            pacer = Pacer(cfg.heartbeat_hz)
             while not stop.is_set():
                 now = time.monotonic()
                 if duration_s is not None and now - t0 >= duration_s:
@@ -280,7 +282,7 @@ class PolicyWorker:
                 if cfg.print_hz > 0 and now >= next_print:
                     next_print = now + 1.0 / cfg.print_hz
                     print(self.status_line(), flush=True)
-                stop.wait(1.0 / cfg.heartbeat_hz)
+                pacer.wait(stop)
         finally:
             done.set()
             if inference is not None:

@@ -495,6 +495,50 @@ def run_second_operator(name: str = "second operator publishing (not in control)
     return m
 
 
+def run_client_id_flood(name: str = "flood: one hand from each of 3000 client ids", ids: int = 3000,
+                        batch: int = 500) -> Metrics:
+    """The issue's measurement: one valid hand from each of ~80 distinct client ids made `teleserver serve` exit
+    (the status outgrew its 256-entry table). Here 3000 ids (plus a heartbeat and a liveliness token from each
+    batch's first), as fast as Zenoh takes them, while operator-1 drives. The server must keep ticking, keep the
+    holder in control and following, and publish statuses that decode, within their bounds."""
+    m = Metrics(name, notes=f"{ids} client ids, in batches of {batch}")
+    src = MovableSource()
+    fields = dict(operator_id="", engaged=True, frame="openxr", wrist_position=[0.0, 1.1, -0.35],
+                  wrist_quaternion=[0, 0, 0, 1], flexion=np.zeros(5), thumb_abduction=0.5)
+    with rig(None, silence_timeout_s=STALL_TOLERANT_S) as r, operator(client_default(r.port), src):
+        if not wait_driving(r, m, 15, "operator-1 driving the twin"):
+            return m
+        k = r.server.keys
+        tokens = []
+        try:
+            for start in range(0, ids, batch):
+                for i in range(start, min(ids, start + batch)):
+                    r.session.put(k.operator_hand, OperatorHand(client_id=f"flood-{i}", **fields).encode())
+                r.session.put(k.heartbeat(f"flood-{start}"),
+                              Heartbeat(client_id=f"flood-{start}", role="operator").encode())
+                tokens.append(r.session.liveliness().declare_token(k.liveliness("operator", f"flood-{start}")))
+            wait_for(lambda: _counter(r, "received.operator_hand") >= ids // 2, timeout_s=60,
+                     what="the flood reaching the server", poll_s=0.1)
+            tick0 = r.server.tick
+            wait_for(lambda: r.server.tick > tick0 + 120, timeout_s=30, what="the tick going on")
+            st = r.server.status()
+            m.expect(len(st.counters) <= 256 and len(st.latencies_ms) <= 256, "status tables within bounds")
+            m.expect(type(st).decode(st.encode()).counters == st.counters, "the status encodes and decodes")
+            m.expect(st.counters.get("peers.tracked", 0) <= r.server.config.peers.max_peers,
+                     f"{st.counters.get('peers.tracked')} peers tracked")
+            m.expect(r.server.arbiter.state[:2] == ("operator", "operator-1"),
+                     f"operator-1 keeps control ({r.server.arbiter.state})")
+            m.note(f"{st.counters.get('received.operator_hand', 0)} hands received, "
+                   f"{st.counters.get('peers.evicted', 0)} peers evicted, {len(st.counters)} counters")
+            follow_move(r, src, m)
+        except AssertionError as e:
+            m.expect(False, str(e))
+        finally:
+            for t in tokens:
+                t.undeclare()
+    return m
+
+
 def run_interleaved_operator(name: str = "non-holder hand right after each holder hand") -> Metrics:
     """The worst case of a second headset streaming: each of the holder's hands is followed at once by a valid
     hand of another client (added to the server's hand callback right after it, as a 500 Hz stream often
@@ -774,6 +818,8 @@ def _registry() -> dict[str, Scenario]:
                  suite=True, quick=True),
         Scenario("second operator at 500 Hz", _named(run_second_operator, "second operator at 500 Hz", 500.0),
                  quick=True),
+        Scenario("flood: one hand from each of 3000 client ids", _named(run_client_id_flood,
+                 "flood: one hand from each of 3000 client ids"), suite=True, quick=True),
         Scenario("non-holder hand right after each holder hand",
                  _named(run_interleaved_operator, "non-holder hand right after each holder hand"),
                  suite=True, quick=True),
