@@ -120,6 +120,11 @@ class TeleServer:
         return self.core.tick
 
     @property
+    def operator_one_way_ms(self) -> Rolling:
+        """Client timestamp -> arrival at the server [ms] (raw clocks: includes their offset)."""
+        return self.core.operator_one_way_ms
+
+    @property
     def command(self) -> np.ndarray:
         """The last command handed to the driver (13,) [rad]."""
         return self.core.command
