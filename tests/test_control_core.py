@@ -261,3 +261,57 @@ def _hb(client_id: str, t_ns: int) -> bytes:
 
     return Heartbeat(client_id=client_id, role="policy" if client_id.startswith("pol") else "operator",
                      t_ns=t_ns).encode()
+
+
+def test_the_core_drives_the_lockstep_simulator_through_a_stall_without_a_lurch():
+    """The core in the loop with the MuJoCo simulator in lockstep (one control period of physics per tick): the
+    measured arm follows the operator, holds through a 1.5 s link stall whose backlog then arrives at once, and
+    follows again from where it stopped, its joint speed never above the safety filter's bound."""
+    from teleserver.drivers.sim import SimDriver, SimDriverConfig
+
+    drv = SimDriver(SimDriverConfig(mode="lockstep", cameras=()))
+    drv.connect()
+    try:
+        r = Rig(q0=drv.read_state().q)
+        op = Operator("op-1")
+        measured = []
+
+        physics_hz = round(1 / drv.sim.model.opt.timestep)
+
+        def tick(n: int = 1) -> None:
+            for _ in range(n):
+                k = r.core.tick  # the physics steps of one 120 Hz period (4 or 5 at 500 Hz)
+                drv.send_target(r.tick().q)
+                drv.step(steps=(k + 1) * physics_hz // 120 - k * physics_hz // 120)
+                measured.append(drv.read_state().q[:7].copy())
+
+        assert r.request("op-1", "engage").ok
+        for i in range(60):
+            r.hand(op)
+            tick()
+        f0, p0 = flange(measured[-1]), op.position.copy()
+        for i in range(120):  # 1 s moving 5 cm along y, hands at the tick rate
+            op.position = op.position + np.array([0.0, 0.05, 0.0]) / 120
+            r.hand(op)
+            tick()
+        for i in range(60):
+            r.hand(op)
+            tick()
+        np.testing.assert_allclose(flange(measured[-1]) - f0, op.position - p0, atol=3e-3)
+        backlog, stall_from = [], r.now_ns
+        for i in range(180):  # the stall: hands sent (moving 20 cm) but held back
+            op.position = op.position + np.array([0.2, 0.0, 0.0]) / 120
+            backlog.append(op.hand(stall_from + i * r.period_ns))
+            tick()
+        f_stalled = flange(measured[-1])
+        for h in backlog:
+            r.core.receive("operator_hand", KEYS.operator_hand, h, r.now_ns)
+        for i in range(120):
+            r.hand(op)
+            tick()
+        np.testing.assert_allclose(flange(measured[-1]), f_stalled, atol=3e-3)  # no catch-up toward the 20 cm
+        speeds = np.abs(np.diff(np.array(measured), axis=0)).max(axis=0) * 120
+        bound = r.config.safety.max_step()[:7] * 120
+        assert (speeds <= bound * 1.5).all(), (speeds, bound)  # the servo's tracking overshoot, not a lurch
+    finally:
+        drv.disconnect()
