@@ -20,7 +20,8 @@ from teleserver.recording.replay import ReplayConfig, ReplaySource, replay
 from teleserver.transport.session import client_default, open_session, server_default
 
 from test_dataset import record_known
-from test_teleop_e2e import R_XR_TO_ROBOT, SPAWN_WAIT_S, MovableSource, P0, client, free_port, teleop, wait_for
+from test_teleop_e2e import (R_XR_TO_ROBOT, SPAWN_WAIT_S, MovableSource, P0, client, free_port, teleop,
+                             wait_following, wait_for)
 
 pytestmark = pytest.mark.realtime
 
@@ -72,9 +73,12 @@ def test_a_recorded_operator_drives_the_robot_again(tmp_path):
     with teleop(recorder=RecorderConfig(directory=tmp_path)) as (server, session, rec, port):
         with client(port, src := MovableSource()):
             wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
+            wait_following(server)
             anchor = rec.wait_source("operator").flange_position.copy()
             assert request_record(session, server.keys, "t", "start").ok
-            rec.wait_ticks(36)  # the hand still at the start of the recording (>= 0.3 s: ticks are paced)
+            # The hand still for the first 2 s of the recording (ticks are paced: >= 2 s): the replayed client's
+            # first hands that the server applies, whenever they come, are still ones.
+            rec.wait_ticks(240)
             for u in np.linspace(0, 1, 60):  # (>= 1 s: the pace of the stimulus)
                 src.position = P0 + (3 * u**2 - 2 * u**3) * delta_xr
                 time.sleep(1 / 60)

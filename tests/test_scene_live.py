@@ -31,7 +31,7 @@ from teleserver.sim.scene import BlockSpec, SceneConfig
 from teleserver.transport.session import client_default
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_teleop_e2e import WAIT_S, MovableSource, client, teleop, wait_for  # noqa: E402
+from test_teleop_e2e import WAIT_S, MovableSource, client, teleop, wait_following, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.realtime
 
@@ -58,7 +58,7 @@ def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump(
         src = MovableSource()
         with client(port, src) as c:
             wait_for(lambda: server.arbiter.state[1] == "operator-1", what="operator-1 engaged")
-            rec.wait_source("operator")
+            wait_following(server)
             src.position = src.position + np.array([0.0, 0.06, -0.05])  # the operator moves the arm away
             wait_for(lambda: np.abs(rec.last_setpoint().q - HOME).max() > 0.05, what="the arm to move")
             wait_for(lambda: rec.states and np.abs(rec.states[-1].q - HOME).max() > 0.05, what="the robot away")

@@ -31,7 +31,8 @@ from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
 from teleserver.transport.session import TransportConfig, TransportError, open_session
 
-from test_teleop_e2e import P0, R_XR_TO_ROBOT, SPAWN_WAIT_S, WAIT_S, MovableSource, Recorder, free_port, wait_for
+from test_teleop_e2e import (P0, R_XR_TO_ROBOT, SPAWN_WAIT_S, WAIT_S, MovableSource, Recorder, free_port,
+                             wait_following, wait_for)
 
 pytestmark = pytest.mark.realtime
 
@@ -149,8 +150,10 @@ def test_only_the_operator_identity_moves_the_robot_and_the_router_reports_refus
     # 3) The operator identity engages and moves the robot.
     operator = TeleClient(ClientConfig(client_id="op-right", print_hz=0, transport=tc("operator")),
                           src := MovableSource())
+    anchors = server.status().counters.get("clutch.anchors", 0)
     with running(operator):
         wait_for(lambda: server.arbiter.state[1] == "op-right", what="the operator to engage")
+        wait_following(server, after=anchors)
         anchor = rec.wait_source("operator").flange_position.copy()
         _move(src, delta)
         wait_for(lambda: np.linalg.norm(rec.last_setpoint().flange_position - (anchor + R_XR_TO_ROBOT @ delta))

@@ -62,6 +62,14 @@ def wait_for(cond, timeout_s: float = WAIT_S, what: str = "condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def wait_following(server: TeleServer, after: int = 0, timeout_s: float = WAIT_S) -> int:
+    """Wait until the server's clutch has anchored more than `after` times (status counter clutch.anchors): from
+    then on the holder's hands move the twin (an engage alone does not: the clutch anchors at the first hand the
+    server applies). A test must not move the hand before that, or the anchor is wherever the hand was then."""
+    return wait_for(lambda: (n := server.status().counters.get("clutch.anchors", 0)) > after and n, timeout_s,
+                    "the holder's hands applied (the clutch anchored)")
+
+
 class MovableSource:
     """A hand the test moves; `silent` makes it send nothing (a stalled headset)."""
 
@@ -181,6 +189,7 @@ def flange_position(q: np.ndarray) -> np.ndarray:
 def test_simulated_robot_follows_the_operator(tmp_path):
     with teleop() as (server, session, rec, port), client(port, src := MovableSource()):
         wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
+        wait_following(server)
         anchor = rec.wait_source("operator").flange_position.copy()  # the hand has not moved: the clutch's anchor
         delta_xr = np.array([0.05, -0.04, -0.06])  # right, down, forward in OpenXR
         for u in np.linspace(0, 1, 60):  # a smooth move (the pace of the stimulus: nothing is timed)
@@ -349,6 +358,7 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         # The loops kept running and the operator still drives the robot.
         rec.wait_ticks(20, after=tick0)
         assert server.arbiter.state[:2] == ("operator", "operator-1")
+        wait_following(server)
         before = rec.last_setpoint().flange_position.copy()
         src.position = P0 + np.array([0.0, 0.05, 0.0])  # up 5 cm
         wait_for(lambda: abs(rec.last_setpoint().flange_position[2] - (before[2] + 0.05)) < 2e-3,
@@ -408,6 +418,7 @@ def test_stale_operator_messages_are_ignored_by_sequence_number():
         t.start()
         try:
             wait_for(lambda: len(sent) >= 20, what="20 hands sent")
+            wait_following(server)
             z0 = rec.wait_ticks(10, source="operator")[-1].flange_position[2]  # following, at y = 1.1
             old = list(sent[-20:-5])  # targets at y = 1.1, held back by the "network"
             state["y"] = 1.15  # up 5 cm from now on

@@ -22,7 +22,7 @@ from teleserver.protocol.messages import Heartbeat
 from teleserver.transport.session import TransportConfig, client_default, server_default, zenoh_config
 from teleserver.transport.slots import LatestSlot
 
-from test_teleop_e2e import SPAWN_WAIT_S, free_port, teleop, wait_for
+from test_teleop_e2e import SPAWN_WAIT_S, free_port, teleop, wait_following, wait_for
 
 pytestmark = pytest.mark.realtime
 
@@ -178,6 +178,7 @@ def test_a_udp_fed_client_drives_the_robot():
         feeder.start()
         try:
             wait_for(lambda: server.arbiter.state[1] == "unity", timeout_s=SPAWN_WAIT_S, what="unity engaged")
+            wait_following(server)
             z0 = rec.wait_source("operator").flange_position[2]  # (the clutch anchors at the set-point)
             pos[1] = 1.14  # hand up 4 cm (OpenXR +Y) -> robot up 4 cm
             wait_for(lambda: abs(rec.last_setpoint().flange_position[2] - (z0 + 0.04)) < 2e-3, what="4 cm up")
