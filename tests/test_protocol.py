@@ -393,7 +393,7 @@ def test_sequence_tracker_loss_duplicates_reordering() -> None:
     accepted = [t.observe(s) for s in [10, 11, 12, 15, 16, 16, 14, 14, 20, 13, 21, 5]]
     assert accepted == [True, True, True, True, True, False, False, False, True, False, True, False]
     # 13, 14 skipped at 15 (then both arrived late), 17..19 skipped at 20; 5 is from before the first seen seq
-    assert t.counters() == {"received": 12, "accepted": 7, "lost": 3, "duplicates": 2, "reordered": 3,
+    assert t.counters() == {"received": 12, "accepted": 7, "lost": 3, "jumps": 0, "duplicates": 2, "reordered": 3,
                             "restarts": 0}
     assert t.last_seq == 21
 
@@ -485,3 +485,19 @@ def test_docs_example_matches_the_encoder() -> None:
                            flexion=[0.0, 0.25, 0.5, 0.75, 1.0], thumb_abduction=0.5, seq=42,
                            t_ns=1_700_000_000_000_000_000)
     assert payload == example.encode()
+
+
+def test_sequence_tracker_serial_number_arithmetic_across_the_wrap():
+    t = SequenceTracker()
+    for s in (2**64 - 3, 2**64 - 2, 2**64 - 1, 0, 1):  # 0 follows 2^64 - 1
+        assert t.observe(s)
+    assert t.lost == 0 and t.last_seq == 1
+    assert not t.observe(2**64 - 2)  # 3 behind, across the wrap: a late one
+    assert t.reordered == 0 and t.duplicates == 1  # it was seen already
+    t = SequenceTracker()
+    assert t.observe(5) and not t.observe(2**64 - 1)  # a forged 2^64 - 1 after 5 is 6 behind, not far ahead
+    assert t.observe(6) and t.observe(7)
+    assert t.observe(5 + 2**62) and t.jumps == 1 and t.lost == 0  # far ahead: one jump, not 2^62 losses
+    assert t.observe(8) and t.restarts == 1  # the real sender again, far behind the forged seq: a restart
+    for f in ("received", "accepted", "lost", "jumps", "duplicates", "reordered", "restarts"):
+        assert 0 <= getattr(t, f) < 2**64
