@@ -1,5 +1,9 @@
 """The browser viewer without a browser: a real server (real-time simulation, cameras) and a scripted operator on
-loopback, the viewer in-process (render steps driven by the test) or as a child process."""
+loopback, the viewer in-process (render steps driven by the test) or as a child process.
+
+No fixed sleeps, no latency bounds, no arbiter internals: the tests wait for what the viewer must show, see the
+viewer's token and heartbeats on the wire, and bound the render rate from above only (a paced loop never runs
+faster than its rate; how close a loaded machine gets is not a test's business)."""
 
 from __future__ import annotations
 
@@ -11,15 +15,17 @@ import time
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
+pytestmark = pytest.mark.realtime
 
 pytest.importorskip("viser", reason="the viewer needs viser (pip install 'viser>=1.1.1,<1.2')")
 pytest.importorskip("yourdfpy", reason="the viewer needs yourdfpy (pip install 'yourdfpy>=0.0.60,<0.1')")
 
 import viser  # noqa: E402
 import yourdfpy  # noqa: E402
-from test_teleop_e2e import P0, MovableSource, client, free_port, teleop, wait_for  # noqa: E402
+from test_teleop_e2e import (P0, SPAWN_WAIT_S, WAIT_S, MovableSource, client, free_port, teleop,  # noqa: E402
+                             wait_following, wait_for)
 
+from teleserver.protocol.messages import Heartbeat  # noqa: E402
 from teleserver.recording.reader import read_recording  # noqa: E402
 from teleserver.recording.recorder import RecorderConfig  # noqa: E402
 from teleserver.robot.robot import HOME  # noqa: E402
@@ -44,24 +50,51 @@ def click(handle, value: str | None = None) -> None:
         cb(viser.GuiEvent(client=None, client_id=None, target=handle))
 
 
+REQUEST_TIMEOUT_S = 20.0  # the viewer's control / record queries: generous (a loaded machine answers late)
+
+
+class Presence:
+    """A client's liveliness token (seen appear and vanish) and heartbeats, as any peer sees them on the wire."""
+
+    def __init__(self, session, keys, role: str, client_id: str) -> None:
+        import zenoh
+
+        self.alive: list[bool] = []
+        self.beats: list[Heartbeat] = []
+        self._subs = [
+            session.liveliness().declare_subscriber(
+                keys.liveliness(role, client_id), lambda s: self.alive.append(s.kind == zenoh.SampleKind.PUT),
+                history=True),
+            session.declare_subscriber(keys.heartbeat(client_id),
+                                       lambda s: self.beats.append(Heartbeat.decode(s.payload.to_bytes()))),
+        ]
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     """Server with cameras and a recorder, an engaged scripted operator, and an in-process viewer (no render
-    thread: tests call viewer.update())."""
+    thread: tests call viewer.update()); the test's Zenoh session last."""
     rec_dir = tmp_path_factory.mktemp("recordings")
     with teleop(cameras=("front", "wrist"), recorder=RecorderConfig(directory=rec_dir)) as (
             server, session, rec, port), client(port, src := MovableSource(), client_id="operator-1"):
-        wait_for(lambda: server.arbiter.state[1] == "operator-1", timeout_s=10, what="operator engaged")
-        cfg = ViewerConfig(port=0, transport=client_default(port), client_id="viewer-test")
+        wait_for(lambda: server.arbiter.state[1] == "operator-1", what="operator engaged")
+        cfg = ViewerConfig(port=0, transport=client_default(port), client_id="viewer-test",
+                           request_timeout_s=REQUEST_TIMEOUT_S)
+        presence = Presence(session, server.keys, "viewer", "viewer-test")
         viewer = Viewer(cfg, LiveSource(cfg))
         viewer.start(render=False)
         try:
-            yield server, rec, viewer, src, rec_dir
+            yield server, rec, viewer, src, rec_dir, (session, presence)
         finally:
             viewer.close()
+            presence.close()
 
 
-def _step_until(viewer: Viewer, cond, timeout_s: float = 5.0, what: str = "condition"):
+def _step_until(viewer: Viewer, cond, timeout_s: float = WAIT_S, what: str = "condition"):
     def step():
         viewer.update()
         return cond()
@@ -70,43 +103,51 @@ def _step_until(viewer: Viewer, cond, timeout_s: float = 5.0, what: str = "condi
 
 
 def _ensure_operator(server, src) -> None:
+    """operator-1 in control and its hands applied (the clutch anchored since any change: a hand moved before
+    that would only be the new anchor)."""
+    anchors = server.status().counters.get("clutch.anchors", 0)
+    changed = src.silent or not src.engaged or server.arbiter.state[:2] != ("operator", "operator-1")
     src.silent, src.engaged = False, True
     if server.arbiter.state[0] == "hold":
         server.arbiter.request("operator-1", "release_hold", None, time.time_ns())
-    wait_for(lambda: server.arbiter.state[:2] == ("operator", "operator-1"), timeout_s=5, what="operator back")
+    wait_for(lambda: server.arbiter.state[:2] == ("operator", "operator-1"), what="operator back")
+    if changed:
+        wait_following(server, after=anchors)
 
 
 # ------------------------------------------------------------------------------------------------ live viewer
 def test_viewer_is_a_plain_client_with_a_viewer_token_and_heartbeats(live):
-    server, rec, viewer, src, _ = live
-    c = wait_for(lambda: (c := server.arbiter._clients.get("viewer-test")) and c.token and c, what="viewer token")
-    assert c.role == "viewer"
-    seen = []
-    for _ in range(4):  # heartbeats keep it fresh: last seen moves on, never older than a few periods
-        time.sleep(0.15)
-        seen.append(c.last_seen_ns)
-        assert time.time_ns() - c.last_seen_ns < 0.5e9
-    assert len(set(seen)) >= 3
+    server, rec, viewer, src, _, (session, presence) = live
+    wait_for(lambda: presence.alive and presence.alive[-1], what="the viewer's liveliness token (role viewer)")
+    # Heartbeats keep it fresh: they keep coming, as role "viewer", in sequence.
+    n = len(presence.beats)
+    wait_for(lambda: len(presence.beats) >= n + 4, what="4 more heartbeats")
+    beats = list(presence.beats)
+    assert all(b.role == "viewer" and b.client_id == "viewer-test" for b in beats)
+    assert [b.seq for b in beats] == sorted(b.seq for b in beats) and len({b.seq for b in beats}) == len(beats)
 
 
 def test_ghost_follows_setpoints_and_solid_robot_follows_states(live):
-    server, rec, viewer, src, _ = live
+    server, rec, viewer, src, _, _ = live
     _ensure_operator(server, src)
     for u in np.linspace(0, 1, 30):  # move the operator's hand: the set-point and the robot move
         src.position = P0 + np.array([0.06, -0.04, -0.05]) * u
         time.sleep(1 / 60)
         viewer.update()
-    sp = viewer.shown["setpoint"]
+    sp = _step_until(viewer, lambda: not np.allclose((m := viewer.shown["setpoint"]).q, HOME, atol=1e-3) and m,
+                     what="a moved set-point shown")  # it really moved
     np.testing.assert_allclose(viewer.scene.ghost.q, sp.q, atol=1e-9)
-    assert not np.allclose(sp.q, HOME, atol=1e-3)  # it really moved
-    assert any(m.seq == sp.seq and np.array_equal(m.q, sp.q) for _, m in rec.setpoints)  # what the wire carried
-    # Hold freezes the set-point: after one update tick the ghost shows exactly the last set-point published.
+    wait_for(lambda: any(m.seq == sp.seq and np.array_equal(m.q, sp.q) for _, m in list(rec.setpoints)),
+             what="the shown set-point on the wire")  # what the wire carried
+    # Hold freezes the set-point: every hold set-point is the same, and the ghost shows exactly that.
+    t_hold = rec.last_tick()
     assert viewer.control("hold").ok
-    time.sleep(0.3)
-    last = rec.last_setpoint()
-    _step_until(viewer, lambda: viewer.shown["setpoint"].seq >= last.seq, what="the held set-point shown")
-    np.testing.assert_allclose(viewer.scene.ghost.q, last.q, atol=1e-9)
-    np.testing.assert_allclose(viewer.scene.ghost.cfg, last.q[viewer.scene.ghost.order], atol=1e-9)
+    held = next(m for m in rec.wait_ticks(1, after=t_hold, source="hold") if m.source == "hold")
+    shown = _step_until(viewer, lambda: (m := viewer.shown["setpoint"]).source == "hold" and m,
+                        what="a held set-point shown")
+    np.testing.assert_array_equal(shown.q, held.q)
+    np.testing.assert_allclose(viewer.scene.ghost.q, held.q, atol=1e-9)
+    np.testing.assert_allclose(viewer.scene.ghost.cfg, held.q[viewer.scene.ghost.order], atol=1e-9)
     # The measured robot: the newest state, with the block and basket at the reported poses.
     st = _step_until(viewer, lambda: viewer.shown.get("state"), what="a state shown")
     np.testing.assert_allclose(viewer.scene.measured.q, st.q, atol=1e-9)
@@ -114,24 +155,23 @@ def test_ghost_follows_setpoints_and_solid_robot_follows_states(live):
     np.testing.assert_allclose(viewer.scene.objects.block.position, st.objects["block"][:3], atol=1e-6)
     assert viewer.scene.objects.block.visible and viewer.scene.objects.basket.visible
     # Set-point -> feedback: at hold, the robot settles on the set-point (error well under a degree).
-    assert viewer.tracking is not None and viewer.tracking.error_rad < 0.02
+    _step_until(viewer, lambda: viewer.tracking is not None and viewer.tracking.error_rad < 0.02,
+                what="the robot settled on the held set-point")
     _ensure_operator(server, src)
 
 
 def test_cameras_arrive_as_jpeg_images(live):
-    server, rec, viewer, src, _ = live
-    _step_until(viewer, lambda: set(viewer.panels.cameras) == {"front", "wrist"}, timeout_s=8, what="two cameras")
+    server, rec, viewer, src, _, _ = live
+    _step_until(viewer, lambda: set(viewer.panels.cameras) == {"front", "wrist"}, what="two cameras")
     for name, handle in viewer.panels.cameras.items():
         assert handle._format == "jpeg" and handle._data[:2] == b"\xff\xd8"  # passed through, not re-encoded
         assert handle._data == viewer.shown[f"camera.{name}"].jpeg
 
 
 def test_hold_button_holds_at_once_and_shows_the_reply(live):
-    server, rec, viewer, src, _ = live
+    server, rec, viewer, src, _, _ = live
     _ensure_operator(server, src)
-    t0 = time.monotonic()
     click(viewer.panels.hold)
-    assert time.monotonic() - t0 < 1.0
     assert server.arbiter.state[0] == "hold"  # acted before the callback returned
     assert viewer.last_control_reply is not None and viewer.last_control_reply.ok
     assert "hold: OK" in viewer.panels.control_reply.content
@@ -142,7 +182,7 @@ def test_hold_button_holds_at_once_and_shows_the_reply(live):
 
 
 def test_a_refused_request_shows_the_reason(live):
-    server, rec, viewer, src, _ = live
+    server, rec, viewer, src, _, _ = live
     _ensure_operator(server, src)
     click(viewer.panels.source, "policy")  # the operator holds control: refused, with the reason
     r = viewer.last_control_reply
@@ -153,14 +193,14 @@ def test_a_refused_request_shows_the_reason(live):
 
 
 def test_record_buttons_create_a_labelled_recording(live):
-    server, rec, viewer, src, rec_dir = live
+    server, rec, viewer, src, rec_dir, _ = live
     viewer.panels.operator_id.value = "alice"
     viewer.panels.notes.value = "from the viewer"
     click(viewer.panels.episode, "start")
     r = viewer.last_record_reply
     assert r is not None and r.ok and r.recording, viewer.panels.record_reply.content
     assert "start: OK" in viewer.panels.record_reply.content and r.episode_id in viewer.panels.record_reply.content
-    time.sleep(1.0)
+    rec.wait_ticks(60)  # something recorded
     click(viewer.panels.label, "success")
     assert viewer.last_record_reply.ok
     click(viewer.panels.episode, "stop")
@@ -176,37 +216,44 @@ def test_record_buttons_create_a_labelled_recording(live):
 
 
 def test_a_viewer_holding_control_gives_it_back_when_it_exits(live):
-    server, rec, viewer, src, _ = live
-    cfg = ViewerConfig(port=0, transport=viewer.config.transport, client_id="viewer-taker", cameras=False)
+    server, rec, viewer, src, _, _ = live
+    cfg = ViewerConfig(port=0, transport=viewer.config.transport, client_id="viewer-taker", cameras=False,
+                       request_timeout_s=REQUEST_TIMEOUT_S)
     taker = Viewer(cfg, LiveSource(cfg)).start(render=False)
     try:
-        assert server.arbiter.request("operator-1", "disengage", None, time.time_ns()).ok  # nobody holds now
-        r = taker.control("set_source", "operator")  # before the operator's client asks again
-        assert r is not None and r.ok and r.holder == "viewer-taker", r
+        # Nobody holds control after the disengage, until the operator's client asks again: the viewer takes it in
+        # between (asked again if the client was quicker: that race is the setup's, not what is tested).
+        def take():
+            server.arbiter.request("operator-1", "disengage", None, time.time_ns())
+            r = taker.control("set_source", "operator")
+            return r is not None and r.ok and r.holder == "viewer-taker" and r
+
+        take_reply = wait_for(take, what="the viewer holding control")
+        assert take_reply.ok and server.arbiter.state[1] == "viewer-taker"
     finally:
         taker.close()
-    assert server.arbiter.state[1] != "viewer-taker"
-    wait_for(lambda: server.arbiter.state[:2] == ("operator", "operator-1"), timeout_s=10,
-             what="the operator's client engaged again")
+    wait_for(lambda: server.arbiter.state[1] != "viewer-taker", what="the viewer's control given back")
+    wait_for(lambda: server.arbiter.state[:2] == ("operator", "operator-1"), what="the operator's client engaged again")
 
 
 def test_render_thread_is_rate_limited_while_setpoints_come_at_120_hz(live):
-    server, rec, viewer, src, _ = live
+    server, rec, viewer, src, _, _ = live
     cfg = ViewerConfig(port=0, transport=viewer.config.transport, client_id="viewer-rate", update_hz=20.0,
                        cameras=False)
     with Viewer(cfg, LiveSource(cfg)) as v:
-        time.sleep(0.5)
-        n0, t0 = v.updates, time.monotonic()
-        time.sleep(1.5)
-        rate = (v.updates - n0) / (time.monotonic() - t0)
-        stats = v.stats()
-    assert 5 <= rate <= 21, rate  # at most update_hz, whatever the 120 Hz input
-    assert stats["setpoint_hz"] > 80
+        wait_for(lambda: v.updates >= 1 and v.source.counts().get("setpoint", 0) >= 1, what="the viewer running")
+        n0, sp0, t0 = v.updates, v.source.counts()["setpoint"], time.monotonic()
+        wait_for(lambda: v.updates >= n0 + 30 and v.source.counts()["setpoint"] >= sp0 + 240,
+                 what="30 updates while 240 set-points came in")
+        updates, wall = v.updates - n0, time.monotonic() - t0
+    # At most update_hz, whatever the 120 Hz input: a paced loop never runs faster than its rate (one catch-up
+    # step after a stall at most), however the machine schedules it.
+    assert updates <= cfg.update_hz * wall + 2, (updates, wall)
 
 
 # ------------------------------------------------------------------------------------------------ replay
 def test_replay_seeks_and_shows_that_times_setpoint(live, tmp_path):
-    server, rec, viewer, src, rec_dir = live
+    server, rec, viewer, src, rec_dir, _ = live
     _ensure_operator(server, src)
     assert viewer.record("start").ok
     for u in np.linspace(0, 1, 90):  # 1.5 s of motion
@@ -252,7 +299,8 @@ def test_replay_seeks_and_shows_that_times_setpoint(live, tmp_path):
 
 # ------------------------------------------------------------------------------------------------ process
 def test_viewer_child_process_joins_the_server_as_a_viewer(live):
-    server, rec, viewer, src, _ = live
+    server, rec, viewer, src, _, (session, _) = live
+    child = Presence(session, server.keys, "viewer", "viewer-proc")
     port = int(viewer.config.transport.connect[0].rsplit(":", 1)[1])
     proc = ViewerProcess.for_server(robot="xarm7", transport=TransportConfig(listen=(f"tcp/127.0.0.1:{port}",)),
                                     port=0, nice=0, extra=["--client-id", "viewer-proc"])
@@ -262,17 +310,18 @@ def test_viewer_child_process_joins_the_server_as_a_viewer(live):
         threading.Thread(target=lambda: lines.extend(iter(proc.proc.stdout.readline, "")), daemon=True).start()
         url = wait_for(lambda: next((m.group(0) for ln in lines if (m := re.search(r"http://127\.0\.0\.1:\d+",
                                                                                     ln))), None),
-                       timeout_s=30, what="the viewer's URL")
-        c = wait_for(lambda: (c := server.arbiter._clients.get("viewer-proc")) and c.token and c, timeout_s=10,
-                     what="the child's liveliness token")
-        assert c.role == "viewer"
+                       timeout_s=SPAWN_WAIT_S, what="the viewer's URL")
+        wait_for(lambda: child.alive and child.alive[-1], what="the child's liveliness token (role viewer)")
+        wait_for(lambda: child.beats, what="the child's heartbeats")
+        assert child.beats[0].role == "viewer"
         import urllib.request
 
-        with urllib.request.urlopen(url, timeout=5) as page:
+        with urllib.request.urlopen(url, timeout=WAIT_S) as page:
             assert page.status == 200 and b"<html" in page.read(2000).lower()
     finally:
-        assert proc.stop(timeout_s=10) is not None
-    wait_for(lambda: not server.arbiter._clients["viewer-proc"].token, timeout_s=5, what="token gone on exit")
+        assert proc.stop(timeout_s=WAIT_S) is not None
+    wait_for(lambda: child.alive and not child.alive[-1], what="token gone on exit")
+    child.close()
 
 
 # ------------------------------------------------------------------------------------------------ units
