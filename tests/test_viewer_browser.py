@@ -1,8 +1,9 @@
 """The viewer in a real browser: headless Chromium (software WebGL) loads the page served on 127.0.0.1.
 
 Skipped where Debian's `chromium` is not installed (`apt-get install chromium`; or set CHROMIUM=/path/to/it).
-The capture goes over the DevTools protocol after a real-time wait (see teleserver/viewer/headless.py for why
-not `--screenshot --virtual-time-budget`).
+The capture goes over the DevTools protocol (see teleserver/viewer/headless.py for why not `--screenshot
+--virtual-time-budget`), repeated until the page shows what it must (software WebGL renders slowly, and more slowly
+on a loaded machine): no fixed wait.
 The scene is fed by an in-memory source (fixed set-point, state, forces, status and two solid-colour camera
 frames), so the page shows something known without a simulator competing for the CPU.
 """
@@ -27,13 +28,13 @@ from teleserver.viewer import ViewerConfig  # noqa: E402
 from teleserver.viewer.app import Viewer  # noqa: E402
 from teleserver.viewer.headless import HeadlessChromium, find_chromium  # noqa: E402
 from teleserver.viewer.sources import SetpointHistory, Snapshot, ViewerSource  # noqa: E402
+from test_teleop_e2e import SPAWN_WAIT_S, WAIT_S, wait_for  # noqa: E402
 
 CHROMIUM = find_chromium()
-pytestmark = [pytest.mark.realtime,  # retried once on failure (tests/conftest.py)
+pytestmark = [pytest.mark.realtime,
               pytest.mark.skipif(CHROMIUM is None, reason="no Chromium at /usr/bin/chromium (Debian: apt-get install "
                                                           "chromium; or set CHROMIUM=/path/to/chrome)")]
 FRONT_RGB = (40, 90, 160)  # the fake front camera's colour
-RENDER_WAIT_S = 4.0  # real time between the browser connecting and the capture (software WebGL is slow)
 
 
 def _jpeg(rgb: tuple[int, int, int]) -> bytes:
@@ -74,23 +75,8 @@ class StillSource(ViewerSource):
         return SetpointHistory(np.array([self._snap.setpoint.received_ns]), self.q_set[None])
 
 
-def test_headless_chromium_renders_the_viewer_and_is_seen_as_a_client(tmp_path):
-    with Viewer(ViewerConfig(port=0, host="127.0.0.1"), StillSource()) as viewer:
-        assert viewer.url.startswith("http://127.0.0.1:")
-        assert len(viewer.server.get_clients()) == 0
-        with HeadlessChromium(viewer.url, tmp_path / "profile", window=(1280, 800), devtools=True) as browser:
-            # (b) the viewer sees the browser connect
-            end = time.monotonic() + 30
-            while len(viewer.server.get_clients()) < 1 and time.monotonic() < end and browser.alive():
-                time.sleep(0.05)
-            assert len(viewer.server.get_clients()) == 1, list(browser.log)[-10:]
-            time.sleep(RENDER_WAIT_S)
-            png = browser.screenshot()
-        (tmp_path / "viewer.png").write_bytes(png)
-        end = time.monotonic() + 10  # and leave when it closes
-        while viewer.server.get_clients() and time.monotonic() < end:
-            time.sleep(0.05)
-        assert len(viewer.server.get_clients()) == 0
+def check_page(png: bytes) -> None:
+    """What the rendered page must show (raises AssertionError saying what is missing)."""
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
     h, w, _ = img.shape
     # (a) not blank: varied pixels, many colours (a blank or error page is one or two colours).
@@ -102,3 +88,35 @@ def test_headless_chromium_renders_the_viewer_and_is_seen_as_a_client(tmp_path):
     # The front camera's frame is on screen (its solid colour fills its image element).
     near_front = (np.abs(img - np.array(FRONT_RGB)).max(axis=2) < 20).sum()
     assert near_front > 10_000, near_front
+
+
+def shows_the_page(png: bytes) -> bool:
+    try:
+        check_page(png)
+    except AssertionError:
+        return False
+    return True
+
+
+def test_headless_chromium_renders_the_viewer_and_is_seen_as_a_client(tmp_path):
+    with Viewer(ViewerConfig(port=0, host="127.0.0.1"), StillSource()) as viewer:
+        assert viewer.url.startswith("http://127.0.0.1:")
+        assert len(viewer.server.get_clients()) == 0
+        with HeadlessChromium(viewer.url, tmp_path / "profile", window=(1280, 800), devtools=True) as browser:
+            # (b) the viewer sees the browser connect
+            wait_for(lambda: len(viewer.server.get_clients()) >= 1 or not browser.alive(), SPAWN_WAIT_S,
+                     "the browser to connect")
+            assert len(viewer.server.get_clients()) == 1, list(browser.log)[-10:]
+            # Captures until the page shows what it must (the scene and the camera panel rendered).
+            shots: list[bytes] = []
+            try:
+                wait_for(lambda: (shots.append(browser.screenshot()), shows_the_page(shots[-1]))[1], SPAWN_WAIT_S,
+                         "the rendered page")
+            except AssertionError:
+                pass  # (the checks below say what is missing)
+            png = shots[-1]
+        (tmp_path / "viewer.png").write_bytes(png)
+        # and leave when it closes
+        wait_for(lambda: not viewer.server.get_clients(), WAIT_S, "the browser's connection to go")
+        assert len(viewer.server.get_clients()) == 0
+    check_page(png)
