@@ -241,7 +241,7 @@ def test_steadily_late_hands_relearn_the_offset_after_a_clock_step_back():
     r.drive(op, 1.0)
     assert not r.core.following  # its hands look 0.8 s old: not applied, the robot holds still
     r.drive(op, 2.5)  # arriving steadily and late for relearn_s (2 s): a clock step, not a backlog
-    assert r.core.counters.get("clock.offset_relearnt") == 1
+    assert r.core.counters.get("clock.offset_relearnt") == 2  # the hands' estimate and the heartbeats'
     assert r.core.following and r.core.arbiter.state[0] == "operator"
 
 
@@ -315,3 +315,17 @@ def test_the_core_drives_the_lockstep_simulator_through_a_stall_without_a_lurch(
         assert (speeds <= bound * 1.5).all(), (speeds, bound)  # the servo's tracking overshoot, not a lurch
     finally:
         drv.disconnect()
+
+
+def test_a_constant_extra_delay_on_the_hands_path_is_not_staleness():
+    """A WebXR page's frames reach the server through its shim, 300 ms slower than the shim's own heartbeats
+    (more than the 250 ms window): each stream has its own offset, so only variation in a path's delay ages a
+    message, not a constant."""
+    r, op = Rig(), Operator("op-1")
+    assert r.request("op-1", "engage").ok
+    for _ in range(120):
+        r.tick()
+        r.hand(op, delay_ns=300 * MS)
+        if r.core.tick % 12 == 0:
+            r.heartbeat(op, delay_ns=1 * MS)
+    assert r.core.following and r.core.counters.get("dropped.operator_hand.late") == 0

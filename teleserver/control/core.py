@@ -12,7 +12,7 @@ Rules enforced here:
 2. Bounded state: at most `peers.max_peers` client ids are tracked (least recently heard evicted first, never the
    holder or the policy in control), counters are capped, per-peer statistics are summed in the status.
 3. Freshness by the sender's clock: a message's send time on the server's clock is its `t_ns` plus the peer's
-   clock-offset estimate (min of arrival - t_ns over a window, peers.ClockOffset). A hand older than the operator
+   clock-offset estimate, one per stream (min of arrival - t_ns over a window, peers.ClockOffset). A hand older than the operator
    silence timeout (the freshness window) is never applied, and after a gap in a peer's hand stream longer than
    that window no hand sent before the gap's end (the first arrival after it), nor at that instant, is applied: a
    backlog delivered at once is never replayed, and a late message never ends a hold on silence.
@@ -37,7 +37,7 @@ import numpy as np
 
 from teleserver.control.arbitration import Arbiter, ArbiterConfig, Change
 from teleserver.control.blend import Blend
-from teleserver.control.peers import HandSample, Peer, PeerTable, PeerTableConfig
+from teleserver.control.peers import ClockOffset, HandSample, Peer, PeerTable, PeerTableConfig
 from teleserver.control.policy_source import PolicySetpoint, PolicySource, PolicySourceConfig
 from teleserver.control.safety import SafetyConfig, SafetyFilter
 from teleserver.protocol.keys import parse_key
@@ -263,9 +263,11 @@ class ControlCore:
         self.counters.add("rejected")
         log.debug("dropped %s message: %s", stream, err)
 
-    def _sent_ns(self, peer: Peer, t_ns: int, arrival_ns: int) -> int:
-        """A message's send time on the server's clock (the offset estimate updated with it): <= arrival_ns."""
-        return t_ns + peer.offset.add(arrival_ns, t_ns)
+    @staticmethod
+    def _sent_ns(offset: ClockOffset, t_ns: int, arrival_ns: int) -> int:
+        """A message's send time on the server's clock (the stream's offset estimate updated with it): <=
+        arrival_ns."""
+        return t_ns + offset.add(arrival_ns, t_ns)
 
     def _on_hand(self, hand: OperatorHand, arrival_ns: int) -> None:
         peer = self._admit(hand.client_id, "operator", arrival_ns)
@@ -273,11 +275,11 @@ class ControlCore:
             return self.counters.add("dropped.operator_hand.peer_table_full")
         if not peer.hand_seq.observe(hand.seq, hand.t_ns):  # a duplicate, or older than one already accepted
             return self.counters.add("dropped.operator_hand.stale")
-        sent = self._sent_ns(peer, hand.t_ns, arrival_ns)
+        sent = self._sent_ns(peer.offset, hand.t_ns, arrival_ns)
         window = self.config.freshness_ns
         if peer.last_hand_arrival_ns is None or arrival_ns - peer.last_hand_arrival_ns > window:
             peer.gap_end_ns = arrival_ns  # a gap ended: nothing sent before now is ever applied
-            peer.late_since_ns = None
+            peer.late_since_ns.pop("operator_hand", None)
         peer.last_hand_arrival_ns = arrival_ns
         self.counters.add("received.operator_hand")
         self.operator_one_way_ms.add((arrival_ns - hand.t_ns) / 1e6)
@@ -288,8 +290,8 @@ class ControlCore:
         if sent <= peer.gap_end_ns:
             return self.counters.add("dropped.operator_hand.before_gap_end")
         if arrival_ns - sent > window:
-            return self._late(peer, "operator_hand", arrival_ns)
-        peer.late_since_ns = None
+            return self._late(peer, "operator_hand", peer.offset, arrival_ns)
+        peer.late_since_ns.pop("operator_hand", None)
         self.arbiter.seen(hand.client_id, "operator", sent)
         if hand.client_id != self.arbiter.state[1]:
             self.counters.add("ignored.operator_hand_not_holder")  # kept as that peer's newest, never applied
@@ -297,16 +299,15 @@ class ControlCore:
             self.counters.add("hand.superseded")
         peer.hand = HandSample(hand, sent, arrival_ns)
 
-    def _late(self, peer: Peer, stream: str, arrival_ns: int) -> None:
+    def _late(self, peer: Peer, stream: str, offset: ClockOffset, arrival_ns: int) -> None:
         """A late message (counted, dropped). Late without a break for `relearn_s` while arriving steadily is not
         a backlog (that comes at once, after a gap) but a sender clock stepped back or a slower link for good:
         the offset is learnt anew."""
         self.counters.add(f"dropped.{stream}.late")
-        if peer.late_since_ns is None:
-            peer.late_since_ns = arrival_ns
-        elif arrival_ns - peer.late_since_ns > self.config.peers.relearn_s * 1e9:
-            peer.offset.reset()
-            peer.late_since_ns = None
+        since = peer.late_since_ns.setdefault(stream, arrival_ns)
+        if arrival_ns - since > self.config.peers.relearn_s * 1e9:
+            offset.reset()
+            del peer.late_since_ns[stream]
             self.counters.add("clock.offset_relearnt")
 
     def _on_heartbeat(self, hb: Heartbeat, key: str, arrival_ns: int) -> None:
@@ -316,11 +317,11 @@ class ControlCore:
         peer = self._admit(hb.client_id, hb.role, arrival_ns)
         if peer is None:
             return self.counters.add("dropped.heartbeat.peer_table_full")
-        sent = self._sent_ns(peer, hb.t_ns, arrival_ns)
+        sent = self._sent_ns(peer.hb_offset, hb.t_ns, arrival_ns)
         self.counters.add("received.heartbeat")
         if arrival_ns - sent > self.config.freshness_ns:
-            return self._late(peer, "heartbeat", arrival_ns)
-        peer.late_since_ns = None
+            return self._late(peer, "heartbeat", peer.hb_offset, arrival_ns)
+        peer.late_since_ns.pop("heartbeat", None)
         self.arbiter.seen(hb.client_id, hb.role, sent)
         self._record_control_changes()
 

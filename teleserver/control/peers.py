@@ -1,4 +1,4 @@
-"""What the control core knows of each peer: a bounded table, with a clock-offset estimate per peer.
+"""What the control core knows of each peer: a bounded table, with clock-offset estimates per peer and stream.
 
 A peer is one client id (an operator shim, a policy worker, a viewer). The table holds at most `max_peers`; a new
 id beyond that evicts the peer heard from least recently, never one that is protected (the holder of control, the
@@ -120,13 +120,16 @@ class Peer:
     first_arrival_ns: int
     last_arrival_ns: int
     hand_seq: SequenceTracker = field(default_factory=SequenceTracker)
-    offset: ClockOffset = field(default_factory=ClockOffset)
+    # One estimate per stream: hands and heartbeats may take paths of different constant delay (a WebXR page's
+    # frames through its shim, the shim's own heartbeats), and a constant delay is not staleness.
+    offset: ClockOffset = field(default_factory=ClockOffset)  # the hand stream
+    hb_offset: ClockOffset = field(default_factory=ClockOffset)  # the heartbeat stream
+    late_since_ns: dict[str, int] = field(default_factory=dict)  # per stream: first of an unbroken run of late ones
     hand: HandSample | None = None
     # Arrival of the first hand after a gap in this peer's hand stream longer than the freshness window: no hand
     # sent before it (a backlog delivered at once) is ever applied.
     gap_end_ns: int = 0
     last_hand_arrival_ns: int | None = None
-    late_since_ns: int | None = None  # arrival of the first of an unbroken run of late hands
     policy: PolicySource | None = None
 
     @property
@@ -136,6 +139,7 @@ class Peer:
 
     @property
     def offset_ns(self) -> int | None:
+        """The hand stream's clock-offset estimate [ns]."""
         return self.offset.offset_ns
 
 
@@ -174,8 +178,9 @@ class PeerTable:
                 self.refused = min(self.refused + 1, UINT64_MAX)
                 return None
             cfg = self.config
-            p = Peer(client_id, role or "operator", arrival_ns, arrival_ns,
-                     offset=ClockOffset(int(cfg.offset_window_s * 1e9)))
+            window_ns = int(cfg.offset_window_s * 1e9)
+            p = Peer(client_id, role or "operator", arrival_ns, arrival_ns, offset=ClockOffset(window_ns),
+                     hb_offset=ClockOffset(window_ns))
             self._peers[client_id] = p
         if role is not None:
             p.role = role
