@@ -329,3 +329,34 @@ def test_a_constant_extra_delay_on_the_hands_path_is_not_staleness():
         if r.core.tick % 12 == 0:
             r.heartbeat(op, delay_ns=1 * MS)
     assert r.core.following and r.core.counters.get("dropped.operator_hand.late") == 0
+
+
+@pytest.mark.parametrize("step_back_ms", [100, 240])
+def test_a_steady_delay_below_the_window_neither_flaps_nor_slips(step_back_ms):
+    """The operator's clock steps back by less than the window (or its link becomes that much slower for good):
+    every hand is still fresh, the holder never looks silent, the clutch keeps its anchor (found from outside: a
+    0.24 s step had flapped hold / operator ~36 times a second and slipped 0.15 m of a 0.3 m move)."""
+    r, op = engaged()
+    op.clock_offset_ns -= step_back_ms * MS
+    f0, p0, anchors = flange(r.q), op.position.copy(), r.core.clutch_anchors
+    r.drive(op, 1.5, velocity=[0.0, 0.1, 0.05])
+    r.drive(op, 0.5)
+    assert r.core.arbiter.state[0] == "operator" and r.core.clutch_anchors == anchors
+    np.testing.assert_allclose(flange(r.q) - f0, op.position - p0, atol=1e-3)
+
+
+@pytest.mark.parametrize("jump_ns", [60_000 * MS, 2**63 - 1 - 1_800_000_000 * 10**9 - 10**18])
+def test_a_clock_jump_forward_and_back_recovers_by_itself(jump_ns):
+    """One hand stamped far in the future (a clock that jumped forward and back, or a forged t_ns up to 2^63-1):
+    the offset estimate then makes every hand look late; 2 s of them relearn it and the operator drives again."""
+    r, op = engaged()
+    op.clock_offset_ns += jump_ns
+    r.hand(op)
+    op.clock_offset_ns -= jump_ns
+    r.drive(op, 2.0 + 0.5)
+    assert r.core.counters.get("clock.offset_relearnt") >= 1
+    p0, f0 = op.position.copy(), flange(r.q)
+    r.drive(op, 0.5, velocity=[0.0, 0.05, 0.0])
+    r.drive(op, 0.5)
+    assert r.core.following
+    np.testing.assert_allclose(flange(r.q) - f0, op.position - p0, atol=1e-3)

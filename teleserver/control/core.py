@@ -12,14 +12,15 @@ Rules enforced here:
 2. Bounded state: at most `peers.max_peers` client ids are tracked (least recently heard evicted first, never the
    holder or the policy in control), counters are capped, per-peer statistics are summed in the status.
 3. Freshness by the sender's clock: a message's send time on the server's clock is its `t_ns` plus the peer's
-   clock-offset estimate, one per stream (min of arrival - t_ns over a window, peers.ClockOffset). A hand older than the operator
-   silence timeout (the freshness window) is never applied, and after a gap in a peer's hand stream longer than
-   that window no hand sent before the gap's end (the first arrival after it), nor at that instant, is applied: a
-   backlog delivered at once is never replayed, and a late message never ends a hold on silence.
-4. No clutch slip from loss: while the holder's newest hand is fresh the clutch keeps its anchor, so after a loss
-   burst shorter than the window the robot goes to where the operator's hand maps now. A longer gap releases the
-   clutch; it re-anchors at the current set-point on the first fresh hand (resuming never moves toward where the
-   hand went in the meantime).
+   clock-offset estimate, one per stream (min of arrival - t_ns over a window, peers.ClockOffset). A hand that
+   waited longer than the operator silence timeout (the freshness window) is late: never applied and no sign of
+   life. After a gap in a peer's hand stream longer than that window, no hand sent before the gap's end (the
+   first arrival after it), nor at that instant, is applied: a backlog delivered at once is never replayed. The
+   silence timeout counts from the arrival of the last fresh message.
+4. No clutch slip from loss: while the holder's hands keep arriving within the window the clutch keeps its
+   anchor, so after a loss burst shorter than the window the robot goes to where the operator's hand maps now. A
+   longer gap releases the clutch; it re-anchors at the current set-point on the first fresh hand (resuming never
+   moves toward where the hand went in the meantime).
 5. Every command passes the safety filter (per-tick step bound, joint limits, workspace) from the previous
    command; every handover and resume starts at the current set-point (the clutch anchors there, a blend starts
    there).
@@ -285,14 +286,17 @@ class ControlCore:
         self.operator_one_way_ms.add((arrival_ns - hand.t_ns) / 1e6)
         self.hand_age_ms.add((arrival_ns - sent) / 1e6)
         self._outbox.append(Record(topics.OPERATOR_HAND, hand, arrival_ns))
-        # Sent before (or at) the end of a gap in this stream, or waited longer than the window: what the hand did
-        # then is not what it does now. Not applied, and not a sign of life (a late message never ends a hold).
-        if sent <= peer.gap_end_ns:
-            return self.counters.add("dropped.operator_hand.before_gap_end")
+        # Waited longer than the window, or sent before (or at) the end of a gap in this stream: what the hand did
+        # then is not what it does now. Not applied; a late one is no sign of life (it never ends a hold). Late is
+        # judged first: a run of late hands is what relearns a stepped-back clock.
         if arrival_ns - sent > window:
             return self._late(peer, "operator_hand", peer.offset, arrival_ns)
         peer.late_since_ns.pop("operator_hand", None)
-        self.arbiter.seen(hand.client_id, "operator", sent)
+        # A fresh message is a sign of life when it arrives: the silence timeout counts from the arrival of the
+        # last fresh one (its age is already within the window), so a steady delay near the window never flaps.
+        self.arbiter.seen(hand.client_id, "operator", arrival_ns)
+        if sent <= peer.gap_end_ns:
+            return self.counters.add("dropped.operator_hand.before_gap_end")
         if hand.client_id != self.arbiter.state[1]:
             self.counters.add("ignored.operator_hand_not_holder")  # kept as that peer's newest, never applied
         if peer.hand is not None and not peer.hand.taken:
@@ -322,7 +326,7 @@ class ControlCore:
         if arrival_ns - sent > self.config.freshness_ns:
             return self._late(peer, "heartbeat", peer.hb_offset, arrival_ns)
         peer.late_since_ns.pop("heartbeat", None)
-        self.arbiter.seen(hb.client_id, hb.role, sent)
+        self.arbiter.seen(hb.client_id, hb.role, arrival_ns)
         self._record_control_changes()
 
     def _on_policy_action(self, payload: bytes, arrival_ns: int) -> None:
@@ -378,8 +382,10 @@ class ControlCore:
         new = hs is not None and not hs.taken
         if hs is not None:
             hs.taken = True
+        # The newest hand was fresh when it arrived (age within the window, sent after the last gap ended); the
+        # stream is still flowing while the next one is due within the window of that arrival.
         fresh = (peer is not None and hs is not None and hs.sent_ns > peer.gap_end_ns
-                 and now_ns - hs.sent_ns <= self.config.freshness_ns)
+                 and now_ns - hs.arrival_ns <= self.config.freshness_ns)
         following = source == "operator" and fresh and hs is not None and hs.hand.engaged
         target = hand_q = None
         applied = None

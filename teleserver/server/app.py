@@ -185,7 +185,9 @@ class TeleServer:
         except (ProtocolError, ValueError) as e:
             self.counters.add(f"rejected.{stream}.{type(e).__name__}")
             self.counters.add("rejected")
-            return e
+            # A fresh exception, never raised: the caught one's traceback holds this frame and so the query,
+            # which Zenoh then finalises only when garbage collection gets to it (the client waited its timeout).
+            return ValueError(str(e))
 
     def _on_record(self, query: zenoh.Query) -> None:
         """Recorder requests (Zenoh's thread; waits for the recorder thread, never for the event loop)."""
