@@ -107,6 +107,16 @@ def within(sps, where: np.ndarray, tol: float) -> bool:
     return bool(sps) and max(np.linalg.norm(m.flange_position - where) for m in sps) < tol
 
 
+def settled(rec) -> np.ndarray:
+    """The flange position once the twin has stopped moving (10 consecutive ticks within 1e-6 m): it converges on
+    its target over the last millimetres, which a 2 mm 'reached' check does not wait for."""
+    def still():
+        sps = rec.after_tick(rec.last_tick() - 10)
+        ok = len(sps) >= 10 and all(b.tick == a.tick + 1 for a, b in zip(sps, sps[1:]))
+        return ok and max(np.linalg.norm(m.flange_position - sps[-1].flange_position) for m in sps) < 1e-6 and sps[-1]
+    return wait_for(still, what="the twin settled").flange_position.copy()
+
+
 def armed(src: WebXRSource, n: int = 10) -> None:
     """Wait for n more frames from the page in hand mode: the gesture is armed once it has seen the left hand open
     (after a (re)connection or a change of input mode nothing toggles before that)."""
@@ -161,8 +171,8 @@ def test_page_drives_the_robot_and_a_dropped_link_holds_then_reconnects_without_
                     return _angle_deg(_rot_setpoint(sp.flange_quaternion), turn @ _rot_setpoint(
                         anchor.flange_quaternion))
 
-                sp = wait_for(lambda: (sp := rec.last_setpoint()) and np.linalg.norm(sp.flange_position - expected)
-                              < 2e-3 and turn_err(sp) < 1.5 and sp, what="the set-point on the moved hand")
+                wait_for(lambda: (sp := rec.last_setpoint()) and np.linalg.norm(sp.flange_position - expected) < 2e-3
+                         and turn_err(sp) < 1.5, what="the set-point on the moved hand")
                 # What went on the wire: the wrist pose in the XR frame, page-computed flexion, a timestamp on this
                 # machine's clock (the page's, moved by the shim's offset: from after the move began, not later
                 # than now).
@@ -177,7 +187,7 @@ def test_page_drives_the_robot_and_a_dropped_link_holds_then_reconnects_without_
                 wait_for(lambda: abs(rec.last_setpoint().q[9] - m.flexion[1] * 1.47) < 0.05,
                          what="the index finger joint [rad] on the flexion")
                 # Cut the link (both ends reset, reconnections refused); the hand keeps moving meanwhile.
-                frozen = rec.last_setpoint().flange_position.copy()
+                frozen = settled(rec)
                 proxy.cut_all()
                 proxy.refuse(True)
                 page.play([{"t": 0, "right": right1, "left": open_l}, {"t": 1.0, "right": right2, "left": open_l}])
