@@ -29,6 +29,7 @@ from teleserver.faults.tcp_proxy import TcpLink, TcpProxy, parse_tcp_link
 from teleserver.faults.udp_proxy import UdpProxy
 
 from test_teleop_e2e import SPAWN_WAIT_S, WAIT_S, wait_for
+from test_transport_and_clients import Lines
 
 pytestmark = pytest.mark.realtime
 
@@ -449,23 +450,6 @@ with zenoh.open(c) as s:
             time.sleep(0.05)
         print(json.dumps(rtts))
 """
-
-
-class Lines:
-    """A child's output lines, read on a thread as they come."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.lines: list[str] = []
-        self._t = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
-        self._t.start()
-
-    def wait(self, *words: str, timeout_s: float = SPAWN_WAIT_S) -> str:
-        return wait_for(lambda: next((ln for ln in list(self.lines) if all(w in ln for w in words)), None),
-                        timeout_s, f"a line with {words}: {''.join(self.lines[-5:])}")
-
-    def text(self) -> str:
-        self._t.join(10)
-        return "".join(self.lines)
 
 
 def _sigint_default() -> None:

@@ -23,13 +23,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients.sources import HandSample
 from clients.teleclient import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import OperatorHand, RobotStateMsg, ServerStatus, TwinSetpoint
 from teleserver.robot.kinematics import xarm7_dh_flange
+from teleserver.faults.harness import MovableSource  # one hand source for the suite (other tests import it here)
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
@@ -68,25 +68,6 @@ def wait_following(server: TeleServer, after: int = 0, timeout_s: float = WAIT_S
     server applies). A test must not move the hand before that, or the anchor is wherever the hand was then."""
     return wait_for(lambda: (n := server.status().counters.get("clutch.anchors", 0)) > after and n, timeout_s,
                     "the holder's hands applied (the clutch anchored)")
-
-
-class MovableSource:
-    """A hand the test moves; `silent` makes it send nothing (a stalled headset)."""
-
-    def __init__(self) -> None:
-        self.position = P0.copy()
-        self.flexion = np.zeros(5)
-        self.engaged = True
-        self.silent = False
-
-    def sample(self, t: float) -> HandSample | None:
-        if self.silent:
-            return None
-        return HandSample(self.position.copy(), np.array([0.0, 0.0, 0.0, 1.0]), self.flexion.copy(), 0.5,
-                          self.engaged)
-
-    def close(self) -> None:
-        pass
 
 
 class Recorder:
