@@ -133,6 +133,18 @@ def run_tcp_lossy_from_the_start(name: str = f"tcp {LOSSY_START} segment loss fr
             m.note(f"under the loss: {int((gaps > window_ms).sum())} hand gaps > {window_ms:.0f} ms in {observe_s:g} s "
                    f"(longest {gaps.max() if len(gaps) else math.nan:.0f} ms)")
             px.configure(up="segloss=0", down="segloss=0")
+            # Healed is not clean at once: a segment lost just before keeps TCP in its retransmission back-off
+            # (>= 200 ms, doubling), so the hands can stall again for a second or more. The move starts once a
+            # whole second of hands has come without a gap of 100 ms (a loaded machine may take a while).
+            def clean_second() -> bool:
+                now = time.monotonic()
+                recent = [t for t, _ in r.hand_arrivals[-400:] if t > now - 1.0]
+                return len(recent) >= 30 and float(np.diff([now - 1.0, *recent, now]).max()) < 0.1
+            try:
+                wait_for(clean_second, timeout_s=60, what="a clean second of hands after healing", poll_s=0.05)
+            except AssertionError as e:
+                m.expect(False, str(e))
+                return m
             follow_move(r, src, m)
             m.note(f"{px.counters()['accepted']} TCP connection(s) through the proxy")
     return m
