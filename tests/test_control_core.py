@@ -360,3 +360,20 @@ def test_a_clock_jump_forward_and_back_recovers_by_itself(jump_ns):
     r.drive(op, 0.5)
     assert r.core.following
     np.testing.assert_allclose(flange(r.q) - f0, op.position - p0, atol=1e-3)
+
+
+def test_only_hands_after_the_engage_are_followed():
+    """A client that disengaged and a new process with the same id that engages: the previous process' last hand
+    (still fresh) is never the one followed (found by the fault report's client-restart row under load)."""
+    r, op = engaged()
+    assert r.request("op-1", "disengage").ok
+    last = op.seq - 1
+    r.hand(op)  # one more of the old process, after its disengage
+    new = Operator("op-1", position=op.position + 0.1)  # a new process: seq from 0, the hand elsewhere
+    assert r.request("op-1", "engage").ok
+    r.tick(2)
+    assert not r.core.following  # nothing arrived since the grant
+    r.hand(new)
+    r.hand(new)
+    r.tick()
+    assert r.core.following and r.core.applied_hands[-1] == ("op-1", 1) and last > 5

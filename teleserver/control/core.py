@@ -208,6 +208,7 @@ class ControlCore:
         self.counters.add("liveliness.appeared" if alive else "liveliness.vanished")
         if not alive:
             peer.hand_seq.reset()
+            peer.hand = None  # that process is gone: its last hand is never applied
         if change is not None:
             log.warning("control: %s", change.reason)
         self._record_control_changes()
@@ -229,6 +230,10 @@ class ControlCore:
             return ControlReply(ok=False, action=req.action, source=source, holder=holder, t_ns=arrival_ns,
                                 reason=f"refused: {self.config.peers.max_peers} peers are tracked already")
         d = self.arbiter.request(req.client_id, req.action, req.source, arrival_ns)
+        if d.ok and (req.action == "engage" or (req.action == "set_source" and req.source == "operator")):
+            peer = self.peers.get(req.client_id)
+            if peer is not None:  # only hands that arrive after the grant are followed (not a previous process')
+                peer.hand = None
         log.info("control request %s/%s from %s: %s (%s)", req.action, req.source, req.client_id,
                  "ok" if d.ok else "refused", d.reason)
         self._record_control_changes()
