@@ -24,7 +24,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from teleserver.recording.recorder import RecorderConfig
     from teleserver.server.app import TeleServer
     from teleserver.control.policy_source import PolicySourceConfig
+    from teleserver.drivers.sim_process import SimProcessConfig, WorkerConfig
+    from teleserver.realtime import RealtimeConfig
     from teleserver.server.config import ServerConfig
+    from teleserver.server.layout import describe
     from teleserver.sim.scene import SceneConfig
     from teleserver.transport.session import transport_from_args
     from teleserver.twin.mapping import ClutchConfig
@@ -44,6 +47,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         recorder=RecorderConfig(directory=args.record_dir),
         haptics_enabled=args.haptics == "on",
         policy=PolicySourceConfig(blend_s=args.policy_blend, ensemble_m=args.policy_ensemble),
+        realtime=RealtimeConfig(mode=args.realtime, priority=args.realtime_priority),
     )
     from teleserver.drivers.composite import make_driver
     from teleserver.drivers.inspire import InspireConfig
@@ -62,7 +66,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          arm=XArmConfig(ip=args.arm_ip, joint4=args.joint4, command_rate_hz=args.arm_rate),
                          hand=InspireConfig(port=args.hand_port, hand_id=args.hand_id, speed=args.hand_speed,
                                             force_threshold=args.hand_force),
-                         profile=args.calibration)
+                         profile=args.calibration, layout=args.layout,
+                         sim_process=SimProcessConfig(worker=WorkerConfig(
+                             jpeg_quality=config.jpeg_quality,
+                             physics_priority=config.realtime.priority - 1 if args.realtime != "off" else None)))
     shaped = None
     if args.inject:  # latency / loss injection on named streams (docs/faults.md)
         from teleserver.faults.shaper import ShapedSession
@@ -92,6 +99,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         endpoints = ", ".join(config.transport.listen or config.transport.connect) or str(config.transport.config_file)
         backend = f"simulation, seed {args.seed}" if args.backend == "sim" else args.backend
         print(f"teleserver: serving robot {config.robot!r} ({backend}) on {endpoints}; Ctrl-C stops", flush=True)
+        for line in describe(server):
+            print(f"teleserver: {line}", flush=True)
         viewer = _start_viewer(args, config)  # after the server is up: the viewer connects at once
         started = loop.time()
         try:
@@ -414,6 +423,15 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--policy-ensemble", type=_ensemble, default=0.01, metavar="M|off",
                        help="temporal ensembling of the policy's chunks, weights exp(-M i) (default 0.01, ACT's); "
                             "off: the newest chunk drives")
+    serve.add_argument("--layout", choices=("split", "inprocess"), default="split",
+                       help="split (default): the simulation (physics, cameras, JPEG encoding) in a process of its "
+                            "own, the control loop alone in this one; inprocess: all in one process")
+    serve.add_argument("--realtime", choices=("auto", "off", "require"), default="auto",
+                       help="SCHED_FIFO for the tick thread, memory locked, the garbage collector between ticks: "
+                            "auto (default) where permitted (root or CAP_SYS_NICE), saying so once where not; "
+                            "require: refuse to start without; off: normal priority")
+    serve.add_argument("--realtime-priority", type=int, default=80,
+                       help="SCHED_FIFO priority of the tick thread (2-99; the simulator's physics gets one less)")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     serve.add_argument("--print-every", type=float, default=5.0, help="status line period [s]")
     from teleserver.drivers.composite import BACKENDS

@@ -25,7 +25,9 @@ import zenoh
 
 from clients.teleclient import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
-from teleserver.drivers.sim import SimDriver, SimDriverConfig
+from teleserver.drivers.composite import make_driver
+from teleserver.drivers.sim import SimDriverConfig
+from teleserver.drivers.sim_process import SimProcessConfig
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import OperatorHand, RobotStateMsg, ServerStatus, TwinSetpoint
 from teleserver.robot.kinematics import xarm7_dh_flange
@@ -131,14 +133,16 @@ class Recorder:
 
 
 @contextmanager
-def teleop(cameras: tuple[str, ...] = (), silence_timeout_s: float = 1.0, **server_kw):
+def teleop(cameras: tuple[str, ...] = (), silence_timeout_s: float = 1.0, layout: str = "inprocess",
+           sim_process: SimProcessConfig | None = None, **server_kw):
     """Server + a test session. Tests not about the silence timeout use 1 s: this shared VM stalls processes for
-    up to ~300 ms at times, which would trip the 250 ms default in the middle of unrelated checks."""
+    up to ~300 ms at times, which would trip the 250 ms default in the middle of unrelated checks. `layout`
+    "split": the simulation in a process of its own (teleserver.drivers.sim_process)."""
     port = free_port()
     cfg = ServerConfig(transport=server_default(port), publish_cameras=bool(cameras),
                        arbiter=ArbiterConfig(silence_timeout_s=silence_timeout_s),
                        sim=SimDriverConfig(mode="realtime", cameras=cameras), **server_kw)
-    server = TeleServer(cfg, SimDriver(cfg.sim))
+    server = TeleServer(cfg, make_driver("sim", sim=cfg.sim, layout=layout, sim_process=sim_process))
     with ServerThread(server):
         session = open_session(client_default(port))
         rec = Recorder(session, server.keys)
@@ -167,8 +171,9 @@ def flange_position(q: np.ndarray) -> np.ndarray:
     return xarm7_dh_flange(q[:7])[:3, 3]
 
 
-def test_simulated_robot_follows_the_operator(tmp_path):
-    with teleop() as (server, session, rec, port), client(port, src := MovableSource()):
+@pytest.mark.parametrize("layout", ["inprocess", "split"])
+def test_simulated_robot_follows_the_operator(layout):
+    with teleop(layout=layout) as (server, session, rec, port), client(port, src := MovableSource()):
         wait_for(lambda: server.arbiter.state[1] == "operator-1", what="engage")
         wait_following(server)
         anchor = rec.wait_source("operator").flange_position.copy()  # the hand has not moved: the clutch's anchor

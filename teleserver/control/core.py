@@ -362,6 +362,15 @@ class ControlCore:
         else:
             self.counters.add(f"dropped.policy_action.{offer.kind}")
 
+    def backend_fault(self, why: str, now_ns: int) -> None:
+        """The robot backend cannot be commanded (a process died or stalled): hold, saying why. Like any fault
+        hold it does not resume by itself (an operator engages again, a policy is granted again)."""
+        self.counters.add("backend.faults")
+        change = self.arbiter.fault_hold(f"robot backend: {why}"[:1000], now_ns)
+        if change is not None:
+            log.warning("control: %s", change.reason)
+        self._record_control_changes()
+
     def _policy_fault(self, client_id: str | None, why: str, now_ns: int) -> None:
         """Hold if the policy in control (or, client_id None, whichever policy is) misbehaved."""
         pid = self.arbiter.policy

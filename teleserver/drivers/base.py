@@ -88,8 +88,19 @@ class CameraFrame:
     rgb: np.ndarray  # (H, W, 3) uint8
 
 
+@dataclass(frozen=True)
+class BackendFault:
+    """Why a driver cannot be commanded now: a backend process died (`fatal`) or stalled (it may recover)."""
+
+    reason: str  # names the process and why, e.g. "simulator process (pid 123) exited (killed by signal 9)"
+    fatal: bool  # the backend is gone: only `restart` brings it back
+
+
 class RobotDriver(ABC):
     joint_names: tuple[str, ...] = JOINT_NAMES
+    # Whether `restart` may bring a faulted backend back with the robot somewhere new (a simulation: the scene at
+    # HOME). Real hardware never restarts by itself.
+    restartable: bool = False
 
     @property
     @abstractmethod
@@ -115,6 +126,15 @@ class RobotDriver(ABC):
     @abstractmethod
     def read_cameras(self) -> dict[str, CameraFrame]:
         """Newest frame of each camera (may be empty right after connect)."""
+
+    def fault(self) -> BackendFault | None:
+        """Why the robot backend cannot be commanded now, or None. Never blocks (the tick calls it every period).
+        In-process drivers report faults by raising from their calls instead."""
+        return None
+
+    def restart(self) -> None:
+        """Bring a faulted backend back (only where `restartable`)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot be restarted")
 
     def __enter__(self) -> "RobotDriver":
         self.connect()

@@ -22,7 +22,7 @@ import threading
 import time
 import weakref
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -34,6 +34,9 @@ from teleserver.drivers.xarm import XArmArm, XArmConfig
 from teleserver.haptics.calibration import ForceProfile, load_profile
 from teleserver.robot import inspire_hand
 from teleserver.robot.robot import JOINT_NAMES, JointLimits, build_robot
+
+if TYPE_CHECKING:
+    from teleserver.drivers.sim_process import SimProcessConfig
 
 N_ARM = 7
 ARM = slice(0, N_ARM)
@@ -335,13 +338,30 @@ class ArmHandDriver(RobotDriver):
 BACKENDS = ("sim", "xarm+inspire", "sim-arm+inspire", "xarm+sim-hand")
 
 
+LAYOUTS = ("split", "inprocess")
+
+
 def make_driver(backend: str, *, sim: SimDriverConfig | None = None, arm: XArmConfig | None = None,
-                hand: InspireConfig | None = None, profile: ForceProfile | str | None = None) -> RobotDriver:
-    """The RobotDriver for a backend name (BACKENDS). `profile` applies to the real hand (default Table 1)."""
+                hand: InspireConfig | None = None, profile: ForceProfile | str | None = None,
+                layout: str = "inprocess", sim_process: SimProcessConfig | None = None) -> RobotDriver:
+    """The RobotDriver for a backend name (BACKENDS). `profile` applies to the real hand (default Table 1).
+
+    layout (the "sim" backend): "split" runs the simulation (physics, cameras, JPEG encoding) in a process of its
+    own (teleserver.drivers.sim_process, configured by `sim_process`, whose `worker.sim` is replaced by `sim`);
+    "inprocess" runs it on threads of the caller's process. The mixed backends keep their simulated part in
+    process: it is the hand or the arm alone, with no cameras to render beside a real arm."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown robot backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; valid: {', '.join(LAYOUTS)}")
     sim_cfg = sim or SimDriverConfig()
     arm_cfg = arm or XArmConfig()
+    if backend == "sim" and layout == "split":
+        from teleserver.drivers.sim_process import SimProcessConfig, SimProcessDriver
+
+        proc_cfg = sim_process or SimProcessConfig()
+        return SimProcessDriver(dataclasses.replace(proc_cfg,
+                                                    worker=dataclasses.replace(proc_cfg.worker, sim=sim_cfg)))
     if backend == "sim":
         return SimDriver(sim_cfg)
     if sim_cfg.mode != "realtime":
@@ -356,5 +376,5 @@ def make_driver(backend: str, *, sim: SimDriverConfig | None = None, arm: XArmCo
     return ArmHandDriver(XArmArm(arm_cfg), SimHandPart(sim_only_hand), profile=profile, limits=limits)
 
 
-__all__ = ["BACKENDS", "ArmHandDriver", "ArmPart", "ArmSample", "HandPart", "HandSample", "SimArmPart", "SimHandPart",
+__all__ = ["BACKENDS", "LAYOUTS", "ArmHandDriver", "ArmPart", "ArmSample", "HandPart", "HandSample", "SimArmPart", "SimHandPart",
            "make_driver", "robot_limits"]

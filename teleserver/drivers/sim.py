@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Callable, Literal
 
 import mujoco
 import numpy as np
@@ -111,6 +111,9 @@ class SimDriver(RobotDriver):
         self._task_steps = 0  # physics steps since the episode's start
         self._episode = 0  # scene resets since the driver was made
         self.stats = SimStats()
+        # Realtime cameras: called on the camera thread with each new set of frames (the simulator process JPEG-
+        # encodes them there, so that no other thread waits for it). Must not raise; a failure stops the cameras.
+        self.frames_callback: Callable[[dict[str, CameraFrame]], None] | None = None
 
     # -- RobotDriver ------------------------------------------------------------------------------------------
     @property
@@ -361,6 +364,8 @@ class SimDriver(RobotDriver):
                 with self._lock:
                     self._frames = frames
                     self.stats.frames += len(frames)
+                if self.frames_callback is not None:
+                    self.frames_callback(frames)
                 pacer.wait(stop)
         except BaseException as e:
             log.exception("camera thread failed; control goes on without cameras")

@@ -8,11 +8,16 @@ Threads and loops (nothing blocking runs on the event loop):
 - Zenoh's threads run the subscriber and queryable callbacks: each hands the raw sample to the core under one lock
   (`_core_lock`; decode, validation and the per-peer bookkeeping take microseconds) and returns. Bad messages are
   counted and dropped by the core.
-- The asyncio loop runs three supervised tasks (a task that fails is logged, counted and restarted): the 120 Hz
-  tick (the core's step under the lock, command to the driver, set-point publish), the 30 Hz state task (robot
-  state, haptics, camera JPEGs; driver reads and JPEG encoding go to worker threads), and the 1 Hz status task.
-  Every periodic loop is paced by teleserver.timing.Pacer.
-- The driver runs its own threads (the simulator's physics and cameras).
+- The tick thread runs the 120 Hz tick (the backend's fault check, the core's step under the lock, the command to
+  the driver, the set-point publish), paced by teleserver.timing.Pacer.wait; with `config.realtime` it asks for
+  SCHED_FIFO for itself alone and runs the garbage collector between ticks (teleserver.realtime). It never waits
+  for the event loop, so a busy loop (camera frames, a status, a reset's reply) cannot delay a tick.
+- The asyncio loop runs three supervised tasks (a task that fails is logged, counted and restarted): the 30 Hz
+  state task (robot state, haptics, camera frames; driver reads and JPEG encoding go to worker threads, and a
+  driver that delivers JPEGs itself, the simulator process, is not re-encoded), the 1 Hz status task and the 10 Hz
+  backend supervisor (restarts a restartable backend that died or stalled).
+- The driver runs its own threads or process (teleserver.drivers.sim_process: physics, cameras and JPEG encoding
+  in a child process; the real arm's and hand's I/O threads in this one).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import asyncio
 import io
 import logging
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -29,7 +35,7 @@ import zenoh
 
 from teleserver.control.arbitration import Arbiter
 from teleserver.control.core import ControlCore, CoreConfig, Record, TickOutput
-from teleserver.drivers.base import CameraFrame, RobotDriver
+from teleserver.drivers.base import BackendFault, CameraFrame, RobotDriver
 from teleserver.haptics.glove import force_to_duty
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import (
@@ -44,6 +50,9 @@ from teleserver.protocol.messages import (
     Sequencer,
     ServerStatus,
     UINT64_MAX,
+)
+from teleserver.realtime import (
+    GcScheduler, RealtimeReport, apply_process_realtime, make_thread_realtime, thread_policy,
 )
 from teleserver.recording import topics
 from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
@@ -98,7 +107,16 @@ class TeleServer:
         self.policy_obs_to_setpoint_ms = Rolling()  # observation (state_t_ns) -> first set-point from its chunk
         self.policy_first_setpoints: deque[tuple[int, int]] = deque(maxlen=4096)  # (obs_t_ns, set-point t_ns)
         self._resetting = False  # a scene reset in progress: the tick commands nothing, the state task waits
-        self._reset_lock = asyncio.Lock()  # one reset at a time
+        self._tick_lock = threading.Lock()  # one tick at a time; `_resetting` changes only between ticks
+        self._reset_lock = asyncio.Lock()  # one reset (or backend restart) at a time
+        self.realtime = RealtimeReport(requested=config.realtime.mode)  # completed by the tick thread
+        self.gc_ms = Rolling()  # the tick thread's scheduled collections [ms]
+        self.backend_fault: BackendFault | None = None  # the robot backend's fault while it lasts
+        self._fault_since_ns = 0  # monotonic [ns]
+        self._tick_thread: threading.Thread | None = None
+        self._tick_stop = threading.Event()
+        self._tick_ready = threading.Event()
+        self._jpeg_frames = getattr(driver, "read_jpeg_frames", None)  # a driver that encodes its own frames
         self._loop: asyncio.AbstractEventLoop | None = None
         self.started = asyncio.Event()
 
@@ -277,7 +295,8 @@ class TeleServer:
         one, and policy chunks answering an observation from before the reset are dropped as stale."""
         async with self._reset_lock:
             self._feed(self.core.hold, client_id, self.clock.time_ns())
-            self._resetting = True
+            with self._tick_lock:  # not in the middle of a tick (a blocking wait of at most one tick's work)
+                self._resetting = True
             try:
                 st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
                 epoch_ns = self.clock.time_ns()
@@ -339,13 +358,20 @@ class TeleServer:
     # -- the 120 Hz tick -----------------------------------------------------------------------------------------
     def step(self, now_ns: int) -> np.ndarray:
         """One control tick at now_ns (the core's step under the lock), the command to the driver, the set-point
-        published. Returns the command (13,) [rad]."""
+        published. Returns the command (13,) [rad]. While the backend is faulted the core holds and nothing is
+        sent to the driver."""
+        with self._tick_lock:
+            return self._step(now_ns)
+
+    def _step(self, now_ns: int) -> np.ndarray:
         if self._resetting:  # the scene is being replaced (held): nothing to command, nothing to publish
             return self.core.command
+        fault = self._check_backend(now_ns)
         with self._core_lock:
             out: TickOutput = self.core.step(now_ns)
             records = self.core.drain()
-        self.driver.send_target(out.q)
+        if fault is None:
+            self.driver.send_target(out.q)
         sent_ns = self.clock.time_ns()
         if out.hand is not None:
             self.operator_to_command_ms.add((sent_ns - out.hand.t_ns) / 1e6)
@@ -359,21 +385,114 @@ class TeleServer:
             self.policy_first_setpoints.append((out.first_obs_t_ns, out.setpoint.t_ns))
         return out.q
 
-    async def _tick_loop(self) -> None:
+    def _check_backend(self, now_ns: int) -> BackendFault | None:
+        """The tick's look at the backend (microseconds): a new fault holds at once and says which process and
+        why; its end is logged (control stays held until someone takes it again)."""
+        fault = self.driver.fault()
+        if fault is not None and self.backend_fault is None:
+            self.backend_fault, self._fault_since_ns = fault, self.clock.monotonic_ns()
+            log.error("robot backend fault: %s; holding", fault.reason)
+            with self._core_lock:
+                self.core.backend_fault(fault.reason, now_ns)
+                records = self.core.drain()
+            self._record_all(records)
+            self._record(topics.EPISODE, {"event": "backend_fault", "reason": fault.reason, "fatal": fault.fatal})
+        elif fault is None and self.backend_fault is not None:
+            log.warning("robot backend recovered from: %s (control stays held)", self.backend_fault.reason)
+            self.counters.add("backend.recovered")
+            self.backend_fault = None
+        elif fault is not None:
+            self.backend_fault = BackendFault(fault.reason, fault.fatal or self.backend_fault.fatal)
+        return fault
+
+    def _tick_main(self) -> None:
+        """The tick thread: real-time set-up (where configured and permitted), then the 120 Hz loop until
+        `_tick_stop` is set."""
+        rt = self.config.realtime
+        gcs = None
+        try:
+            if rt.mode != "off":
+                why = make_thread_realtime(rt.priority)
+                self.realtime.fifo = why is None
+                if why:
+                    self.realtime.refused = "; ".join(p for p in (self.realtime.refused, f"SCHED_FIFO {why}") if p)
+                if rt.gc_control:
+                    gcs = GcScheduler()
+                    gcs.start()
+                    self.realtime.gc_controlled = True
+            self.realtime.tick_policy = thread_policy()
+        except Exception as e:  # never fatal: the tick runs at normal priority
+            self.realtime.refused = f"real-time set-up failed: {e!r}"
+            log.exception("real-time set-up failed")
+        finally:
+            self._tick_ready.set()
         pacer = Pacer(self.config.rate_hz, self.clock)
+        try:
+            while True:
+                tick = pacer.wait(self._tick_stop)
+                if tick is None:
+                    return
+                self.tick_lateness_ms.add(tick.lateness_ns / 1e6)
+                if tick.resynced:
+                    self.counters.add("tick.resync")
+                t0 = self.clock.monotonic_ns()
+                try:
+                    self.step(self.clock.time_ns())
+                except Exception:  # a bug must not kill control silently: count, log, keep ticking (holding)
+                    self.counters.add("errors.tick")
+                    log.exception("tick failed")
+                t1 = self.clock.monotonic_ns()
+                self.tick_compute_ms.add((t1 - t0) / 1e6)
+                self.rates["tick"].tick()
+                if gcs is not None:
+                    ms = gcs.after_tick(pacer.next_deadline_ns - t1)
+                    if ms:
+                        self.gc_ms.add(ms)
+        finally:
+            if gcs is not None:
+                gcs.stop()
+
+    # -- the backend supervisor --------------------------------------------------------------------------------
+    async def _backend_loop(self) -> None:
+        """10 Hz: restart a restartable backend that exited (at once) or stalled for backend_restart_after_s."""
+        if not self.driver.restartable:
+            return
+        pacer = Pacer(10.0, self.clock)
         while True:
-            tick = await pacer.await_next()
-            self.tick_lateness_ms.add(tick.lateness_ns / 1e6)
-            if tick.resynced:
-                self.counters.add("tick.resync")
-            t0 = self.clock.monotonic_ns()
+            await pacer.await_next()
+            fault = self.backend_fault
+            if fault is None:
+                continue
+            lasted_s = (self.clock.monotonic_ns() - self._fault_since_ns) / 1e9
+            if fault.fatal or lasted_s >= self.config.backend_restart_after_s:
+                await self._restart_backend(fault)
+
+    async def _restart_backend(self, fault: BackendFault) -> None:
+        """A fresh backend (the simulation at HOME): held, the twin and every source reset to where the robot now
+        is, as after a scene reset. An episode being recorded is stopped (it would contain a teleport)."""
+        async with self._reset_lock:
+            with self._tick_lock:
+                self._resetting = True
             try:
-                self.step(self.clock.time_ns())
-            except Exception:  # a bug must not kill control silently: count, log, keep ticking (holding)
-                self.counters.add("errors.tick")
-                log.exception("tick failed")
-            self.tick_compute_ms.add((self.clock.monotonic_ns() - t0) / 1e6)
-            self.rates["tick"].tick()
+                t0 = time.monotonic()
+                await asyncio.to_thread(self.driver.restart)
+                epoch_ns = self.clock.time_ns()
+                q0 = (await asyncio.to_thread(self.driver.read_state)).q
+                with self._tick_lock, self._core_lock:
+                    self.core.reset(q0, epoch_ns)
+                    self.backend_fault = None
+            except Exception as e:  # tried again at the next supervisor tick; control stays held
+                self.counters.add("errors.backend_restart")
+                log.error("robot backend restart failed: %s", e)
+                return
+            finally:
+                self._resetting = False
+            self._last_frame_ns.clear()
+        self.counters.add("backend.restarts")
+        log.warning("robot backend restarted in %.2f s after: %s", time.monotonic() - t0, fault.reason)
+        self._record(topics.EPISODE, {"event": "backend_restart", "reason": fault.reason})
+        if self.recorder is not None and self.recorder.recording:
+            await asyncio.to_thread(self.recorder.stop, "failure", f"robot backend restarted: {fault.reason}")
 
     # -- the 30 Hz state task ----------------------------------------------------------------------------------
     async def _state_loop(self) -> None:
@@ -387,7 +506,7 @@ class TeleServer:
                 log.exception("state publishing failed")
 
     async def _publish_state(self) -> None:
-        if self._resetting:
+        if self._resetting or self.backend_fault is not None:
             return
         state = await asyncio.to_thread(self.driver.read_state)
         if self._resetting or state.timestamp_ns < self._scene_epoch_ns:  # read from the scene being replaced
@@ -410,14 +529,34 @@ class TeleServer:
         self._record(topics.ROBOT_STATE, state_msg)
         self._record(topics.HAPTICS, haptic)
         if self.config.publish_cameras and self.driver.camera_names:
-            frames = await asyncio.to_thread(self._encode_new_frames)
+            frames = await asyncio.to_thread(self._new_frames)
             for name, (msg, data) in frames.items():
                 self._pubs.cameras[name].put(data)
                 self._record(topics.camera_topic(name), msg)
                 self.rates["camera"].tick()
 
+    def _new_frames(self) -> dict[str, tuple[CameraFrameMsg, bytes]]:
+        """Worker thread: the frames not sent yet, as messages (JPEG-encoded here unless the driver did it)."""
+        if self._jpeg_frames is not None:
+            try:
+                encoded = self._jpeg_frames()
+            except Exception as e:
+                self.counters.add("errors.camera")
+                log.debug("cameras unavailable: %s", e)
+                return {}
+            out = {}
+            for name, f in encoded.items():
+                if self._last_frame_ns.get(name) == f.timestamp_ns:
+                    continue
+                self._last_frame_ns[name] = f.timestamp_ns
+                msg = CameraFrameMsg(camera=name, width=f.width, height=f.height, jpeg=f.jpeg,
+                                     capture_t_ns=f.timestamp_ns, seq=self._seq["camera"].next())
+                out[name] = (msg, msg.encode())
+            return out
+        return self._encode_new_frames()
+
     def _encode_new_frames(self) -> dict[str, tuple[CameraFrameMsg, bytes]]:
-        """Worker thread: JPEG-encode frames not sent yet."""
+        """JPEG-encode frames not sent yet."""
         from PIL import Image
 
         try:
@@ -461,7 +600,7 @@ class TeleServer:
                            ("operator_one_way", self.core.operator_one_way_ms),
                            ("operator_hand_age", self.core.hand_age_ms), ("hand_wait", self.hand_wait_ms),
                            ("tick_to_command", self.tick_to_command_ms),
-                           ("policy_obs_to_setpoint", self.policy_obs_to_setpoint_ms)):
+                           ("policy_obs_to_setpoint", self.policy_obs_to_setpoint_ms), ("gc", self.gc_ms)):
             for k, v in roll.percentiles().items():
                 lat[f"{name}_{k}"] = v
         with self._core_lock:
@@ -472,6 +611,10 @@ class TeleServer:
         driver_counters = getattr(self.driver, "counters", None)
         if callable(driver_counters):
             counters |= {f"driver.{k}": int(v) for k, v in driver_counters().items()}
+        counters |= self.realtime.counters()
+        counters["backend.fault"] = int(self.backend_fault is not None)
+        if self.backend_fault is not None:
+            reason = f"{reason} | backend: {self.backend_fault.reason}"
         shaped = getattr(self._session, "counters", None)  # ShapedSession (--inject): faults.<stream>.<counter>
         if callable(shaped):
             counters |= {k: int(v) for k, v in shaped().items()}
@@ -516,6 +659,8 @@ class TeleServer:
     async def run(self, stop: asyncio.Event) -> None:
         """Run until `stop` is set; then stop every task, undeclare, close the session and the driver."""
         self._loop = asyncio.get_running_loop()
+        if self.config.realtime.mode != "off":  # memory locking, the GIL interval: process-wide, before threads
+            self.realtime = apply_process_realtime(self.config.realtime)
         await asyncio.to_thread(self.driver.connect)
         self.recorder = Recorder(self.config.recorder, self._static_metadata, to_urdf(ROBOT))
         try:
@@ -545,12 +690,22 @@ class TeleServer:
                 s.declare_queryable(k.scene_reset, lambda q: self._on_scene(q, resets=True)),
                 s.declare_queryable(k.scene_status, lambda q: self._on_scene(q, resets=False)),
             ]
+            self._tick_stop.clear()
+            self._tick_thread = threading.Thread(target=self._tick_main, name="teleserver-tick", daemon=True)
+            self._tick_thread.start()
+            await asyncio.to_thread(self._tick_ready.wait)
             tasks = [asyncio.create_task(self._supervise(n, fn), name=n) for n, fn in (
-                ("tick", self._tick_loop), ("state", self._state_loop), ("status", self._status_loop))]
-            self.started.set()
+                ("state", self._state_loop), ("status", self._status_loop), ("backend", self._backend_loop))]
             try:
+                if self.config.realtime.mode == "require" and not self.realtime.fifo:
+                    raise RuntimeError(f"real-time scheduling required but not granted: {self.realtime.refused}")
+                if self.config.realtime.mode != "off":
+                    (log.warning if self.realtime.refused else log.info)("%s", self.realtime.line())
+                self.started.set()
                 await stop.wait()
             finally:
+                self._tick_stop.set()
+                await asyncio.to_thread(self._tick_thread.join, 5.0)
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)

@@ -10,6 +10,7 @@ from teleserver.control.peers import PeerTableConfig
 from teleserver.control.policy_source import PolicySourceConfig
 from teleserver.control.safety import SafetyConfig
 from teleserver.drivers.sim import SimDriverConfig
+from teleserver.realtime import RealtimeConfig
 from teleserver.recording.recorder import RecorderConfig
 from teleserver.transport.session import TransportConfig, server_default
 from teleserver.twin.ik import TwinConfig
@@ -35,6 +36,13 @@ class ServerConfig:
     peers: PeerTableConfig = field(default_factory=PeerTableConfig)  # client ids tracked at once, clock offsets
     # Glove feedback switch (a study condition): off still measures and records the forces, publishes duty 0.
     haptics_enabled: bool = True
+    # Real-time service for the tick thread (SCHED_FIFO, memory locked, the collector between ticks). Off here, so
+    # that a server embedded in another program (a test, a notebook) changes nothing process-wide; `teleserver
+    # serve` asks for it ("auto").
+    realtime: RealtimeConfig = field(default_factory=lambda: RealtimeConfig(mode="off"))
+    # A backend process that stalled this long [s] is restarted (one that exited is restarted at once); only
+    # drivers that are `restartable` (the simulation) are.
+    backend_restart_after_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z0-9_-]+", self.robot):
@@ -49,5 +57,7 @@ class ServerConfig:
             raise ValueError(f"haptics_enabled must be a bool, got {self.haptics_enabled!r}")
         if not 10 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in [10, 100], got {self.jpeg_quality}")
+        if not 0.1 <= self.backend_restart_after_s <= 600:
+            raise ValueError(f"backend_restart_after_s must be in [0.1, 600] s, got {self.backend_restart_after_s}")
         if abs(self.twin.rate_hz - self.rate_hz) > 1e-9 or abs(self.safety.rate_hz - self.rate_hz) > 1e-9:
             raise ValueError("twin.rate_hz and safety.rate_hz must equal rate_hz (their step bounds use it)")

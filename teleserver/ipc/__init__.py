@@ -1,0 +1,1 @@
+"""Inter-process hand-over between the control process and its children (the simulator process)."""
