@@ -102,6 +102,7 @@ class RealtimeReport:
     memory_locked: bool = False
     gc_controlled: bool = False
     refused: str = ""  # why real-time scheduling or memory locking was not applied ("" if it was)
+    switch_interval_before_s: float | None = None  # CPython's GIL interval before set-up (restored at the end)
 
     def line(self) -> str:
         parts = [f"tick thread {self.tick_policy}", "memory locked" if self.memory_locked else "memory not locked",
@@ -142,8 +143,11 @@ class GcScheduler:
         self.active = True
 
     def stop(self) -> None:
-        if self.active and self._was_enabled:
-            gc.enable()
+        """Automatic collection as before `start` (the frozen objects are scanned again)."""
+        if self.active:
+            gc.unfreeze()
+            if self._was_enabled:
+                gc.enable()
         self.active = False
 
     def after_tick(self, slack_ns: int) -> float:
@@ -176,10 +180,18 @@ def apply_process_realtime(config: RealtimeConfig) -> RealtimeReport:
         report.memory_locked = why is None
         if why:
             refused.append(why)
+    report.switch_interval_before_s = sys.getswitchinterval()
     sys.setswitchinterval(config.switch_interval_s)
     report.refused = "; ".join(refused)
     return report
 
 
+def restore_process(report: RealtimeReport) -> None:
+    """Undo what `apply_process_realtime` changed that can be undone (the GIL interval; locked memory stays)."""
+    if report.switch_interval_before_s is not None:
+        sys.setswitchinterval(report.switch_interval_before_s)
+        report.switch_interval_before_s = None
+
+
 __all__ = ["GcScheduler", "RealtimeConfig", "RealtimeReport", "apply_process_realtime", "lock_memory",
-           "make_thread_realtime", "thread_policy"]
+           "make_thread_realtime", "restore_process", "thread_policy"]

@@ -60,7 +60,7 @@ class WorkerConfig:
 
     sim: SimDriverConfig = field(default_factory=SimDriverConfig)
     jpeg_quality: int = 80
-    state_rate_hz: float = 250.0  # state slot writes [Hz]: the state read at 30 Hz is at most 4 ms old
+    state_rate_hz: float = 500.0  # state slot writes [Hz] (every physics step): a state read is at most 2 ms old
     physics_priority: int | None = None  # SCHED_FIFO priority of the physics thread; None: normal
 
 

@@ -12,10 +12,13 @@ Threads and loops (nothing blocking runs on the event loop):
   the driver, the set-point publish), paced by teleserver.timing.Pacer.wait; with `config.realtime` it asks for
   SCHED_FIFO for itself alone and runs the garbage collector between ticks (teleserver.realtime). It never waits
   for the event loop, so a busy loop (camera frames, a status, a reset's reply) cannot delay a tick.
+- The state thread publishes the robot state and the glove's haptic command at 30 Hz (one below the tick's
+  priority where real-time is granted): the operator feels a contact within milliseconds of the driver's sample,
+  whatever the event loop is doing.
 - The asyncio loop runs three supervised tasks (a task that fails is logged, counted and restarted): the 30 Hz
-  state task (robot state, haptics, camera frames; driver reads and JPEG encoding go to worker threads, and a
-  driver that delivers JPEGs itself, the simulator process, is not re-encoded), the 1 Hz status task and the 10 Hz
-  backend supervisor (restarts a restartable backend that died or stalled).
+  camera task (JPEG encoding goes to a worker thread; a driver that delivers JPEGs itself, the simulator process,
+  is not re-encoded), the 1 Hz status task and the 10 Hz backend supervisor (restarts a restartable backend that
+  died or stalled).
 - The driver runs its own threads or process (teleserver.drivers.sim_process: physics, cameras and JPEG encoding
   in a child process; the real arm's and hand's I/O threads in this one).
 """
@@ -52,7 +55,7 @@ from teleserver.protocol.messages import (
     UINT64_MAX,
 )
 from teleserver.realtime import (
-    GcScheduler, RealtimeReport, apply_process_realtime, make_thread_realtime, thread_policy,
+    GcScheduler, RealtimeReport, apply_process_realtime, make_thread_realtime, restore_process, thread_policy,
 )
 from teleserver.recording import topics
 from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
@@ -114,6 +117,8 @@ class TeleServer:
         self.backend_fault: BackendFault | None = None  # the robot backend's fault while it lasts
         self._fault_since_ns = 0  # monotonic [ns]
         self._tick_thread: threading.Thread | None = None
+        self._state_thread: threading.Thread | None = None
+        self._state_lock = threading.Lock()  # one state publish at a time; `_resetting` changes only between
         self._tick_stop = threading.Event()
         self._tick_ready = threading.Event()
         self._jpeg_frames = getattr(driver, "read_jpeg_frames", None)  # a driver that encodes its own frames
@@ -295,7 +300,7 @@ class TeleServer:
         one, and policy chunks answering an observation from before the reset are dropped as stale."""
         async with self._reset_lock:
             self._feed(self.core.hold, client_id, self.clock.time_ns())
-            with self._tick_lock:  # not in the middle of a tick (a blocking wait of at most one tick's work)
+            with self._tick_lock, self._state_lock:  # not in the middle of a tick or a state publish
                 self._resetting = True
             try:
                 st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
@@ -471,7 +476,7 @@ class TeleServer:
         """A fresh backend (the simulation at HOME): held, the twin and every source reset to where the robot now
         is, as after a scene reset. An episode being recorded is stopped (it would contain a teleport)."""
         async with self._reset_lock:
-            with self._tick_lock:
+            with self._tick_lock, self._state_lock:
                 self._resetting = True
             try:
                 t0 = time.monotonic()
@@ -494,22 +499,28 @@ class TeleServer:
         if self.recorder is not None and self.recorder.recording:
             await asyncio.to_thread(self.recorder.stop, "failure", f"robot backend restarted: {fault.reason}")
 
-    # -- the 30 Hz state task ----------------------------------------------------------------------------------
-    async def _state_loop(self) -> None:
+    # -- the 30 Hz state thread and camera task -------------------------------------------------------------
+    def _state_main(self) -> None:
+        """The state thread: robot state and haptics at state_rate_hz until `_tick_stop` is set."""
+        rt = self.config.realtime
+        if rt.mode != "off":
+            why = make_thread_realtime(rt.priority - 1)
+            if why:
+                log.info("state thread at normal priority: %s", why)
         pacer = Pacer(self.config.state_rate_hz, self.clock)
-        while True:
-            await pacer.await_next()
+        while pacer.wait(self._tick_stop) is not None:
             try:
-                await self._publish_state()
-            except Exception:
+                with self._state_lock:
+                    self._publish_state()
+            except Exception:  # counted and logged; the next period tries again
                 self.counters.add("errors.state")
                 log.exception("state publishing failed")
 
-    async def _publish_state(self) -> None:
+    def _publish_state(self) -> None:
         if self._resetting or self.backend_fault is not None:
             return
-        state = await asyncio.to_thread(self.driver.read_state)
-        if self._resetting or state.timestamp_ns < self._scene_epoch_ns:  # read from the scene being replaced
+        state = self.driver.read_state()  # every driver's read_state returns its newest sample without waiting
+        if state.timestamp_ns < self._scene_epoch_ns:  # read from the scene being replaced
             return
         self.rates["state"].tick()
         state_msg = RobotStateMsg(
@@ -528,7 +539,15 @@ class TeleServer:
         self._pubs.haptics.put(haptic.encode())
         self._record(topics.ROBOT_STATE, state_msg)
         self._record(topics.HAPTICS, haptic)
-        if self.config.publish_cameras and self.driver.camera_names:
+
+    async def _camera_loop(self) -> None:
+        if not (self.config.publish_cameras and self.driver.camera_names):
+            return
+        pacer = Pacer(self.config.state_rate_hz, self.clock)
+        while True:
+            await pacer.await_next()
+            if self._resetting or self.backend_fault is not None:
+                continue
             frames = await asyncio.to_thread(self._new_frames)
             for name, (msg, data) in frames.items():
                 self._pubs.cameras[name].put(data)
@@ -694,8 +713,10 @@ class TeleServer:
             self._tick_thread = threading.Thread(target=self._tick_main, name="teleserver-tick", daemon=True)
             self._tick_thread.start()
             await asyncio.to_thread(self._tick_ready.wait)
+            self._state_thread = threading.Thread(target=self._state_main, name="teleserver-state", daemon=True)
+            self._state_thread.start()
             tasks = [asyncio.create_task(self._supervise(n, fn), name=n) for n, fn in (
-                ("state", self._state_loop), ("status", self._status_loop), ("backend", self._backend_loop))]
+                ("camera", self._camera_loop), ("status", self._status_loop), ("backend", self._backend_loop))]
             try:
                 if self.config.realtime.mode == "require" and not self.realtime.fifo:
                     raise RuntimeError(f"real-time scheduling required but not granted: {self.realtime.refused}")
@@ -706,6 +727,7 @@ class TeleServer:
             finally:
                 self._tick_stop.set()
                 await asyncio.to_thread(self._tick_thread.join, 5.0)
+                await asyncio.to_thread(self._state_thread.join, 5.0)
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)
@@ -720,6 +742,7 @@ class TeleServer:
                 self._session.close()
                 self._session = None
             await asyncio.to_thread(self.driver.disconnect)
+            restore_process(self.realtime)
 
 
 def _bounded(table: dict, lo: float | None = None, hi: float | None = None) -> dict:

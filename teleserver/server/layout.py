@@ -31,8 +31,10 @@ def describe(server: TeleServer) -> list[str]:
            f"command, set-point) at {rt.tick_policy}",
            "  zenoh threads: subscriber / queryable callbacks (hands, heartbeats, policy chunks, requests) into the "
            "control core, as they arrive",
-           f"  asyncio loop: robot state + haptics + camera frames {c.state_rate_hz:g} Hz, status "
-           f"{c.status_rate_hz:g} Hz, backend supervisor 10 Hz",
+           f"  thread teleserver-state: robot state + glove haptics {c.state_rate_hz:g} Hz"
+           + (f" at SCHED_FIFO {c.realtime.priority - 1}" if rt.fifo else ""),
+           f"  asyncio loop: camera frames {c.state_rate_hz:g} Hz, status {c.status_rate_hz:g} Hz, backend "
+           "supervisor 10 Hz",
            "  thread recorder: MCAP episodes (writes as messages come; idle when not recording)"]
     if isinstance(d, SimProcessDriver):
         w = d.process_config.worker
