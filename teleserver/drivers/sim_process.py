@@ -155,8 +155,9 @@ class SimProcessDriver(RobotDriver):
         self._request_lock = threading.Lock()
         self._req_id = 0
         self._frames_after_ns = 0  # frames captured before a reset belong to the old scene
-        self._state_version = 0
-        self._state_seen_ns = 0  # monotonic [ns] when the state version last changed
+        self._state_version = 0  # of the state decoded last
+        self._seen_version = 0  # the state slot's version when fault() last saw it change
+        self._state_seen_ns = 0  # monotonic [ns] of that change
         self._last_state: tuple[RobotState, dict[str, Any]] | None = None
         self._read_lock = threading.Lock()
         self.restarts = 0
@@ -243,7 +244,9 @@ class SimProcessDriver(RobotDriver):
         if code is not None:
             how = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
             return BackendFault(f"simulator process (pid {proc.pid}) exited ({how})", fatal=True)
-        self._read_state()
+        slots = self._slots
+        if slots is not None and (v := slots[1].version) != self._seen_version:  # a version, not a decode
+            self._seen_version, self._state_seen_ns = v, self.clock.monotonic_ns()
         stalled_ns = self.clock.monotonic_ns() - self._state_seen_ns
         if stalled_ns > self.process_config.stall_timeout_s * 1e9:
             return BackendFault(f"simulator process (pid {proc.pid}) stalled: no state for {stalled_ns / 1e9:.2f} s",
@@ -281,7 +284,6 @@ class SimProcessDriver(RobotDriver):
             if version != self._state_version or self._last_state is None:
                 self._last_state = decode_state(data)
                 self._state_version = version
-                self._state_seen_ns = self.clock.monotonic_ns()
             return self._last_state
 
     def _request(self, op: str, arg: Any) -> Any:
@@ -352,7 +354,7 @@ class SimProcessDriver(RobotDriver):
             self._stop()
             raise DriverError(f"simulator process failed to start: {e}") from e
         self._state_version, self._last_state = 0, None
-        self._state_seen_ns = self.clock.monotonic_ns()
+        self._seen_version, self._state_seen_ns = slots[1].version, self.clock.monotonic_ns()
         self._read_state()
         log.info("simulator process started (pid %d)", proc.pid)
 
