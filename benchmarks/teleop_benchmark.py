@@ -165,7 +165,8 @@ def server_run(seconds: float, cameras: bool, layout: str, realtime: str, faults
     cams = CAMERAS if cameras else ()
     cfg = ServerConfig(transport=server_default(port), publish_cameras=cameras,
                        arbiter=ArbiterConfig(silence_timeout_s=1.0), sim=SimDriverConfig(cameras=cams),
-                       realtime=RealtimeConfig(mode=realtime))
+                       realtime=RealtimeConfig(mode=realtime.split("+")[0],
+                                               io_priority=70 if realtime.endswith("+io") else None))
     server = TeleServer(cfg, make_driver("sim", sim=cfg.sim, layout=layout))
     with ServerThread(server):
         outside = subprocess.Popen([sys.executable, __file__, "--outside", str(port)], stdin=subprocess.PIPE,
@@ -289,7 +290,8 @@ def main() -> None:
     ap.add_argument("--layout", choices=("inprocess", "split", "both"), default="both")
     ap.add_argument("--realtime", choices=("auto", "off"), default="auto",
                     help="the split layout's real-time mode (auto: SCHED_FIFO where permitted)")
-    ap.add_argument("--runs", default=None, help="explicit runs, e.g. inprocess:off,split:off,split:auto")
+    ap.add_argument("--runs", default=None, help="explicit runs, e.g. inprocess:off,split:off,split:auto (auto+io: "
+                    "also the Zenoh runtime's threads at SCHED_FIFO 70)")
     ap.add_argument("--no-faults", action="store_true")
     ap.add_argument("--outside", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -305,7 +307,7 @@ def main() -> None:
     try:
         print(f"{os.cpu_count()} CPUs, {args.burn} burner(s), cameras {'off' if args.no_cameras else 'on'}, "
               f"{args.seconds:g} s per run", flush=True)
-        rt = any(m == "auto" for _, m in runs)
+        rt = any(m.startswith("auto") for _, m in runs)
         floors = {"asyncio": floor_asyncio(5.0), "ik": ik_steps()}
         floors["thread"], policy = floor_thread(5.0, 80 if rt else None)
         print(f"floor: bare asyncio 120 Hz loop lateness [ms]  {pct(floors['asyncio'])}")

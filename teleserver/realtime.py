@@ -38,11 +38,17 @@ class RealtimeConfig:
 
     mode: "auto" asks for it and carries on at normal priority where it is refused (saying so once); "off" asks for
       nothing (normal priority, the collector left automatic); "require" refuses to start without it.
-    priority: SCHED_FIFO priority of the tick thread (1-99; the simulator's physics thread gets one less).
+    priority: SCHED_FIFO priority of the tick thread (1-99; the state thread and the simulator's physics thread get
+      one less).
+    io_priority: SCHED_FIFO priority of the Zenoh runtime's threads in the control process (ZENOH_THREADS; they
+      block on sockets, so they take the CPU only to move messages); None (default) leaves them at normal
+      priority: measured on 2 cores, raising them changed no figure beyond run-to-run noise
+      (benchmarks/teleop_benchmark.py --runs split:auto,split:auto+io).
     """
 
     mode: Literal["auto", "off", "require"] = "auto"
     priority: int = 80
+    io_priority: int | None = None
     lock_memory: bool = True
     gc_control: bool = True  # gc.freeze() after start-up, collections scheduled between ticks
     switch_interval_s: float = 0.0005  # CPython's GIL hand-over interval while real-time (default 0.005)
@@ -52,6 +58,8 @@ class RealtimeConfig:
             raise ValueError(f"realtime mode must be 'auto', 'off' or 'require', got {self.mode!r}")
         if not 2 <= self.priority <= 99:
             raise ValueError(f"realtime priority must be in [2, 99] (SCHED_FIFO), got {self.priority}")
+        if self.io_priority is not None and not 1 <= self.io_priority < self.priority:
+            raise ValueError(f"io_priority must be in [1, priority) or None, got {self.io_priority}")
         if not 1e-5 <= self.switch_interval_s <= 0.1:
             raise ValueError(f"switch_interval_s must be in [1e-5, 0.1] s, got {self.switch_interval_s}")
 
@@ -80,6 +88,37 @@ def thread_policy() -> str:
     return f"SCHED_OTHER nice {os.nice(0)}"
 
 
+# The Zenoh runtime's threads (tokio workers named by zenoh-runtime: "net-0", "rx-0", "tx-0", "app-0", "acc-0"):
+# they carry the set-points, hands and states between the tick and the network, and run the Python callbacks.
+ZENOH_THREADS = ("net-", "rx-", "tx-", "app-", "acc-")
+
+
+def raise_threads(prefixes: tuple[str, ...], priority: int) -> dict[str, str]:
+    """SCHED_FIFO at `priority` for this process's threads whose name starts with one of `prefixes` and that are
+    not real-time yet (Linux: /proc/self/task/*/comm). Returns {thread name: what happened} for those it tried;
+    call it again to catch threads started since (a runtime may grow)."""
+    out: dict[str, str] = {}
+    if not hasattr(os, "sched_setscheduler"):
+        return out
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            if not name.startswith(prefixes) or os.sched_getscheduler(int(tid)) in (os.SCHED_FIFO, os.SCHED_RR):
+                continue
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+            out[name] = f"SCHED_FIFO {priority}"
+        except PermissionError:
+            out[name] = "not permitted"
+        except OSError:  # the thread ended meanwhile
+            continue
+    return out
+
+
 def lock_memory() -> str | None:
     """mlockall(current and future pages); None on success, else why not."""
     name = ctypes.util.find_library("c")
@@ -101,18 +140,20 @@ class RealtimeReport:
     fifo: bool = False
     memory_locked: bool = False
     gc_controlled: bool = False
+    io_threads: int = 0  # Zenoh runtime threads raised to SCHED_FIFO
     refused: str = ""  # why real-time scheduling or memory locking was not applied ("" if it was)
     switch_interval_before_s: float | None = None  # CPython's GIL interval before set-up (restored at the end)
 
     def line(self) -> str:
-        parts = [f"tick thread {self.tick_policy}", "memory locked" if self.memory_locked else "memory not locked",
+        parts = [f"tick thread {self.tick_policy}", f"{self.io_threads} Zenoh threads SCHED_FIFO",
+                 "memory locked" if self.memory_locked else "memory not locked",
                  "gc between ticks" if self.gc_controlled else "gc automatic"]
         text = "real-time: " + ", ".join(parts)
         return f"{text} ({self.refused})" if self.refused else text
 
     def counters(self) -> dict[str, int]:
         return {"realtime.fifo": int(self.fifo), "realtime.memory_locked": int(self.memory_locked),
-                "realtime.gc_controlled": int(self.gc_controlled)}
+                "realtime.gc_controlled": int(self.gc_controlled), "realtime.io_threads": self.io_threads}
 
 
 class GcScheduler:
@@ -194,4 +235,4 @@ def restore_process(report: RealtimeReport) -> None:
 
 
 __all__ = ["GcScheduler", "RealtimeConfig", "RealtimeReport", "apply_process_realtime", "lock_memory",
-           "make_thread_realtime", "restore_process", "thread_policy"]
+           "make_thread_realtime", "raise_threads", "restore_process", "thread_policy", "ZENOH_THREADS"]

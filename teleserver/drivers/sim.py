@@ -341,9 +341,13 @@ class SimDriver(RobotDriver):
             log.exception("simulation physics thread failed")
             self._physics_error = e
 
+    def _camera_thread_started(self) -> None:
+        """Called first on the camera thread, before the renderer (and the renderer's own threads) exist."""
+
     def _camera_loop(self, sim: MujocoSim, stop: threading.Event) -> None:
         s = self.config.scene
         try:
+            self._camera_thread_started()
             rig = CameraRig(sim.model, s.camera_height, s.camera_width, self.config.cameras)
         except BaseException as e:
             log.exception("camera rendering unavailable; control goes on without cameras")

@@ -62,6 +62,10 @@ class WorkerConfig:
     jpeg_quality: int = 80
     state_rate_hz: float = 500.0  # state slot writes [Hz] (every physics step): a state read is at most 2 ms old
     physics_priority: int | None = None  # SCHED_FIFO priority of the physics thread; None: normal
+    # Niceness of the camera thread and the renderer's threads (Mesa's llvmpipe starts one per core from it):
+    # software rendering of two 480x640 cameras takes about a core of this 2-core machine, and must yield to the
+    # control process, its Zenoh I/O and the physics. 0: as the rest.
+    camera_nice: int = 10
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,8 @@ class SimProcessConfig:
     frames_capacity: int = 4 << 20  # bytes for one set of JPEG frames
 
     def __post_init__(self) -> None:
+        if not 0 <= self.worker.camera_nice <= 19:
+            raise ValueError(f"camera_nice must be in [0, 19], got {self.worker.camera_nice}")
         if self.worker.sim.mode != "realtime":
             raise ValueError("the simulator process runs the realtime simulation (lockstep runs in the caller)")
         if not 0.02 <= self.stall_timeout_s <= 10:

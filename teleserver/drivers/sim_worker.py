@@ -5,7 +5,8 @@ process. Started by teleserver.drivers.sim_process.SimProcessDriver as
 
 Threads: the physics thread (the SimDriver's realtime loop; real-time priority when permitted) takes the newest
 target from the target slot and writes the state into the state slot at `state_rate_hz`, both right after its
-steps, under the physics lock; the camera thread renders, encodes JPEG and writes the frames slot; the main thread
+steps, under the physics lock; the camera thread (niced, with the renderer's threads) renders, encodes JPEG and
+writes the frames slot; the main thread
 answers requests on the control connection (reset, scene status, counters, stop) and exits when the connection
 closes or the parent is gone (checked every 0.1 s), so it never outlives the server. SIGINT is ignored: Ctrl-C
 in a terminal reaches the whole process group, and the parent stops its child itself.
@@ -19,6 +20,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from multiprocessing.connection import Connection
 
@@ -45,6 +47,13 @@ class ExportingSimDriver(SimDriver):
         self._priority_set = False
         self.frames_callback = self._publish_frames
         self.frame_errors = 0
+
+    def _camera_thread_started(self) -> None:
+        if self.worker.camera_nice:  # the renderer's threads, made from this one, inherit it
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.worker.camera_nice)
+            except OSError as e:
+                log.info("camera thread niceness not changed: %s", e)
 
     def _stepped(self, n: int) -> None:  # the physics thread, under the physics lock
         super()._stepped(n)

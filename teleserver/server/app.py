@@ -55,7 +55,8 @@ from teleserver.protocol.messages import (
     UINT64_MAX,
 )
 from teleserver.realtime import (
-    GcScheduler, RealtimeReport, apply_process_realtime, make_thread_realtime, restore_process, thread_policy,
+    ZENOH_THREADS, GcScheduler, RealtimeReport, apply_process_realtime, make_thread_realtime, raise_threads,
+    restore_process, thread_policy,
 )
 from teleserver.recording import topics
 from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
@@ -649,10 +650,20 @@ class TeleServer:
                             latencies_ms=_bounded(lat), counters=_bounded(counters, lo=0, hi=UINT64_MAX),
                             message=reason[:4000], seq=self._seq["status"].next())
 
+    def _raise_io_threads(self) -> None:
+        """The Zenoh runtime's threads to SCHED_FIFO io_priority (real-time on; again each status period: the
+        runtime may start threads later)."""
+        rt = self.config.realtime
+        if rt.mode == "off" or rt.io_priority is None:
+            return
+        done = raise_threads(ZENOH_THREADS, rt.io_priority)
+        self.realtime.io_threads += sum(v.startswith("SCHED_FIFO") for v in done.values())
+
     async def _status_loop(self) -> None:
         pacer = Pacer(self.config.status_rate_hz, self.clock)  # the first status one period after the start
         while True:
             await pacer.await_next()
+            self._raise_io_threads()
             try:
                 st = self.status()
                 self._pubs.status.put(st.encode())
@@ -709,6 +720,7 @@ class TeleServer:
                 s.declare_queryable(k.scene_reset, lambda q: self._on_scene(q, resets=True)),
                 s.declare_queryable(k.scene_status, lambda q: self._on_scene(q, resets=False)),
             ]
+            self._raise_io_threads()
             self._tick_stop.clear()
             self._tick_thread = threading.Thread(target=self._tick_main, name="teleserver-tick", daemon=True)
             self._tick_thread.start()
