@@ -34,6 +34,10 @@ services:
               "--record-dir", "/data/recordings"]
     volumes: ["../deploy/server:/deploy/server:ro", "../deploy/viewer:/deploy/viewer:ro", "recordings:/data"]
     ports: ["127.0.0.1:8080:8080"]  # the viewer: this host's loopback only (0.0.0.0 inside the container)
+    # Real-time scheduling of the control loop (SCHED_FIFO for the tick; docs/teleoperation.md, "Real time") and
+    # locked memory; without them `teleserver serve` says so once and runs at normal priority.
+    cap_add: [SYS_NICE, IPC_LOCK]
+    ulimits: {rtprio: 99, memlock: -1}
     depends_on: [router]
     restart: on-failure  # the router may not accept connections yet at first start
 

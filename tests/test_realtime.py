@@ -77,7 +77,8 @@ def test_gc_scheduler_collects_between_ticks_only_and_restores_the_collector():
 def test_report_line_and_counters():
     r = RealtimeReport(requested="auto", tick_policy="SCHED_OTHER nice 0", refused="SCHED_FIFO not permitted")
     assert "not permitted" in r.line() and "memory not locked" in r.line()
-    assert r.counters() == {"realtime.fifo": 0, "realtime.memory_locked": 0, "realtime.gc_controlled": 0}
+    assert r.counters() == {"realtime.fifo": 0, "realtime.memory_locked": 0, "realtime.gc_controlled": 0,
+                            "realtime.io_threads": 0}
 
 
 SERVER = textwrap.dedent("""
@@ -156,3 +157,19 @@ def test_server_require_refuses_to_start_without_fifo():
         pytest.skip("this process may use SCHED_FIFO without being root: no way to take it away here")
     got = _serve("require", drop)
     assert "real-time scheduling required but not granted" in got["error"]
+
+
+def test_the_viewer_shows_which_scheduling_applies_and_a_backend_fault():
+    from teleserver.protocol.messages import ServerStatus
+    from teleserver.viewer.panels import status_markdown
+
+    def shown(counters: dict) -> str:
+        st = ServerStatus(source="hold", holder=None, rates_hz={}, latencies_ms={}, counters=counters, message="m")
+        return status_markdown(st, None, {})
+
+    assert "| tick scheduling | SCHED_FIFO, memory locked, gc between ticks |" in shown(
+        {"realtime.fifo": 1, "realtime.memory_locked": 1, "realtime.gc_controlled": 1})
+    assert "| tick scheduling | normal priority |" in shown({"realtime.fifo": 0, "backend.fault": 0})
+    assert "| tick scheduling | - |" in shown({})  # an older server says nothing about it
+    assert "faulted" in shown({"realtime.fifo": 0, "backend.fault": 1})
+    assert "faulted" not in shown({"realtime.fifo": 0, "backend.fault": 0})

@@ -111,7 +111,10 @@ def status_markdown(status: ServerStatus | None, tracking: Tracking | None, view
             f"| operator -> command p50 / p99 | {_fmt(lat.get('operator_to_command_p50'), ' ms', 2)} / "
             f"{_fmt(lat.get('operator_to_command_p99'), ' ms', 2)} |",
             f"| rejected / recorder dropped | {c.get('rejected', 0)} / {c.get('recorder.dropped', 0)} |",
+            f"| tick scheduling | {_realtime(c)} |",
         ]
+        if c.get("backend.fault"):
+            lines.append("| robot backend | **faulted** (see the message above) |")
     lines += ["", "| set-point -> feedback (arm) | |", "|---|---|"]
     if tracking is None:
         lines.append("| error | - |")
@@ -125,6 +128,18 @@ def status_markdown(status: ServerStatus | None, tracking: Tracking | None, view
               f"{_fmt(viewer.get('state_hz'), ' Hz', 0)} |",
               f"| browsers | {int(viewer.get('clients', 0))} |"]
     return "\n".join(lines)
+
+
+def _realtime(c: Mapping[str, int]) -> str:
+    """What the control loop runs at (the status counters realtime.*; absent from servers before them)."""
+    if "realtime.fifo" not in c:
+        return "-"
+    parts = ["SCHED_FIFO" if c["realtime.fifo"] else "normal priority"]
+    if c.get("realtime.memory_locked"):
+        parts.append("memory locked")
+    if c.get("realtime.gc_controlled"):
+        parts.append("gc between ticks")
+    return ", ".join(parts)
 
 
 def _header(status: ServerStatus | None, recording: bool | None) -> str:
