@@ -39,6 +39,7 @@ import numpy as np
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.drivers.composite import make_driver
 from teleserver.drivers.sim import SimDriverConfig
+from teleserver.drivers.sim_process import SimProcessConfig, WorkerConfig
 from teleserver.realtime import RealtimeConfig, make_thread_realtime
 from teleserver.robot.kinematics import xarm7_dh_flange
 from teleserver.robot.robot import HOME
@@ -167,7 +168,10 @@ def server_run(seconds: float, cameras: bool, layout: str, realtime: str, faults
                        arbiter=ArbiterConfig(silence_timeout_s=1.0), sim=SimDriverConfig(cameras=cams),
                        realtime=RealtimeConfig(mode=realtime.split("+")[0],
                                                io_priority=70 if realtime.endswith("+io") else None))
-    server = TeleServer(cfg, make_driver("sim", sim=cfg.sim, layout=layout))
+    # As `teleserver serve` does: the simulator's physics one below the tick where real time is asked for.
+    physics = cfg.realtime.priority - 1 if cfg.realtime.mode != "off" else None
+    server = TeleServer(cfg, make_driver("sim", sim=cfg.sim, layout=layout,
+                                         sim_process=SimProcessConfig(worker=WorkerConfig(physics_priority=physics))))
     with ServerThread(server):
         outside = subprocess.Popen([sys.executable, __file__, "--outside", str(port)], stdin=subprocess.PIPE,
                                    stdout=subprocess.PIPE, text=True)

@@ -119,6 +119,25 @@ def raise_threads(prefixes: tuple[str, ...], priority: int) -> dict[str, str]:
     return out
 
 
+def renice_threads(prefixes: tuple[str, ...], nice: int) -> int:
+    """Niceness `nice` for this process's threads whose name starts with one of `prefixes`; returns how many."""
+    n = 0
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if not f.read().startswith(prefixes):
+                    continue
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+            n += 1
+        except OSError:  # ended meanwhile, or not permitted (a lower niceness than before needs CAP_SYS_NICE)
+            continue
+    return n
+
+
 def lock_memory() -> str | None:
     """mlockall(current and future pages); None on success, else why not."""
     name = ctypes.util.find_library("c")
@@ -235,4 +254,4 @@ def restore_process(report: RealtimeReport) -> None:
 
 
 __all__ = ["GcScheduler", "RealtimeConfig", "RealtimeReport", "apply_process_realtime", "lock_memory",
-           "make_thread_realtime", "raise_threads", "restore_process", "thread_policy", "ZENOH_THREADS"]
+           "make_thread_realtime", "raise_threads", "renice_threads", "restore_process", "thread_policy", "ZENOH_THREADS"]

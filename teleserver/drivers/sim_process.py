@@ -62,9 +62,9 @@ class WorkerConfig:
     jpeg_quality: int = 80
     state_rate_hz: float = 500.0  # state slot writes [Hz] (every physics step): a state read is at most 2 ms old
     physics_priority: int | None = None  # SCHED_FIFO priority of the physics thread; None: normal
-    # Niceness of the camera thread and the renderer's threads (Mesa's llvmpipe starts one per core from it):
-    # software rendering of two 480x640 cameras takes about a core of this 2-core machine, and must yield to the
-    # control process, its Zenoh I/O and the physics. 0: as the rest.
+    # Niceness of the renderer's threads (Mesa's llvmpipe rasterisers, one per core): software rendering of two
+    # 480x640 cameras takes about a core of this 2-core machine, and must yield to the control process, its Zenoh
+    # I/O and the physics. 0: as the rest.
     camera_nice: int = 10
 
 

@@ -5,7 +5,7 @@ process. Started by teleserver.drivers.sim_process.SimProcessDriver as
 
 Threads: the physics thread (the SimDriver's realtime loop; real-time priority when permitted) takes the newest
 target from the target slot and writes the state into the state slot at `state_rate_hz`, both right after its
-steps, under the physics lock; the camera thread (niced, with the renderer's threads) renders, encodes JPEG and
+steps, under the physics lock; the camera thread renders (Mesa's rasteriser threads niced), encodes JPEG and
 writes the frames slot; the main thread
 answers requests on the control connection (reset, scene status, counters, stop) and exits when the connection
 closes or the parent is gone (checked every 0.1 s), so it never outlives the server. SIGINT is ignored: Ctrl-C
@@ -20,7 +20,6 @@ import logging
 import os
 import signal
 import sys
-import threading
 import time
 from multiprocessing.connection import Connection
 
@@ -28,7 +27,7 @@ from teleserver.drivers.base import CameraFrame
 from teleserver.drivers.sim import SimDriver
 from teleserver.drivers.sim_process import WorkerConfig, decode_target, encode_frames, encode_state
 from teleserver.ipc.slot import SharedSlot, SlotError
-from teleserver.realtime import make_thread_realtime, thread_policy
+from teleserver.realtime import make_thread_realtime, renice_threads, thread_policy
 
 log = logging.getLogger("teleserver.sim_worker")
 
@@ -47,13 +46,8 @@ class ExportingSimDriver(SimDriver):
         self._priority_set = False
         self.frames_callback = self._publish_frames
         self.frame_errors = 0
+        self._reniced = False
 
-    def _camera_thread_started(self) -> None:
-        if self.worker.camera_nice:  # the renderer's threads, made from this one, inherit it
-            try:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.worker.camera_nice)
-            except OSError as e:
-                log.info("camera thread niceness not changed: %s", e)
 
     def _stepped(self, n: int) -> None:  # the physics thread, under the physics lock
         super()._stepped(n)
@@ -91,6 +85,12 @@ class ExportingSimDriver(SimDriver):
     def _publish_frames(self, frames: dict[str, CameraFrame]) -> None:  # the camera thread
         from PIL import Image
 
+        if not self._reniced and self.worker.camera_nice:
+            # Mesa's rasteriser threads (software rendering), not the camera thread itself: that one takes the
+            # GIL, and a niced GIL holder starved by other processes would stall the real-time physics thread.
+            self._reniced = True
+            n = renice_threads(("llvmpipe-",), self.worker.camera_nice)
+            log.info("%d renderer threads at nice %d", n, self.worker.camera_nice)
         out = {}
         for name, f in frames.items():
             buf = io.BytesIO()
@@ -158,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
 
     slots = (SharedSlot.attach(a.target, TARGET_CAPACITY), SharedSlot.attach(a.state, a.state_capacity),
              SharedSlot.attach(a.frames, a.frames_capacity))
+    if config.physics_priority is not None:  # a real-time physics thread gets the GIL within 0.5 ms, not 5 ms
+        sys.setswitchinterval(0.0005)
     driver = ExportingSimDriver(config, *slots)
     try:
         driver.connect()

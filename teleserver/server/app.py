@@ -38,7 +38,7 @@ import zenoh
 
 from teleserver.control.arbitration import Arbiter
 from teleserver.control.core import ControlCore, CoreConfig, Record, TickOutput
-from teleserver.drivers.base import BackendFault, CameraFrame, RobotDriver
+from teleserver.drivers.base import BackendFault, CameraFrame, DriverError, RobotDriver
 from teleserver.haptics.glove import force_to_duty
 from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import (
@@ -407,7 +407,7 @@ class TeleServer:
             log.warning("robot backend recovered from: %s (control stays held)", self.backend_fault.reason)
             self.counters.add("backend.recovered")
             self.backend_fault = None
-        elif fault is not None:
+        elif fault is not None:  # the newest reason (a stall may turn out to be an exit); fatal stays fatal
             self.backend_fault = BackendFault(fault.reason, fault.fatal or self.backend_fault.fatal)
         return fault
 
@@ -513,6 +513,9 @@ class TeleServer:
             try:
                 with self._state_lock:
                     self._publish_state()
+            except DriverError as e:  # the backend faulted since the check (the tick holds and says why)
+                self.counters.add("errors.state")
+                log.debug("no state to publish: %s", e)
             except Exception:  # counted and logged; the next period tries again
                 self.counters.add("errors.state")
                 log.exception("state publishing failed")
