@@ -23,6 +23,7 @@ Nothing here imports LeRobot (nor pandas / torch / datasets): only numpy, pyarro
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -36,6 +37,7 @@ from typing import Iterable, Iterator, Mapping
 import numpy as np
 
 from policy.dataset import DatasetConfig, EpisodeData, episode_paths, load_episode
+from teleserver.realtime import keep_thread_scheduling
 from teleserver.robot.robot import FINGERS, JOINT_NAMES
 
 CODEBASE_VERSION = "v3.0"
@@ -316,6 +318,18 @@ def _validate(ep: EpisodeData, fps: int, cameras: dict[str, tuple[int, int]] | N
                               "(choose an even DatasetConfig.image_size)")
 
 
+def _keeps_thread_scheduling(fn):
+    """The caller's thread leaves as it came: SVT-AV1 sets the thread that opens it to SCHED_FIFO 99 where it may."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with keep_thread_scheduling():
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@_keeps_thread_scheduling
 def export_lerobot(
     episodes: Iterable[EpisodeData],
     out_dir: str | Path,

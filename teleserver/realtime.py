@@ -17,6 +17,7 @@ and JPEG encoding live in the simulator process, teleserver.drivers.sim_process)
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
@@ -25,7 +26,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Iterator, Literal
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +137,26 @@ def renice_threads(prefixes: tuple[str, ...], nice: int) -> int:
         except OSError:  # ended meanwhile, or not permitted (a lower niceness than before needs CAP_SYS_NICE)
             continue
     return n
+
+
+@contextlib.contextmanager
+def keep_thread_scheduling() -> Iterator[None]:
+    """The calling thread's scheduling policy and priority as they were, whatever the block does to them.
+
+    SVT-AV1 (LeRobot's default video encoder, through PyAV) sets the thread that opens it to SCHED_FIFO 99 when it
+    may (root): left so, a later busy loop on that thread would take a core from everything else."""
+    if not hasattr(os, "sched_getscheduler"):
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        try:
+            if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+                os.sched_setscheduler(0, policy, param)
+        except OSError as e:  # lowering is always permitted; anything else is said, not raised
+            log.warning("could not restore the thread's scheduling: %s", e)
 
 
 def lock_memory() -> str | None:
@@ -253,5 +274,5 @@ def restore_process(report: RealtimeReport) -> None:
         report.switch_interval_before_s = None
 
 
-__all__ = ["GcScheduler", "RealtimeConfig", "RealtimeReport", "apply_process_realtime", "lock_memory",
+__all__ = ["GcScheduler", "keep_thread_scheduling", "RealtimeConfig", "RealtimeReport", "apply_process_realtime", "lock_memory",
            "make_thread_realtime", "raise_threads", "renice_threads", "restore_process", "thread_policy", "ZENOH_THREADS"]

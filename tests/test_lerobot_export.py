@@ -4,6 +4,7 @@ the videos (decoded back), file roll-over, refusal to overwrite, and loading wit
 from __future__ import annotations
 
 import json
+import os
 from fractions import Fraction
 
 import numpy as np
@@ -365,3 +366,11 @@ def test_loads_with_lerobot_when_installed(exported):
     last_task = report.sources[-1]["task"]
     assert item["task"] == TASKS.get(last_task, last_task)
 
+
+
+def test_the_export_leaves_the_caller_s_thread_scheduling_as_it_was(episodes, tmp_path):
+    """SVT-AV1 (the default encoder) makes the thread that opens it SCHED_FIFO 99 where it may (root): the export
+    restores it, so that no later work of the caller runs above the control loop."""
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    export_lerobot(episodes[:1], tmp_path / "ds", fps=FPS)
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before

@@ -89,6 +89,7 @@ SERVER = textwrap.dedent("""
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.transport.session import server_default
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # a policy inherited from the parent's thread
     cfg = ServerConfig(transport=server_default(int(sys.argv[2])), publish_cameras=False,
                        sim=SimDriverConfig(cameras=()), realtime=RealtimeConfig(mode=sys.argv[1], lock_memory=False))
     server = TeleServer(cfg, SimDriver(cfg.sim))
