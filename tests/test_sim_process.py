@@ -104,6 +104,21 @@ def test_killed_simulator_holds_at_once_says_why_and_is_restarted():
                  > 0.05, what="the new simulation driven")
 
 
+def test_an_episode_being_recorded_is_stopped_as_a_failure_when_the_simulator_restarts(tmp_path):
+    """A restarted simulation teleports the robot to HOME: the episode must not go on as if nothing happened."""
+    from teleserver.recording.recorder import RecorderConfig
+
+    with teleop(layout="split", recorder=RecorderConfig(directory=tmp_path)) as (server, session, rec, port):
+        assert server.recorder.start("pick_place", "op").ok
+        rec.wait_ticks(5)
+        os.kill(server.driver.pid, signal.SIGKILL)
+        wait_for(lambda: server.status().counters.get("backend.restarts", 0) == 1, SPAWN_WAIT_S, "a restart")
+        wait_for(lambda: not server.recorder.recording, what="the episode stopped")
+        last = server.recorder._last
+        assert last is not None and last["label"] == "failure", last
+        assert list(tmp_path.glob("**/*.mcap"))
+
+
 def test_stalled_simulator_holds_and_recovers_or_is_restarted():
     """SIGSTOP: the child writes no state. The server holds with the reason 'stalled'; a stall that ends before
     backend_restart_after_s leaves the same child (control held), a longer one gets it restarted."""
