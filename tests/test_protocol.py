@@ -46,6 +46,8 @@ from teleserver.protocol import (
     decode_any,
     message_class,
     parse_key,
+    peek_version,
+    sender,
     peek_type,
 )
 from teleserver.robot.robot import HOME, N_JOINTS
@@ -129,7 +131,7 @@ def test_round_trip(msg: Message) -> None:
 def test_envelope_and_wire_form() -> None:
     m = msgpack.unpackb(HAND.encode())
     assert list(m)[:4] == ["v", "type", "seq", "t_ns"]
-    assert m["v"] == SCHEMA_VERSION == 1 and m["type"] == "operator_hand" and m["seq"] == 7
+    assert m["v"] == SCHEMA_VERSION == 2 and m["type"] == "operator_hand" and m["seq"] == 7
     assert m["wrist_position"] == [0.1, 1.2, -0.3]  # arrays are msgpack arrays of floats, not raw bytes
     cam = msgpack.unpackb(SAMPLES[6].encode())
     assert isinstance(cam["jpeg"], bytes)  # bin
@@ -180,7 +182,8 @@ BAD_PAYLOADS = {
     "missing v": (wire(HAND, v=...), MalformedMessage),
     "string v": (wire(HAND, v="1"), MalformedMessage),
     "bool v": (wire(HAND, v=True), MalformedMessage),
-    "wrong version": (wire(HAND, v=2), VersionMismatch),
+    "wrong version": (wire(HAND, v=3), VersionMismatch),
+    "version 1": (wire(HAND, v=1), VersionMismatch),
     "wrong type tag": (wire(HAND, type="heartbeat"), WrongType),
     "missing type": (wire(HAND, type=...), MalformedMessage),
     "negative seq": (wire(HAND, seq=-1), OutOfRange),
@@ -307,9 +310,9 @@ def test_constructors_validate_so_senders_fail_early() -> None:
 def test_decode_any_and_peek() -> None:
     keys = Keys()
     hand, cam, request = SAMPLES[0], SAMPLES[6], SAMPLES[8]
-    assert decode_any(keys.operator_hand, hand.encode()) == hand
+    assert decode_any(keys.operator_hand(hand.client_id), hand.encode()) == hand
     assert decode_any(keys.camera("front"), cam.encode()) == cam
-    assert decode_any(keys.control, request.encode()) == request
+    assert decode_any(keys.control(request.client_id), request.encode()) == request
     assert message_class(keys.heartbeat("x")) is Heartbeat
     with pytest.raises(WrongType):
         decode_any(keys.robot_state, hand.encode())
@@ -319,6 +322,12 @@ def test_decode_any_and_peek() -> None:
         decode_any(None, wire(hand, type="teleport"))
     with pytest.raises(VersionMismatch):
         decode_any(None, wire(hand, v=0))
+    with pytest.raises(VersionMismatch, match="upgrade the client"):  # an old client is told what changed
+        decode_any(None, wire(hand, v=1))
+    assert peek_version(wire(hand, v=1)) == 1 and peek_version(b"junk") is None
+    old = msgpack.unpackb(ControlReply(ok=False, action="", source="hold", holder=None, reason="upgrade",
+                                       t_ns=1).encode_as_version(1))
+    assert old["v"] == 1 and old["reason"] == "upgrade"
     with pytest.raises(MalformedMessage):
         peek_type(msgpack.packb({"v": 1}))
     with pytest.raises(MalformedMessage):
@@ -328,7 +337,7 @@ def test_decode_any_and_peek() -> None:
         def to_bytes(self) -> bytes:
             return hand.encode()
 
-    assert decode_any(keys.operator_hand, ZBytesLike()) == hand  # type: ignore[arg-type]
+    assert decode_any(keys.operator_hand("x"), ZBytesLike()) == hand  # type: ignore[arg-type]
     assert decode_any(None, ZBytesLike()) == hand  # type: ignore[arg-type]
 
 
@@ -336,12 +345,18 @@ def test_decode_any_and_peek() -> None:
 def test_keys() -> None:
     k = Keys()
     assert k.robot == "xarm7" and k.prefix == "tele/xarm7"
-    assert k.operator_hand == "tele/xarm7/operator/hand"
+    assert k.operator_hand("quest-1") == "tele/xarm7/operator/hand/quest-1"
+    assert k.operator_hand_any == "tele/xarm7/operator/hand/*"
+    assert k.served(k.operator_hand_any) == "tele/xarm7/operator/hand/**"  # also the bare version-1 key
     assert k.heartbeat("quest-1") == "tele/xarm7/heartbeat/quest-1" and k.heartbeat_any == "tele/xarm7/heartbeat/*"
     assert k.setpoint == "tele/xarm7/twin/setpoint" and k.robot_state == "tele/xarm7/robot/state"
-    assert k.haptics == "tele/xarm7/glove/haptics" and k.policy_action == "tele/xarm7/policy/action"
+    assert k.haptics == "tele/xarm7/glove/haptics" and k.policy_action("p") == "tele/xarm7/policy/action/p"
     assert k.camera("front") == "tele/xarm7/camera/front" and k.camera_any == "tele/xarm7/camera/*"
-    assert k.control == "tele/xarm7/control/request" and k.status == "tele/xarm7/server/status"
+    assert k.control("quest-1") == "tele/xarm7/control/request/quest-1" and k.status == "tele/xarm7/server/status"
+    assert k.recorder("a") == "tele/xarm7/recorder/request/a" and k.control_any == "tele/xarm7/control/request/*"
+    assert k.scene_reset("a") == "tele/xarm7/scene/reset/a" and k.scene_status("a") == "tele/xarm7/scene/status/a"
+    with pytest.raises(ValueError, match="per-client"):
+        k.served(k.status)
     assert k.liveliness("operator", "quest-1") == "tele/xarm7/alive/operator/quest-1"
     assert k.liveliness_any == "tele/xarm7/alive/**" and k.all == "tele/xarm7/**"
     assert Keys("lab_2").setpoint == "tele/lab_2/twin/setpoint"
@@ -357,15 +372,26 @@ def test_key_names_validated(bad: object) -> None:
         Keys().camera(bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         Keys().liveliness("operator", bad)  # type: ignore[arg-type]
+    for per_client in (Keys().operator_hand, Keys().policy_action, Keys().control, Keys().recorder,
+                       Keys().scene_reset, Keys().scene_status):
+        with pytest.raises(ValueError):
+            per_client(bad)
 
 
 def test_parse_key() -> None:
     k = Keys("r1")
-    data_keys = [k.operator_hand, k.heartbeat("c"), k.setpoint, k.robot_state, k.haptics, k.camera("front"),
-                 k.policy_action, k.control, k.status]
+    data_keys = [k.operator_hand("c"), k.heartbeat("c"), k.setpoint, k.robot_state, k.haptics, k.camera("front"),
+                 k.policy_action("c"), k.control("c"), k.status]
     streams = {parse_key(key).stream for key in data_keys}  # type: ignore[union-attr]
     assert streams <= set(MESSAGE_TYPES) and len(streams) == len(data_keys)
     assert parse_key(k.heartbeat("quest")) == KeyInfo("r1", "heartbeat", ("quest",))
+    assert parse_key(k.operator_hand("quest")) == KeyInfo("r1", "operator_hand", ("quest",))
+    assert parse_key(k.scene_status("quest")) == KeyInfo("r1", "scene_request", ("quest",))
+    assert parse_key("tele/r1/operator/hand") == KeyInfo("r1", "operator_hand")  # version 1: names no sender
+    assert sender(k.operator_hand("quest"), "operator_hand") == "quest"
+    assert sender(k.control("quest"), "control_request") == "quest"
+    for nobody in ("tele/r1/operator/hand", k.operator_hand_any, k.control("quest"), "tele/r1/operator/hand/a/b"):
+        assert sender(nobody, "operator_hand") is None, nobody
     assert parse_key(k.camera("wrist")) == KeyInfo("r1", "camera_frame", ("wrist",))
     assert parse_key(k.liveliness("viewer", "v1")) == KeyInfo("r1", "liveliness", ("viewer", "v1"))
     for bad in [k.heartbeat_any, k.liveliness_any, "tele/r1", "tele/r1/operator", "other/r1/robot/state",

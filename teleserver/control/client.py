@@ -28,7 +28,7 @@ def request_control(session: zenoh.Session, keys: Keys, client_id: str, action: 
                     operator_id: str = "", timeout_s: float = 2.0) -> ControlReply | None:
     """The server's reply, or None when no server answered within `timeout_s` (an undecodable reply is skipped)."""
     req = ControlRequest(client_id=client_id, operator_id=operator_id, action=action, source=source)
-    return first_reply(session, keys.control, req, ControlReply, timeout_s)
+    return first_reply(session, keys.control(client_id), req, ControlReply, timeout_s)
 
 
 def read_status(session: zenoh.Session, keys: Keys, timeout_s: float = 3.0) -> ServerStatus | None:

@@ -25,6 +25,11 @@ Rules enforced here:
    command; every handover and resume starts at the current set-point (the clutch anchors there, a blend starts
    there).
 6. Sequence numbers compare in serial-number arithmetic across the uint64 wrap; counters saturate.
+7. Every peer speaks only as itself: a message that acts (hand, heartbeat, policy chunk, control / record / scene
+   request) is accepted only when its key names the same client id as its payload (`.../<client_id>`); any other
+   is counted (`rejected.identity.<stream>`) and dropped, and never moves the robot or changes who holds control.
+   The router's access control lets each identity write only under its own ids, so a key's id is authenticated.
+   A bad policy chunk is charged to the worker its key names: only that worker, if in control, is held.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from teleserver.control.blend import Blend
 from teleserver.control.peers import ClockOffset, HandSample, Peer, PeerTable, PeerTableConfig
 from teleserver.control.policy_source import PolicySetpoint, PolicySource, PolicySourceConfig
 from teleserver.control.safety import SafetyConfig, SafetyFilter
-from teleserver.protocol.keys import parse_key
+from teleserver.protocol.keys import parse_key, sender
 from teleserver.protocol.messages import (
     ControlReply,
     ControlRequest,
@@ -62,6 +67,8 @@ from teleserver.twin.mapping import Clutch, ClutchConfig, fingers_to_hand_q, ope
 log = logging.getLogger(__name__)
 
 STREAMS: tuple[str, ...] = ("operator_hand", "heartbeat", "policy_action")
+# The stream tag of each kind of request, as keys.parse_key gives it and as the identity counters name it.
+REQUESTS = {"control": "control_request", "record": "record_request", "scene": "scene_request"}
 
 
 @dataclass(frozen=True)
@@ -182,18 +189,43 @@ class ControlCore:
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def receive(self, stream: str, key: str, payload: bytes, arrival_ns: int) -> None:
-        """A sample on one of STREAMS (its key expression and raw payload). Never raises on what a peer sent."""
+        """A sample on one of STREAMS (its key expression and raw payload). Never raises on what a peer sent. It
+        counts only when the key names the payload's client id (`<base>/<client_id>`)."""
         try:
             if stream == "operator_hand":
-                self._on_hand(OperatorHand.decode(payload), arrival_ns)
+                hand = OperatorHand.decode(payload)
+                if self._same_sender(stream, key, hand.client_id):
+                    self._on_hand(hand, arrival_ns)
             elif stream == "heartbeat":
-                self._on_heartbeat(Heartbeat.decode(payload), key, arrival_ns)
+                hb = Heartbeat.decode(payload)
+                if self._same_sender(stream, key, hb.client_id):
+                    self._on_heartbeat(hb, arrival_ns)
             elif stream == "policy_action":
-                self._on_policy_action(payload, arrival_ns)
+                self._on_policy_action(sender(str(key), stream), payload, arrival_ns)
             else:
                 raise ValueError(f"unknown stream {stream!r}; valid: {', '.join(STREAMS)}")
         except (ProtocolError, ValueError) as e:
             self._reject(stream if stream in STREAMS else "unknown", e)
+
+    def identify(self, kind: str, key: str, client_id: str) -> str | None:
+        """A request's identity check (kind: control, record or scene): None when its key names `client_id`, else
+        the refusal's reason (counted as rejected.identity.<kind>)."""
+        if self._same_sender(REQUESTS[kind], key, client_id, counter=kind):
+            return None
+        return (f"refused: the key {str(key)[:200]!r} does not name the request's client id {client_id!r} (send it on "
+                f".../<client_id>: protocol version 2)")
+
+    def _same_sender(self, stream: str, key: str, client_id: str, counter: str | None = None) -> bool:
+        """The key names client_id; else counted (rejected.identity.<counter or stream>) and False."""
+        if sender(str(key), stream) == client_id:
+            return True
+        self._impostor(counter or stream, key, client_id)
+        return False
+
+    def _impostor(self, stream: str, key: str, client_id: str) -> None:
+        self.counters.add(f"rejected.identity.{stream}")
+        self.counters.add("rejected")
+        log.debug("dropped %s: key %s does not name its sender %s", stream, key, client_id)
 
     def liveliness(self, key: str, alive: bool, arrival_ns: int) -> None:
         """A liveliness token appeared (alive) or vanished on `key` (tele/<robot>/alive/<role>/<client_id>)."""
@@ -213,8 +245,9 @@ class ControlCore:
             log.warning("control: %s", change.reason)
         self._record_control_changes()
 
-    def control_request(self, payload: bytes | None, arrival_ns: int) -> ControlReply:
-        """A control query's payload -> the reply (never raises on what a peer sent)."""
+    def control_request(self, key: str, payload: bytes | None, arrival_ns: int) -> ControlReply:
+        """A control query (its key expression and payload) -> the reply (never raises on what a peer sent). Only
+        a request whose key names its client id (control/request/<client_id>) is considered."""
         try:
             if payload is None:
                 raise ValueError("control request without payload")
@@ -224,6 +257,11 @@ class ControlCore:
             source, holder, _ = self.arbiter.state
             return ControlReply(ok=False, action="", source=source, holder=holder,
                                 reason=f"invalid request: {e}"[:1000], t_ns=arrival_ns)
+        refusal = self.identify("control", key, req.client_id)
+        if refusal is not None:
+            source, holder, _ = self.arbiter.state
+            return ControlReply(ok=False, action=req.action, source=source, holder=holder, reason=refusal[:1000],
+                                t_ns=arrival_ns)
         self.counters.add("received.control")
         if self._admit(req.client_id, None, arrival_ns) is None and req.action != "hold":
             source, holder, _ = self.arbiter.state
@@ -319,10 +357,7 @@ class ControlCore:
             del peer.late_since_ns[stream]
             self.counters.add("clock.offset_relearnt")
 
-    def _on_heartbeat(self, hb: Heartbeat, key: str, arrival_ns: int) -> None:
-        info = parse_key(str(key))
-        if info is None or info.stream != "heartbeat" or info.args[0] != hb.client_id:
-            return self._reject("heartbeat", ValueError("client id of key and payload differ"))
+    def _on_heartbeat(self, hb: Heartbeat, arrival_ns: int) -> None:
         peer = self._admit(hb.client_id, hb.role, arrival_ns)
         if peer is None:
             return self.counters.add("dropped.heartbeat.peer_table_full")
@@ -334,14 +369,23 @@ class ControlCore:
         self.arbiter.seen(hb.client_id, hb.role, arrival_ns)
         self._record_control_changes()
 
-    def _on_policy_action(self, payload: bytes, arrival_ns: int) -> None:
-        """An action chunk: validated, stale / out-of-order ones ignored; a bad one from the policy in control holds."""
+    def _on_policy_action(self, worker: str | None, payload: bytes, arrival_ns: int) -> None:
+        """An action chunk from the worker its key names (None: a key naming none). Validated, stale / out-of-order
+        ones ignored; a bad one (undecodable, invalid, or claiming another worker's id) is charged to the key's
+        worker: if that worker is the policy in control it is held (its control revoked, with the reason), and no
+        other worker's control is ever touched."""
         try:
             msg = PolicyAction.decode(payload)
         except ProtocolError as e:
             self._reject("policy_action", e)
-            # Only policy workers publish here (access control enforces it in deployments): hold, to be safe.
-            return self._policy_fault(None, f"undecodable action chunk ({e})", arrival_ns)
+            if worker is not None:
+                self._policy_fault(worker, f"undecodable action chunk ({e})", arrival_ns)
+            return None
+        if worker != msg.client_id:
+            self._impostor("policy_action", worker or "", msg.client_id)
+            if worker is not None:
+                self._policy_fault(worker, f"an action chunk claiming to be from {msg.client_id}", arrival_ns)
+            return None
         peer = self._admit(msg.client_id, "policy", arrival_ns)
         if peer is None:
             return self.counters.add("dropped.policy_action.peer_table_full")
@@ -362,10 +406,10 @@ class ControlCore:
         else:
             self.counters.add(f"dropped.policy_action.{offer.kind}")
 
-    def _policy_fault(self, client_id: str | None, why: str, now_ns: int) -> None:
-        """Hold if the policy in control (or, client_id None, whichever policy is) misbehaved."""
+    def _policy_fault(self, client_id: str, why: str, now_ns: int) -> None:
+        """Hold if `client_id` is the policy in control (it misbehaved); any other worker's fault holds nothing."""
         pid = self.arbiter.policy
-        if self.arbiter.state[0] != "policy" or (client_id is not None and client_id != pid):
+        if self.arbiter.state[0] != "policy" or client_id != pid:
             return
         change = self.arbiter.fault_hold(f"policy {pid}: {why}"[:1000], now_ns)
         if change is not None:
@@ -503,4 +547,4 @@ class ControlCore:
         return out
 
 
-__all__ = ["AppliedHand", "ControlCore", "CoreConfig", "Record", "STREAMS", "TickOutput", "hand_pose_robot"]
+__all__ = ["AppliedHand", "ControlCore", "CoreConfig", "REQUESTS", "Record", "STREAMS", "TickOutput", "hand_pose_robot"]

@@ -116,6 +116,15 @@ def extreme_hands(rng: np.random.Generator, client_id: str, n: int, seq0: int) -
     return out
 
 
+def claimed_id(cls: type[Message], payload: bytes, fallback: str = "fuzz-1") -> str:
+    """The client id a payload claims when it decodes as `cls` (so that it goes out on the key naming that id, as
+    its sender would send it), else `fallback`."""
+    try:
+        return cls.decode(payload).client_id  # type: ignore[attr-defined]
+    except ProtocolError:
+        return fallback
+
+
 def rejected_by(cls: type[Message], payloads: list[bytes]) -> int:
     n = 0
     for p in payloads:

@@ -327,7 +327,7 @@ def rig(inject: dict[str, ShaperConfig] | None = None, silence_timeout_s: float 
     keys = Keys(cfg.robot)
     session: Any = shaped or raw
     if log_hands or hand_hook is not None:
-        session = SessionTap(session, {keys.operator_hand: hand_tap})
+        session = SessionTap(session, {keys.served(keys.operator_hand_any): hand_tap})
     errors = ErrorLog()
     zlog = logging.getLogger("zenoh")
     zlog.addHandler(errors)
@@ -405,7 +405,7 @@ def lossy_link_client_config(tcp: str = "SERVER:7447", udp: str = "SERVER:7448",
   }},
   qos: {{
     publication: [
-      {{ key_exprs: ["tele/*/operator/hand"], config: {{ reliability: "best_effort" }} }},
+      {{ key_exprs: ["tele/*/operator/hand/*"], config: {{ reliability: "best_effort" }} }},
     ],
   }},
 }}

@@ -32,7 +32,7 @@ import zenoh
 from clients.teleclient import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.faults import ProxyProcess
-from teleserver.faults.garbage import extreme_hands, garbage, huge_seq, rejected_by
+from teleserver.faults.garbage import claimed_id, extreme_hands, garbage, huge_seq, rejected_by
 from teleserver.faults.harness import (
     HOLD_SLACK_MS,
     TICK_HZ,
@@ -424,15 +424,17 @@ def run_garbage(name: str = "garbage at the live server", forged_seq_jump: int =
         block = zenoh.CongestionControl.BLOCK  # nothing dropped on the way: the server must count every one
         try:
             for i, p in enumerate(hands):  # ~250 bad messages/s on top of the operator's 72 Hz
-                s.put(k.operator_hand, p, congestion_control=block)
+                s.put(k.operator_hand(claimed_id(OperatorHand, p)), p, congestion_control=block)
                 if i < len(beats):
                     s.put(k.heartbeat("fuzz-1"), beats[i], congestion_control=block)
                 time.sleep(0.004)
             for p in controls:
-                replies = [x for x in s.get(k.control, payload=p, timeout=2.0) if x.ok is not None]
+                replies = [x for x in s.get(k.control(claimed_id(ControlRequest, p)), payload=p, timeout=2.0)
+                           if x.ok is not None]
                 m.expect(len(replies) == 1, "a control request got no reply")
             for p in records:
-                replies = [x for x in s.get(k.recorder, payload=p, timeout=2.0) if x.ok is not None]
+                replies = [x for x in s.get(k.recorder(claimed_id(RecordRequest, p)), payload=p, timeout=2.0)
+                           if x.ok is not None]
                 m.expect(len(replies) == 1, "a recorder request got no reply")
             bad_hands = rejected_by(OperatorHand, hands)
             bad_controls, bad_records = rejected_by(ControlRequest, controls), rejected_by(RecordRequest, records)
@@ -449,22 +451,22 @@ def run_garbage(name: str = "garbage at the live server", forged_seq_jump: int =
             c = r.server.status().counters
             m.expect(delta(c, "rejected.operator_hand.") == bad_hands,
                      f"rejected hands {delta(c, 'rejected.operator_hand.')} != {bad_hands} undecodable")
-            m.expect(delta(c, "rejected.heartbeat.") == len(beats),
-                     f"rejected heartbeats {delta(c, 'rejected.heartbeat.')} != {len(beats)} (bad, or good ones on "
-                     "another client's key)")
+            bad_beats = delta(c, "rejected.heartbeat.") + delta(c, "rejected.identity.heartbeat")
+            m.expect(bad_beats == len(beats),
+                     f"rejected heartbeats {bad_beats} != {len(beats)} (bad, or good ones on another client's key)")
             m.expect(delta(c, "rejected.control.") == bad_controls, f"rejected control {delta(c, 'rejected.control.')}")
             m.expect(delta(c, "rejected.record.") == bad_records, f"rejected record {delta(c, 'rejected.record.')}")
             # Valid hands at the domain's edges: from a non-holder (ignored), then from the holder itself (applied:
             # the safety filter must keep every command safe).
             ignored0 = _counter(r, "ignored.operator_hand_not_holder")
             for p in extreme_hands(rng, "intruder", 60, 0):
-                s.put(k.operator_hand, p, congestion_control=block)
+                s.put(k.operator_hand("intruder"), p, congestion_control=block)
                 time.sleep(0.004)
             last = r.last_seq("operator-1")
             m.expect(last is not None, "the server has no sequence state for operator-1")
             seq0 = (last or 0) + forged_seq_jump
             for p in extreme_hands(rng, "operator-1", 60, seq0):
-                s.put(k.operator_hand, p, congestion_control=block)
+                s.put(k.operator_hand("operator-1"), p, congestion_control=block)
                 time.sleep(0.008)
             try:
                 wait_for(lambda: _counter(r, "ignored.operator_hand_not_holder") > ignored0, timeout_s=3,
@@ -525,7 +527,8 @@ def run_client_id_flood(name: str = "flood: one hand from each of 3000 client id
         try:
             for start in range(0, ids, batch):
                 for i in range(start, min(ids, start + batch)):
-                    r.session.put(k.operator_hand, OperatorHand(client_id=f"flood-{i}", **fields).encode())
+                    cid = f"flood-{i}"
+                    r.session.put(k.operator_hand(cid), OperatorHand(client_id=cid, **fields).encode())
                 r.session.put(k.heartbeat(f"flood-{start}"),
                               Heartbeat(client_id=f"flood-{start}", role="operator").encode())
                 tokens.append(r.session.liveliness().declare_token(k.liveliness("operator", f"flood-{start}")))

@@ -338,10 +338,14 @@ def stream_of(key: str, robot: str) -> str | None:
     if not key.startswith(prefix):
         return None
     rest = key[len(prefix):]
-    fixed = {"operator/hand": "operator", "robot/state": "state", "glove/haptics": "haptics",
-             "twin/setpoint": "setpoint", "control/request": "control"}
+    fixed = {"robot/state": "state", "glove/haptics": "haptics", "twin/setpoint": "setpoint"}
     if rest in fixed:
         return fixed[rest]
+    # Keys naming their sender (`<base>/<client_id>`; the server declares `<base>/**`)
+    per_client = {"operator/hand": "operator", "control/request": "control"}
+    base, _, tail = rest.rpartition("/")
+    if tail and base in per_client:
+        return per_client[base]
     head = rest.split("/", 1)[0]
     return {"heartbeat": "heartbeat", "camera": "camera"}.get(head) if "/" in rest else None
 

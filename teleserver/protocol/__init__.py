@@ -3,7 +3,9 @@
 docs/protocol.md is the language-neutral specification; this package is its Python implementation.
 """
 
-from teleserver.protocol.keys import DEFAULT_ROBOT, PREFIX, KeyInfo, Keys, is_valid_name, parse_key, validate_name
+from teleserver.protocol.keys import (
+    DEFAULT_ROBOT, PER_CLIENT, PREFIX, KeyInfo, Keys, is_valid_name, parse_key, sender, validate_name,
+)
 from teleserver.protocol.messages import (
     ACTIONS,
     CAMERA_MAX_BYTES,
@@ -42,10 +44,11 @@ from teleserver.protocol.messages import (
     decode_any,
     message_class,
     peek_type,
+    peek_version,
 )
 
 __all__ = [
-    "DEFAULT_ROBOT", "PREFIX", "KeyInfo", "Keys", "is_valid_name", "parse_key", "validate_name",
+    "DEFAULT_ROBOT", "PER_CLIENT", "PREFIX", "KeyInfo", "Keys", "is_valid_name", "parse_key", "sender", "validate_name",
     "ACTIONS", "CAMERA_MAX_BYTES", "FRAMES", "MAX_ACTION_CHUNK", "MAX_BYTES", "MAX_POSITION_M", "MESSAGE_TYPES",
     "ROLES", "SCHEMA_VERSION", "SOURCES",
     "ProtocolError", "MalformedMessage", "VersionMismatch", "WrongType", "OversizedMessage", "NonFiniteValue",
@@ -53,5 +56,5 @@ __all__ = [
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
     "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "SceneRequest", "SceneReply",
     "ServerStatus",
-    "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker",
+    "decode_any", "message_class", "peek_type", "peek_version", "Sequencer", "SequenceTracker",
 ]

@@ -25,7 +25,10 @@ import numpy as np
 from teleserver.protocol.keys import MAX_NAME_LEN, NAME_PATTERN, parse_key
 from teleserver.robot.robot import FINGERS, HAND_JOINT_NAMES, N_JOINTS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: every message that acts travels on a key naming its sender (keys.PER_CLIENT)
+# What an older client is told (VersionMismatch's text, also in the replies a server sends it).
+UPGRADE_HINT = ("version 2 sends every message that acts on a key naming its sender (tele/<robot>/operator/hand/"
+                "<client_id>, control/request/<client_id>, ...): upgrade the client (docs/protocol.md)")
 MAX_BYTES = 64 * 1024  # every non-camera message
 CAMERA_MAX_BYTES = 8 * 1024 * 1024
 MAX_POSITION_M = 10.0  # |coordinate| bound for positions: anything further is a unit or frame bug
@@ -380,6 +383,15 @@ class Message:
         _check_size(data, self.MAX_BYTES, self.TYPE)
         return data
 
+    def encode_as_version(self, v: int) -> bytes:
+        """The same map stamped with schema version `v` (1 <= v <= SCHEMA_VERSION): only for a server's reply to
+        an older client, telling it why it is refused in a form it can decode (replies did not change)."""
+        if not (_is_int(v) and 1 <= v <= SCHEMA_VERSION):
+            raise ValueError(f"version must be in 1..{SCHEMA_VERSION}, got {v!r}")
+        data: bytes = msgpack.packb(self.to_wire() | {"v": v}, use_bin_type=True)
+        _check_size(data, self.MAX_BYTES, self.TYPE)
+        return data
+
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         m = _unpack(payload, cls.MAX_BYTES, cls.TYPE)
@@ -450,12 +462,22 @@ def _check_envelope(m: dict[Any, Any], expected: str | None) -> str:
     if not _is_int(v):
         _fail(MalformedMessage, expected, "v", f"expected an integer schema version, got {_tname(v)}")
     if v != SCHEMA_VERSION:
-        _fail(VersionMismatch, expected, "v", f"schema version {v}, this side speaks {SCHEMA_VERSION}")
+        hint = f"; {UPGRADE_HINT}" if v < SCHEMA_VERSION else ""
+        _fail(VersionMismatch, expected, "v", f"schema version {v}, this side speaks {SCHEMA_VERSION}{hint}")
     if not isinstance(t, str):
         _fail(MalformedMessage, expected, "type", f"expected a string type tag, got {_tname(t)}")
     if expected is not None and t != expected:
         _fail(WrongType, expected, "type", f"got a {t!r} message")
     return t
+
+
+def peek_version(payload: Any) -> int | None:
+    """The envelope's `v` of a payload, if it is a msgpack map with an integer `v` (nothing else validated)."""
+    try:
+        v = _unpack(payload, MAX_BYTES, None).get("v")
+    except ProtocolError:
+        return None
+    return v if _is_int(v) else None
 
 
 def peek_type(payload: bytes | bytearray | memoryview) -> str:
@@ -842,5 +864,5 @@ __all__ = [
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
     "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "ServerStatus",
     "RECORD_ACTIONS", "LABELS", "HAPTICS_SWITCH",
-    "decode_any", "message_class", "peek_type", "Sequencer", "SequenceTracker", "seq_newer_or_equal",
+    "decode_any", "message_class", "peek_type", "peek_version", "UPGRADE_HINT", "Sequencer", "SequenceTracker", "seq_newer_or_equal",
 ]

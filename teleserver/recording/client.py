@@ -17,4 +17,4 @@ def request_record(session: zenoh.Session, keys: Keys, client_id: str, action: s
     glove feedback before the action; `operator_group` goes into a started episode's metadata."""
     req = RecordRequest(client_id=client_id, action=action, label=label, operator_id=operator_id, notes=notes,
                         task=task, operator_group=operator_group, haptics=haptics)
-    return first_reply(session, keys.recorder, req, RecordReply, timeout_s)
+    return first_reply(session, keys.recorder(client_id), req, RecordReply, timeout_s)

@@ -52,8 +52,6 @@ def _key(keys: Keys, topic: str) -> str:
         return keys.haptics
     if topic == T.STATUS.name:
         return keys.status
-    if topic == T.OPERATOR_HAND.name:
-        return keys.operator_hand
     if topic.startswith("/camera/"):
         return keys.camera(topic.split("/")[-1])
     raise KeyError(topic)

@@ -6,11 +6,13 @@ from teleserver.security.ca import CertificateAuthority, CertSpec, IssuedCert, c
 from teleserver.security.denials import Denial, DenialLog
 from teleserver.security.deployment import (Deployment, DeploymentSpec, add_identity, create, load_spec,
                                             remove_identity)
-from teleserver.security.roles import ROLES, Identity, Role, Rule, read_rules, role_rules
+from teleserver.security.roles import (ROLES, Identity, Role, Rule, check_names, identity_rules, may_speak_as,
+                                       own_ids, read_rules)
 from teleserver.security.zconfig import TlsFiles, node_config, router_config, write_config
 
 __all__ = [
     "ROLES", "CertSpec", "CertificateAuthority", "Denial", "DenialLog", "Deployment", "DeploymentSpec", "Identity",
     "IssuedCert", "Role", "Rule", "TlsFiles", "access_control", "add_identity", "common_name", "create",
-    "load_spec", "node_config", "read_rules", "remove_identity", "role_rules", "router_config", "write_config",
+    "load_spec", "node_config", "read_rules", "remove_identity", "identity_rules", "router_config", "write_config",
+    "check_names", "may_speak_as", "own_ids",
 ]

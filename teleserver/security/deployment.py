@@ -22,7 +22,8 @@ from pathlib import Path
 from teleserver.protocol.keys import Keys
 from teleserver.security.acl import access_control
 from teleserver.security.ca import CertificateAuthority, CertSpec
-from teleserver.security.roles import Identity
+from teleserver.security.limits import RateLimits, interceptors
+from teleserver.security.roles import Identity, check_names
 from teleserver.security.zconfig import TlsFiles, node_config, router_config, write_config
 
 MANIFEST = "deployment.json"
@@ -65,6 +66,7 @@ class DeploymentSpec:
         names = [i.name for i in self.identities]
         if len(set(names)) != len(names) or ROUTER_NAME in names or "ca" in names:
             raise ValueError(f"identity names must be unique and not 'router' or 'ca', got {names}")
+        check_names(names)
         if self.mtls and not self.tls:
             raise ValueError("mtls needs tls")
         if not (self.mtls or self.usrpwd):
@@ -136,7 +138,7 @@ def _write_node(folder: Path, spec: DeploymentSpec, ca: CertificateAuthority | N
                        certificate=_seen(folder, spec, cert.certificate) if cert else None,
                        private_key=_seen(folder, spec, cert.private_key) if cert else None, mtls=spec.mtls)
     conf = node_config((spec.connect_endpoint,), tls, user=ident.name if password else None, password=password,
-                       lease_ms=spec.lease_ms)
+                       lease_ms=spec.lease_ms, identity=(ident.name, ident.role))
     write_config(conf, d / f"{ident.name}.json5", secret=password is not None,
                  comment=f"Zenoh configuration of {ident.name!r} (role {ident.role}) for robot {spec.robot!r}.\n"
                          f"Use: --zenoh-config {_seen(folder, spec, d / f'{ident.name}.json5')}")
@@ -162,11 +164,13 @@ def _write_router(folder: Path, spec: DeploymentSpec, ca: CertificateAuthority |
         users_path.write_text("".join(f"{n}:{p}\n" for n, p in passwords.items()))
         users = _seen(folder, spec, users_path)
     acl = access_control(spec.identities, Keys(spec.robot), by_certificate=spec.mtls, by_username=spec.usrpwd)
-    write_config(router_config((spec.listen_endpoint,), tls, users_file=users, access_control=acl),
+    limits = interceptors(RateLimits(), Keys(spec.robot))
+    write_config(router_config((spec.listen_endpoint,), tls, users_file=users, access_control=acl,
+                               interceptors=limits),
                  d / f"{ROUTER_NAME}.json5",
                  comment=f"The Zenoh router of robot {spec.robot!r}: {spec.proto}"
                          f"{', mutual TLS' if spec.mtls else ''}{', user/password' if spec.usrpwd else ''}, "
-                         "access control (default deny).\n"
+                         "access control (default deny), per-session rate and size limits.\n"
                          f"Use: teleserver router --config {_seen(folder, spec, d / f'{ROUTER_NAME}.json5')}")
 
 

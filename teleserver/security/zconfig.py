@@ -39,9 +39,10 @@ def _check_endpoints(endpoints: tuple[str, ...], what: str) -> None:
 
 
 def router_config(listen: tuple[str, ...], tls: TlsFiles | None, *, users_file: str | None = None,
-                  access_control: dict | None = None) -> dict:
+                  access_control: dict | None = None, interceptors: dict | None = None) -> dict:
     """The router: listens on `listen` (TLS endpoints when `tls` is given: plain TCP is then refused), checks
-    usernames against `users_file` (`user:password` lines) and applies `access_control`."""
+    usernames against `users_file` (`user:password` lines), applies `access_control` and the rate / size limits
+    `interceptors` (limits.interceptors: `downsampling` and `low_pass_filter` sections)."""
     _check_endpoints(listen, "router listen")
     if tls is not None and any(not e.startswith(("tls/", "quic/")) for e in listen):
         raise ValueError(f"with TLS, the router listens on tls/ (or quic/) endpoints only, got {list(listen)}")
@@ -63,13 +64,17 @@ def router_config(listen: tuple[str, ...], tls: TlsFiles | None, *, users_file: 
         conf.setdefault("transport", {})["auth"] = {"usrpwd": {"dictionary_file": users_file}}
     if access_control is not None:
         conf["access_control"] = access_control
+    if interceptors is not None:
+        conf.update(interceptors)
     return conf
 
 
 def node_config(connect: tuple[str, ...], tls: TlsFiles | None, *, user: str | None = None,
-                password: str | None = None, lease_ms: int = 2000) -> dict:
+                password: str | None = None, lease_ms: int = 2000, identity: tuple[str, str] | None = None) -> dict:
     """A node (server, client shim, policy worker, viewer, recorder): a Zenoh client of the router at `connect`.
-    lease_ms: how fast the router declares this node gone when it freezes (the arbiter's liveliness)."""
+    lease_ms: how fast the router declares this node gone when it freezes (the arbiter's liveliness).
+    identity: (name, role), written as Zenoh `metadata` (`{"teleserver": {"identity", "role"}}`) so that a
+    node knows which client ids it may use and whether it may act (see identity_of)."""
     _check_endpoints(connect, "connect")
     if (user is None) != (password is None):
         raise ValueError("user and password go together")
@@ -87,7 +92,27 @@ def node_config(connect: tuple[str, ...], tls: TlsFiles | None, *, user: str | N
         conf["transport"]["link"]["tls"] = link_tls
     if user is not None:
         conf["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
+    if identity is not None:
+        conf["metadata"] = {"teleserver": {"identity": identity[0], "role": identity[1]}}
     return conf
+
+
+def identity_of(path: Path | str | None) -> tuple[str, str] | None:
+    """(identity name, role) from a node configuration `teleserver certs` wrote (its `metadata`), or None
+    (no file, or a configuration without it: an unsecured or hand-written one). Raises ValueError on a file that
+    is not JSON5 it can read."""
+    if path is None:
+        return None
+    import zenoh
+
+    try:
+        meta = json.loads(zenoh.Config.from_file(str(path)).get_json("metadata") or "null")
+    except Exception as e:  # zenoh raises its own error type
+        raise ValueError(f"cannot read the Zenoh configuration {path}: {e}") from None
+    t = meta.get("teleserver") if isinstance(meta, dict) else None
+    if not isinstance(t, dict) or not isinstance(t.get("identity"), str) or not isinstance(t.get("role"), str):
+        return None
+    return t["identity"], t["role"]
 
 
 def write_config(conf: dict, path: Path, comment: str = "", secret: bool = False) -> Path:

@@ -38,12 +38,14 @@ from teleserver.protocol.messages import (
     ProtocolError,
     RecordReply,
     RecordRequest,
+    SCHEMA_VERSION,
     RobotStateMsg,
     SceneReply,
     SceneRequest,
     Sequencer,
     ServerStatus,
     UINT64_MAX,
+    peek_version,
 )
 from teleserver.recording import topics
 from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
@@ -169,25 +171,40 @@ class TeleServer:
         self._feed(self.core.liveliness, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT,
                    self.clock.time_ns())
 
+    @staticmethod
+    def _reply(query: zenoh.Query, reply, payload: bytes | None) -> None:
+        """Answer on the queried key; an older client's request (its `v` below ours) is answered in its version,
+        so that it can read why it was refused (replies did not change between versions)."""
+        v = peek_version(payload) if payload is not None else None
+        old = v is not None and 1 <= v < SCHEMA_VERSION
+        query.reply(query.key_expr, reply.encode_as_version(v) if old else reply.encode())
+
     def _on_control(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else None
-        reply = self._feed(self.core.control_request, payload, self.clock.time_ns())
+        reply = self._feed(self.core.control_request, str(query.key_expr), payload, self.clock.time_ns())
         if reply is not None:
-            query.reply(self.keys.control, reply.encode())
+            self._reply(query, reply, payload)
 
     def _decode_query(self, query: zenoh.Query, cls: type, stream: str):
-        """A query's payload decoded as `cls`, or the error (counted) when it cannot be."""
+        """A query's payload decoded as `cls`, or the error (counted) when it cannot be; a PermissionError when
+        its key does not name its client id (`<base>/<client_id>`; counted as rejected.identity.<stream>)."""
         try:
             payload = query.payload
             if payload is None:
                 raise ValueError(f"{stream} request without payload")
-            return cls.decode(payload.to_bytes())
+            req = cls.decode(payload.to_bytes())
         except (ProtocolError, ValueError) as e:
             self.counters.add(f"rejected.{stream}.{type(e).__name__}")
             self.counters.add("rejected")
             # A fresh exception, never raised: the caught one's traceback holds this frame and so the query,
             # which Zenoh then finalises only when garbage collection gets to it (the client waited its timeout).
             return ValueError(str(e))
+        refusal = self._feed(self.core.identify, stream, str(query.key_expr), req.client_id)
+        return req if refusal is None else PermissionError(refusal)
+
+    @staticmethod
+    def _refusal(err: Exception) -> str:
+        return str(err) if isinstance(err, PermissionError) else f"invalid request: {err}"
 
     def _on_record(self, query: zenoh.Query) -> None:
         """Recorder requests (Zenoh's thread; waits for the recorder thread, never for the event loop)."""
@@ -195,7 +212,7 @@ class TeleServer:
         assert r is not None
         req = self._decode_query(query, RecordRequest, "record")
         if isinstance(req, Exception):
-            out, action, why = r.status(), "", f"invalid request: {req}"
+            out, action, why = r.status(), "", self._refusal(req)
         else:
             self.counters.add("received.record")
             if req.haptics is not None:
@@ -211,15 +228,16 @@ class TeleServer:
         ok = out.ok and not isinstance(req, Exception)
         reply = RecordReply(ok=ok, action=action, recording=out.recording, episode_id=out.episode_id, path=out.path,
                             counters=out.counters | {"haptics_on": int(self.haptics_enabled)}, reason=why[:1000])
-        query.reply(self.keys.recorder, reply.encode())
+        self._reply(query, reply, query.payload.to_bytes() if query.payload is not None else None)
 
     def _on_scene(self, query: zenoh.Query, resets: bool) -> None:
         """Scene requests (Zenoh's thread, never blocked): `status` is answered here; a `reset` (on the reset key
         only) runs on the event loop between two ticks, which replies when it is done."""
-        key = self.keys.scene_reset if resets else self.keys.scene_status
+        key = str(query.key_expr)
         req = self._decode_query(query, SceneRequest, "scene")
         if isinstance(req, Exception):
-            return query.reply(key, SceneReply(ok=False, action="", reason=f"invalid request: {req}"[:1000]).encode())
+            return self._reply(query, SceneReply(ok=False, action="", reason=self._refusal(req)[:1000]),
+                               query.payload.to_bytes() if query.payload is not None else None)
         why = self._scene_refusal(req, resets)
         if why:
             self.counters.add(f"refused.scene_{req.action}")
@@ -240,7 +258,8 @@ class TeleServer:
         if req.action != "reset":
             return ""
         if not resets:
-            return f"resets go to {self.keys.scene_reset} (operators only); this key answers status"
+            return (f"resets go to {self.keys.scene_reset(req.client_id)} (operators only); this key answers "
+                    "status")
         if not self._started_core:
             return "the server is starting"
         holder = self.arbiter.state[1]
@@ -536,14 +555,16 @@ class TeleServer:
                 self.core.reset(q0, 0)  # the set-point starts where the robot is
             self._started_core = True
             decls = [
-                s.declare_subscriber(k.operator_hand, self._on_sample("operator_hand")),
+                # Per-client keys (`<base>/<client_id>`) and, through `served`, the bare version-1 keys: an old
+                # client is counted and told to upgrade, never silently ignored.
+                s.declare_subscriber(k.served(k.operator_hand_any), self._on_sample("operator_hand")),
                 s.declare_subscriber(k.heartbeat_any, self._on_sample("heartbeat")),
-                s.declare_subscriber(k.policy_action, self._on_sample("policy_action")),
+                s.declare_subscriber(k.served(k.policy_action_any), self._on_sample("policy_action")),
                 s.liveliness().declare_subscriber(k.liveliness_any, self._on_liveliness, history=True),
-                s.declare_queryable(k.control, self._on_control),
-                s.declare_queryable(k.recorder, self._on_record),
-                s.declare_queryable(k.scene_reset, lambda q: self._on_scene(q, resets=True)),
-                s.declare_queryable(k.scene_status, lambda q: self._on_scene(q, resets=False)),
+                s.declare_queryable(k.served(k.control_any), self._on_control),
+                s.declare_queryable(k.served(k.recorder_any), self._on_record),
+                s.declare_queryable(k.served(k.scene_reset_any), lambda q: self._on_scene(q, resets=True)),
+                s.declare_queryable(k.served(k.scene_status_any), lambda q: self._on_scene(q, resets=False)),
             ]
             tasks = [asyncio.create_task(self._supervise(n, fn), name=n) for n, fn in (
                 ("tick", self._tick_loop), ("state", self._state_loop), ("status", self._status_loop))]

@@ -15,7 +15,7 @@ def request_scene(session: zenoh.Session, keys: Keys, client_id: str, action: st
     """The server's reply, or None when no server answered within `timeout_s` (a reset takes ~0.1-1 s). Resets go
     to the reset key (operators only, in a deployment), status requests to the status key (anyone)."""
     req = SceneRequest(client_id=client_id, action=action, seed=seed)
-    key = keys.scene_reset if action == "reset" else keys.scene_status
+    key = keys.scene_reset(client_id) if action == "reset" else keys.scene_status(client_id)
     return first_reply(session, key, req, SceneReply, timeout_s)
 
 

@@ -197,7 +197,7 @@ class LiveSource(ViewerSource):
             raise RuntimeError("LiveSource.start() first")
         req = ControlRequest(client_id=self.client_id, operator_id=operator_id or self.config.operator_id,
                              action=action, source=source)
-        for reply in self._session.get(self.keys.control, payload=req.encode(),
+        for reply in self._session.get(self.keys.control(self.client_id), payload=req.encode(),
                                        timeout=self.config.request_timeout_s):
             if reply.ok is None:
                 continue
