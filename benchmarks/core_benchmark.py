@@ -44,7 +44,8 @@ def run(ticks: int) -> dict[str, dict[str, float]]:
     core = ControlCore(cfg, HOME)
     now = 1_800_000_000 * 10**9
     period = round(1e9 / cfg.rate_hz)
-    core.control_request(ControlRequest(client_id="op-1", operator_id="op", action="engage").encode(), now)
+    core.control_request(KEYS.control("op-1"), ControlRequest(client_id="op-1", operator_id="op", action="engage").encode(),
+                         now)
     follow, recv, hold = [], [], []
     seq, next_hand = 0, now
     for i in range(ticks):
@@ -52,7 +53,7 @@ def run(ticks: int) -> dict[str, dict[str, float]]:
         while next_hand <= now:  # 90 Hz hands, moving slowly (a circle of 5 cm)
             payload = _hand(seq, next_hand - 1_000_000, 0.05 * np.sin(seq / 90))
             t0 = time.perf_counter_ns()
-            core.receive("operator_hand", KEYS.operator_hand, payload, now)
+            core.receive("operator_hand", KEYS.operator_hand("op-1"), payload, now)
             recv.append((time.perf_counter_ns() - t0) / 1e3)
             seq += 1
             next_hand += round(1e9 / 90)

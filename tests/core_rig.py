@@ -71,13 +71,13 @@ class Rig:
     def hand(self, op: Operator, delay_ns: int = 1 * MS, sent_ns: int | None = None, seq: int | None = None) -> None:
         """op's hand, sent at server time sent_ns (default now - delay), arriving now."""
         sent = self.now_ns - delay_ns if sent_ns is None else sent_ns
-        self.core.receive("operator_hand", KEYS.operator_hand, op.hand(sent, seq), self.now_ns)
+        self.core.receive("operator_hand", KEYS.operator_hand(op.client_id), op.hand(sent, seq), self.now_ns)
 
     def heartbeat(self, op: Operator, delay_ns: int = 1 * MS) -> None:
         self.core.receive("heartbeat", KEYS.heartbeat(op.client_id), op.heartbeat(self.now_ns - delay_ns), self.now_ns)
 
     def request(self, client_id: str, action: str, source: str | None = None):
-        return self.core.control_request(control(client_id, action, source), self.now_ns)
+        return self.core.control_request(KEYS.control(client_id), control(client_id, action, source), self.now_ns)
 
     def tick(self, n: int = 1) -> TickOutput:
         out = None

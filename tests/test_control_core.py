@@ -68,7 +68,7 @@ def test_a_stall_backlog_is_never_replayed(skew_ns, sending_s):
     assert r.core.arbiter.state[0] == "hold"
     f_before = flange(r.q)
     for h, hb in backlog:  # the link resumes: everything at once
-        r.core.receive("operator_hand", KEYS.operator_hand, h, r.now_ns)
+        r.core.receive("operator_hand", KEYS.operator_hand("op-1"), h, r.now_ns)
         r.core.receive("heartbeat", KEYS.heartbeat("op-1"), hb, r.now_ns)
     first = len(r.outputs)
     r.tick(3)
@@ -149,7 +149,7 @@ def test_handover_to_the_policy_blends_from_the_current_set_point_and_back():
     r.drive(op, 0.3)
     target = HOME.copy()
     target[0] += 0.1
-    r.core.receive("policy_action", KEYS.policy_action, chunk("pol", target, r.now_ns, 0, n=200), r.now_ns)
+    r.core.receive("policy_action", KEYS.policy_action("pol"), chunk("pol", target, r.now_ns, 0, n=200), r.now_ns)
     r.core.receive("heartbeat", KEYS.heartbeat("pol"), _hb("pol", r.now_ns), r.now_ns)
     assert r.request("op-1", "set_source", "policy").ok
     first = len(r.outputs)
@@ -220,7 +220,7 @@ def test_arbitrary_bytes_on_every_stream_are_counted_and_dropped(rng):
         stream = ("operator_hand", "heartbeat", "policy_action", "nonsense")[int(rng.integers(0, 4))]
         r.core.receive(stream, "tele/xarm7/x/y", payload, r.now_ns)
         r.core.liveliness("tele/" + payload.hex()[:20], bool(rng.integers(2)), r.now_ns)
-        r.core.control_request(payload, r.now_ns)
+        r.core.control_request(KEYS.control("x"), payload, r.now_ns)
     assert r.core.counters.get("rejected") >= 2000
     np.testing.assert_allclose(r.q, q)
 
@@ -305,7 +305,7 @@ def test_the_core_drives_the_lockstep_simulator_through_a_stall_without_a_lurch(
             tick()
         f_stalled = flange(measured[-1])
         for h in backlog:
-            r.core.receive("operator_hand", KEYS.operator_hand, h, r.now_ns)
+            r.core.receive("operator_hand", KEYS.operator_hand(op.client_id), h, r.now_ns)
         for i in range(120):
             r.hand(op)
             tick()

@@ -59,9 +59,9 @@ class CoreMachine(RuleBasedStateMachine):
         s = {"next": None, "dup": max(op.seq - 1, 0), "old": max(op.seq - 5, 0), "forged": forged}[seq]
         payload = op.hand(self.rig.now_ns - delay_ms * MS, s)
         if stall:
-            self.stalled.append((cid, "operator_hand", KEYS.operator_hand, payload))
+            self.stalled.append((cid, "operator_hand", KEYS.operator_hand(cid), payload))
         else:
-            self._deliver(cid, "operator_hand", KEYS.operator_hand, payload)
+            self._deliver(cid, "operator_hand", KEYS.operator_hand(cid), payload)
 
     @rule(cid=st.sampled_from(IDS), delay_ms=st.integers(0, 400), stall=st.booleans())
     def heartbeat(self, cid, delay_ms, stall):
@@ -99,7 +99,7 @@ class CoreMachine(RuleBasedStateMachine):
             self._tick()
             while next_hand <= r.now_ns:
                 op.position = op.position + np.array(velocity) / 90
-                self.stalled.append((cid, "operator_hand", KEYS.operator_hand, op.hand(next_hand)))
+                self.stalled.append((cid, "operator_hand", KEYS.operator_hand(cid), op.hand(next_hand)))
                 next_hand += round(1e9 / 90)
             while heartbeats and next_hb <= r.now_ns:
                 self.stalled.append((cid, "heartbeat", KEYS.heartbeat(cid), op.heartbeat(next_hb)))
@@ -117,11 +117,11 @@ class CoreMachine(RuleBasedStateMachine):
           source=st.sampled_from([None, "operator", "policy", "hold"]))
     def request(self, cid, action, source):
         if action == "bogus":
-            self.rig.core.control_request(b"\x93garbage", self.rig.now_ns)
+            self.rig.core.control_request(KEYS.control(cid), b"\x93garbage", self.rig.now_ns)
             return
         if action == "set_source" and source is None:
             source = "operator"
-        reply = self.rig.core.control_request(control(cid, action, source), self.rig.now_ns)
+        reply = self.rig.core.control_request(KEYS.control(cid), control(cid, action, source), self.rig.now_ns)
         assert reply.encode()  # always a valid reply
 
     @rule(offset=st.sampled_from([(0.0,) * 7, (0.3, -0.2, 0.1, 0.4, -0.3, 0.2, 0.1), (5.0,) * 7]),
@@ -131,7 +131,7 @@ class CoreMachine(RuleBasedStateMachine):
         q = HOME.copy()
         q[:7] += np.array(offset)
         payload = b"\xc1" if garbage else chunk("pol-0", q, r.now_ns - late_ms * MS, r.core.tick)
-        r.core.receive("policy_action", KEYS.policy_action, payload, r.now_ns)
+        r.core.receive("policy_action", KEYS.policy_action("pol-0"), payload, r.now_ns)
 
     @rule(stream=st.sampled_from(["operator_hand", "heartbeat", "policy_action", "camera"]), data=st.binary(max_size=200))
     def garbage(self, stream, data):

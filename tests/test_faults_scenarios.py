@@ -180,9 +180,9 @@ FUZZ = settings(max_examples=250, deadline=None, database=None, derandomize=True
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.TYPE)
 def test_fuzz_every_decoder_raises_only_protocol_errors(cls):
     keys = Keys()
-    key = {OperatorHand: keys.operator_hand, Heartbeat: keys.heartbeat("op-1"), TwinSetpoint: keys.setpoint,
+    key = {OperatorHand: keys.operator_hand("op-1"), Heartbeat: keys.heartbeat("op-1"), TwinSetpoint: keys.setpoint,
            RobotStateMsg: keys.robot_state, HapticCommand: keys.haptics, CameraFrameMsg: keys.camera("front"),
-           PolicyAction: keys.policy_action, ControlRequest: keys.control}.get(cls, cls.TYPE)
+           PolicyAction: keys.policy_action("op-1"), ControlRequest: keys.control("op-1")}.get(cls, cls.TYPE)
 
     @FUZZ
     @given(raw_payloads(cls))

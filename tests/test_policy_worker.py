@@ -115,7 +115,7 @@ class Wire(Recorder):
         super().__init__(session, server.keys)
         self.chunks: list[PolicyAction] = []
         self._subs.append(session.declare_subscriber(
-            server.keys.policy_action, lambda s: self._add(self.chunks, PolicyAction.decode(s.payload.to_bytes()))))
+            server.keys.policy_action_any, lambda s: self._add(self.chunks, PolicyAction.decode(s.payload.to_bytes()))))
 
     def all(self) -> list[TwinSetpoint]:
         with self._lock:

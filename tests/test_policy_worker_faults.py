@@ -66,7 +66,7 @@ class ScriptedWorker:
                             seq=self.seq.next() if seq is None else seq).encode()
 
     def put(self, payload: bytes) -> None:
-        self.session.put(self.keys.policy_action, payload, congestion_control=BLOCK)
+        self.session.put(self.keys.policy_action(self.client_id), payload, congestion_control=BLOCK)
         with self._lock:
             self.sent += 1
 

@@ -104,11 +104,11 @@ def test_scene_requests_refused_clearly(tmp_path):
         from teleserver.protocol.messages import SceneRequest
         from teleserver.transport.query import first_reply
 
-        bad = first_reply(session, server.keys.scene_reset, Heartbeat(client_id="x", role="other"), SceneReply, WAIT_S)
+        bad = first_reply(session, server.keys.scene_reset("x"), Heartbeat(client_id="x", role="other"), SceneReply, WAIT_S)
         assert bad is not None and not bad.ok and "invalid request" in bad.reason
         assert server.counters.snapshot()["rejected.scene.WrongType"] == 1
         # A reset on the status key (the one every role may query) is refused: resets are for operators.
-        wrong = first_reply(session, server.keys.scene_status, SceneRequest(client_id="pol", action="reset"),
+        wrong = first_reply(session, server.keys.scene_status("pol"), SceneRequest(client_id="pol", action="reset"),
                             SceneReply, WAIT_S)
         assert wrong is not None and not wrong.ok and "resets go to" in wrong.reason
         # Nobody resets the scene under the operator holding control, or in the middle of a recording.

@@ -17,7 +17,9 @@ from teleserver.security.acl import access_control
 from teleserver.security.ca import CertificateAuthority, CertSpec, common_name
 from teleserver.security.denials import DenialLog
 from teleserver.security.deployment import DeploymentSpec, add_identity, create, load_spec
-from teleserver.security.roles import Identity, Rule
+from teleserver.security.limits import RateLimits
+from teleserver.security.roles import Identity, Rule, may_speak_as
+from teleserver.security.zconfig import identity_of
 from teleserver.security.router import RouterConfig, describe, zenoh_router_config
 
 
@@ -88,53 +90,80 @@ def test_deployment_writes_one_zenoh_config_per_identity_that_zenoh_loads(tmp_pa
     assert len(set(dep.passwords.values())) == len(dep.passwords)  # one secret each
 
 
-def _allowed(acl: dict, role: str, message: str, flow: str) -> set[str]:
+def _allowed(acl: dict, name: str, message: str, flow: str) -> set[str]:
     rules = {r["id"]: r for r in acl["rules"]}
-    (policy,) = [p for p in acl["policies"] if p["id"] == f"role.{role}"]
+    (policy,) = [p for p in acl["policies"] if p["id"] == f"identity.{name}"]
     return {k for rid in policy["rules"] for k in rules[rid]["key_exprs"]
             if message in rules[rid]["messages"] and flow in rules[rid]["flows"]}
 
 
-def test_access_rules_give_each_role_only_its_own_writes():
+def test_access_rules_give_each_identity_only_its_own_writes_under_its_own_ids():
     keys = Keys("lab2")
     ids = [Identity(n, r) for n, r in (("alice", "operator"), ("bob", "operator"), ("act", "policy"),
                                        ("screen", "viewer"), ("logger", "recorder"), ("robot", "server"))]
     acl = access_control(ids, keys, by_certificate=True, by_username=False)
     p = "tele/lab2"
-    puts = {role: _allowed(acl, role, "put", "ingress") for role in ("operator", "policy", "viewer", "recorder",
-                                                                      "server")}
+    own = lambda base, n: {f"{p}/{base}/{n}", f"{p}/{base}/{n}-$*"}  # noqa: E731  (N and N-*)
+    puts = {i.name: _allowed(acl, i.name, "put", "ingress") for i in ids}
     assert puts == {
-        "operator": {f"{p}/operator/hand", f"{p}/heartbeat/*"},
-        "policy": {f"{p}/policy/action", f"{p}/heartbeat/*"},
-        "viewer": {f"{p}/heartbeat/viewer-$*"},
-        "recorder": set(),
-        "server": {f"{p}/twin/setpoint", f"{p}/robot/state", f"{p}/glove/haptics", f"{p}/camera/*",
-                   f"{p}/server/status"},
+        "alice": own("operator/hand", "alice") | own("heartbeat", "alice"),
+        "bob": own("operator/hand", "bob") | own("heartbeat", "bob"),
+        "act": own("policy/action", "act") | own("heartbeat", "act"),
+        "screen": own("heartbeat", "screen"),
+        "logger": set(),
+        "robot": {f"{p}/twin/setpoint", f"{p}/robot/state", f"{p}/glove/haptics", f"{p}/camera/*",
+                  f"{p}/server/status"},
     }
-    queries = {role: _allowed(acl, role, "query", "ingress") for role in ("operator", "policy", "viewer",
-                                                                           "recorder", "server")}
-    status = {f"{p}/scene/status"}  # the simulation's score: a read, open to every role
-    assert queries == {"operator": {f"{p}/control/request", f"{p}/recorder/request", f"{p}/scene/reset"} | status,
-                       "policy": status, "viewer": status, "recorder": status, "server": set()}
-    assert _allowed(acl, "server", "declare_queryable", "ingress") == {f"{p}/control/request",
-                                                                       f"{p}/recorder/request",
-                                                                       f"{p}/scene/reset", f"{p}/scene/status"}
-    assert _allowed(acl, "viewer", "declare_queryable", "ingress") == set()
-    for role in ("operator", "policy", "viewer", "recorder", "server"):  # everyone reads the robot's keys
-        assert _allowed(acl, role, "declare_subscriber", "ingress") == {f"{p}/**"}
-        assert _allowed(acl, role, "put", "egress") == {f"{p}/**"}
-        assert _allowed(acl, role, "delete", "ingress") == set()
-    (op_policy,) = [x for x in acl["policies"] if x["id"] == "role.operator"]
-    assert op_policy["subjects"] == ["alice", "bob"]
+    queries = {i.name: _allowed(acl, i.name, "query", "ingress") for i in ids}
+    assert queries == {
+        "alice": own("control/request", "alice") | own("recorder/request", "alice") | own("scene/reset", "alice")
+        | own("scene/status", "alice"),
+        "bob": own("control/request", "bob") | own("recorder/request", "bob") | own("scene/reset", "bob")
+        | own("scene/status", "bob"),
+        "act": own("scene/status", "act"), "screen": own("scene/status", "screen"),
+        "logger": own("scene/status", "logger"), "robot": set()}  # the simulation's score: a read for everyone
+    served = {f"{p}/control/request/**", f"{p}/recorder/request/**", f"{p}/scene/reset/**", f"{p}/scene/status/**"}
+    assert _allowed(acl, "robot", "declare_queryable", "ingress") == served
+    assert _allowed(acl, "robot", "query", "egress") == served
+    assert _allowed(acl, "screen", "declare_queryable", "ingress") == set()
+    assert _allowed(acl, "alice", "liveliness_token", "ingress") == own("alive/operator", "alice")
+    for i in ids:  # everyone reads the robot's keys
+        assert _allowed(acl, i.name, "declare_subscriber", "ingress") == {f"{p}/**"}
+        assert _allowed(acl, i.name, "put", "egress") == {f"{p}/**"}
+        assert _allowed(acl, i.name, "delete", "ingress") == set()
+    (alice,) = [x for x in acl["policies"] if x["id"] == "identity.alice"]
+    assert alice["subjects"] == ["alice"]
     assert acl["subjects"][0] == {"id": "alice", "cert_common_names": ["alice"]}  # by certificate only
     with pytest.raises(ValueError, match="authenticated identity"):
         access_control(ids, keys, by_certificate=False, by_username=False)
     with pytest.raises(ValueError, match="unique"):
         access_control([*ids, Identity("alice", "viewer")], keys, by_certificate=True, by_username=True)
+    with pytest.raises(ValueError, match="could then act as"):  # alice-2 would be one of alice's own ids
+        access_control([*ids, Identity("alice-2", "operator")], keys, by_certificate=True, by_username=True)
+    with pytest.raises(ValueError, match="could then act as"):
+        DeploymentSpec(identities=(Identity("op", "operator"), Identity("op-b", "operator")))
+    assert may_speak_as("alice", "alice") and may_speak_as("alice", "alice-quest-2")
+    assert not any(may_speak_as("alice", c) for c in ("alicex", "bob", "x-alice"))
     with pytest.raises(ValueError, match="valid"):
         Rule("x", ("publish",), ("ingress",), ("a",))
     with pytest.raises(ValueError, match="role"):
         Identity("eve", "admin")  # type: ignore[arg-type]
+
+
+def test_rate_and_size_limits_in_the_router_config(tmp_path):
+    dep = create(DeploymentSpec(port=7556), tmp_path / "d")
+    router = _json5(dep.router_config)
+    (streams, requests) = router["downsampling"]
+    assert streams["flows"] == requests["flows"] == ["ingress"] and requests["messages"] == ["query"]
+    assert {r["key_expr"]: r["freq"] for r in streams["rules"]} == {
+        "tele/xarm7/operator/hand/**": 250.0, "tele/xarm7/policy/action/**": 250.0, "tele/xarm7/heartbeat/*": 50.0}
+    (size,) = router["low_pass_filter"]
+    assert size["size_limit"] == 64 * 1024 and "tele/xarm7/camera/*" not in size["key_exprs"]  # the server's own
+    assert "tele/xarm7/operator/hand/**" in size["key_exprs"]
+    with pytest.raises(ValueError, match="hand_hz"):
+        RateLimits(hand_hz=0)
+    assert identity_of(dep.config("viewer")) == ("viewer", "viewer")
+    assert identity_of(dep.router_config) is None and identity_of(None) is None
 
 
 def test_certs_command_init_add_show_and_its_errors(tmp_path, capsys):
@@ -154,7 +183,7 @@ def test_certs_command_init_add_show_and_its_errors(tmp_path, capsys):
     users = (folder / "router" / "users.txt").read_text()
     assert users.startswith(before) and "viewer1:" in users  # existing passwords kept
     acl = _json5(folder / "router" / "router.json5")["access_control"]
-    assert ["viewer1"] == [p["subjects"] for p in acl["policies"] if p["id"] == "role.viewer"][0]
+    assert ["viewer1"] == [p["subjects"] for p in acl["policies"] if p["id"] == "identity.viewer1"][0]
     cert = x509.load_pem_x509_certificate((folder / "viewer1" / "viewer1.pem").read_bytes())
     cert.verify_directly_issued_by(CertificateAuthority.load(folder / "ca").cert)  # the same CA
     assert teleserver_main(["certs", "add", str(folder), "alice:viewer"]) == 2

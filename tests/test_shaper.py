@@ -208,14 +208,16 @@ def test_wrap_query_drops_or_delays_the_query_object():
 # ------------------------------------------------------------------------------------------- ShapedSession
 def test_stream_names_of_protocol_keys():
     k = Keys("xarm7")
-    assert stream_of(k.operator_hand, "xarm7") == "operator"
+    served_hands = k.served(k.operator_hand_any)  # what the server subscribes
+    assert stream_of(k.operator_hand("op-1"), "xarm7") == stream_of(served_hands, "xarm7") == "operator"
     assert stream_of(k.heartbeat("op-1"), "xarm7") == stream_of(k.heartbeat_any, "xarm7") == "heartbeat"
     assert stream_of(k.robot_state, "xarm7") == "state"
     assert stream_of(k.haptics, "xarm7") == "haptics"
     assert stream_of(k.setpoint, "xarm7") == "setpoint"
     assert stream_of(k.camera("front"), "xarm7") == stream_of(k.camera_any, "xarm7") == "camera"
-    assert stream_of(k.control, "xarm7") == "control"
-    for unshaped in (k.status, k.liveliness_any, k.recorder, k.policy_action, "tele/other/operator/hand"):
+    assert stream_of(k.control("op-1"), "xarm7") == stream_of(k.served(k.control_any), "xarm7") == "control"
+    for unshaped in (k.status, k.liveliness_any, k.recorder("op-1"), k.policy_action("p"), "tele/other/operator/hand/x",
+                     "tele/xarm7/operator/hand"):  # a version-1 key: not shaped (the server drops what comes there)
         assert stream_of(unshaped, "xarm7") is None
     assert set(STREAMS) == {"operator", "heartbeat", "state", "haptics", "setpoint", "camera", "control"}
 
@@ -239,13 +241,13 @@ def test_shaped_session_over_real_zenoh():
         b = ShapedSession(b_raw, {"operator": ShaperConfig(delay_ms=60)})
         got_hb, got_hand, alive = [], [], []
         a.declare_subscriber(keys.heartbeat_any, lambda s: got_hb.append((time.monotonic(), s)))
-        a.declare_subscriber(keys.operator_hand, lambda s: got_hand.append((time.monotonic(), s)))
-        a.declare_queryable(keys.control, lambda q: q.reply(keys.control, b"ok"))
+        a.declare_subscriber(keys.operator_hand_any, lambda s: got_hand.append((time.monotonic(), s)))
+        a.declare_queryable(keys.control_any, lambda q: q.reply(q.key_expr, b"ok"))
         a.liveliness().declare_subscriber(keys.liveliness_any, alive.append)
-        hand_pub = b.declare_publisher(keys.operator_hand)
+        hand_pub = b.declare_publisher(keys.operator_hand("op-1"))
         # Until a's declarations have reached b, b's messages would go nowhere: wait until they match.
         hb_probe = b_raw.declare_publisher(keys.heartbeat("op-1"))
-        querier = b_raw.declare_querier(keys.control)
+        querier = b_raw.declare_querier(keys.control("op-1"))
         wait_for(lambda: hand_pub.matching_status.matching and hb_probe.matching_status.matching
                  and querier.matching_status.matching, what="b sees a's subscribers and queryable")
         hb_probe.undeclare()
@@ -261,7 +263,7 @@ def test_shaped_session_over_real_zenoh():
         assert str(got_hb[0][1].key_expr) == keys.heartbeat("op-1")
         wait_for(lambda: alive, what="liveliness passes through unshaped")
         t1 = time.monotonic()
-        replies = list(b.get(keys.control, timeout=0.5))  # a's queryable loses every query: Zenoh's timeout
+        replies = list(b.get(keys.control("op-1"), timeout=0.5))  # a's queryable loses every query: Zenoh's timeout
         assert [r for r in replies if r.ok is not None] == []
         assert time.monotonic() - t1 >= 0.45
         assert a.counters()["faults.control.dropped"] == 1

@@ -191,8 +191,8 @@ def test_an_unanswered_control_request_does_not_stall_the_hand_stream():
     hands: list[float] = []
     queries: list[float] = []
     held = []  # the queries, never answered (a reply lost on the way)
-    sub = server.declare_subscriber(keys.operator_hand, lambda s: hands.append(time.monotonic()))
-    qbl = server.declare_queryable(keys.control, lambda q: (queries.append(time.monotonic()), held.append(q)))
+    sub = server.declare_subscriber(keys.operator_hand_any, lambda s: hands.append(time.monotonic()))
+    qbl = server.declare_queryable(keys.control_any, lambda q: (queries.append(time.monotonic()), held.append(q)))
     c = TeleClient(ClientConfig(print_hz=0, transport=client_default(port)), ScriptedSource(ScriptedConfig()))
     stop = threading.Event()
     th = threading.Thread(target=c.run, args=(stop,), daemon=True)

@@ -319,10 +319,10 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         block = zenoh.CongestionControl.BLOCK  # put() drops on a full queue by default: the test needs delivery
         for payloads in bad_payloads.values():
             for p in payloads:
-                session.put(keys.operator_hand, p, congestion_control=block)
+                session.put(keys.operator_hand("fuzz-1"), p, congestion_control=block)
                 time.sleep(0.005)
         session.put(keys.heartbeat("operator-1"), b"\x93\x01\x02\x03", congestion_control=block)
-        replies = list(session.get(keys.control, payload=b"not a request", timeout=2.0))
+        replies = list(session.get(keys.control("fuzz-1"), payload=b"not a request", timeout=2.0))
         assert replies and replies[0].ok is not None
         from teleserver.protocol.messages import ControlReply
 
@@ -392,7 +392,7 @@ def test_stale_operator_messages_are_ignored_by_sequence_number():
                 state["seq"] += 1
                 payload = hand(state["seq"], state["y"])
                 sent.append(payload)
-                session.put(keys.operator_hand, payload)
+                session.put(keys.operator_hand("raw-op"), payload)
                 time.sleep(1 / 60)
 
         t = threading.Thread(target=stream, daemon=True)
@@ -409,8 +409,8 @@ def test_stale_operator_messages_are_ignored_by_sequence_number():
             stale_before = stale()
             block = zenoh.CongestionControl.BLOCK  # put() drops on a full queue by default: these must arrive
             for late in old:  # the late (reordered) copies arrive now, each followed by a duplicate of the newest
-                session.put(keys.operator_hand, late, congestion_control=block)
-                session.put(keys.operator_hand, sent[-1], congestion_control=block)
+                session.put(keys.operator_hand("raw-op"), late, congestion_control=block)
+                session.put(keys.operator_hand("raw-op"), sent[-1], congestion_control=block)
             wait_for(lambda: stale() - stale_before >= 15 + 15, what="the late and duplicated hands dropped")
             rec.wait_ticks(5)  # set-points from after they were dropped
             assert rec.last_setpoint().flange_position[2] == pytest.approx(z0 + 0.05, abs=2e-3)

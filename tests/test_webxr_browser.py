@@ -74,7 +74,7 @@ class HandLog:
     def __init__(self, session, keys: Keys) -> None:
         self.msgs: list[OperatorHand] = []
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(keys.operator_hand, self._add)
+        self._sub = session.declare_subscriber(keys.operator_hand_any, self._add)
 
     def _add(self, sample) -> None:
         with self._lock:
