@@ -153,8 +153,8 @@ def test_access_rules_give_each_identity_only_its_own_writes_under_its_own_ids()
 def test_rate_and_size_limits_in_the_router_config(tmp_path):
     dep = create(DeploymentSpec(port=7556), tmp_path / "d")
     router = _json5(dep.router_config)
-    (streams, requests) = router["downsampling"]
-    assert streams["flows"] == requests["flows"] == ["ingress"] and requests["messages"] == ["query"]
+    (streams,) = router["downsampling"]  # queries are not downsampled (see teleserver/security/limits.py)
+    assert streams["flows"] == ["ingress"] and streams["messages"] == ["put", "delete"]
     assert {r["key_expr"]: r["freq"] for r in streams["rules"]} == {
         "tele/xarm7/operator/hand/**": 250.0, "tele/xarm7/policy/action/**": 250.0, "tele/xarm7/heartbeat/*": 50.0}
     (size,) = router["low_pass_filter"]

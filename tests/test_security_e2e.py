@@ -23,9 +23,12 @@ import zenoh
 
 from clients.teleclient import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
+from teleserver.control.client import request_control
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
+from teleserver.protocol.messages import ControlReply, ControlRequest, OperatorHand
 from teleserver.security.ca import CertificateAuthority, CertSpec
-from teleserver.security.deployment import DeploymentSpec, create
+from teleserver.security.deployment import DEFAULT_IDENTITIES, DeploymentSpec, create
+from teleserver.security.roles import Identity
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
@@ -69,7 +72,10 @@ class RouterProcess:
 def deployment(tmp_path_factory):
     port = free_port()
     folder = tmp_path_factory.mktemp("deploy")
-    dep = create(DeploymentSpec(port=port, listen_host="127.0.0.1"), folder)
+    # The default identities, plus a second operator (bob) and a second policy worker (policy2): insiders with
+    # valid credentials who try to act as someone else.
+    idents = (*DEFAULT_IDENTITIES, Identity("bob", "operator"), Identity("policy2", "policy"))
+    dep = create(DeploymentSpec(port=port, listen_host="127.0.0.1", identities=idents), folder)
     router = RouterProcess("--config", str(dep.router_config))
     tc = lambda name: TransportConfig(config_file=dep.config(name))  # noqa: E731
     cfg = ServerConfig(transport=tc("server"), publish_cameras=False, arbiter=ArbiterConfig(silence_timeout_s=1.0),
@@ -119,8 +125,9 @@ def test_only_the_operator_identity_moves_the_robot_and_the_router_reports_refus
                           src := MovableSource())
     with running(intruder):
         _move(src, delta)
-        wait_for(lambda: router.saw("DENIED query on tele/xarm7/control/request from viewer")
-                 and router.saw("DENIED put on tele/xarm7/operator/hand from viewer"), what="the router's denials")
+        wait_for(lambda: router.saw("DENIED query on tele/xarm7/control/request/op-viewer-role from viewer")
+                 and router.saw("DENIED put on tele/xarm7/operator/hand/op-viewer-role from viewer"),
+                 what="the router's denials")
         wait_for(lambda: intruder.stats.last_status is not None, what="a status read by the viewer identity")
         assert not intruder.engaged_control and intruder.stats.last_reply is None  # ...but gets no control
     assert server.arbiter.state[0] == "hold"
@@ -148,11 +155,11 @@ def test_only_the_operator_identity_moves_the_robot_and_the_router_reports_refus
     assert hands() == hands0 and server.arbiter.state[0] == "hold"
 
     # 3) The operator identity engages and moves the robot.
-    operator = TeleClient(ClientConfig(client_id="op-right", print_hz=0, transport=tc("operator")),
+    operator = TeleClient(ClientConfig(client_id="operator-right", print_hz=0, transport=tc("operator")),
                           src := MovableSource())
     anchors = server.status().counters.get("clutch.anchors", 0)
     with running(operator):
-        wait_for(lambda: server.arbiter.state[1] == "op-right", what="the operator to engage")
+        wait_for(lambda: server.arbiter.state[1] == "operator-right", what="the operator to engage")
         wait_following(server, after=anchors)
         anchor = rec.wait_source("operator").flange_position.copy()
         _move(src, delta)
@@ -213,6 +220,7 @@ class CaptureProxy:
     def __init__(self, upstream_port: int) -> None:
         self.upstream_port = upstream_port
         self.captured = bytearray()
+        self.upstream = bytearray()  # what the clients sent (the client -> router direction only)
         self._lock = threading.Lock()
         self._listener = socket.create_server(("127.0.0.1", 0))
         self.port = self._listener.getsockname()[1]
@@ -228,13 +236,15 @@ class CaptureProxy:
             up = socket.create_connection(("127.0.0.1", self.upstream_port))
             self._socks += [down, up]
             for a, b in ((down, up), (up, down)):
-                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+                threading.Thread(target=self._pump, args=(a, b, a is down), daemon=True).start()
 
-    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+    def _pump(self, src: socket.socket, dst: socket.socket, from_client: bool) -> None:
         try:
             while data := src.recv(65536):
                 with self._lock:
                     self.captured += data
+                    if from_client:
+                        self.upstream += data
                 dst.sendall(data)
         except OSError:
             pass
@@ -257,7 +267,7 @@ def _send_through(proxy_endpoint: str, conf: zenoh.Config, receiver: zenoh.Sessi
     sub = receiver.declare_subscriber("tele/xarm7/heartbeat/*", lambda s: got.append(s.payload.to_bytes()))
     conf.insert_json5("connect/endpoints", json.dumps([proxy_endpoint]))
     with zenoh.open(conf) as s:
-        pub = s.declare_publisher("tele/xarm7/heartbeat/capture-test")
+        pub = s.declare_publisher("tele/xarm7/heartbeat/operator-capture-test")  # one of its own ids
         end = time.monotonic() + WAIT_S
         while len(got) < 20 and time.monotonic() < end:
             pub.put(marker)
@@ -309,9 +319,132 @@ def test_scene_status_is_open_to_every_role_and_resets_to_operators_only(deploym
         status = request_scene(pol, server.keys, "policy-1", "status", timeout_s=WAIT_S)
         assert status is not None and status.ok and status.action == "status"
         assert request_scene(pol, server.keys, "policy-1", "reset", 3, timeout_s=2.0) is None  # denied: no answer
-    wait_for(lambda: router.saw("DENIED query on tele/xarm7/scene/reset from policy"), what="the reset denial")
+    wait_for(lambda: router.saw("DENIED query on tele/xarm7/scene/reset/policy-1 from policy"),
+             what="the reset denial")
     assert server.counters.snapshot().get("scene.resets", 0) == resets
     with open_session(tc("operator")) as op:
-        reset = request_scene(op, server.keys, "op-scene", "reset", 3, timeout_s=2 * WAIT_S)
+        reset = request_scene(op, server.keys, "operator-scene", "reset", 3, timeout_s=2 * WAIT_S)
         assert reset is not None and reset.ok and reset.seed == 3, reset
     assert server.counters.snapshot()["scene.resets"] == resets + 1
+
+
+# ------------------------------------------------------------------------------- attacks (docs/deployment.md)
+def _hand(client_id: str, seq: int, offset=(0.1, 0.0, 0.0)) -> bytes:
+    return OperatorHand(client_id=client_id, operator_id="", engaged=True, frame="openxr",
+                        wrist_position=P0 + np.asarray(offset), wrist_quaternion=[0, 0, 0, 1], flexion=np.zeros(5),
+                        thumb_abduction=0.5, seq=seq).encode()
+
+
+def _counter(server: TeleServer, name: str) -> int:
+    return server.status().counters.get(name, 0)
+
+
+def _through(session: zenoh.Session, server: TeleServer, key: str) -> None:
+    """Everything `session` sent before on `key`'s stream has been handled by the server: an undecodable sentinel
+    sent after it has been counted (one transport delivers in order). Re-sent until counted: the router's rate
+    limit may drop one that follows another too closely."""
+    name = "rejected.operator_hand.MalformedMessage"
+    n0 = _counter(server, name)
+
+    def counted() -> bool:
+        if _counter(server, name) > n0:
+            return True
+        session.put(key, b"\xc1", congestion_control=zenoh.CongestionControl.BLOCK)
+        return False
+
+    wait_for(counted, what="the sentinel through the router")
+
+
+def test_an_insider_cannot_act_as_the_holder_or_as_another_worker(deployment):
+    """Identity bob (a valid operator certificate and password) tries to drive, stop and hold as the holder
+    `operator-right`, and identity policy2 as the worker `policy-1`: the router denies what goes to keys not
+    naming their own ids, the server drops what claims another id on their own keys; nothing moves."""
+    dep, router, server, rec, tc = deployment
+    keys, block = server.keys, zenoh.CongestionControl.BLOCK
+    operator = TeleClient(ClientConfig(client_id="operator-right", print_hz=0, transport=tc("operator")),
+                          MovableSource())
+    anchors = server.status().counters.get("clutch.anchors", 0)
+    with running(operator), open_session(tc("bob")) as bob, open_session(tc("policy2")) as pol2:
+        wait_for(lambda: server.arbiter.state[1] == "operator-right", what="the operator to engage")
+        wait_following(server, after=anchors)
+        still = rec.wait_source("operator").flange_position.copy()
+        tick0 = rec.last_tick()
+        forged0 = _counter(server, "rejected.identity.operator_hand")
+        for i in range(40):  # forged hands 10 cm away, far ahead by seq (the pace of the stimulus)
+            bob.put(keys.operator_hand("operator-right"), _hand("operator-right", 10**9 + i), congestion_control=block)
+            time.sleep(1 / 120)
+            bob.put(keys.operator_hand("bob-1"), _hand("operator-right", 10**9 + i), congestion_control=block)
+            time.sleep(1 / 120)
+        # A forged stop / release from bob, on the holder's key and on its own.
+        assert request_control(bob, keys, "operator-right", "disengage", timeout_s=2.0) is None  # denied
+        (r,) = [x for x in bob.get(keys.control("bob"), payload=ControlRequest(
+            client_id="operator-right", operator_id="", action="disengage").encode(), timeout=WAIT_S)
+            if x.ok is not None]
+        assert "does not name" in ControlReply.decode(r.ok.payload.to_bytes()).reason
+        # Forged policy chunks: policy2 on policy-1's key (denied), bob on any policy key (denied: not a policy).
+        pol2.put(keys.policy_action("policy-1"), b"\xc1", congestion_control=block)
+        bob.put(keys.policy_action("bob"), b"\xc1", congestion_control=block)
+        wait_for(lambda: router.saw("DENIED put on tele/xarm7/operator/hand/operator-right from bob")
+                 and router.saw("DENIED query on tele/xarm7/control/request/operator-right from bob")
+                 and router.saw("DENIED put on tele/xarm7/policy/action/policy-1 from policy2")
+                 and router.saw("DENIED put on tele/xarm7/policy/action/bob from bob"), what="the router's denials")
+        _through(bob, server, keys.operator_hand("bob-1"))
+        assert _counter(server, "rejected.identity.operator_hand") - forged0 >= 1  # dropped by the server
+        moved = [np.abs(m.flange_position - still).max() for m in rec.wait_ticks(30, after=tick0)]
+        assert max(moved) < 1e-4, max(moved)
+        assert server.arbiter.state[:2] == ("operator", "operator-right")
+    assert not router.saw("DENIED", "from operator")
+
+
+def test_a_credentialed_flood_is_cut_down_by_the_router(deployment):
+    """bob floods its own hand key as fast as it can, then sends one oversized message: the router's rate
+    limit (250 Hz per session) lets through a fraction, its size limit none of the oversized one."""
+    dep, router, server, rec, tc = deployment
+    keys, block, n = server.keys, zenoh.CongestionControl.BLOCK, 3000
+    with open_session(tc("bob")) as bob:
+        key = keys.operator_hand("bob-flood")
+        _through(bob, server, key)
+        got0 = _counter(server, "received.operator_hand") + _counter(server, "dropped.operator_hand.stale")
+        payloads = [_hand("bob-flood", 10**6 + i) for i in range(n)]
+        t0 = time.perf_counter()
+        for p in payloads:
+            bob.put(key, p, congestion_control=block)
+        burst_s = time.perf_counter() - t0
+        _through(bob, server, key)
+        got = _counter(server, "received.operator_hand") + _counter(server, "dropped.operator_hand.stale") - got0
+        print(f"flood: {n} hands in {burst_s * 1e3:.0f} ms ({n / burst_s:.0f}/s) from one session; {got} reached "
+              f"the server ({got / burst_s:.0f}/s)")
+        assert 1 <= got <= n // 4, got
+        oversized0 = _counter(server, "rejected.operator_hand.OversizedMessage")
+        bob.put(key, b"\x00" * (128 * 1024), congestion_control=block)
+        _through(bob, server, key)
+        assert _counter(server, "rejected.operator_hand.OversizedMessage") == oversized0  # dropped at the router
+
+
+def test_a_replayed_capture_of_an_operators_tls_session_is_refused(deployment):
+    """The bytes an operator's session sent through a relay, sent again to the router: TLS refuses them (a new
+    handshake, other keys), so not one captured message reaches the server twice."""
+    dep, router, server, rec, tc = deployment
+    marker = b"replayed-capture-4d1e"
+    proxy = CaptureProxy(dep.spec.port)
+    receiver = open_session(tc("server"))
+    try:
+        n = _send_through(f"tls/localhost:{proxy.port}", zenoh.Config.from_file(str(dep.config("operator"))),
+                          receiver, marker)
+        assert n > 0
+        captured = bytes(proxy.upstream)
+        got: list[bytes] = []
+        sub = receiver.declare_subscriber("tele/xarm7/heartbeat/*", lambda s: got.append(s.payload.to_bytes()))
+        with socket.create_connection(("127.0.0.1", dep.spec.port), timeout=WAIT_S) as raw:
+            try:
+                raw.sendall(captured)
+                while raw.recv(65536):  # until the router hangs up
+                    pass
+            except OSError:
+                pass  # reset by the router: refused as well
+        sub.undeclare()
+        assert not any(marker in g for g in got)
+        assert router.proc.poll() is None  # and the router goes on
+    finally:
+        receiver.close()
+        proxy.close()
