@@ -145,7 +145,8 @@ class TeleClient:
         s = self._session
         token = s.liveliness().declare_token(k.liveliness("operator", cfg.client_id))
         hand_pub = s.declare_publisher(k.operator_hand(cfg.client_id),
-                                       congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True)
+                                       congestion_control=zenoh.CongestionControl.DROP,
+                                       priority=zenoh.Priority.REAL_TIME, express=True)
         hb_pub = s.declare_publisher(k.heartbeat(cfg.client_id))
         subs = [s.declare_subscriber(k.haptics, self._on_haptics), s.declare_subscriber(k.status, self._on_status)]
         attach = getattr(self.source, "attach", None)  # a source that shows feedback (WebXR: camera, haptics)

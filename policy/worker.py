@@ -259,7 +259,8 @@ class PolicyWorker:
         try:
             decls.append(s.liveliness().declare_token(k.liveliness("policy", cfg.client_id)))
             pub = s.declare_publisher(k.policy_action(cfg.client_id),
-                                      congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True)
+                                      congestion_control=zenoh.CongestionControl.DROP,
+                                      priority=zenoh.Priority.REAL_TIME, express=True)
             hb_pub = s.declare_publisher(k.heartbeat(cfg.client_id))
             decls += [pub, hb_pub, s.declare_subscriber(k.robot_state, self._on_state)]
             decls += [s.declare_subscriber(k.camera(c), self._on_frame) for c in self.planner.cameras]

@@ -88,7 +88,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         await asyncio.wait([runner, started], return_when=asyncio.FIRST_COMPLETED)
         if runner.done():  # it failed before serving (a driver that cannot connect, a port in use, ...)
             started.cancel()
-            raise SystemExit(f"teleserver serve: could not start: {runner.exception()!r}")
+            e = runner.exception()
+            raise SystemExit(f"teleserver serve: {e}" if isinstance(e, PermissionError | ConnectionError) and
+                             "without TLS" in str(e) else f"teleserver serve: could not start: {e!r}")
         endpoints = ", ".join(config.transport.listen or config.transport.connect) or str(config.transport.config_file)
         backend = f"simulation, seed {args.seed}" if args.backend == "sim" else args.backend
         print(f"teleserver: serving robot {config.robot!r} ({backend}) on {endpoints}; Ctrl-C stops", flush=True)
@@ -340,7 +342,8 @@ def _cmd_fault_proxy(args: argparse.Namespace) -> int:
 def _cmd_router(args: argparse.Namespace) -> int:
     from teleserver.security.router import main as router_main
 
-    return router_main(args.config, args.listen, not args.no_denial_report, args.status_every, args.duration)
+    return router_main(args.config, args.listen, not args.no_denial_report, args.status_every, args.duration,
+                       insecure=args.insecure)
 
 
 def _cmd_certs(args: argparse.Namespace) -> int:
@@ -576,6 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="do not read Zenoh's access-control log to report refused traffic")
     rt.add_argument("--status-every", type=float, default=10.0, help="print denial counts this often [s]")
     rt.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    rt.add_argument("--insecure", action="store_true",
+                    help="listen on a non-loopback endpoint without TLS and access control anyway (refused "
+                         "otherwise: anyone on the network could then drive the robot)")
     rt.set_defaults(func=_cmd_router)
 
     from teleserver.security.cli import add_certs_parser  # argparse only
@@ -595,9 +601,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from teleserver.transport.session import ExposureRefused
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
+    except ExposureRefused as e:  # would listen on the network unsecured: one clear line
+        print(f"teleserver {args.command}: {e}", file=sys.stderr)
+        return 2
     except ValueError as e:  # a configuration value out of range (validated by the typed configs): one clear line
         if getattr(args, "verbose", False):
             raise

@@ -16,7 +16,7 @@ from teleserver.protocol.keys import Keys
 from teleserver.security.acl import access_control
 from teleserver.security.ca import CertificateAuthority, CertSpec, common_name
 from teleserver.security.denials import DenialLog
-from teleserver.security.deployment import DeploymentSpec, add_identity, create, load_spec
+from teleserver.security.deployment import DeploymentSpec, create, load_spec
 from teleserver.security.limits import RateLimits
 from teleserver.security.roles import Identity, Rule, may_speak_as
 from teleserver.security.zconfig import identity_of

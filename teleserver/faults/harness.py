@@ -378,7 +378,7 @@ def lossy_link_server_config(tcp_port: int = 7447, udp_port: int = 7448, host: s
     TCP and on UDP, and two links per session (TCP carries declarations, queries and everything reliable; UDP
     the best-effort samples)."""
     return f"""{{
-  // teleserver serve --zenoh-config THIS_FILE  (docs/faults.md, "Lossy links")
+  // teleserver serve --zenoh-config THIS_FILE  (docs/faults.md, "Lossy links"; on 0.0.0.0, unsecured: --insecure)
   mode: "peer",
   listen: {{ endpoints: ["tcp/{host}:{tcp_port}", "udp/{host}:{udp_port}"] }},
   scouting: {{ multicast: {{ enabled: false }} }},

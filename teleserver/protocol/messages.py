@@ -864,5 +864,6 @@ __all__ = [
     "Message", "OperatorHand", "Heartbeat", "TwinSetpoint", "RobotStateMsg", "HapticCommand", "CameraFrameMsg",
     "PolicyAction", "ControlRequest", "ControlReply", "RecordRequest", "RecordReply", "ServerStatus",
     "RECORD_ACTIONS", "LABELS", "HAPTICS_SWITCH",
-    "decode_any", "message_class", "peek_type", "peek_version", "UPGRADE_HINT", "Sequencer", "SequenceTracker", "seq_newer_or_equal",
+    "decode_any", "message_class", "peek_type", "peek_version", "UPGRADE_HINT", "Sequencer", "SequenceTracker",
+    "seq_newer_or_equal",
 ]

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TextIO
 
 from teleserver.security.denials import DenialLog
+from teleserver.transport.exposure import check
 from teleserver.stop_signals import stop_on
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -45,6 +46,7 @@ class RouterConfig:
     listen: tuple[str, ...] = ()
     report_denials: bool = True
     status_every_s: float = 10.0
+    insecure: bool = False  # listen on the network without TLS and access control anyway (transport/exposure.py)
 
     def __post_init__(self) -> None:
         if self.config_file is not None and not Path(self.config_file).is_file():
@@ -131,6 +133,7 @@ def run(cfg: RouterConfig, stop: threading.Event, duration_s: float | None = Non
     zenoh.init_log_from_env_or(LOG_FILTER if cfg.report_denials else "warn")
     try:
         conf = zenoh_router_config(cfg)
+        check(conf, "teleserver router", cfg.insecure)  # PermissionError: refused (main says why)
         with zenoh.open(conf) as session:
             print(f"router: {session.zid()} listening on {describe(conf)}; Ctrl-C stops", file=out, flush=True)
             t0 = time.monotonic()
@@ -158,10 +161,10 @@ def run(cfg: RouterConfig, stop: threading.Event, duration_s: float | None = Non
 
 
 def main(config_file: Path | None, listen: list[str] | None, report_denials: bool, status_every_s: float,
-         duration_s: float | None) -> int:
+         duration_s: float | None, insecure: bool = False) -> int:
     try:
         cfg = RouterConfig(config_file=config_file, listen=tuple(listen or ()), report_denials=report_denials,
-                           status_every_s=status_every_s)
+                           status_every_s=status_every_s, insecure=insecure)
     except ValueError as e:
         print(f"teleserver router: {e}", file=sys.stderr)
         return 2
@@ -169,6 +172,9 @@ def main(config_file: Path | None, listen: list[str] | None, report_denials: boo
     stop_on(stop, signal.SIGINT, signal.SIGTERM)
     try:
         run(cfg, stop, duration_s)
+    except PermissionError as e:  # would listen on the network unsecured
+        print(f"teleserver router: {e}", file=sys.stderr)
+        return 2
     except Exception as e:  # a bad config or a port in use: one clear line
         print(f"teleserver router: could not run: {e}", file=sys.stderr)
         return 1

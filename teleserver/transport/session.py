@@ -29,6 +29,9 @@ class TransportConfig:
     multicast_scouting: bool = False
     # transport/link/tx/lease [ms]: how fast a frozen (not closed) peer is declared gone (default 10 s in Zenoh).
     lease_ms: int | None = None
+    # Listen on a non-loopback endpoint without TLS and access control anyway (exposure.py): off, such a
+    # session refuses to open.
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -71,11 +74,23 @@ class TransportError(ConnectionError):
     """A Zenoh session could not be opened (nothing listening, or a router that refused our credentials)."""
 
 
+class ExposureRefused(TransportError):
+    """The session would listen on the network without TLS and access control, and `insecure` is not set."""
+
+
 def open_session(tc: TransportConfig) -> zenoh.Session:
     """Open a Zenoh session. Close it (or use `with`) or the interpreter hangs at exit on Zenoh's threads.
-    Raises TransportError (a ConnectionError) when it cannot connect."""
+    Raises TransportError (a ConnectionError) when it cannot connect, ExposureRefused (one) when it would
+    listen on the network without TLS and access control (see teleserver.transport.exposure)."""
+    from teleserver.transport.exposure import check
+
+    conf = zenoh_config(tc)
     try:
-        return zenoh.open(zenoh_config(tc))
+        check(conf, "this node", tc.insecure)
+    except PermissionError as e:
+        raise ExposureRefused(str(e)) from None
+    try:
+        return zenoh.open(conf)
     except zenoh.ZError as e:
         where = ", ".join(tc.connect) or (str(tc.config_file) if tc.config_file else "the configured endpoints")
         hint = (" (a secured router refuses wrong certificates and passwords: its output says why; "
@@ -94,6 +109,9 @@ def add_transport_args(parser: argparse.ArgumentParser) -> None:
                    help="a full Zenoh configuration file (JSON5); --listen/--connect/--mode still apply on top")
     g.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"loopback port of the default endpoint (default {DEFAULT_PORT})")
+    g.add_argument("--insecure", action="store_true",
+                   help="listen on a non-loopback endpoint without TLS and access control anyway (refused "
+                        "otherwise: anyone on the network could then drive the robot)")
 
 
 def transport_from_args(args: argparse.Namespace, role: Literal["server", "client"]) -> TransportConfig:
@@ -106,4 +124,5 @@ def transport_from_args(args: argparse.Namespace, role: Literal["server", "clien
         connect=tuple(args.connect) if args.connect else base.connect,
         config_file=args.zenoh_config,
         lease_ms=base.lease_ms,
+        insecure=bool(getattr(args, "insecure", False)),
     )
