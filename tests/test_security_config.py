@@ -126,7 +126,9 @@ def test_access_rules_give_each_identity_only_its_own_writes_under_its_own_ids()
     assert _allowed(acl, "robot", "declare_queryable", "ingress") == served
     assert _allowed(acl, "robot", "query", "egress") == served
     assert _allowed(acl, "screen", "declare_queryable", "ingress") == set()
-    assert _allowed(acl, "alice", "liveliness_token", "ingress") == own("alive/operator", "alice")
+    assert _allowed(acl, "alice", "liveliness_token", "ingress") == own("alive/operator", "alice") | own(
+        "alive/viewer", "alice")  # and a viewer of its own
+    assert _allowed(acl, "screen", "liveliness_token", "ingress") == own("alive/viewer", "screen")
     for i in ids:  # everyone reads the robot's keys
         assert _allowed(acl, i.name, "declare_subscriber", "ingress") == {f"{p}/**"}
         assert _allowed(acl, i.name, "put", "egress") == {f"{p}/**"}

@@ -448,3 +448,37 @@ def test_a_replayed_capture_of_an_operators_tls_session_is_refused(deployment):
     finally:
         receiver.close()
         proxy.close()
+
+
+def test_the_viewer_is_read_only_with_a_viewer_identity_and_acts_with_an_operator_one(deployment):
+    """docs/viewer.md: in a secured deployment the viewer says it is read-only and disables its buttons (the router
+    would refuse its requests); with an operator identity of its own its HOLD works."""
+    import argparse
+
+    from teleserver.viewer.app import Viewer
+    from teleserver.viewer.live import LiveSource
+    from teleserver.viewer.main import config_from_args
+
+    dep, router, server, rec, tc = deployment
+
+    def viewer_config(identity: str):
+        args = argparse.Namespace(viewer_host="127.0.0.1", viewer_port=0, no_cameras=True, client_id=None)
+        return config_from_args(args, tc(identity))
+
+    ro = viewer_config("viewer")
+    assert ro.identity == ("viewer", "viewer") and ro.read_only and ro.client_id.startswith("viewer-")
+    with Viewer(ro, LiveSource(ro)) as v:
+        assert all(h.disabled for h in (v.panels.hold, v.panels.release, v.panels.disengage))
+        assert not any(g.visible for g in (v.panels.source, v.panels.episode, v.panels.label))  # groups: hidden
+        assert "read-only" in v.panels.read_only_note.content
+        assert v.control("hold") is None and "not sent" in v.panels.control_reply.content
+    with pytest.raises(ValueError, match="own ids"):  # a client id the router would refuse, said at once
+        config_from_args(argparse.Namespace(viewer_host="127.0.0.1", viewer_port=0, no_cameras=True,
+                                            client_id="someone-else"), tc("viewer"))
+    rw = viewer_config("bob")  # an operator identity: the viewer acts, as bob-<pid>
+    assert not rw.read_only and rw.client_id.startswith("bob-")
+    with Viewer(rw, LiveSource(rw)) as v:
+        assert not v.panels.hold.disabled and v.panels.read_only_note is None
+        reply = wait_for(lambda: v.control("hold"), what="the viewer's HOLD answered")
+        assert reply.ok and server.arbiter.state[0] == "hold"
+        assert v.control("release_hold") is not None

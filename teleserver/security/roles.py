@@ -120,7 +120,9 @@ def identity_rules(ident: Identity, keys: Keys) -> tuple[Rule, ...]:
     only on the keys naming one of its own client ids (own_ids)."""
     p, n, role = keys.prefix, ident.name, ident.role
     base = lambda any_key: any_key.removesuffix("/*")  # noqa: E731  (`<base>/*` -> `<base>`)
-    token = Rule(f"{n}.token", ("liveliness_token",), ("ingress",), _own(f"{p}/alive/{role}", n))
+    # Its role's presence token, and a viewer's (any identity may watch in the browser viewer, read-only or not).
+    tokens = _own(f"{p}/alive/{role}", n) + (_own(f"{p}/alive/viewer", n) if role not in ("viewer", "server") else ())
+    token = Rule(f"{n}.token", ("liveliness_token",), ("ingress",), tokens)
     beat = _own(base(keys.heartbeat_any), n)
     status = Rule(f"{n}.scene_status", ("query",), ("ingress",), _own(base(keys.scene_status_any), n))  # a read
     if role == "operator":

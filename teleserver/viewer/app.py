@@ -200,6 +200,9 @@ class Viewer:
         if self.controls is None:
             raise RuntimeError("control requests need a live source")
         label = action if source is None else f"{action} {source}"
+        if self.config.read_only:  # the buttons are disabled; a call from code is not sent either
+            self.panels.show_control_reply(f"**{label}: not sent** - {self.config.read_only_reason()}")
+            return None
         operator_id = self.panels.recording_fields()[0]
         reply = None
         try:
@@ -220,6 +223,9 @@ class Viewer:
             raise RuntimeError("record requests need a live source")
         operator_id, task, notes = self.panels.recording_fields()
         title = action if label is None else f"{action} {label}"
+        if self.config.read_only:
+            self.panels.show_record_reply(f"**{title}: not sent** - {self.config.read_only_reason()}")
+            return None
         reply = None
         try:
             reply = self.controls.record(action, label=label, operator_id=operator_id, notes=notes, task=task)

@@ -37,6 +37,11 @@ class ViewerConfig:
     update_hz: at most this many scene / GUI updates per second are pushed to browsers (newest values, batched).
     ghost_color (r, g, b in [0, 1]) and ghost_alpha (opacity in (0, 1]): the set-point twin's look.
     client_id: the viewer's name on the wire (liveliness token `alive/viewer/<id>`, heartbeats, requests).
+    identity: (name, role) of the deployment identity its Zenoh configuration belongs to (`teleserver certs`
+    writes it: security.zconfig.identity_of), None unsecured. With an identity the client id must be one of its
+    own (`<name>` or `<name>-*`: the router refuses any other), and unless the role is `operator` the viewer is
+    read-only: the router would refuse its HOLD, source and recording requests, so it hides none of the state but
+    disables those buttons and says why. With an operator identity of its own it acts.
     """
 
     robot: str = "xarm7"
@@ -55,10 +60,18 @@ class ViewerConfig:
     tracking_window_s: float = 1.0  # s of set-point history searched for the set-point -> feedback lag
     transport: TransportConfig = field(default_factory=client_default)
     expose: bool = False  # allow a host that is not loopback (the page has no login: docs/viewer.md)
+    identity: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
         validate_name(self.robot, "robot name")
         validate_name(self.client_id, "client id")
+        if self.identity is not None:
+            from teleserver.security.roles import may_speak_as
+
+            name, role = self.identity
+            if not may_speak_as(name, self.client_id):
+                raise ValueError(f"client id {self.client_id!r} is not one of identity {name!r}'s own ids ({name}, "
+                                 f"{name}-*): the router would refuse everything it sends (role {role})")
         if not self.host:
             raise ValueError("host must not be empty (use 127.0.0.1 for this machine only)")
         if not self.expose and not is_loopback_host(self.host):
@@ -86,6 +99,18 @@ class ViewerConfig:
     @property
     def is_loopback(self) -> bool:
         return is_loopback_host(self.host)
+
+    @property
+    def read_only(self) -> bool:
+        """A secured deployment's identity that may not send control or recording requests (not an operator)."""
+        return self.identity is not None and self.identity[1] != "operator"
+
+    def read_only_reason(self) -> str:
+        if self.identity is None or not self.read_only:
+            return ""
+        name, role = self.identity
+        return (f"read-only: identity {name!r} (role {role}) may not send control or recording requests in this "
+                "secured deployment; run the viewer with an operator identity's --zenoh-config to act")
 
     @property
     def ghost_rgba(self) -> tuple[float, float, float, float]:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
+from teleserver.security.zconfig import identity_of
 from teleserver.transport.session import TransportConfig
 from teleserver.viewer.config import DEFAULT_HTTP_PORT, ViewerConfig
 from teleserver.viewer.sources import ViewerSource
@@ -65,7 +66,10 @@ def config_from_args(args: argparse.Namespace, transport: TransportConfig | None
     cfg = ViewerConfig(robot=getattr(args, "robot", "xarm7"), host=args.viewer_host, port=args.viewer_port,
                        update_hz=getattr(args, "update_hz", 30.0), cameras=not getattr(args, "no_cameras", False),
                        expose=getattr(args, "viewer_expose", False))
-    if getattr(args, "client_id", None):
+    ident = identity_of(transport.config_file) if transport is not None else None
+    if ident is not None:  # a deployment's identity: its own client ids only, read-only unless an operator
+        cfg = replace(cfg, identity=ident, client_id=getattr(args, "client_id", None) or f"{ident[0]}-{os.getpid()}")
+    elif getattr(args, "client_id", None):
         cfg = replace(cfg, client_id=args.client_id)
     if transport is not None:
         cfg = replace(cfg, transport=transport)

@@ -158,7 +158,8 @@ class ViewerPanels:
         self._local = threading.local()  # set while the render thread moves the timeline (not a user's seek)
         gui = server.gui
         gui.configure_theme(control_width="medium", show_share_button=False, dark_mode=False)
-        gui.set_panel_label(f"teleserver viewer: {config.robot}")
+        gui.set_panel_label(f"teleserver viewer: {config.robot}{' (read-only)' if config.read_only else ''}")
+        self.read_only_note: viser.GuiMarkdownHandle | None = None
         self.header = gui.add_markdown(_header(None, None))
         self.hold: viser.GuiButtonHandle | None = None
         self.source: viser.GuiButtonGroupHandle | None = None
@@ -200,6 +201,8 @@ class ViewerPanels:
 
     # -- construction --------------------------------------------------------------------------------------------
     def _build_controls(self, gui: viser.GuiApi) -> None:
+        if self._config.read_only:  # a secured deployment's non-operator identity: said, and the buttons disabled
+            self.read_only_note = gui.add_markdown(f"**{self._config.read_only_reason()}**")
         with gui.add_folder("Control"):
             self.hold = gui.add_button("HOLD", color="red", icon=viser.Icon.HAND_STOP,
                                        hint="freeze the robot at its current set-point, at once (anyone may)")
@@ -221,6 +224,11 @@ class ViewerPanels:
             self.record_reply = gui.add_markdown("")
         self.episode.on_click(lambda e: self._record(e.target.value))
         self.label.on_click(lambda e: self._record("label", e.target.value))
+        if self._config.read_only:  # buttons disabled; button groups (viser cannot disable those) hidden
+            for button in (self.hold, self.release, self.disengage):
+                button.disabled = True
+            for group in (self.source, self.episode, self.label):
+                group.visible = False
 
     def _build_playback(self, gui: viser.GuiApi, playback: Playback) -> None:
         with gui.add_folder("Replay"):
