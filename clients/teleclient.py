@@ -351,6 +351,13 @@ def main(argv: list[str] | None = None) -> int:
                        engage=not args.no_engage, idle_release_s=args.idle_release, print_hz=0 if args.quiet else 1.0,
                        glove=get_glove_profile(args.glove),
                        transport=transport_from_args(args, "client"))
+    from teleserver.security.zconfig import check_client_id
+
+    try:
+        check_client_id(cfg.transport.config_file, cfg.client_id)
+    except ValueError as e:
+        source.close()
+        raise SystemExit(f"teleclient: {e}") from None
     session = None
     if args.inject:
         from teleserver.faults.shaper import ShapedSession

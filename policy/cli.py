@@ -73,6 +73,9 @@ def cmd_serve(a: argparse.Namespace) -> int:
         raise ValueError("give --checkpoint PATH or --scripted (exactly one)")
     if a.checkpoint is not None and not a.checkpoint.is_file():
         raise FileNotFoundError(f"no checkpoint at {a.checkpoint}")
+    from teleserver.security.zconfig import check_client_id
+
+    check_client_id(a.zenoh_config, a.client_id)  # ValueError: a client id the router would refuse
     cfg = WorkerConfig(a.checkpoint, robot=a.robot, client_id=a.client_id, transport=transport_from_args(a, "client"),
                        max_rate_hz=a.max_rate, threads=a.threads, device=a.device,
                        print_hz=0.0 if a.quiet else a.print_hz, answers_path=a.answers_out, scripted=a.scripted)

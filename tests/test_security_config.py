@@ -19,7 +19,7 @@ from teleserver.security.denials import DenialLog
 from teleserver.security.deployment import DeploymentSpec, create, load_spec
 from teleserver.security.limits import RateLimits
 from teleserver.security.roles import Identity, Rule, may_speak_as
-from teleserver.security.zconfig import identity_of
+from teleserver.security.zconfig import check_client_id, identity_of
 from teleserver.security.router import RouterConfig, describe, zenoh_router_config
 
 
@@ -166,6 +166,11 @@ def test_rate_and_size_limits_in_the_router_config(tmp_path):
         RateLimits(hand_hz=0)
     assert identity_of(dep.config("viewer")) == ("viewer", "viewer")
     assert identity_of(dep.router_config) is None and identity_of(None) is None
+    check_client_id(dep.config("operator"), "operator-1")  # the clients' defaults fit the default identities
+    check_client_id(dep.config("policy"), "policy-1")
+    check_client_id(None, "anything")  # unsecured: any id
+    with pytest.raises(ValueError, match="--client-id operator-1"):
+        check_client_id(dep.config("operator"), "quest-1")
 
 
 def test_certs_command_init_add_show_and_its_errors(tmp_path, capsys):

@@ -97,6 +97,20 @@ def node_config(connect: tuple[str, ...], tls: TlsFiles | None, *, user: str | N
     return conf
 
 
+def check_client_id(path: Path | str | None, client_id: str) -> None:
+    """Raise ValueError when the configuration at `path` belongs to a deployment identity and `client_id` is not
+    one of its own (`<name>`, `<name>-*`): the router would refuse everything sent under it."""
+    ident = identity_of(path)
+    if ident is None:
+        return
+    from teleserver.security.roles import may_speak_as
+
+    name, role = ident
+    if not may_speak_as(name, client_id):
+        raise ValueError(f"client id {client_id!r} is not one of identity {name!r}'s own ids ({name}, {name}-*: "
+                         f"role {role}); the router would refuse everything sent under it: use --client-id {name}-1")
+
+
 def identity_of(path: Path | str | None) -> tuple[str, str] | None:
     """(identity name, role) from a node configuration `teleserver certs` wrote (its `metadata`), or None
     (no file, or a configuration without it: an unsecured or hand-written one). Raises ValueError on a file that
