@@ -14,6 +14,7 @@ from pathlib import Path
 from teleserver.protocol.keys import Keys
 from teleserver.security.acl import access_control
 from teleserver.security.deployment import DEFAULT_IDENTITIES, DeploymentSpec
+from teleserver.security.limits import RateLimits, interceptors
 from teleserver.security.zconfig import TlsFiles, node_config, router_config, write_config
 
 HERE = Path(__file__).resolve().parent
@@ -26,12 +27,13 @@ def configs() -> dict[str, dict]:
     for name in ("operator", "policy", "viewer", "server"):
         d = f"/deploy/{name}"
         tls = TlsFiles(root_ca=f"{d}/ca.pem", certificate=f"{d}/{name}.pem", private_key=f"{d}/{name}.key")
-        out[name] = node_config((spec.connect_endpoint,), tls, user=name, password=PASSWORD)
+        out[name] = node_config((spec.connect_endpoint,), tls, user=name, password=PASSWORD,
+                                identity=(name, name))  # each default identity has the role of its name
     tls = TlsFiles(root_ca="/deploy/router/ca.pem", certificate="/deploy/router/router.pem",
                    private_key="/deploy/router/router.key")
     acl = access_control(DEFAULT_IDENTITIES, Keys(spec.robot), by_certificate=True, by_username=True)
     out["router"] = router_config((spec.listen_endpoint,), tls, users_file="/deploy/router/users.txt",
-                                  access_control=acl)
+                                  access_control=acl, interceptors=interceptors(RateLimits(), Keys(spec.robot)))
     return out
 
 
