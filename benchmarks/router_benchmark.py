@@ -2,10 +2,12 @@
 process's CPU, for a direct peer link (no router), a plain-TCP router, a TLS + mTLS + user/password + ACL router
 without the denial report, and the same with it (Zenoh's ACL log at TRACE, parsed by `teleserver router`).
 
-    .venv/bin/python benchmarks/router_benchmark.py [--seconds 5] [--rate 500] [--repeats 3]
+    .venv/bin/python benchmarks/router_benchmark.py [--seconds 5] [--rate 200] [--repeats 3]
 
-The publisher (operator identity) sends `--rate` small messages per second on tele/xarm7/operator/hand, a
-subscriber (server identity) in the same process timestamps them (same clock); both are Zenoh clients of a
+The publisher (operator identity) sends `--rate` small messages per second on its own hand key
+tele/xarm7/operator/hand/operator-bench (protocol version 2: a key naming one of its ids; the secured router's
+hand limit is 250 messages/s per session, so keep `--rate` below it to time every message), a subscriber
+(server identity) in the same process timestamps them (same clock); both are Zenoh clients of a
 `teleserver router` subprocess on loopback. Prints medians over the repeats of each run's p50 / p99 latency and of
 the router's CPU share (user + system time / wall time, from /proc). This machine is a noisy 2-core VM.
 """
@@ -31,7 +33,7 @@ import zenoh
 from teleserver.security.deployment import DeploymentSpec, create
 from teleserver.timing import Pacer
 
-KEY = "tele/xarm7/operator/hand"
+KEY = "tele/xarm7/operator/hand/operator-bench"
 
 
 def _free_port() -> int:
@@ -116,7 +118,7 @@ def run_case(case: str, folder: Path, seconds: float, rate: float) -> tuple[floa
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=5.0)
-    ap.add_argument("--rate", type=float, default=500.0, help="messages per second")
+    ap.add_argument("--rate", type=float, default=200.0, help="messages per second (under the router's 250/s hand limit)")
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
     cases = ("direct peer link (no router)", "plain TCP router", "TLS+mTLS+usrpwd+ACL router without denial report",
