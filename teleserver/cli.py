@@ -159,8 +159,12 @@ def _cmd_record(args: argparse.Namespace) -> int:
     from teleserver.recording.client import request_record
     from teleserver.transport.session import open_session, transport_from_args
 
+    from teleserver.security.zconfig import check_client_id, own_client_id
+
+    client_id = args.client_id or own_client_id(args.zenoh_config, "recorder-cli")
+    check_client_id(args.zenoh_config, client_id)  # ValueError (one line from main): the router would refuse it
     with open_session(transport_from_args(args, "client")) as session:
-        reply = request_record(session, Keys(args.robot), args.client_id, args.action, label=args.label,
+        reply = request_record(session, Keys(args.robot), client_id, args.action, label=args.label,
                                operator_id=args.operator_id, notes=args.notes or "", task=args.task,
                                operator_group=args.operator_group, haptics=args.haptics)
     if reply is None:
@@ -176,6 +180,9 @@ def _cmd_control(args: argparse.Namespace) -> int:
     from teleserver.protocol.keys import Keys
     from teleserver.transport.session import open_session, transport_from_args
 
+    from teleserver.security.zconfig import check_client_id
+
+    check_client_id(args.zenoh_config, args.client_id)  # ValueError (one line from main): the router would refuse it
     keys = Keys(args.robot)
     with open_session(transport_from_args(args, "client")) as session:
         if args.action == "status":
@@ -202,6 +209,9 @@ def _cmd_scene(args: argparse.Namespace) -> int:
     from teleserver.sim.client import describe, request_scene
     from teleserver.transport.session import open_session, transport_from_args
 
+    from teleserver.security.zconfig import check_client_id
+
+    check_client_id(args.zenoh_config, args.client_id)  # ValueError (one line from main): the router would refuse it
     with open_session(transport_from_args(args, "client")) as session:
         reply = request_scene(session, Keys(args.robot), args.client_id, args.action,
                               seed=args.seed if args.action == "reset" else None, timeout_s=args.timeout)
@@ -475,7 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--haptics", choices=("on", "off"), default=None,
                         help="switch the server's glove feedback first (recorded with the episode on start)")
     record.add_argument("--robot", default="xarm7")
-    record.add_argument("--client-id", default="recorder-cli")
+    record.add_argument("--client-id", default=None,
+                        help="who asks (default recorder-cli; under a deployment identity N: N-recorder-cli)")
     add_transport_args(record)
     record.set_defaults(func=_cmd_record)
 

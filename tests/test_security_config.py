@@ -19,7 +19,7 @@ from teleserver.security.denials import DenialLog
 from teleserver.security.deployment import DeploymentSpec, create, load_spec
 from teleserver.security.limits import RateLimits
 from teleserver.security.roles import Identity, Rule, may_speak_as
-from teleserver.security.zconfig import check_client_id, identity_of
+from teleserver.security.zconfig import check_client_id, identity_of, own_client_id
 from teleserver.security.router import RouterConfig, describe, zenoh_router_config
 
 
@@ -171,6 +171,9 @@ def test_rate_and_size_limits_in_the_router_config(tmp_path):
     check_client_id(None, "anything")  # unsecured: any id
     with pytest.raises(ValueError, match="--client-id operator-1"):
         check_client_id(dep.config("operator"), "quest-1")
+    assert own_client_id(dep.config("operator"), "recorder-cli") == "operator-recorder-cli"
+    assert own_client_id(dep.config("operator"), "operator-1") == "operator-1"
+    assert own_client_id(None, "recorder-cli") == "recorder-cli"
 
 
 def test_certs_command_init_add_show_and_its_errors(tmp_path, capsys):

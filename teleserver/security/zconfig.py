@@ -111,6 +111,16 @@ def check_client_id(path: Path | str | None, client_id: str) -> None:
                          f"role {role}); the router would refuse everything sent under it: use --client-id {name}-1")
 
 
+def own_client_id(path: Path | str | None, default: str) -> str:
+    """`default`, or, under a deployment identity whose own ids it is not, `<identity>-<default>` (one of them)."""
+    ident = identity_of(path)
+    if ident is None:
+        return default
+    from teleserver.security.roles import may_speak_as
+
+    return default if may_speak_as(ident[0], default) else f"{ident[0]}-{default}"
+
+
 def identity_of(path: Path | str | None) -> tuple[str, str] | None:
     """(identity name, role) from a node configuration `teleserver certs` wrote (its `metadata`), or None
     (no file, or a configuration without it: an unsecured or hand-written one). Raises ValueError on a file that
