@@ -59,6 +59,7 @@ from teleserver.faults.harness import (
 )
 from teleserver.faults.shaper import ShapedSession, ShaperConfig
 from teleserver.faults.spec import parse_inject, parse_link
+from teleserver.protocol.keys import Keys
 from teleserver.protocol.messages import ControlRequest, Heartbeat, OperatorHand, ProtocolError, RecordRequest
 from teleserver.recording.recorder import RecorderConfig
 from teleserver.transport.session import TransportConfig, client_default, open_session
@@ -572,7 +573,8 @@ def run_interleaved_operator(name: str = "non-holder hand right after each holde
             except ProtocolError:
                 return
             if holder:
-                on_hand(FakeSample(str(sample.key_expr), OperatorHand(**fields, seq=next(counter)).encode()))
+                key = Keys().operator_hand(fields["client_id"])  # on its own key, as operator-2 would send it
+                on_hand(FakeSample(key, OperatorHand(**fields, seq=next(counter)).encode()))
         return interleaved
 
     src = MovableSource()
