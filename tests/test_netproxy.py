@@ -478,15 +478,17 @@ def _serve_pair(pair: NetnsPair) -> str:
     server's status line (every second) shows the client driving; the server's output."""
     bindir = Path(sys.executable).parent
     kw = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=_sigint_default)
+    # Across two network namespaces of their own, unsecured on purpose: --insecure (transport/exposure.py).
     server = pair.popen("a", [str(bindir / "teleserver"), "serve", "--no-cameras", "--listen",
-                              f"tcp/{pair.addr['a']}:7447", "--print-every", "1"], **kw)
+                              f"tcp/{pair.addr['a']}:7447", "--print-every", "1", "--insecure"], **kw)
     client = None
     try:
         out = Lines(server)
         out.wait("serving robot")
         client = pair.popen("b", [str(bindir / "teleclient"), "--connect", f"tcp/{pair.addr['a']}:7447", "--listen",
-                                  f"tcp/{pair.addr['b']}:0", "--quiet"], **kw)
+                                  f"tcp/{pair.addr['b']}:0", "--quiet", "--insecure"], **kw)
         client_out = Lines(client)
+        assert sum("WARNING --insecure" in ln for ln in out.lines) == 1  # said once
         out.wait("holder=operator-1", "source=operator")
         client.send_signal(signal.SIGINT)
         assert client.wait(SPAWN_WAIT_S) == 0, client_out.text()

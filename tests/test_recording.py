@@ -320,7 +320,7 @@ def test_server_records_a_teleoperated_episode(tmp_path):
     assert meta["episode_end"]["notes"] == "good"
     assert meta["robot"]["calibration_profile"] == "sim_inspire" and "joint1" in meta["robot"]["joint_names"]
     assert json.loads(meta["config"]["json"])["rate_hz"] == 120.0
-    assert "mujoco" in meta["software"] and meta["software"]["protocol_schema_version"] == "1"
+    assert "mujoco" in meta["software"] and meta["software"]["protocol_schema_version"] == "2"
     img = np.asarray(Image.open(io.BytesIO(base64.b64decode(rec.topic("/camera/front")[-1].data["data"]))))
     assert img.shape == (480, 640, 3)
 

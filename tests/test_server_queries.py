@@ -36,7 +36,7 @@ def live():
 @pytest.mark.parametrize("payload", [b"\xc1", b"\x93\x01\x02\x03", b"", b"\x81\xa1v\x07"])
 def test_a_bad_request_gets_one_reply_and_no_timeout(live, key, payload):
     server, session = live
-    replies = list(session.get(getattr(server.keys, key), payload=payload, timeout=10.0))
+    replies = list(session.get(getattr(server.keys, key)("fuzz-1"), payload=payload, timeout=10.0))
     ok = [r.ok for r in replies if r.ok is not None]
     errors = [r.err.payload.to_bytes() for r in replies if r.ok is None]
     assert errors == [] and len(ok) == 1, (errors, len(ok))  # a "Timeout" error would come after 10 s
