@@ -64,6 +64,11 @@ def test_forged_requests_are_refused_and_old_clients_are_told_to_upgrade():
         reply = ControlReply.decode(r.ok.payload.to_bytes())
         assert not reply.ok and "does not name" in reply.reason and str(r.ok.key_expr) == keys.control("mallory")
         assert server.arbiter.state[:2] == ("operator", "operator-1")
+        # A wildcard key (it intersects every client's key, the holder's too) names nobody: refused as well.
+        (r,) = [x for x in session.get("tele/xarm7/control/request/*", payload=disengage.encode(), timeout=2.0)
+                if x.ok is not None]
+        assert "does not name" in ControlReply.decode(r.ok.payload.to_bytes()).reason
+        assert server.arbiter.state[:2] == ("operator", "operator-1")
         # A version-1 client (bare key, v = 1): a reply in version 1 that says to upgrade.
         (r,) = [x for x in session.get("tele/xarm7/control/request", payload=_as_v1(disengage.encode()),
                                        timeout=2.0) if x.ok is not None]
@@ -79,6 +84,6 @@ def test_forged_requests_are_refused_and_old_clients_are_told_to_upgrade():
                 if x.ok is not None]
         assert "does not name" in RecordReply.decode(r.ok.payload.to_bytes()).reason
         c = server.status().counters
-        assert c["rejected.identity.control"] == 1 and c["rejected.identity.record"] == 1
+        assert c["rejected.identity.control"] == 2 and c["rejected.identity.record"] == 1
         assert c["rejected.control.VersionMismatch"] == 1 and c["rejected.record.VersionMismatch"] == 1
         assert server.arbiter.state[:2] == ("operator", "operator-1")
