@@ -28,6 +28,7 @@ from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.protocol.messages import ControlReply, ControlRequest, OperatorHand
 from teleserver.security.ca import CertificateAuthority, CertSpec
 from teleserver.security.deployment import DEFAULT_IDENTITIES, DeploymentSpec, create
+from teleserver.security.limits import RateLimits
 from teleserver.security.roles import Identity
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
@@ -414,7 +415,9 @@ def test_a_credentialed_flood_is_cut_down_by_the_router(deployment):
         got = _counter(server, "received.operator_hand") + _counter(server, "dropped.operator_hand.stale") - got0
         print(f"flood: {n} hands in {burst_s * 1e3:.0f} ms ({n / burst_s:.0f}/s) from one session; {got} reached "
               f"the server ({got / burst_s:.0f}/s)")
-        assert 1 <= got <= n // 4, got
+        # The limiter's own bound (250 Hz over the burst, plus the link's queue draining after the last put), not
+        # a guess at this machine's speed: at ~76 000 puts/s here it is a few dozen of the 3000.
+        assert 1 <= got <= RateLimits().hand_hz * (burst_s + 0.5) + 1 and got < n, (got, burst_s)
         oversized0 = _counter(server, "rejected.operator_hand.OversizedMessage")
         bob.put(key, b"\x00" * (128 * 1024), congestion_control=block)
         _through(bob, server, key)
