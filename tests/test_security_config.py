@@ -19,8 +19,8 @@ from teleserver.security.denials import DenialLog
 from teleserver.security.deployment import DeploymentSpec, create, load_spec
 from teleserver.security.limits import RateLimits
 from teleserver.security.roles import Identity, Rule, may_speak_as
-from teleserver.security.zconfig import check_client_id, identity_of, own_client_id
 from teleserver.security.router import RouterConfig, describe, zenoh_router_config
+from teleserver.security.zconfig import check_client_id, identity_of, own_client_id
 
 
 def _mode(path: Path) -> int:

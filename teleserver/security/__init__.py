@@ -11,8 +11,8 @@ from teleserver.security.roles import (ROLES, Identity, Role, Rule, check_names,
 from teleserver.security.zconfig import TlsFiles, node_config, router_config, write_config
 
 __all__ = [
-    "ROLES", "CertSpec", "CertificateAuthority", "Denial", "DenialLog", "Deployment", "DeploymentSpec", "Identity",
-    "IssuedCert", "Role", "Rule", "TlsFiles", "access_control", "add_identity", "common_name", "create",
-    "load_spec", "node_config", "read_rules", "remove_identity", "identity_rules", "router_config", "write_config",
-    "check_names", "may_speak_as", "own_ids",
+    "CertSpec", "CertificateAuthority", "Denial", "DenialLog", "Deployment", "DeploymentSpec", "Identity",
+    "IssuedCert", "ROLES", "Role", "Rule", "TlsFiles", "access_control", "add_identity", "check_names", "common_name",
+    "create", "identity_rules", "load_spec", "may_speak_as", "node_config", "own_ids", "read_rules", "remove_identity",
+    "router_config", "write_config",
 ]

@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import TextIO
 
 from teleserver.security.denials import DenialLog
-from teleserver.transport.exposure import check
 from teleserver.stop_signals import stop_on
+from teleserver.transport.exposure import check
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"

@@ -131,7 +131,7 @@ def identity_of(path: Path | str | None) -> tuple[str, str] | None:
 
     try:
         meta = json.loads(zenoh.Config.from_file(str(path)).get_json("metadata") or "null")
-    except Exception as e:  # zenoh raises its own error type
+    except (zenoh.ZError, ValueError) as e:
         raise ValueError(f"cannot read the Zenoh configuration {path}: {e}") from None
     t = meta.get("teleserver") if isinstance(meta, dict) else None
     if not isinstance(t, dict) or not isinstance(t.get("identity"), str) or not isinstance(t.get("role"), str):
