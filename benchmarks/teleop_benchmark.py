@@ -146,7 +146,7 @@ def outside_main(port: int, robot: str) -> None:
         glove.append((now, (now - msgpack.unpackb(s.payload.to_bytes())["state_t_ns"]) / 1e6))
 
     subs = [session.declare_subscriber(keys.setpoint, on_setpoint),
-            session.declare_subscriber(keys.operator_hand, on_hand),
+            session.declare_subscriber(keys.operator_hand_any, on_hand),
             session.declare_subscriber(keys.haptics, on_haptics)]
     print("ready", flush=True)
     sys.stdin.read()

@@ -144,7 +144,8 @@ class TeleClient:
             self._session = open_session(cfg.transport)
         s = self._session
         token = s.liveliness().declare_token(k.liveliness("operator", cfg.client_id))
-        hand_pub = s.declare_publisher(k.operator_hand, congestion_control=zenoh.CongestionControl.DROP,
+        hand_pub = s.declare_publisher(k.operator_hand(cfg.client_id),
+                                       congestion_control=zenoh.CongestionControl.DROP,
                                        priority=zenoh.Priority.REAL_TIME, express=True)
         hb_pub = s.declare_publisher(k.heartbeat(cfg.client_id))
         subs = [s.declare_subscriber(k.haptics, self._on_haptics), s.declare_subscriber(k.status, self._on_status)]
@@ -350,6 +351,13 @@ def main(argv: list[str] | None = None) -> int:
                        engage=not args.no_engage, idle_release_s=args.idle_release, print_hz=0 if args.quiet else 1.0,
                        glove=get_glove_profile(args.glove),
                        transport=transport_from_args(args, "client"))
+    from teleserver.security.zconfig import check_client_id
+
+    try:
+        check_client_id(cfg.transport.config_file, cfg.client_id)
+    except ValueError as e:
+        source.close()
+        raise SystemExit(f"teleclient: {e}") from None
     session = None
     if args.inject:
         from teleserver.faults.shaper import ShapedSession

@@ -95,7 +95,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         await asyncio.wait([runner, started], return_when=asyncio.FIRST_COMPLETED)
         if runner.done():  # it failed before serving (a driver that cannot connect, a port in use, ...)
             started.cancel()
-            raise SystemExit(f"teleserver serve: could not start: {runner.exception()!r}")
+            e = runner.exception()
+            raise SystemExit(f"teleserver serve: {e}" if isinstance(e, PermissionError | ConnectionError) and
+                             "without TLS" in str(e) else f"teleserver serve: could not start: {e!r}")
         endpoints = ", ".join(config.transport.listen or config.transport.connect) or str(config.transport.config_file)
         backend = f"simulation, seed {args.seed}" if args.backend == "sim" else args.backend
         print(f"teleserver: serving robot {config.robot!r} ({backend}) on {endpoints}; Ctrl-C stops", flush=True)
@@ -166,8 +168,12 @@ def _cmd_record(args: argparse.Namespace) -> int:
     from teleserver.recording.client import request_record
     from teleserver.transport.session import open_session, transport_from_args
 
+    from teleserver.security.zconfig import check_client_id, own_client_id
+
+    client_id = args.client_id or own_client_id(args.zenoh_config, "recorder-cli")
+    check_client_id(args.zenoh_config, client_id)  # ValueError (one line from main): the router would refuse it
     with open_session(transport_from_args(args, "client")) as session:
-        reply = request_record(session, Keys(args.robot), args.client_id, args.action, label=args.label,
+        reply = request_record(session, Keys(args.robot), client_id, args.action, label=args.label,
                                operator_id=args.operator_id, notes=args.notes or "", task=args.task,
                                operator_group=args.operator_group, haptics=args.haptics)
     if reply is None:
@@ -183,6 +189,9 @@ def _cmd_control(args: argparse.Namespace) -> int:
     from teleserver.protocol.keys import Keys
     from teleserver.transport.session import open_session, transport_from_args
 
+    from teleserver.security.zconfig import check_client_id
+
+    check_client_id(args.zenoh_config, args.client_id)  # ValueError (one line from main): the router would refuse it
     keys = Keys(args.robot)
     with open_session(transport_from_args(args, "client")) as session:
         if args.action == "status":
@@ -209,6 +218,9 @@ def _cmd_scene(args: argparse.Namespace) -> int:
     from teleserver.sim.client import describe, request_scene
     from teleserver.transport.session import open_session, transport_from_args
 
+    from teleserver.security.zconfig import check_client_id
+
+    check_client_id(args.zenoh_config, args.client_id)  # ValueError (one line from main): the router would refuse it
     with open_session(transport_from_args(args, "client")) as session:
         reply = request_scene(session, Keys(args.robot), args.client_id, args.action,
                               seed=args.seed if args.action == "reset" else None, timeout_s=args.timeout)
@@ -349,7 +361,8 @@ def _cmd_fault_proxy(args: argparse.Namespace) -> int:
 def _cmd_router(args: argparse.Namespace) -> int:
     from teleserver.security.router import main as router_main
 
-    return router_main(args.config, args.listen, not args.no_denial_report, args.status_every, args.duration)
+    return router_main(args.config, args.listen, not args.no_denial_report, args.status_every, args.duration,
+                       insecure=args.insecure)
 
 
 def _cmd_certs(args: argparse.Namespace) -> int:
@@ -490,7 +503,8 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--haptics", choices=("on", "off"), default=None,
                         help="switch the server's glove feedback first (recorded with the episode on start)")
     record.add_argument("--robot", default="xarm7")
-    record.add_argument("--client-id", default="recorder-cli")
+    record.add_argument("--client-id", default=None,
+                        help="who asks (default recorder-cli; under a deployment identity N: N-recorder-cli)")
     add_transport_args(record)
     record.set_defaults(func=_cmd_record)
 
@@ -594,6 +608,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="do not read Zenoh's access-control log to report refused traffic")
     rt.add_argument("--status-every", type=float, default=10.0, help="print denial counts this often [s]")
     rt.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    rt.add_argument("--insecure", action="store_true",
+                    help="listen on a non-loopback endpoint without TLS and access control anyway (refused "
+                         "otherwise: anyone on the network could then drive the robot)")
     rt.set_defaults(func=_cmd_router)
 
     from teleserver.security.cli import add_certs_parser  # argparse only
@@ -613,9 +630,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from teleserver.transport.session import ExposureRefused
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
+    except ExposureRefused as e:  # would listen on the network unsecured: one clear line
+        print(f"teleserver {args.command}: {e}", file=sys.stderr)
+        return 2
     except ValueError as e:  # a configuration value out of range (validated by the typed configs): one clear line
         if getattr(args, "verbose", False):
             raise

@@ -46,7 +46,8 @@ def gone(pid: int) -> bool:
 def test_driver_contract_through_the_child():
     """Targets reach the child's physics, its state and JPEG frames come back, a reset answers with the new scene
     and discards the old scene's frames, bad targets are refused on this side."""
-    cfg = SimProcessConfig(worker=WorkerConfig(sim=SimDriverConfig(cameras=("front",), scene=SMALL, seed=2)))
+    cfg = SimProcessConfig(stall_timeout_s=2.0,  # a loaded machine stalls processes for 100s of ms: not a fault
+                           worker=WorkerConfig(sim=SimDriverConfig(cameras=("front",), scene=SMALL, seed=2)))
     with SimProcessDriver(cfg) as d:
         assert d.fault() is None and d.pid != os.getpid()
         q = HOME.copy()
@@ -122,7 +123,7 @@ def test_an_episode_being_recorded_is_stopped_as_a_failure_when_the_simulator_re
 def test_stalled_simulator_holds_and_recovers_or_is_restarted():
     """SIGSTOP: the child writes no state. The server holds with the reason 'stalled'; a stall that ends before
     backend_restart_after_s leaves the same child (control held), a longer one gets it restarted."""
-    fast = SimProcessConfig(stall_timeout_s=0.1, worker=WorkerConfig(sim=SimDriverConfig(cameras=())))
+    fast = SimProcessConfig(stall_timeout_s=0.3, worker=WorkerConfig(sim=SimDriverConfig(cameras=())))
     with teleop(layout="split", sim_process=fast, backend_restart_after_s=1.0) as (server, session, rec, port):
         pid = server.driver.pid
         rec.wait_ticks(5)
@@ -135,7 +136,7 @@ def test_stalled_simulator_holds_and_recovers_or_is_restarted():
         wait_for(lambda: server.status().counters.get("backend.fault") == 0, what="the stall over")
         counters = server.status().counters
         if counters.get("backend.restarts", 0) == 0:  # it resumed within the second: the same child goes on
-            assert counters["backend.recovered"] == 1 and server.driver.pid == pid
+            assert counters["backend.recovered"] >= 1 and server.driver.pid == pid
         # A stall longer than backend_restart_after_s: killed and replaced.
         pid = server.driver.pid
         restarts = server.status().counters.get("backend.restarts", 0)

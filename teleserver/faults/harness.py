@@ -327,7 +327,7 @@ def rig(inject: dict[str, ShaperConfig] | None = None, silence_timeout_s: float 
     keys = Keys(cfg.robot)
     session: Any = shaped or raw
     if log_hands or hand_hook is not None:
-        session = SessionTap(session, {keys.operator_hand: hand_tap})
+        session = SessionTap(session, {keys.served(keys.operator_hand_any): hand_tap})
     errors = ErrorLog()
     zlog = logging.getLogger("zenoh")
     zlog.addHandler(errors)
@@ -378,7 +378,7 @@ def lossy_link_server_config(tcp_port: int = 7447, udp_port: int = 7448, host: s
     TCP and on UDP, and two links per session (TCP carries declarations, queries and everything reliable; UDP
     the best-effort samples)."""
     return f"""{{
-  // teleserver serve --zenoh-config THIS_FILE  (docs/faults.md, "Lossy links")
+  // teleserver serve --zenoh-config THIS_FILE  (docs/faults.md, "Lossy links"; on 0.0.0.0, unsecured: --insecure)
   mode: "peer",
   listen: {{ endpoints: ["tcp/{host}:{tcp_port}", "udp/{host}:{udp_port}"] }},
   scouting: {{ multicast: {{ enabled: false }} }},
@@ -405,7 +405,7 @@ def lossy_link_client_config(tcp: str = "SERVER:7447", udp: str = "SERVER:7448",
   }},
   qos: {{
     publication: [
-      {{ key_exprs: ["tele/*/operator/hand"], config: {{ reliability: "best_effort" }} }},
+      {{ key_exprs: ["tele/*/operator/hand/*"], config: {{ reliability: "best_effort" }} }},
     ],
   }},
 }}
