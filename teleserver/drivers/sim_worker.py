@@ -166,6 +166,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         conn.send((0, "error", f"the simulation could not start: {type(e).__name__}: {e}"))
         return 1
+    # Ready once the cameras render: creating the renderer holds the GIL for 100s of ms, which would stall the
+    # physics thread (the server would see a stall right after the start).
+    deadline = time.monotonic() + 30.0  # the parent waits start_timeout_s (60 s) in all
+    while driver.camera_names and not driver._frames and driver._camera_error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
     with driver._lock:
         driver.write_state()
     conn.send((0, "ready", {"pid": os.getpid(), "cameras": driver.camera_names, "profile": driver.profile}))
