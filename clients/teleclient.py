@@ -245,7 +245,8 @@ class TeleClient:
         received_at, status = st.status_rx
         control = describe_control(status, received_at, now, self.config.status_period_s)
         print(f"t={t:6.1f}s sent={st.sent} {control} {self.config.glove.name} brakes {bars} "
-              f"haptic_latency={st.haptic_latency_ms:.1f}ms",
+              "haptic_latency=" + ("-" if st.haptic_latency_ms != st.haptic_latency_ms
+                                   else f"{st.haptic_latency_ms:.1f}ms"),
               flush=True)
 
 

@@ -114,8 +114,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                 lat = st.latencies_ms
                 print(f"teleserver: source={st.source} holder={st.holder} tick={st.rates_hz['tick']:.0f}Hz "
                       f"state={st.rates_hz['state']:.0f}Hz hand={st.rates_hz['operator_hand']:.0f}Hz "
-                      f"lateness p99={lat.get('tick_lateness_p99', float('nan')):.2f}ms "
-                      f"op->cmd p50={lat.get('operator_to_command_p50', float('nan')):.2f}ms "
+                      f"lateness p99={_ms(lat.get('tick_lateness_p99'))} "
+                      f"op->cmd p50={_ms(lat.get('operator_to_command_p50'))} "
                       f"rejected={st.counters.get('rejected', 0)} | {st.message}", flush=True)
         finally:
             if viewer is not None:
@@ -130,6 +130,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if shaped is not None:
             shaped.close()
     return 0
+
+
+def _ms(value: float | None) -> str:
+    """A latency for a status line: '1.23ms', or '-' before there is a figure."""
+    return "-" if value is None or value != value else f"{value:.2f}ms"
 
 
 def _start_viewer(args: argparse.Namespace, config):

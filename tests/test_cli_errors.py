@@ -42,3 +42,9 @@ def test_policy_serve_needs_a_checkpoint_or_scripted():
                            capture_output=True, text=True, timeout=60)
         assert p.returncode == 2, p.stderr
         assert "give --checkpoint PATH or --scripted (exactly one)" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_status_lines_print_a_dash_before_there_is_a_figure():
+    from teleserver.cli import _ms
+
+    assert _ms(None) == "-" and _ms(float("nan")) == "-" and _ms(1.234) == "1.23ms"
