@@ -26,6 +26,7 @@ class InferenceConfig:
     query_every: int | None = None  # chunk execution: steps between queries (None: the whole chunk)
     device: str = "auto"
     threads: int | None = None  # torch CPU threads (None: torch's default)
+    optimised: bool = True  # the frozen inference path (policy.act.fast); False: the eager model
 
     def __post_init__(self) -> None:
         if self.ensemble_m is not None and self.ensemble_m < 0:
@@ -40,6 +41,11 @@ class PolicyRunner:
             torch.set_num_threads(config.threads)
         self.policy, self.cfg, ckpt = load_checkpoint(checkpoint, config.device)
         self.device = next(self.policy.parameters()).device
+        self._predict = self.policy.predict
+        if config.optimised:
+            from policy.act.fast import FastACT
+
+            self._predict = FastACT(self.policy).predict
         self.config = config
         self.checkpoint = Path(checkpoint)
         self.epoch = ckpt.get("epoch")
@@ -80,7 +86,7 @@ class PolicyRunner:
         t0 = time.perf_counter()
         state = torch.as_tensor(np.asarray(q, dtype=np.float32))[None].to(self.device)
         forces = torch.as_tensor(np.asarray(forces_n, dtype=np.float32))[None].to(self.device)
-        chunk = self.policy.predict(state, self._images(images), forces)[0].cpu().numpy().astype(np.float64)
+        chunk = self._predict(state, self._images(images), forces)[0].cpu().numpy().astype(np.float64)
         self.query_s.append(time.perf_counter() - t0)
         return chunk
 
