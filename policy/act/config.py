@@ -61,6 +61,8 @@ class TrainConfig:
     checkpoint_every: int = 100  # epochs
     grad_clip: float = 10.0
     workers: int = 0  # DataLoader workers (0: in the training process)
+    channels_last: bool = True  # the ResNets' weights and activations channels-last (oneDNN's native layout)
+    fused_optimizer: bool = True  # AdamW's fused kernel (one pass over every parameter) where torch has it
     device: str = "auto"  # auto: cuda when available, else cpu
 
     def __post_init__(self) -> None:

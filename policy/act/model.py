@@ -141,6 +141,8 @@ class ACT(nn.Module):
         toks = []
         for c, trunk in enumerate(self.backbones):
             x = (images[:, c] - self.img_mean) / self.img_std
+            if trunk[0].weight.is_contiguous(memory_format=torch.channels_last):  # trained channels-last
+                x = x.contiguous(memory_format=torch.channels_last)
             f = self.input_proj(trunk(x))  # (B, d, h, w)
             toks.append(f.flatten(2).transpose(1, 2) + self.image_pos)
         return torch.cat(toks, dim=1)

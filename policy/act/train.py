@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from policy.act.config import PolicyConfig
+from policy.act.config import PolicyConfig, TrainConfig
 from policy.act.data import ChunkDataset, normalization_stats
 from policy.act.model import ACTPolicy, count_parameters, masked_error
 from policy.cli import command_line
@@ -83,6 +83,28 @@ class TrainResult:
     steps: int
 
 
+def prepare_for_training(policy: ACTPolicy, tc: TrainConfig) -> ACTPolicy:
+    """The training layout: channels-last ResNets when `tc.channels_last` (the weights' values, and so the
+    checkpoints, are unchanged: either layout loads either checkpoint)."""
+    if tc.channels_last:
+        policy.model.backbones.to(memory_format=torch.channels_last)
+    return policy
+
+
+def make_optimizer(policy: ACTPolicy, tc: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with the backbone's own learning rate; the fused kernel when `tc.fused_optimizer` and torch has one
+    for the parameters' device (CPU and CUDA float32 since torch 2.4)."""
+    backbone = [p for n, p in policy.named_parameters() if n.startswith("model.backbones")]
+    rest = [p for n, p in policy.named_parameters() if not n.startswith("model.backbones")]
+    groups = [{"params": rest, "lr": tc.lr}, {"params": backbone, "lr": tc.lr_backbone}]
+    if tc.fused_optimizer:
+        try:
+            return torch.optim.AdamW(groups, weight_decay=tc.weight_decay, fused=True)
+        except (RuntimeError, TypeError) as e:  # no fused kernel for this device / dtype
+            log.info("fused AdamW unavailable (%s); using the default implementation", e)
+    return torch.optim.AdamW(groups, weight_decay=tc.weight_decay)
+
+
 def _batches(loader: DataLoader, device: torch.device):
     for b in loader:
         yield {k: v.to(device, non_blocking=True) for k, v in b.items()}
@@ -100,11 +122,8 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         raise ValueError(f"no successful episodes in {sources}")
     train_eps, val_eps = split(episodes, tc.val_fraction, tc.seed)
     stats = normalization_stats(train_eps)
-    policy = ACTPolicy(cfg.model, stats).to(device)
-    backbone = [p for n, p in policy.named_parameters() if n.startswith("model.backbones")]
-    rest = [p for n, p in policy.named_parameters() if not n.startswith("model.backbones")]
-    opt = torch.optim.AdamW([{"params": rest, "lr": tc.lr}, {"params": backbone, "lr": tc.lr_backbone}],
-                            weight_decay=tc.weight_decay)
+    policy = prepare_for_training(ACTPolicy(cfg.model, stats).to(device), tc)
+    opt = make_optimizer(policy, tc)
     history: list[dict] = []
     start_epoch, best_val, steps = 0, math.inf, 0
     last = out / "last.pt"
@@ -199,5 +218,5 @@ def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, k
     return total / max(n, 1)
 
 
-__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "load_checkpoint", "load_training_episodes", "pick_device",
-           "save_checkpoint", "split", "train"]
+__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "load_checkpoint", "load_training_episodes", "make_optimizer",
+           "pick_device", "prepare_for_training", "save_checkpoint", "split", "train"]
