@@ -1,33 +1,52 @@
-"""ACT / Haptic-ACT compute cost: inference per control step (batch 1) and one training step (batch 8).
+"""ACT / Haptic-ACT compute cost: inference per control step (batch 1, one chunk) and one training step (batch 8:
+forward, backward, AdamW), for our eager model, our optimised paths, and (`--compare-lerobot`) LeRobot's ACT.
 
-    .venv/bin/python benchmarks/policy_benchmark.py [--repeats 10] [--threads N] [--device cpu]
+    .venv/bin/python benchmarks/policy_benchmark.py [--repeats 10] [--threads N] [--device cpu] [--no-train]
+    .venv/bin/python benchmarks/policy_benchmark.py --compare-lerobot [--json]
 
-Configurations: the paper's model (hidden 512, FF 3200, encoder 4 / decoder 7) and the cpu-small preset, with two
-cameras at 240x320 and 480x640 (inference) and the batch-8 training step at 240x320 and at the preset's own size.
-Random weights (the cost does not depend on them). Prints medians over `--repeats` after one warm-up.
+Paths ("impl"): ours-eager (ACTPolicy.predict; the training step as before issue 20: contiguous ResNets, unfused
+AdamW), ours-optimised (inference: policy.act.fast.FastACT, what `policy serve` / `policy eval` run; training:
+channels-last ResNets and fused AdamW, what `policy train` runs), lerobot (LeRobot's ACTPolicy with the same
+configuration, a 5-D environment state standing in for the forces; only when `lerobot` is importable).
+The paths are alternated repeat by repeat, so a busy machine slows them alike; the ratios are to ours-eager /
+LeRobot in the same run. Random weights (the cost does not depend on them).
+
+Default run: the paper model and cpu-small, two cameras at 240x320 and 480x640 (inference), batch-8 training
+steps. `--compare-lerobot`: the issue's configuration (paper model, one camera at 240x320, Haptic-ACT and ACT).
+`--json`: one JSON line per configuration and path: impl, model, cameras, image_size, infer_ms, train_step_s.
+
+LeRobot pins its own torch: install it beside the project in a virtual environment of its own and run this script
+there with the project on PYTHONPATH, e.g. `python -m venv /tmp/lr && /tmp/lr/bin/pip install lerobot && PYTHONPATH=.
+/tmp/lr/bin/python benchmarks/policy_benchmark.py --compare-lerobot` (that venv needs the project's few imports:
+numpy, torchvision).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import statistics
 import time
+from typing import Callable
 
 import torch
 
-from policy.act.config import cpu_small, paper
+from policy.act.config import TrainConfig, cpu_small, paper
+from policy.act.fast import FastACT
 from policy.act.model import ACTPolicy, count_parameters
+from policy.act.train import make_optimizer, prepare_for_training
 
 
 def _inputs(cfg, batch: int, device):
     c = len(cfg.cameras)
     h, w = cfg.image_size
+    g = torch.Generator().manual_seed(0)
     return {
-        "state": torch.randn(batch, cfg.state_dim, device=device),
-        "forces": torch.rand(batch, cfg.force_dim, device=device),
-        "images": torch.rand(batch, c, 3, h, w, device=device),
-        "actions": torch.randn(batch, cfg.chunk, cfg.action_dim, device=device),
+        "state": torch.randn(batch, cfg.state_dim, generator=g).to(device),
+        "forces": torch.rand(batch, cfg.force_dim, generator=g).to(device),
+        "images": torch.rand(batch, c, 3, h, w, generator=g).to(device),
+        "actions": torch.randn(batch, cfg.chunk, cfg.action_dim, generator=g).to(device),
         "is_pad": torch.zeros(batch, cfg.chunk, dtype=torch.bool, device=device),
     }
 
@@ -37,69 +56,221 @@ def _sync(device) -> None:
         torch.cuda.synchronize()
 
 
-def time_inference(cfg, device, repeats: int) -> float:
-    policy = ACTPolicy(cfg).to(device).eval()
-    x = _inputs(cfg, 1, device)
-    policy.predict(x["state"], x["images"], x["forces"])
-    ts = []
+def _alternate(fns: dict[str, Callable[[], object]], repeats: int, device) -> dict[str, float]:
+    """Median seconds of each function, called in turn `repeats` times after one warm-up each."""
+    for fn in fns.values():
+        fn()
+    ts: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        policy.predict(x["state"], x["images"], x["forces"])
-        _sync(device)
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+        for k, fn in fns.items():
+            _sync(device)
+            t0 = time.perf_counter()
+            fn()
+            _sync(device)
+            ts[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in ts.items()}
 
 
-def time_train_step(cfg, device, repeats: int, batch: int = 8) -> float:
-    policy = ACTPolicy(cfg).to(device).train()
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-5)
-    x = _inputs(cfg, batch, device)
-    ts = []
-    for i in range(repeats + 1):
-        _sync(device)
-        t0 = time.perf_counter()
+# --- ours ---
+
+def inference_fns(cfg, device) -> dict[str, Callable[[], object]]:
+    policy = ACTPolicy(cfg).to(device).eval()
+    frozen = FastACT(policy)
+    x = _inputs(cfg, 1, device)
+    return {"ours-eager": lambda: policy.predict(x["state"], x["images"], x["forces"]),
+            "ours-optimised": lambda: frozen.predict(x["state"], x["images"], x["forces"])}
+
+
+def _train_step_fn(policy, opt, x) -> Callable[[], object]:
+    def step():
         loss = policy.loss(x, "mse", 10.0)["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        _sync(device)
-        if i:
-            ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return step
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--repeats", type=int, default=10)
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--no-train", action="store_true", help="inference only")
-    a = p.parse_args()
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    device = torch.device(a.device)
-    print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads, median of {a.repeats}")
+def train_fns(cfg, device, batch: int = 8) -> dict[str, Callable[[], object]]:
+    x = _inputs(cfg, batch, device)
+    out = {}
+    for impl, tc in (("ours-eager", TrainConfig(lr=1e-5, channels_last=False, fused_optimizer=False)),
+                     ("ours-optimised", TrainConfig(lr=1e-5))):
+        policy = prepare_for_training(ACTPolicy(cfg).to(device), tc).train()
+        out[impl] = _train_step_fn(policy, make_optimizer(policy, tc), x)
+    return out
+
+
+# --- LeRobot (optional) ---
+
+def lerobot_available() -> bool:
+    try:
+        import lerobot  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def lerobot_policy(cfg, device):
+    """LeRobot's ACTPolicy configured as `cfg` (ResNet18 random init, the forces as a 5-D environment state).
+    Written against LeRobot 0.4's API (lerobot.policies.act); not exercised where lerobot is not installed."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy as LeRobotACT
+
+    h, w = cfg.image_size
+    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(cfg.state_dim,))}
+    if cfg.haptic:
+        inputs["observation.environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(cfg.force_dim,))
+    for c in cfg.cameras:
+        inputs[f"observation.images.{c}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w))
+    lcfg = ACTConfig(input_features=inputs,
+                     output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(cfg.action_dim,))},
+                     chunk_size=cfg.chunk, n_action_steps=cfg.chunk, dim_model=cfg.hidden, n_heads=cfg.heads,
+                     dim_feedforward=cfg.ff, n_encoder_layers=cfg.enc_layers, n_decoder_layers=cfg.dec_layers,
+                     latent_dim=cfg.latent, pretrained_backbone_weights=None, device=str(device))
+    return LeRobotACT(lcfg).to(device)
+
+
+def _lerobot_batch(cfg, x: dict) -> dict:
+    b = {"observation.state": x["state"], "action": x["actions"], "action_is_pad": x["is_pad"]}
+    if cfg.haptic:
+        b["observation.environment_state"] = x["forces"]
+    for i, c in enumerate(cfg.cameras):
+        b[f"observation.images.{c}"] = x["images"][:, i]
+    return b
+
+
+def lerobot_inference_fn(cfg, device) -> Callable[[], object]:
+    policy = lerobot_policy(cfg, device).eval()
+    b = _lerobot_batch(cfg, _inputs(cfg, 1, device))
+    b = {k: v for k, v in b.items() if not k.startswith("action")}
+
+    def infer():
+        with torch.no_grad():
+            return policy.predict_action_chunk(b)
+    return infer
+
+
+def lerobot_train_fn(cfg, device, batch: int = 8) -> Callable[[], object]:
+    policy = lerobot_policy(cfg, device).train()
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-5)
+    b = _lerobot_batch(cfg, _inputs(cfg, batch, device))
+
+    def step():
+        loss, _ = policy.forward(b)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return step
+
+
+# --- reports ---
+
+def _name(cfg) -> str:
+    return "Haptic-ACT" if cfg.haptic else "ACT"
+
+
+def _row(impl: str, cfg, infer_s: float | None, train_s: float | None) -> dict:
+    return {"impl": impl, "model": _name(cfg), "cameras": len(cfg.cameras), "image_size": list(cfg.image_size),
+            "infer_ms": None if infer_s is None else round(1e3 * infer_s, 1),
+            "train_step_s": None if train_s is None else round(train_s, 3)}
+
+
+def compare(a, device) -> list[dict]:
+    have_lerobot = lerobot_available()
+    if not have_lerobot and not a.json:
+        print("lerobot is not importable here: ours alone (see this script's docstring to install it beside)")
+    rows = []
+    for haptic in (True, False):
+        cfg = dataclasses.replace(paper(haptic).model, image_size=(240, 320), pretrained=False)
+        fns = inference_fns(cfg, device)
+        if have_lerobot:
+            fns["lerobot"] = lerobot_inference_fn(cfg, device)
+        infer = _alternate(fns, a.repeats, device)
+        train: dict[str, float] = {}
+        if not a.no_train:
+            tf = train_fns(cfg, device)
+            if have_lerobot:
+                tf["lerobot"] = lerobot_train_fn(cfg, device)
+            train = _alternate(tf, max(2, a.repeats // 3), device)
+            del tf
+        rows += [_row(k, cfg, infer[k], train.get(k)) for k in infer]
+    return rows
+
+
+def print_compare(rows: list[dict]) -> None:
+    print("| model | impl | inference batch 1 [ms] | x ours-eager | x lerobot | train step batch 8 [s] | "
+          "x ours-eager | x lerobot |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        base = {x["impl"]: x for x in rows if x["model"] == r["model"]}
+
+        def ratio(key, ref):
+            if ref not in base or r[key] is None or base[ref][key] in (None, 0):
+                return "-"
+            return f"{r[key] / base[ref][key]:.2f}"
+        t = "-" if r["train_step_s"] is None else f"{r['train_step_s']:.2f}"
+        print(f"| {r['model']} | {r['impl']} | {r['infer_ms']:.1f} | {ratio('infer_ms', 'ours-eager')} | "
+              f"{ratio('infer_ms', 'lerobot')} | {t} | {ratio('train_step_s', 'ours-eager')} | "
+              f"{ratio('train_step_s', 'lerobot')} |")
+
+
+def default_tables(a, device) -> list[dict]:
     two = ("front", "wrist")
-    print("| model | config | cameras | image | params [M] | inference batch 1 [ms] |")
-    print("|---|---|---|---|---|---|")
+    rows = []
+    if not a.json:
+        print("| model | config | cameras | image | params [M] | eager [ms] | optimised [ms] | ratio |")
+        print("|---|---|---|---|---|---|---|---|")
     for haptic in (False, True):
         for name, preset in (("paper", paper), ("cpu-small", cpu_small)):
             for size in ((240, 320), (480, 640)):
                 cfg = dataclasses.replace(preset(haptic).model, cameras=two, image_size=size, pretrained=False)
-                ms = 1e3 * time_inference(cfg, device, a.repeats)
-                print(f"| {'Haptic-ACT' if haptic else 'ACT'} | {name} | 2 | {size[0]}x{size[1]} | "
-                      f"{count_parameters(ACTPolicy(cfg)) / 1e6:.1f} | {ms:.1f} |")
+                t = _alternate(inference_fns(cfg, device), a.repeats, device)
+                rows += [_row(k, cfg, v, None) for k, v in t.items()]
+                if not a.json:
+                    print(f"| {_name(cfg)} | {name} | 2 | {size[0]}x{size[1]} | "
+                          f"{count_parameters(ACTPolicy(cfg)) / 1e6:.1f} | {1e3 * t['ours-eager']:.1f} | "
+                          f"{1e3 * t['ours-optimised']:.1f} | {t['ours-optimised'] / t['ours-eager']:.2f} |")
     if a.no_train:
-        return
-    print()
-    print("| model | config | cameras | image | train step batch 8 [s] |")
-    print("|---|---|---|---|---|")
+        return rows
+    if not a.json:
+        print()
+        print("| model | config | cameras | image | eager step [s] | optimised step [s] | ratio |")
+        print("|---|---|---|---|---|---|---|")
     for name, preset, size, cams in (("paper", paper, (240, 320), two), ("cpu-small", cpu_small, (96, 128), ("front",)),
                                      ("paper", paper, (480, 640), ("front",))):
         cfg = dataclasses.replace(preset(True).model, cameras=cams, image_size=size, pretrained=False)
-        s = time_train_step(cfg, device, max(3, a.repeats // 3))
-        print(f"| Haptic-ACT | {name} | {len(cams)} | {size[0]}x{size[1]} | {s:.3f} |")
+        t = _alternate(train_fns(cfg, device), max(2, a.repeats // 3), device)
+        rows += [_row(k, cfg, None, v) for k, v in t.items()]
+        if not a.json:
+            print(f"| Haptic-ACT | {name} | {len(cams)} | {size[0]}x{size[1]} | {t['ours-eager']:.3f} | "
+                  f"{t['ours-optimised']:.3f} | {t['ours-optimised'] / t['ours-eager']:.2f} |")
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--no-train", action="store_true", help="inference only")
+    p.add_argument("--compare-lerobot", action="store_true",
+                   help="the issue-20 configuration, ours vs LeRobot's ACT (ours alone without lerobot)")
+    p.add_argument("--json", action="store_true", help="one JSON line per configuration and path")
+    a = p.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    device = torch.device(a.device)
+    if not a.json:
+        print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads, median of "
+              f"{a.repeats} (training: {max(2, a.repeats // 3)}), paths alternated")
+    rows = compare(a, device) if a.compare_lerobot else default_tables(a, device)
+    if a.json:
+        for r in rows:
+            print(json.dumps(r | {"device": str(device), "threads": torch.get_num_threads(),
+                                  "torch": torch.__version__}))
+    elif a.compare_lerobot:
+        print_compare(rows)
 
 
 if __name__ == "__main__":

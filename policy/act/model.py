@@ -148,16 +148,19 @@ class ACT(nn.Module):
         return torch.cat(toks, dim=1)
 
     def forward(self, state: torch.Tensor, images: torch.Tensor, forces: torch.Tensor | None = None,
-                actions: torch.Tensor | None = None, is_pad: torch.Tensor | None = None
+                actions: torch.Tensor | None = None, is_pad: torch.Tensor | None = None,
+                noise: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Normalised inputs -> (normalised action chunk (B, K, A), mu, logvar). With `actions` (training) the
-        style latent is sampled from the CVAE encoder; without (inference) it is 0, the prior's mean."""
+        style latent is sampled from the CVAE encoder (with `noise` (B, latent) ~ N(0, I) when given, else drawn
+        here); without (inference) it is 0, the prior's mean."""
         B = state.shape[0]
         if actions is not None:
             if is_pad is None:
                 is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
             mu, logvar = self.encode_style(state, actions, is_pad)
-            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+            eps = torch.randn_like(mu) if noise is None else noise.to(mu)
+            z = mu + eps * (0.5 * logvar).exp()
         else:
             mu = logvar = None
             z = torch.zeros(B, self.cfg.latent, device=state.device)
@@ -202,6 +205,21 @@ class ACTPolicy(nn.Module):
         recon = masked_error(pred, target, batch["is_pad"], kind)
         kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1).mean()
         return {"loss": recon + kl_weight * kl, "recon": recon, "kl": kl}
+
+    def loss_sums(self, batch: dict[str, torch.Tensor], kind: str, noise: torch.Tensor | None = None
+                  ) -> dict[str, torch.Tensor]:
+        """The loss's sums over a shard of a batch, for data-parallel training: recon_sum / valid over all shards
+        is the reconstruction term, kl_sum / samples the KL term (as `loss` on the whole batch)."""
+        target = self.norm("actions", batch["actions"])
+        pred, mu, logvar = self.model(self.norm("state", batch["state"]), batch["images"],
+                                      self.norm("forces", batch["forces"]) if self.cfg.haptic else None,
+                                      target, batch["is_pad"], noise)
+        err = F.mse_loss(pred, target, reduction="none") if kind == "mse" else F.l1_loss(pred, target,
+                                                                                         reduction="none")
+        valid = (~batch["is_pad"]).unsqueeze(-1).to(pred.dtype)
+        kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1)
+        return {"recon_sum": (err * valid).sum(), "valid": valid.sum() * pred.shape[-1], "kl_sum": kl.sum(),
+                "samples": torch.tensor(float(len(kl)), device=pred.device)}
 
     @torch.no_grad()
     def predict(self, state: torch.Tensor, images: torch.Tensor, forces: torch.Tensor | None = None) -> torch.Tensor:

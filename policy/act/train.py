@@ -2,7 +2,8 @@
 
 Checkpoints (`last.pt` every `checkpoint_every` epochs and at the end, `best.pt`: the lowest validation loss so far)
 hold the configuration, the weights with the normalisation statistics, the optimiser, the epoch, the loss history
-and the episodes used, so `--resume` continues exactly and `policy eval` needs nothing else.
+and the episodes used, so `--resume` continues exactly and `policy eval` needs nothing else. Started by `torchrun`
+it trains data-parallel, one process per GPU or CPU processes on gloo (policy/act/distributed.py).
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
+from policy.act import distributed
 from policy.act.config import PolicyConfig, TrainConfig
 from policy.act.data import ChunkDataset, normalization_stats
 from policy.act.model import ACTPolicy, count_parameters, masked_error
@@ -113,9 +115,15 @@ def _batches(loader: DataLoader, device: torch.device):
 def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False, progress: bool = True,
           episodes: list[EpisodeData] | None = None) -> TrainResult:
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     tc = cfg.train
     device = pick_device(tc.device)
+    ctx = distributed.from_env()  # started by torchrun: data-parallel (policy/act/distributed.py)
+    own_group = False
+    if ctx is not None:
+        device, own_group = distributed.init(ctx, device)
+        progress = progress and ctx.is_main
+    main = ctx is None or ctx.is_main
+    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(tc.seed)
     episodes = episodes if episodes is not None else load_training_episodes(sources, cfg)
     if not episodes:
@@ -140,8 +148,16 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     elif resume:
         log.warning("--resume: no %s yet; starting from scratch", last)
     ds = ChunkDataset(train_eps, cfg.model.cameras, cfg.model.chunk, tc.seed)
-    loader = DataLoader(ds, batch_size=tc.batch_size, shuffle=True, num_workers=tc.workers, drop_last=False,
-                        generator=torch.Generator().manual_seed(tc.seed))
+    gen = torch.Generator().manual_seed(tc.seed)
+    if ctx is None:
+        loader = DataLoader(ds, batch_size=tc.batch_size, shuffle=True, num_workers=tc.workers, drop_last=False,
+                            generator=gen)
+    else:  # the same global batches in every process (the same seeded sampler), each takes its shard
+        batches = BatchSampler(RandomSampler(ds, generator=gen), tc.batch_size, drop_last=False)
+        loader = DataLoader(ds, batch_sampler=distributed.ShardedBatches(batches, ctx), num_workers=tc.workers,
+                            generator=gen)
+        ddp = torch.nn.parallel.DistributedDataParallel(
+            distributed.LossSums(policy), device_ids=[device.index] if device.type == "cuda" else None)
     val_loader = None
     if val_eps:
         val_ds = ChunkDataset(val_eps, cfg.model.cameras, cfg.model.chunk, tc.seed, fixed_steps=8)
@@ -149,7 +165,9 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     meta = {"data": str(sources), "train_episodes": [e.episode_id for e in train_eps], "val_episodes": [e.episode_id for e in val_eps],
             "stats": {k: v.tolist() for k, v in stats.items()}, "weights_source": policy.model.weights_source,
             "parameters": count_parameters(policy), "device": str(device), "command": command_line()}
-    (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"meta": meta}, indent=2, default=str))
+    meta["world_size"] = 1 if ctx is None else ctx.world
+    if main:
+        (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"meta": meta}, indent=2, default=str))
     log.info("training %s: %d train / %d val episodes, %.1f M parameters, backbone %s, %s",
              "Haptic-ACT" if cfg.model.haptic else "ACT", len(train_eps), len(val_eps),
              meta["parameters"] / 1e6, policy.model.weights_source, device)
@@ -167,15 +185,21 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         sums = {"loss": 0.0, "recon": 0.0, "kl": 0.0}
         n = 0
         for batch in _batches(loader, device):
-            terms = policy.loss(batch, tc.loss, tc.kl_weight)
+            if ctx is None:
+                terms = policy.loss(batch, tc.loss, tc.kl_weight)
+                loss, size = terms["loss"], len(batch["state"])
+                values = {k: float(v.detach()) for k, v in terms.items()}
+            else:
+                loss, values, size = distributed.sharded_step(ddp, batch, tc.loss, tc.kl_weight, tc.seed, steps,
+                                                              cfg.model.latent, ctx, device)
             opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
+            loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
             opt.step()
             steps += 1
             for k in sums:
-                sums[k] += float(terms[k].detach()) * len(batch["state"])
-            n += len(batch["state"])
+                sums[k] += values[k] * size
+            n += size
         row = {"epoch": epoch, "steps": steps, **{k: v / n for k, v in sums.items()}}
         if val_loader is not None:
             row["val_recon"] = evaluate_loss(policy, val_loader, device, tc.loss)
@@ -187,7 +211,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
             best_val = val
             best = ({k: v.detach().to("cpu", copy=True) for k, v in policy.state_dict().items()},
                     dict(extra, history=list(history)))
-        if (epoch + 1) % tc.checkpoint_every == 0 or last_epoch:
+        if main and ((epoch + 1) % tc.checkpoint_every == 0 or last_epoch):
             save_checkpoint(last, policy, cfg, optimizer=opt.state_dict(), best_val=best_val, **extra)
             if best is not None:
                 _save_state(out / "best.pt", best[0], cfg, best_val=best_val, **best[1])
@@ -195,12 +219,17 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{row['loss']:.4f}", val=f"{val:.4f}")
-        elif (epoch + 1) % tc.checkpoint_every == 0 or last_epoch:
+        elif main and ((epoch + 1) % tc.checkpoint_every == 0 or last_epoch):
             log.info("epoch %d/%d (%d steps, %.0f s): loss %.4f recon %.4f kl %.3f val %.4f", epoch + 1, tc.epochs,
                      steps, time.perf_counter() - t0, row["loss"], row["recon"], row["kl"], val)
     if bar is not None:
         bar.close()
-    (out / "history.json").write_text(json.dumps(history, indent=1))
+    if main:
+        (out / "history.json").write_text(json.dumps(history, indent=1))
+    if ctx is not None:
+        torch.distributed.barrier()  # the checkpoints are written before any process returns
+        if own_group:
+            torch.distributed.destroy_process_group()
     return TrainResult(out, epoch + 1, history, best_val, time.perf_counter() - t0, steps)
 
 
