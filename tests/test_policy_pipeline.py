@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("torch")
@@ -44,6 +45,14 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     assert (ckpt / "last.pt").exists() and (ckpt / "best.pt").exists()
     history = json.loads((ckpt / "history.json").read_text())
     assert [h["epoch"] for h in history] == [0, 1] and all("val_recon" in h for h in history)
+    # The live path's frozen model (policy.act.fast) answers recorded observations as the eager model does.
+    from policy.act.inference import InferenceConfig, PolicyRunner
+
+    eager = PolicyRunner(ckpt / "last.pt", InferenceConfig(device="cpu", optimised=False))
+    frozen = PolicyRunner(ckpt / "last.pt", InferenceConfig(device="cpu"))
+    for t in (0, 150, 399):
+        obs = (eps[1].q[t], eps[1].forces[t], {"front": eps[1].images["front"][t]})
+        np.testing.assert_allclose(frozen.query(*obs), eager.query(*obs), rtol=0, atol=1e-4)  # rad
 
     run("eval", str(ckpt / "last.pt"), "--out", str(report), "-n", "1", "--camera-size", "64x80",
         "--demos", str(demos), "--query-every", "25")

@@ -3,8 +3,7 @@
 What it does, each exact up to float32 rounding (tests/test_policy_fast.py holds it within 1e-4 rad of the eager
 model on recorded inputs):
 - the frozen batch norms are folded into the convolutions before them (w * gamma / sigma, beta - mu * gamma /
-  sigma); the ResNet18 runs channels-last, with ReLU and the residual add fused into the convolutions by oneDNN
-  where torch has it;
+  sigma); the ResNet18 runs channels-last (oneDNN's native layout), ReLU and the residual add in place;
 - every linear layer of the transformer (attention projections, feed-forward, heads) runs through oneDNN with its
   weight packed once at load (`torch.ops.mkldnn._linear_pointwise`, ReLU fused into the first feed-forward layer):
   on this project's AMD EPYC that is ~2x MKL's sgemm, which torch's nn.Linear uses (MKL picks a slow path on AMD);
@@ -137,39 +136,30 @@ def fold_frozen_bn(conv: nn.Conv2d, bn: nn.Module) -> tuple[torch.Tensor, torch.
 
 class _Conv:
     """A convolution with its batch norm folded in, channels-last, optionally ReLU'd (and with a residual added
-    before the ReLU)."""
+    before the ReLU). Plain F.conv2d (oneDNN underneath): measured faster here than oneDNN's fused
+    conv + ReLU / sum op, which reorders the weights on every call (32 vs 21 ms for the trunk at 96x128)."""
 
-    def __init__(self, conv: nn.Conv2d, bn: nn.Module, relu: bool, onednn: bool) -> None:
+    def __init__(self, conv: nn.Conv2d, bn: nn.Module, relu: bool) -> None:
         w, b = fold_frozen_bn(conv, bn)
         self.weight = w.to(memory_format=torch.channels_last)
         self.bias = b
         self.stride, self.padding, self.dilation, self.groups = conv.stride, conv.padding, conv.dilation, conv.groups
         self.relu = relu
-        self.fused = onednn and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
 
     def __call__(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
-        if self.fused:
-            if residual is None:
-                return torch.ops.mkldnn._convolution_pointwise(x, self.weight, self.bias, self.padding, self.stride,
-                                                               self.dilation, self.groups,
-                                                               "relu" if self.relu else "none", [], "")
-            return torch.ops.mkldnn._convolution_pointwise(x, residual, self.weight, self.bias, self.padding,
-                                                           self.stride, self.dilation, self.groups, "add", None,
-                                                           "relu" if self.relu else None, [], "")
         y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
         if residual is not None:
-            y = y + residual
-        return F.relu(y) if self.relu else y
+            y.add_(residual)
+        return y.relu_() if self.relu else y
 
 
 class _Block:
     """torchvision's BasicBlock: relu(bn2(conv2(relu(bn1(conv1(x))))) + shortcut(x))."""
 
-    def __init__(self, block: nn.Module, onednn: bool) -> None:
-        self.c1 = _Conv(block.conv1, block.bn1, True, onednn)
-        self.c2 = _Conv(block.conv2, block.bn2, True, onednn)
-        self.down = None if block.downsample is None else _Conv(block.downsample[0], block.downsample[1], False,
-                                                                onednn)
+    def __init__(self, block: nn.Module) -> None:
+        self.c1 = _Conv(block.conv1, block.bn1, True)
+        self.c2 = _Conv(block.conv2, block.bn2, True)
+        self.down = None if block.downsample is None else _Conv(block.downsample[0], block.downsample[1], False)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         shortcut = x if self.down is None else self.down(x)
@@ -179,10 +169,10 @@ class _Block:
 class _Trunk:
     """The ResNet18 trunk of `resnet18_trunk` (conv1, bn1, relu, maxpool, layer1..4), folded."""
 
-    def __init__(self, trunk: nn.Sequential, onednn: bool) -> None:
+    def __init__(self, trunk: nn.Sequential) -> None:
         conv1, bn1, _relu, self.maxpool, *layers = trunk
-        self.stem = _Conv(conv1, bn1, True, onednn)
-        self.blocks = [_Block(b, onednn) for layer in layers for b in layer]
+        self.stem = _Conv(conv1, bn1, True)
+        self.blocks = [_Block(b) for layer in layers for b in layer]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         x = self.maxpool(self.stem(x.contiguous(memory_format=torch.channels_last)))
@@ -202,7 +192,7 @@ class FastACT:
         onednn = _onednn_ok(self.device)
         self.onednn = onednn
         with torch.no_grad():
-            self.trunks = [_Trunk(t, onednn) for t in m.backbones]
+            self.trunks = [_Trunk(t) for t in m.backbones]
             self.input_proj = _Linear(m.input_proj.weight.flatten(1), m.input_proj.bias, False, onednn)
             self.image_pos = m.image_pos.clone()
             self.img_mean, self.img_std = m.img_mean.clone(), m.img_std.clone()
