@@ -51,3 +51,22 @@ def test_channels_last_and_fused_adamw_give_the_default_losses_and_weights():
     plain = ACTPolicy(dataclasses.replace(TINY))
     plain.load_state_dict(w1)  # a channels-last checkpoint loads into the default layout
     assert plain.model.backbones[0][0].weight.is_contiguous()
+
+
+def test_uint8_batches_give_the_float_batches_results():
+    """The training batches carry uint8 images (4x less to move to a GPU); the model scales them where they are."""
+    eps = [synthetic_episode(seed=s) for s in range(2)]
+    ds = ChunkDataset(eps, TINY.cameras, TINY.chunk, fixed_steps=3)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(6)])
+    assert batch["images"].dtype == torch.uint8
+    as_float = dict(batch, images=batch["images"].float() / 255.0)
+    torch.manual_seed(0)
+    policy = ACTPolicy(TINY, normalization_stats(eps)).eval()
+    torch.testing.assert_close(policy.predict(batch["state"], batch["images"], batch["forces"]),
+                               policy.predict(as_float["state"], as_float["images"], as_float["forces"]),
+                               rtol=0, atol=0)
+    torch.manual_seed(1)
+    a = policy.loss(batch, "mse", 10.0)["loss"]
+    torch.manual_seed(1)
+    b = policy.loss(as_float, "mse", 10.0)["loss"]
+    assert float(a) == float(b)

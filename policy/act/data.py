@@ -66,7 +66,7 @@ class ChunkDataset(Dataset):
         return {
             "state": torch.as_tensor(e.q[t], dtype=torch.float32),
             "forces": torch.as_tensor(e.forces[t], dtype=torch.float32),
-            "images": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
+            "images": torch.from_numpy(images).permute(0, 3, 1, 2),  # uint8: the model scales it on the device
             "actions": torch.as_tensor(e.actions[idx], dtype=torch.float32),
             "is_pad": torch.as_tensor(np.arange(t, t + self.chunk) >= n),
         }

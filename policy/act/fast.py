@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policy.act.model import ACTPolicy
+from policy.act.model import ACTPolicy, to_unit
 
 
 def _onednn_ok(device: torch.device) -> bool:
@@ -214,7 +214,7 @@ class FastACT:
     def _image_tokens(self, images: torch.Tensor) -> torch.Tensor:
         toks = []
         for c, trunk in enumerate(self.trunks):
-            x = (images[:, c] - self.img_mean) / self.img_std
+            x = (to_unit(images[:, c]) - self.img_mean) / self.img_std
             f = trunk(x)  # (B, 512, h, w) channels-last: (B, h, w, 512) in memory
             B, C, h, w = f.shape
             f = f.permute(0, 2, 3, 1).reshape(B, h * w, C)

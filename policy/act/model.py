@@ -1,7 +1,8 @@
 """ACT (Zhao et al., 2023) and Haptic-ACT: a CVAE whose decoder is a transformer over camera features, the robot's
 joint positions, (Haptic-ACT) the fingertip forces and a style latent, predicting a chunk of future set-points.
 
-Shapes (B batch, C cameras, K chunk): state (B, 13) rad, forces (B, 5) N, images (B, C, 3, H, W) float in [0, 1],
+Shapes (B batch, C cameras, K chunk): state (B, 13) rad, forces (B, 5) N, images (B, C, 3, H, W) float in [0, 1]
+(or uint8 0-255),
 actions (B, K, 13) rad, is_pad (B, K) bool. `ACTPolicy` owns the normalisation (mean / std saved with the
 checkpoint: state, forces, actions) and works in physical units; `ACT` works on normalised values.
 
@@ -80,6 +81,12 @@ def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
     return pos.reshape(h * w, dim)
 
 
+def to_unit(images: torch.Tensor) -> torch.Tensor:
+    """Images as float in [0, 1]: uint8 ones (what the training batches carry, 4x less to move to the device) are
+    converted where they are, the same values as converting them on the host."""
+    return images.float().div_(255.0) if images.dtype == torch.uint8 else images
+
+
 def masked_error(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor, kind: str) -> torch.Tensor:
     """Mean squared (kind "mse") or absolute ("l1") error over the steps of each chunk that are not padding."""
     err = F.mse_loss(pred, target, reduction="none") if kind == "mse" else F.l1_loss(pred, target, reduction="none")
@@ -137,10 +144,10 @@ class ACT(nn.Module):
         return mu, logvar
 
     def image_tokens(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, C, 3, H, W) in [0, 1] -> (B, C * h * w, hidden) with positions added."""
+        """(B, C, 3, H, W) float in [0, 1] or uint8 -> (B, C * h * w, hidden) with positions added."""
         toks = []
         for c, trunk in enumerate(self.backbones):
-            x = (images[:, c] - self.img_mean) / self.img_std
+            x = (to_unit(images[:, c]) - self.img_mean) / self.img_std
             if trunk[0].weight.is_contiguous(memory_format=torch.channels_last):  # trained channels-last
                 x = x.contiguous(memory_format=torch.channels_last)
             f = self.input_proj(trunk(x))  # (B, d, h, w)
@@ -233,4 +240,5 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-__all__ = ["ACT", "ACTPolicy", "count_parameters", "masked_error", "resnet18_trunk", "sine_2d", "sine_table"]
+__all__ = ["ACT", "ACTPolicy", "count_parameters", "masked_error", "resnet18_trunk", "sine_2d", "sine_table",
+           "to_unit"]
