@@ -41,7 +41,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     cfg = preset(a.preset, haptic=a.model == "haptic-act", cameras=a.cameras, image_size=a.image_size,
                  epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, lr_backbone=a.lr, loss=a.loss, seed=a.seed,
                  kl_weight=a.kl_weight, device=a.device, pretrained=a.pretrained,
-                 checkpoint_every=a.checkpoint_every)
+                 checkpoint_every=a.checkpoint_every, workers=a.workers)
     r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress)
     last = r.history[-1] if r.history else {}
     print(f"trained {a.model} for {r.epochs} epochs ({r.steps} steps) in {r.seconds:.0f} s: final loss "
@@ -135,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int)
     t.add_argument("--checkpoint-every", type=int)
     t.add_argument("--device", help="auto (cuda when present), cpu, cuda, cuda:1 ...")
+    t.add_argument("--workers", type=int, help="DataLoader worker processes (default 0: in the training process)")
     t.add_argument("--pretrained", action=argparse.BooleanOptionalAction, default=None,
                    help="ImageNet weights for ResNet18 (default: the preset's)")
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
