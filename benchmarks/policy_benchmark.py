@@ -28,7 +28,7 @@ import dataclasses
 import json
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -205,7 +205,7 @@ def print_compare(rows: list[dict]) -> None:
     for r in rows:
         base = {x["impl"]: x for x in rows if x["model"] == r["model"]}
 
-        def ratio(key, ref):
+        def ratio(key, ref, r=r, base=base):
             if ref not in base or r[key] is None or base[ref][key] in (None, 0):
                 return "-"
             return f"{r[key] / base[ref][key]:.2f}"

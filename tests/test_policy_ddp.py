@@ -42,7 +42,8 @@ def _torchrun(tmp_path: Path, nproc: int, name: str) -> tuple[list[dict], dict]:
     out = tmp_path / name
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-                        str(script), str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+                        str(script), str(out)], check=False, cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=600)
     assert r.returncode == 0, f"exit {r.returncode}\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}"
     ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
     return json.loads((out / "history.json").read_text()), ckpt

@@ -62,7 +62,8 @@ def _run(gl: str, order: str, compile_too: bool) -> subprocess.CompletedProcess:
     env = dict(os.environ, MUJOCO_GL=gl, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     if gl == "osmesa":
         env["PYOPENGL_PLATFORM"] = "osmesa"
-    return subprocess.run([sys.executable, "-c", SCRIPT, order, "1" if compile_too else "0"], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-c", SCRIPT, order, "1" if compile_too else "0"], check=False, cwd=ROOT,
+                          env=env,
                           capture_output=True, text=True, timeout=300)
 
 
@@ -70,7 +71,8 @@ def _available(gl: str) -> bool:
     probe = "import teleserver, mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); mujoco.Renderer(m, 8, 8)"
     env = dict(os.environ, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl if gl == "osmesa" else "egl",
                PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=120).returncode == 0
+    r = subprocess.run([sys.executable, "-c", probe], check=False, env=env, capture_output=True, timeout=120)
+    return r.returncode == 0
 
 
 @pytest.mark.parametrize("gl", ["egl", "osmesa"])

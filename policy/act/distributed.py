@@ -36,7 +36,7 @@ def from_env() -> DistContext | None:
     """The torchrun context (RANK, WORLD_SIZE, LOCAL_RANK), None when not started by torchrun."""
     if "WORLD_SIZE" not in os.environ or "RANK" not in os.environ:
         return None
-    return DistContext(int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ.get("LOCAL_RANK", 0)))
+    return DistContext(int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ.get("LOCAL_RANK", "0")))
 
 
 def init(ctx: DistContext, device: torch.device) -> tuple[torch.device, bool]:

@@ -12,7 +12,7 @@ model on recorded inputs):
   projection's bias), and the first decoder layer's self-attention over the learnt queries;
 - everything under `torch.inference_mode`.
 On a GPU (or a torch without oneDNN) the same graph runs with plain F.linear / F.conv2d. The checkpoint is
-unchanged (one file, the eager model's weights): the frozen form is rebuilt at load in ~0.1 s.
+unchanged (one file, the eager model's weights): the frozen form is rebuilt at load (0.2-0.7 s, paper model).
 """
 
 from __future__ import annotations

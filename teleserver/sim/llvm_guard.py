@@ -46,7 +46,7 @@ class TritonGuard:
 
     def find_spec(self, name: str, path=None, target=None):
         if name != "triton" or not foreign_llvm_loaded():
-            return None
+            return
         if not self.refused:
             log.warning("not importing triton: this process rendered with Mesa's software OpenGL, whose LLVM would "
                         "capture triton's and crash it; torch continues without triton (the CPU needs none). Import "
