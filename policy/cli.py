@@ -53,7 +53,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
     from policy.evaluate import EvalConfig, evaluate
 
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
-                     camera_size=a.camera_size, device=a.device, threads=a.threads, demos=a.demos,
+                     camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
                      live=tuple(a.live), scripted=a.scripted)
     report = evaluate(a.checkpoints, a.names, a.out, cfg)
     print(report["markdown_path"])
@@ -159,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--camera-size", type=image_size, default=(240, 320))
     e.add_argument("--device", default="auto")
     e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
+    e.add_argument("--eager", action="store_true",
+                   help="run the eager model, not the frozen inference path (the same actions within 1e-4 rad)")
     e.set_defaults(func=cmd_eval)
 
     from teleserver.transport.session import add_transport_args

@@ -40,6 +40,7 @@ class EvalConfig:
     camera_size: tuple[int, int] = (240, 320)
     device: str = "auto"
     threads: int | None = None  # torch CPU threads (None: torch's default; 1 is best on a busy small machine)
+    eager: bool = False  # run the checkpoints' eager model instead of the frozen inference path (policy.act.fast)
     demos: Path | None = None
     live: tuple[Path, ...] = ()  # `policy live-eval` results.json files, one group each
     scripted: bool = True
@@ -151,7 +152,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     # (the training and collection commands follow, read from the checkpoints and the demonstrations' summary)
     task = TaskConfig()
     for i, ck in enumerate(checkpoints):
-        runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads))
+        runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads,
+                                                  optimised=not cfg.eager))
         name = names[i] if names else runner.name
         if runner.training_command:
             commands.append(shlex.join(runner.training_command))
