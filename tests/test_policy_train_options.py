@@ -69,4 +69,4 @@ def test_uint8_batches_give_the_float_batches_results():
     a = policy.loss(batch, "mse", 10.0)["loss"]
     torch.manual_seed(1)
     b = policy.loss(as_float, "mse", 10.0)["loss"]
-    assert float(a) == float(b)
+    assert float(a.detach()) == float(b.detach())
