@@ -3,7 +3,8 @@
 What it does, each exact up to float32 rounding (tests/test_policy_fast.py holds it within 1e-4 rad of the eager
 model on recorded inputs):
 - the frozen batch norms are folded into the convolutions before them (w * gamma / sigma, beta - mu * gamma /
-  sigma); the ResNet18 runs channels-last (oneDNN's native layout), ReLU and the residual add in place;
+  sigma); the ResNet18 runs channels-last, its weights packed once into oneDNN's blocked layout for the model's
+  image size, ReLU and the residual add fused into the convolutions;
 - every linear layer of the transformer (attention projections, feed-forward, heads) runs through oneDNN with its
   weight packed once at load (`torch.ops.mkldnn._linear_pointwise`, ReLU fused into the first feed-forward layer):
   on this project's AMD EPYC that is ~2x MKL's sgemm, which torch's nn.Linear uses (MKL picks a slow path on AMD);
@@ -136,8 +137,9 @@ def fold_frozen_bn(conv: nn.Conv2d, bn: nn.Module) -> tuple[torch.Tensor, torch.
 
 class _Conv:
     """A convolution with its batch norm folded in, channels-last, optionally ReLU'd (and with a residual added
-    before the ReLU). Plain F.conv2d (oneDNN underneath): measured faster here than oneDNN's fused
-    conv + ReLU / sum op, which reorders the weights on every call (32 vs 21 ms for the trunk at 96x128)."""
+    before the ReLU). Once `pack`ed for its input's shape (oneDNN on the CPU) it runs oneDNN's convolution with the
+    weights already in its blocked layout and ReLU / the residual fused: unpacked, oneDNN reorders the weights on
+    every call (the trunk at 240x320: 122-135 ms unpacked, 69-75 ms packed, 1 thread). Unpacked: plain F.conv2d."""
 
     def __init__(self, conv: nn.Conv2d, bn: nn.Module, relu: bool) -> None:
         w, b = fold_frozen_bn(conv, bn)
@@ -145,8 +147,24 @@ class _Conv:
         self.bias = b
         self.stride, self.padding, self.dilation, self.groups = conv.stride, conv.padding, conv.dilation, conv.groups
         self.relu = relu
+        self.packed: torch.Tensor | None = None
+        self.seen_shape: tuple[int, ...] | None = None  # the input shape of the last call (for `pack`)
+
+    def pack(self) -> None:
+        self.packed = torch._C._nn.mkldnn_reorder_conv2d_weight(
+            self.weight.contiguous().to_mkldnn(), list(self.padding), list(self.stride), list(self.dilation),
+            self.groups, list(self.seen_shape))
 
     def __call__(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        if self.packed is not None:
+            act = "relu" if self.relu else None
+            if residual is None:
+                return torch.ops.mkldnn._convolution_pointwise(x, self.packed, self.bias, self.padding, self.stride,
+                                                               self.dilation, self.groups, act or "none", [], "")
+            return torch.ops.mkldnn._convolution_pointwise(x, residual, self.packed, self.bias, self.padding,
+                                                           self.stride, self.dilation, self.groups, "add", None,
+                                                           act, [], "")
+        self.seen_shape = tuple(x.shape)
         y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
         if residual is not None:
             y.add_(residual)
@@ -174,6 +192,16 @@ class _Trunk:
         self.stem = _Conv(conv1, bn1, True)
         self.blocks = [_Block(b) for layer in layers for b in layer]
 
+    def convs(self) -> list[_Conv]:
+        return [self.stem] + [c for b in self.blocks for c in (b.c1, b.c2, b.down) if c is not None]
+
+    def pack(self, image_size: tuple[int, int]) -> None:
+        """Pack every convolution's weights for the shapes a (1, 3, H, W) image gives (one unpacked pass)."""
+        with torch.inference_mode():
+            self(torch.zeros(1, 3, *image_size))
+        for c in self.convs():
+            c.pack()
+
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         x = self.maxpool(self.stem(x.contiguous(memory_format=torch.channels_last)))
         for b in self.blocks:
@@ -193,6 +221,9 @@ class FastACT:
         self.onednn = onednn
         with torch.no_grad():
             self.trunks = [_Trunk(t) for t in m.backbones]
+            if onednn and hasattr(torch.ops.mkldnn, "_convolution_pointwise"):
+                for t in self.trunks:
+                    t.pack(self.cfg.image_size)
             self.input_proj = _Linear(m.input_proj.weight.flatten(1), m.input_proj.bias, False, onednn)
             self.image_pos = m.image_pos.clone()
             self.img_mean, self.img_std = m.img_mean.clone(), m.img_std.clone()
