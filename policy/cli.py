@@ -41,7 +41,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     cfg = preset(a.preset, haptic=a.model == "haptic-act", cameras=a.cameras, image_size=a.image_size,
                  epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, lr_backbone=a.lr, loss=a.loss, seed=a.seed,
                  kl_weight=a.kl_weight, device=a.device, pretrained=a.pretrained,
-                 checkpoint_every=a.checkpoint_every)
+                 checkpoint_every=a.checkpoint_every, workers=a.workers)
     r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress)
     last = r.history[-1] if r.history else {}
     print(f"trained {a.model} for {r.epochs} epochs ({r.steps} steps) in {r.seconds:.0f} s: final loss "
@@ -53,7 +53,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
     from policy.evaluate import EvalConfig, evaluate
 
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
-                     camera_size=a.camera_size, device=a.device, threads=a.threads, demos=a.demos,
+                     camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
                      live=tuple(a.live), scripted=a.scripted)
     report = evaluate(a.checkpoints, a.names, a.out, cfg)
     print(report["markdown_path"])
@@ -138,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int)
     t.add_argument("--checkpoint-every", type=int)
     t.add_argument("--device", help="auto (cuda when present), cpu, cuda, cuda:1 ...")
+    t.add_argument("--workers", type=int, help="DataLoader worker processes (default 0: in the training process)")
     t.add_argument("--pretrained", action=argparse.BooleanOptionalAction, default=None,
                    help="ImageNet weights for ResNet18 (default: the preset's)")
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
@@ -161,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--camera-size", type=image_size, default=(240, 320))
     e.add_argument("--device", default="auto")
     e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
+    e.add_argument("--eager", action="store_true",
+                   help="run the eager model, not the frozen inference path (the same actions within 1e-4 rad)")
     e.set_defaults(func=cmd_eval)
 
     from teleserver.transport.session import add_transport_args

@@ -1,7 +1,8 @@
 """ACT (Zhao et al., 2023) and Haptic-ACT: a CVAE whose decoder is a transformer over camera features, the robot's
 joint positions, (Haptic-ACT) the fingertip forces and a style latent, predicting a chunk of future set-points.
 
-Shapes (B batch, C cameras, K chunk): state (B, 13) rad, forces (B, 5) N, images (B, C, 3, H, W) float in [0, 1],
+Shapes (B batch, C cameras, K chunk): state (B, 13) rad, forces (B, 5) N, images (B, C, 3, H, W) float in [0, 1]
+(or uint8 0-255),
 actions (B, K, 13) rad, is_pad (B, K) bool. `ACTPolicy` owns the normalisation (mean / std saved with the
 checkpoint: state, forces, actions) and works in physical units; `ACT` works on normalised values.
 
@@ -80,6 +81,12 @@ def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
     return pos.reshape(h * w, dim)
 
 
+def to_unit(images: torch.Tensor) -> torch.Tensor:
+    """Images as float in [0, 1]: uint8 ones (what the training batches carry, 4x less to move to the device) are
+    converted where they are, the same values as converting them on the host."""
+    return images.float().div_(255.0) if images.dtype == torch.uint8 else images
+
+
 def masked_error(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor, kind: str) -> torch.Tensor:
     """Mean squared (kind "mse") or absolute ("l1") error over the steps of each chunk that are not padding."""
     err = F.mse_loss(pred, target, reduction="none") if kind == "mse" else F.l1_loss(pred, target, reduction="none")
@@ -137,25 +144,30 @@ class ACT(nn.Module):
         return mu, logvar
 
     def image_tokens(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, C, 3, H, W) in [0, 1] -> (B, C * h * w, hidden) with positions added."""
+        """(B, C, 3, H, W) float in [0, 1] or uint8 -> (B, C * h * w, hidden) with positions added."""
         toks = []
         for c, trunk in enumerate(self.backbones):
-            x = (images[:, c] - self.img_mean) / self.img_std
+            x = (to_unit(images[:, c]) - self.img_mean) / self.img_std
+            if trunk[0].weight.is_contiguous(memory_format=torch.channels_last):  # trained channels-last
+                x = x.contiguous(memory_format=torch.channels_last)
             f = self.input_proj(trunk(x))  # (B, d, h, w)
             toks.append(f.flatten(2).transpose(1, 2) + self.image_pos)
         return torch.cat(toks, dim=1)
 
     def forward(self, state: torch.Tensor, images: torch.Tensor, forces: torch.Tensor | None = None,
-                actions: torch.Tensor | None = None, is_pad: torch.Tensor | None = None
+                actions: torch.Tensor | None = None, is_pad: torch.Tensor | None = None,
+                noise: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Normalised inputs -> (normalised action chunk (B, K, A), mu, logvar). With `actions` (training) the
-        style latent is sampled from the CVAE encoder; without (inference) it is 0, the prior's mean."""
+        style latent is sampled from the CVAE encoder (with `noise` (B, latent) ~ N(0, I) when given, else drawn
+        here); without (inference) it is 0, the prior's mean."""
         B = state.shape[0]
         if actions is not None:
             if is_pad is None:
                 is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
             mu, logvar = self.encode_style(state, actions, is_pad)
-            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+            eps = torch.randn_like(mu) if noise is None else noise.to(mu)
+            z = mu + eps * (0.5 * logvar).exp()
         else:
             mu = logvar = None
             z = torch.zeros(B, self.cfg.latent, device=state.device)
@@ -201,6 +213,21 @@ class ACTPolicy(nn.Module):
         kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1).mean()
         return {"loss": recon + kl_weight * kl, "recon": recon, "kl": kl}
 
+    def loss_sums(self, batch: dict[str, torch.Tensor], kind: str, noise: torch.Tensor | None = None
+                  ) -> dict[str, torch.Tensor]:
+        """The loss's sums over a shard of a batch, for data-parallel training: recon_sum / valid over all shards
+        is the reconstruction term, kl_sum / samples the KL term (as `loss` on the whole batch)."""
+        target = self.norm("actions", batch["actions"])
+        pred, mu, logvar = self.model(self.norm("state", batch["state"]), batch["images"],
+                                      self.norm("forces", batch["forces"]) if self.cfg.haptic else None,
+                                      target, batch["is_pad"], noise)
+        err = F.mse_loss(pred, target, reduction="none") if kind == "mse" else F.l1_loss(pred, target,
+                                                                                         reduction="none")
+        valid = (~batch["is_pad"]).unsqueeze(-1).to(pred.dtype)
+        kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1)
+        return {"recon_sum": (err * valid).sum(), "valid": valid.sum() * pred.shape[-1], "kl_sum": kl.sum(),
+                "samples": torch.tensor(float(len(kl)), device=pred.device)}
+
     @torch.no_grad()
     def predict(self, state: torch.Tensor, images: torch.Tensor, forces: torch.Tensor | None = None) -> torch.Tensor:
         """Physical units in, the action chunk (B, K, 13) rad out (style latent 0)."""
@@ -213,4 +240,5 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-__all__ = ["ACT", "ACTPolicy", "count_parameters", "masked_error", "resnet18_trunk", "sine_2d", "sine_table"]
+__all__ = ["ACT", "ACTPolicy", "count_parameters", "masked_error", "resnet18_trunk", "sine_2d", "sine_table",
+           "to_unit"]
