@@ -37,12 +37,13 @@ import numpy as np
 import zenoh
 
 from teleserver.control.arbitration import Arbiter
-from teleserver.control.core import ControlCore, CoreConfig, Record, TickOutput
+from teleserver.control.core import REQUESTS, ControlCore, CoreConfig, Record, TickOutput
 from teleserver.drivers.base import BackendFault, CameraFrame, DriverError, RobotDriver
 from teleserver.haptics.glove import force_to_duty
-from teleserver.protocol.keys import Keys
+from teleserver.protocol.keys import Keys, sender
 from teleserver.protocol.messages import (
     CameraFrameMsg,
+    ControlReply,
     HapticCommand,
     ProtocolError,
     RecordReply,
@@ -64,6 +65,7 @@ from teleserver.recording import topics
 from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
 from teleserver.robot.robot import HOME, ROBOT
 from teleserver.robot.urdf import to_urdf
+from teleserver.server.budget import RequestBudget
 from teleserver.server.config import ServerConfig
 from teleserver.server.stats import RateMeter, Rolling
 from teleserver.transport.session import open_session
@@ -99,6 +101,7 @@ class TeleServer:
                                            clutch=c.clutch, safety=c.safety, peers=c.peers), HOME)
         self._core_lock = threading.Lock()  # every core call: Zenoh's threads and the tick
         self._started_core = False  # the core's set-point was put where the robot is (run)
+        self._budget = RequestBudget(config.requests)  # control / record / scene queries per client id
         self.counters: Counters = self.core.counters  # one bounded table: the core's and the adapter's (thread-safe)
         self._seq = {name: Sequencer() for name in ("state", "haptics", "status", "camera")}
         self._last_frame_ns: dict[str, int] = {}
@@ -203,8 +206,22 @@ class TeleServer:
         old = v is not None and 1 <= v < SCHEMA_VERSION
         query.reply(query.key_expr, reply.encode_as_version(v) if old else reply.encode())
 
+    def _over_budget(self, query: zenoh.Query, kind: str) -> str:
+        """Why `query` is refused by the request budget of the client id its key names ("" if it is not); keys
+        naming none (version 1, wildcards) share one budget. Before any decoding: a flood costs microseconds."""
+        who = sender(str(query.key_expr), REQUESTS[kind]) or "?"
+        if self._budget.allow(who, self.clock.monotonic_ns()):
+            return ""
+        self.counters.add(f"refused.rate_limit.{kind}")
+        b = self.config.requests
+        return f"refused: over {b.rate_hz:g} requests/s (bursts of {b.burst}) from {who}; slow down"
+
     def _on_control(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else None
+        if why := self._over_budget(query, "control"):
+            source, holder, _ = self.arbiter.state
+            return self._reply(query, ControlReply(ok=False, action="", source=source, holder=holder, reason=why),
+                               payload)
         reply = self._feed(self.core.control_request, str(query.key_expr), payload, self.clock.time_ns())
         if reply is not None:
             self._reply(query, reply, payload)
@@ -234,6 +251,10 @@ class TeleServer:
         """Recorder requests (Zenoh's thread; waits for the recorder thread, never for the event loop)."""
         r = self.recorder
         assert r is not None
+        if why := self._over_budget(query, "record"):
+            return self._reply(query, RecordReply(ok=False, action="", recording=r.recording, episode_id=None,
+                                                  path="", counters={}, reason=why),
+                               query.payload.to_bytes() if query.payload is not None else None)
         req = self._decode_query(query, RecordRequest, "record")
         if isinstance(req, Exception):
             out, action, why = r.status(), "", self._refusal(req)
@@ -258,6 +279,9 @@ class TeleServer:
         """Scene requests (Zenoh's thread, never blocked): `status` is answered here; a `reset` (on the reset key
         only) runs on the event loop between two ticks, which replies when it is done."""
         key = str(query.key_expr)
+        if why := self._over_budget(query, "scene"):
+            return self._reply(query, SceneReply(ok=False, action="", reason=why),
+                               query.payload.to_bytes() if query.payload is not None else None)
         req = self._decode_query(query, SceneRequest, "scene")
         if isinstance(req, Exception):
             return self._reply(query, SceneReply(ok=False, action="", reason=self._refusal(req)[:1000]),

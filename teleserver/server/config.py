@@ -11,6 +11,7 @@ from teleserver.control.policy_source import PolicySourceConfig
 from teleserver.control.safety import SafetyConfig
 from teleserver.drivers.sim import SimDriverConfig
 from teleserver.realtime import RealtimeConfig
+from teleserver.server.budget import BudgetConfig
 from teleserver.recording.recorder import RecorderConfig
 from teleserver.transport.session import TransportConfig, server_default
 from teleserver.twin.ik import TwinConfig
@@ -43,6 +44,9 @@ class ServerConfig:
     # A backend process that stalled this long [s] is restarted (one that exited is restarted at once); only
     # drivers that are `restartable` (the simulation) are.
     backend_restart_after_s: float = 2.0
+    # Control / recorder / scene queries per client id (the router cannot rate-limit queries: teleserver/server/
+    # budget.py); over it a query is answered "refused" at once and counted as refused.rate_limit.<kind>.
+    requests: BudgetConfig = field(default_factory=BudgetConfig)
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z0-9_-]+", self.robot):
