@@ -87,6 +87,16 @@ class CameraFrame:
     timestamp_ns: int  # when the scene was captured (same clock as RobotState.timestamp_ns)
     rgb: np.ndarray  # (H, W, 3) uint8
 
+    def to_jpeg(self, quality: int) -> bytes:
+        """The frame as JPEG (what the server publishes on camera/<name>)."""
+        import io
+
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(self.rgb).save(buf, format="JPEG", quality=quality)
+        return buf.getvalue()
+
 
 @dataclass(frozen=True)
 class BackendFault:

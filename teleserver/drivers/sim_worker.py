@@ -15,7 +15,6 @@ in a terminal reaches the whole process group, and the parent stops its child it
 from __future__ import annotations
 
 import argparse
-import io
 import logging
 import os
 import signal
@@ -83,20 +82,14 @@ class ExportingSimDriver(SimDriver):
         self._target_version = self._target.version
 
     def _publish_frames(self, frames: dict[str, CameraFrame]) -> None:  # the camera thread
-        from PIL import Image
-
         if not self._reniced and self.worker.camera_nice:
             # Mesa's rasteriser threads (software rendering), not the camera thread itself: that one takes the
             # GIL, and a niced GIL holder starved by other processes would stall the real-time physics thread.
             self._reniced = True
             n = renice_threads(("llvmpipe-",), self.worker.camera_nice)
             log.info("%d renderer threads at nice %d", n, self.worker.camera_nice)
-        out = {}
-        for name, f in frames.items():
-            buf = io.BytesIO()
-            Image.fromarray(f.rgb).save(buf, format="JPEG", quality=self.worker.jpeg_quality)
-            h, w = f.rgb.shape[:2]
-            out[name] = (f.timestamp_ns, w, h, buf.getvalue())
+        out = {name: (f.timestamp_ns, f.rgb.shape[1], f.rgb.shape[0], f.to_jpeg(self.worker.jpeg_quality))
+               for name, f in frames.items()}
         try:
             self._frames_slot.write(encode_frames(out))
         except SlotError:  # larger than the slot: counted, the cameras go on

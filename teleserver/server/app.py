@@ -26,7 +26,6 @@ Threads and loops (nothing blocking runs on the event loop):
 from __future__ import annotations
 
 import asyncio
-import io
 import logging
 import threading
 import time
@@ -602,31 +601,10 @@ class TeleServer:
                 self.rates["camera"].tick()
 
     def _new_frames(self) -> dict[str, tuple[CameraFrameMsg, bytes]]:
-        """Worker thread: the frames not sent yet, as messages (JPEG-encoded here unless the driver did it)."""
-        if self._jpeg_frames is not None:
-            try:
-                encoded = self._jpeg_frames()
-            except Exception as e:
-                self.counters.add("errors.camera")
-                log.debug("cameras unavailable: %s", e)
-                return {}
-            out = {}
-            for name, f in encoded.items():
-                if self._last_frame_ns.get(name) == f.timestamp_ns:
-                    continue
-                self._last_frame_ns[name] = f.timestamp_ns
-                msg = CameraFrameMsg(camera=name, width=f.width, height=f.height, jpeg=f.jpeg,
-                                     capture_t_ns=f.timestamp_ns, seq=self._seq["camera"].next())
-                out[name] = (msg, msg.encode())
-            return out
-        return self._encode_new_frames()
-
-    def _encode_new_frames(self) -> dict[str, tuple[CameraFrameMsg, bytes]]:
-        """JPEG-encode frames not sent yet."""
-        from PIL import Image
-
+        """Worker thread: the frames not sent yet, as messages (JPEG-encoded here unless the driver did it: the
+        simulator process delivers EncodedFrames)."""
         try:
-            frames: dict[str, CameraFrame] = self.driver.read_cameras()
+            frames = self._jpeg_frames() if self._jpeg_frames is not None else self.driver.read_cameras()
         except Exception as e:
             self.counters.add("errors.camera")
             log.debug("cameras unavailable: %s", e)
@@ -636,10 +614,11 @@ class TeleServer:
             if self._last_frame_ns.get(name) == f.timestamp_ns:
                 continue
             self._last_frame_ns[name] = f.timestamp_ns
-            buf = io.BytesIO()
-            Image.fromarray(f.rgb).save(buf, format="JPEG", quality=self.config.jpeg_quality)
-            h, w = f.rgb.shape[:2]
-            msg = CameraFrameMsg(camera=name, width=w, height=h, jpeg=buf.getvalue(), capture_t_ns=f.timestamp_ns,
+            if isinstance(f, CameraFrame):
+                (h, w), jpeg = f.rgb.shape[:2], f.to_jpeg(self.config.jpeg_quality)
+            else:
+                h, w, jpeg = f.height, f.width, f.jpeg
+            msg = CameraFrameMsg(camera=name, width=w, height=h, jpeg=jpeg, capture_t_ns=f.timestamp_ns,
                                  seq=self._seq["camera"].next())
             out[name] = (msg, msg.encode())
         return out
