@@ -430,12 +430,12 @@ def run_garbage(name: str = "garbage at the live server", forged_seq_jump: int =
                     s.put(k.heartbeat("fuzz-1"), beats[i], congestion_control=block)
                 time.sleep(0.004)
             for p in controls:
-                replies = [x for x in s.get(k.control(claimed_id(ControlRequest, p)), payload=p, timeout=2.0)
-                           if x.ok is not None]
+                key = k.control(claimed_id(ControlRequest, p, "fuzz-control"))
+                replies = [x for x in s.get(key, payload=p, timeout=2.0) if x.ok is not None]
                 m.expect(len(replies) == 1, "a control request got no reply")
             for p in records:
-                replies = [x for x in s.get(k.recorder(claimed_id(RecordRequest, p)), payload=p, timeout=2.0)
-                           if x.ok is not None]
+                key = k.recorder(claimed_id(RecordRequest, p, "fuzz-record"))
+                replies = [x for x in s.get(key, payload=p, timeout=2.0) if x.ok is not None]
                 m.expect(len(replies) == 1, "a recorder request got no reply")
             bad_hands = rejected_by(OperatorHand, hands)
             bad_controls, bad_records = rejected_by(ControlRequest, controls), rejected_by(RecordRequest, records)
@@ -457,6 +457,9 @@ def run_garbage(name: str = "garbage at the live server", forged_seq_jump: int =
                      f"rejected heartbeats {bad_beats} != {len(beats)} (bad, or good ones on another client's key)")
             m.expect(delta(c, "rejected.control.") == bad_controls, f"rejected control {delta(c, 'rejected.control.')}")
             m.expect(delta(c, "rejected.record.") == bad_records, f"rejected record {delta(c, 'rejected.record.')}")
+            # The undecodable requests of each kind share one fallback id, 24 of them: inside the request
+            # budget's burst of 40, so that every one reaches the decoder (the budget has its own tests).
+            m.expect(delta(c, "refused.rate_limit.") == 0, f"{delta(c, 'refused.rate_limit.')} requests rate-limited")
             # Valid hands at the domain's edges: from a non-holder (ignored), then from the holder itself (applied:
             # the safety filter must keep every command safe).
             ignored0 = _counter(r, "ignored.operator_hand_not_holder")
