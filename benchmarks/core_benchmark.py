@@ -19,8 +19,8 @@ import time
 import numpy as np
 
 from teleserver.control.core import ControlCore, CoreConfig
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import ControlRequest, OperatorHand
+from teleproto.keys import Keys
+from teleproto.messages import ControlRequest, OperatorHand
 from teleserver.robot.robot import HOME
 from teleserver.twin.ik import TwinIK
 

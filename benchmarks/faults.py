@@ -1,4 +1,4 @@
-"""Fault-injection report: every scenario of teleserver/faults/scenarios.py (the same ones the test suite runs,
+"""Fault-injection report: every scenario of scenarios/faults.py (the same ones the test suite runs,
 plus the operator link's full delay x loss grid and the longer outages), printed as one table (markdown, for
 docs/faults.md). Runs from the project's own install: it needs neither pytest nor tests/.
 
@@ -29,8 +29,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # this checkout's package, even from an install of another one
 
 import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
-from teleserver.faults.harness import Metrics
-from teleserver.faults.scenarios import report_scenarios
+from scenarios.harness import Metrics
+from scenarios.faults import report_scenarios
 
 
 def fmt(x: float, digits: int = 1) -> str:

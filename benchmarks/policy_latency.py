@@ -69,7 +69,7 @@ def main() -> int:
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.server.runner import ServerThread
-    from teleserver.transport.session import client_default, server_default
+    from teleproto.session import client_default, server_default
 
     class NoHand:
         def sample(self, t: float) -> HandSample | None:

@@ -25,7 +25,7 @@ from PIL import Image
 
 import teleserver  # noqa: F401
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
-from teleserver.protocol.messages import CameraFrameMsg, HapticCommand, OperatorHand, RobotStateMsg, TwinSetpoint
+from teleproto.messages import CameraFrameMsg, HapticCommand, OperatorHand, RobotStateMsg, TwinSetpoint
 from teleserver.recording import topics as T
 from teleserver.recording.client import request_record
 from teleserver.recording.recorder import Recorder, RecorderConfig
@@ -36,7 +36,7 @@ from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
 from teleserver.timing import Pacer
 from teleserver.control.arbitration import ArbiterConfig
-from teleserver.transport.session import client_default, open_session, server_default
+from teleproto.session import client_default, open_session, server_default
 
 sys.path.insert(0, str(Path(__file__).parent))
 from teleop_benchmark import free_port, pct  # noqa: E402

@@ -57,7 +57,7 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.server.runner import ServerThread
-    from teleserver.transport.session import client_default, open_session, server_default
+    from teleproto.session import client_default, open_session, server_default
 
     t0 = time.monotonic()
     port = _free_port()

@@ -48,7 +48,7 @@ from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
 from teleserver.sim.scene import CAMERAS
 from teleserver.timing import Pacer
-from teleserver.transport.session import client_default, open_session, server_default
+from teleproto.session import client_default, open_session, server_default
 from teleserver.twin.ik import TwinIK
 
 
@@ -122,7 +122,7 @@ def free_port() -> int:
 def outside_main(port: int, robot: str) -> None:
     """Subscribe to set-points, hands and haptics until stdin closes; then print one JSON object of samples, each
     with its arrival time (time.time_ns())."""
-    from teleserver.protocol.keys import Keys
+    from teleproto.keys import Keys
 
     try:
         os.nice(-10)

@@ -32,7 +32,7 @@ from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
 from teleserver.server.stats import Rolling
 from teleserver.sim.scene import CAMERAS
-from teleserver.transport.session import server_default
+from teleproto.session import server_default
 from teleserver.viewer.headless import HeadlessChromium, find_chromium
 from teleserver.viewer.main import ViewerProcess
 

@@ -18,13 +18,13 @@ import zenoh
 
 from clients.sources import HandSource
 from teleserver.haptics.glove_profiles import NOVA, GloveProfile, get_glove_profile, glove_duty
-from teleserver.protocol.keys import Keys, validate_name
+from teleproto.keys import Keys, validate_name
 from teleserver.control.client import request_control
-from teleserver.protocol.messages import (ControlReply, HapticCommand, Heartbeat, OperatorHand, ProtocolError,
+from teleproto.messages import (ControlReply, HapticCommand, Heartbeat, OperatorHand, ProtocolError,
                                           Sequencer, ServerStatus)
 from teleserver.robot.robot import FINGERS
 from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
-from teleserver.transport.session import (TransportConfig, add_transport_args, client_default, open_session,
+from teleproto.session import (TransportConfig, add_transport_args, client_default, open_session,
                                           transport_from_args)
 
 log = logging.getLogger(__name__)
@@ -334,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
 
         source = OperatorSource(OperatorConfig(skill=args.operator_model, grasp=args.grasp, seed=args.seed))
     elif args.source == "replay":
-        from teleserver.recording.replay import ReplayConfig, ReplaySource
+        from clients.sources.replay import ReplaySource
+        from teleserver.recording.replay import ReplayConfig
 
         if not args.file:
             raise SystemExit("teleclient: --source replay needs --file RECORDING.mcap")
@@ -363,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.inject:
         from teleserver.faults.shaper import ShapedSession
         from teleserver.faults.spec import InjectSpecError, parse_inject
-        from teleserver.transport.session import open_session
+        from teleproto.session import open_session
 
         try:
             links = parse_inject(args.inject, seed=args.inject_seed)
@@ -371,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"teleclient: --inject: {e}") from None
         session = ShapedSession(open_session(cfg.transport), links, cfg.robot)
     stop = threading.Event()
-    from teleserver.transport.session import TransportError
+    from teleproto.session import TransportError
 
     try:
         TeleClient(cfg, source, session=session).run(stop, args.duration)

@@ -8,15 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
-from teleserver.cli import image_size
-
-
-_COMMAND: list[str] | None = None  # this process's `policy ...` command line, for reports and checkpoints
-
-
-def command_line() -> list[str]:
-    """The command that is running, as a user would type it ("policy train ..."), else sys.argv."""
-    return list(_COMMAND) if _COMMAND is not None else list(sys.argv)
+from teleserver.commands.args import image_size
 
 
 def _cameras(text: str) -> tuple[str, ...]:
@@ -30,7 +22,7 @@ def cmd_collect(a: argparse.Namespace) -> int:
 
     cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(cameras=a.cameras, camera_size=a.camera_size),
                         ScriptedConfig(grasp_force_n=a.grasp_force))
-    collect(a.out, cfg)
+    collect(a.out, cfg, command=a.argv)
     return 0
 
 
@@ -42,7 +34,7 @@ def cmd_train(a: argparse.Namespace) -> int:
                  epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, lr_backbone=a.lr, loss=a.loss, seed=a.seed,
                  kl_weight=a.kl_weight, device=a.device, pretrained=a.pretrained,
                  checkpoint_every=a.checkpoint_every, workers=a.workers)
-    r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress)
+    r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress, command=a.argv)
     last = r.history[-1] if r.history else {}
     print(f"trained {a.model} for {r.epochs} epochs ({r.steps} steps) in {r.seconds:.0f} s: final loss "
           f"{last.get('loss', float('nan')):.4f}, best validation {r.best_val:.4f}; checkpoints in {r.out_dir}")
@@ -55,7 +47,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
                      camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
                      live=tuple(a.live), scripted=a.scripted)
-    report = evaluate(a.checkpoints, a.names, a.out, cfg)
+    report = evaluate(a.checkpoints, a.names, a.out, cfg, command=a.argv)
     print(report["markdown_path"])
     return 0
 
@@ -67,7 +59,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     import threading
 
     from policy.worker import PolicyWorker, WorkerConfig
-    from teleserver.transport.session import transport_from_args
+    from teleproto.session import transport_from_args
 
     if (a.checkpoint is None) != a.scripted:
         raise ValueError("give --checkpoint PATH or --scripted (exactly one)")
@@ -91,7 +83,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
 def cmd_live_eval(a: argparse.Namespace) -> int:
     from policy.live_eval import LiveEvalConfig, LiveEvalError, live_evaluate, write_report
-    from teleserver.transport.session import open_session, transport_from_args
+    from teleproto.session import open_session, transport_from_args
 
     extra = {} if a.duration is None else {"duration_s": a.duration}
     cfg = LiveEvalConfig(name=a.name, seeds=tuple(range(a.seed, a.seed + a.episodes)), client_id=a.client_id,
@@ -104,7 +96,33 @@ def cmd_live_eval(a: argparse.Namespace) -> int:
         return 2
     print(result.summary())
     if a.out is not None:
-        print(write_report(result, a.out, command_line()))
+        print(write_report(result, a.out, a.argv))
+    return 0
+
+
+def _task_name(text: str) -> tuple[str, str]:
+    task, sep, instruction = text.partition("=")
+    if not sep or not task or not instruction:
+        raise argparse.ArgumentTypeError(f"expected TASK=INSTRUCTION, got {text!r}")
+    return task, instruction
+
+
+def cmd_export_lerobot(args: argparse.Namespace) -> int:
+    from policy.dataset import DatasetConfig
+    from policy.lerobot_export import ExportError, export_folder
+
+    config = DatasetConfig(rate_hz=args.rate, cameras=tuple(args.cameras),
+                           image_size=tuple(args.image_size) if args.image_size else None,
+                           labels=None if args.all_labels else tuple(args.labels),
+                           tasks=tuple(args.tasks) if args.tasks else None)
+    try:
+        report = export_folder(args.recordings, args.output, config, robot_type=args.robot_type,
+                               task_names=dict(args.task_name), overwrite=args.overwrite, vcodec=args.vcodec,
+                               force_in_state=args.force_in_state)
+    except (ExportError, FileExistsError) as e:
+        print(f"policy export-lerobot: {e}", file=sys.stderr)
+        return 1
+    print(f"policy export-lerobot: {report.summary()}")
     return 0
 
 
@@ -166,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the eager model, not the frozen inference path (the same actions within 1e-4 rad)")
     e.set_defaults(func=cmd_eval)
 
-    from teleserver.transport.session import add_transport_args
+    from teleproto.session import add_transport_args
 
     s = sub.add_parser("serve", help="serve a trained policy to the teleoperation server (docs/policy-worker.md)")
     s.add_argument("--checkpoint", type=Path, help="a checkpoint file (.pt) from policy train")
@@ -199,14 +217,31 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--out", type=Path, default=None, help="write report.md and results.json here")
     add_transport_args(le)
     le.set_defaults(func=cmd_live_eval)
+    ex = sub.add_parser("export-lerobot", help="export recorded episodes as a LeRobot v3.0 dataset")
+    ex.add_argument("recordings", type=Path, help="a folder of .mcap recordings (or one file)")
+    ex.add_argument("output", type=Path, help="the dataset folder to write")
+    ex.add_argument("--rate", type=float, default=30.0, help="sampling rate = the dataset's fps, an integer")
+    ex.add_argument("--cameras", nargs="*", default=["front"], help="cameras to export (none: no video)")
+    ex.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
+                    help="resize the frames (even numbers; default: as recorded)")
+    ex.add_argument("--labels", nargs="+", default=["success"], help="episode labels to keep (default: success)")
+    ex.add_argument("--all-labels", action="store_true", help="keep every episode whatever its label")
+    ex.add_argument("--tasks", nargs="+", default=None, help="task ids to keep (default: all)")
+    ex.add_argument("--task-name", type=_task_name, action="append", default=[], metavar="TASK=INSTRUCTION",
+                    help="the language instruction stored for a task id (repeatable)")
+    ex.add_argument("--robot-type", default="xarm7_inspire")
+    ex.add_argument("--vcodec", default="auto", help="auto (AV1, else H.264, else MPEG-4), libsvtav1, h264, mpeg4")
+    ex.add_argument("--force-in-state", action="store_true",
+                    help="append the 5 fingertip forces to observation.state instead of observation.force")
+    ex.add_argument("--overwrite", action="store_true", help="replace a previous LeRobot export in OUTPUT")
+    ex.set_defaults(func=cmd_export_lerobot)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    global _COMMAND
     argv = sys.argv[1:] if argv is None else argv
-    _COMMAND = ["policy", *argv]
     a = build_parser().parse_args(argv)
+    a.argv = ["policy", *argv]  # the command as a user would type it, for reports and checkpoints
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL (via mujoco) logs its optional module at INFO
     try:
@@ -217,6 +252,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from policy.cli import main as _main  # the importable module, whose _COMMAND the other modules read
-
-    sys.exit(_main())
+    sys.exit(main())

@@ -8,13 +8,13 @@ successful ones (the dataset reader filters by label). A `summary.json` lists ea
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from policy.cli import command_line
 from policy.rollout import EpisodeRecorder, RolloutConfig, ScriptedController, run_episode
 from policy.scripted import ScriptedConfig
 
@@ -31,7 +31,9 @@ class CollectConfig:
             raise ValueError("episodes must be >= 1")
 
 
-def collect(out_dir: str | Path, config: CollectConfig = CollectConfig(), log=print) -> dict:
+def collect(out_dir: str | Path, config: CollectConfig = CollectConfig(), log=print,
+            command: list[str] | None = None) -> dict:
+    """Record `config.episodes` scripted episodes into `out_dir`; `command` (default sys.argv) goes in the summary."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rec = EpisodeRecorder(out, config.rollout, operator_id="scripted",
@@ -54,7 +56,7 @@ def collect(out_dir: str | Path, config: CollectConfig = CollectConfig(), log=pr
     ok = sum(r["success"] for r in rows)
     summary = {"episodes": len(rows), "successes": ok, "success_rate": ok / len(rows),
                "seconds": time.perf_counter() - t0, "config": json.loads(json.dumps(asdict(config), default=str)),
-               "command": command_line(), "rows": rows}
+               "command": list(sys.argv if command is None else command), "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     log(f"collected {len(rows)} episodes into {out}: scripted success rate {ok}/{len(rows)} "
         f"({100 * ok / len(rows):.1f} %)")

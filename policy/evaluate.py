@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import shlex
+import sys
 import time
 from dataclasses import asdict, dataclass
 from itertools import combinations
@@ -137,7 +138,7 @@ def compare_groups(groups: list[GroupResult]) -> dict[tuple[str, str], dict[str,
 
 
 def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cfg: EvalConfig = EvalConfig(),
-             log=print) -> dict:
+             log=print, command: list[str] | None = None) -> dict:
     from policy.act.inference import InferenceConfig, PolicyController, PolicyRunner
 
     out = Path(out_dir)
@@ -146,9 +147,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         raise ValueError(f"{len(names)} names for {len(checkpoints)} checkpoints")
     t0 = time.perf_counter()
     groups: list[GroupResult] = []
-    from policy.cli import command_line
 
-    commands = [shlex.join(command_line())]
+    commands = [shlex.join(sys.argv if command is None else command)]
     # (the training and collection commands follow, read from the checkpoints and the demonstrations' summary)
     task = TaskConfig()
     for i, ck in enumerate(checkpoints):

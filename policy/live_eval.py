@@ -26,8 +26,8 @@ import numpy as np
 import zenoh
 
 from teleserver.control.client import request_control
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import ProtocolError, RobotStateMsg, SceneReply
+from teleproto.keys import Keys
+from teleproto.messages import ProtocolError, RobotStateMsg, SceneReply
 from teleserver.sim.client import describe, request_scene
 from teleserver.sim.task import TaskConfig
 

@@ -22,7 +22,7 @@ from PIL import Image
 from teleserver.sim.task import TaskConfig, TaskResult
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.haptics.glove import force_to_duty
-from teleserver.protocol.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
+from teleproto.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
 from teleserver.recording import topics as T
 from teleserver.recording.recorder import Recorder, RecorderConfig, config_metadata, robot_metadata
 from teleserver.robot.kinematics import link_poses

@@ -24,8 +24,8 @@ import numpy as np
 import zenoh
 
 from policy.scripted import ScriptedConfig, ScriptedPickPlace
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import RobotStateMsg
+from teleproto.keys import Keys
+from teleproto.messages import RobotStateMsg
 from teleserver.sim.client import request_scene
 from teleserver.sim.scene import BlockSpec
 from teleserver.sim.task import TaskConfig

@@ -30,12 +30,12 @@ from typing import Protocol
 import numpy as np
 import zenoh
 
-from teleserver.protocol.keys import Keys, validate_name
-from teleserver.protocol.messages import (MAX_ACTION_CHUNK, CameraFrameMsg, Heartbeat, PolicyAction, ProtocolError,
+from teleproto.keys import Keys, validate_name
+from teleproto.messages import (MAX_ACTION_CHUNK, CameraFrameMsg, Heartbeat, PolicyAction, ProtocolError,
                                           RobotStateMsg, Sequencer)
 from teleserver.timing import Pacer
-from teleserver.transport.session import TransportConfig, client_default, open_session
-from teleserver.transport.slots import Counters, LatestSlot
+from teleproto.session import TransportConfig, client_default, open_session
+from teleproto.slots import Counters, LatestSlot
 
 log = logging.getLogger(__name__)
 

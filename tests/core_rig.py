@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from teleserver.control.core import ControlCore, CoreConfig, TickOutput
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import ControlRequest, Heartbeat, OperatorHand, PolicyAction
+from teleproto.keys import Keys
+from teleproto.messages import ControlRequest, Heartbeat, OperatorHand, PolicyAction
 from teleserver.robot.kinematics import xarm7_dh_flange
 from teleserver.robot.robot import HOME
 

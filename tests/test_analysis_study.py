@@ -12,7 +12,7 @@ import pytest
 from scipy import stats as st
 
 from teleserver.analysis.study import ALL, AnalysisConfig, analyze, load_all, load_episode
-from teleserver.protocol.messages import RecordRequest, RobotStateMsg
+from teleproto.messages import RecordRequest, RobotStateMsg
 from teleserver.recording import topics as T
 from teleserver.recording.recorder import Recorder, RecorderConfig
 from teleserver.robot.robot import HOME, ROBOT
@@ -139,7 +139,7 @@ def test_record_request_study_fields_are_optional_on_the_wire():
         old.pop(k)
     legacy = RecordRequest.decode(msgpack.packb(old))  # a client that predates the fields
     assert legacy.operator_group is None and legacy.haptics is None
-    from teleserver.protocol.messages import OutOfRange
+    from teleproto.messages import OutOfRange
 
     with pytest.raises(OutOfRange):
         RecordRequest(client_id="c", action="start", haptics="maybe")

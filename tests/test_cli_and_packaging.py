@@ -66,9 +66,9 @@ def test_serve_renders_the_chosen_cameras_at_the_chosen_size():
     import socket
     import time
 
-    from teleserver.protocol.keys import Keys
-    from teleserver.protocol.messages import CameraFrameMsg
-    from teleserver.transport.session import client_default, open_session
+    from teleproto.keys import Keys
+    from teleproto.messages import CameraFrameMsg
+    from teleproto.session import client_default, open_session
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

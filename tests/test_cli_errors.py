@@ -45,6 +45,6 @@ def test_policy_serve_needs_a_checkpoint_or_scripted():
 
 
 def test_status_lines_print_a_dash_before_there_is_a_figure():
-    from teleserver.cli import _ms
+    from teleserver.commands.serve import _ms
 
     assert _ms(None) == "-" and _ms(float("nan")) == "-" and _ms(1.234) == "1.23ms"

@@ -11,7 +11,7 @@ from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.core import CoreConfig
 from teleserver.control.peers import ClockOffset, PeerTableConfig
 from teleserver.control.policy_source import PolicySourceConfig
-from teleserver.protocol.messages import UINT64_MAX
+from teleproto.messages import UINT64_MAX
 from teleserver.robot.robot import HOME
 
 SKEWS_NS = (0, 3_000 * MS, -5_000 * MS)  # operator clocks ahead / behind the server's
@@ -257,7 +257,7 @@ def test_silence_timeout_is_the_freshness_window():
 
 
 def _hb(client_id: str, t_ns: int) -> bytes:
-    from teleserver.protocol.messages import Heartbeat
+    from teleproto.messages import Heartbeat
 
     return Heartbeat(client_id=client_id, role="policy" if client_id.startswith("pol") else "operator",
                      t_ns=t_ns).encode()

@@ -12,7 +12,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, pr
 
 from teleserver.control.core import CoreConfig
 from teleserver.control.peers import PeerTableConfig
-from teleserver.protocol.messages import UINT64_MAX, Heartbeat, OperatorHand
+from teleproto.messages import UINT64_MAX, Heartbeat, OperatorHand
 from teleserver.robot.robot import HOME, joint_limits
 
 MAX_PEERS = 12

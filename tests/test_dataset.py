@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from policy.dataset import DatasetConfig, EpisodeError, load_episode, load_episodes
-from teleserver.protocol.messages import CameraFrameMsg, RobotStateMsg, TwinSetpoint
+from teleproto.messages import CameraFrameMsg, RobotStateMsg, TwinSetpoint
 from teleserver.recording import topics as T
 from teleserver.recording.recorder import Recorder, RecorderConfig
 from teleserver.robot.robot import HOME, ROBOT

@@ -11,8 +11,8 @@ import zenoh
 
 from teleserver.cli import main as teleserver_main
 from teleserver.security.deployment import DeploymentSpec, create
-from teleserver.transport.exposure import exposure, is_loopback
-from teleserver.transport.session import ExposureRefused, TransportConfig, open_session
+from teleproto.exposure import exposure, is_loopback
+from teleproto.session import ExposureRefused, TransportConfig, open_session
 
 from test_teleop_e2e import free_port
 

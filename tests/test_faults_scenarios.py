@@ -1,6 +1,6 @@
-"""The fault scenarios (teleserver/faults/scenarios.py) as tests, and the decoder fuzzing.
+"""The fault scenarios (scenarios/faults.py) as tests, and the decoder fuzzing.
 
-The scenarios, their harness and the garbage generators live in the package (`teleserver.faults.scenarios`,
+The scenarios, their harness and the garbage generators live in the package (`scenarios.faults`,
 `.harness`, `.garbage`) so that benchmarks/faults.py runs them from a plain install; this file only parametrizes
 over `SUITE` (every scenario marked suite=True) and adds the tests that need pytest or hypothesis. Each scenario
 waits on conditions with timeouts, never on a fixed sleep, so it passes on a loaded 2-core machine as it is.
@@ -23,9 +23,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from teleserver.faults.garbage import CLASSES, NASTY, NASTY_FLOATS, OUT_OF_RANGE, VALID, pack
-from teleserver.faults.scenarios import SUITE
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import (
+from scenarios.faults import SUITE
+from teleproto.keys import Keys
+from teleproto.messages import (
     MESSAGE_TYPES,
     CameraFrameMsg,
     ControlRequest,
@@ -60,7 +60,7 @@ def test_the_report_needs_neither_pytest_nor_the_tests():
     assert out.returncode == 0, out.stderr[-2000:]
     assert "tcp + udp multilink" in out.stdout
     modules = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if line.startswith("import time:")}
-    assert "teleserver.faults.scenarios" in modules
+    assert "scenarios.faults" in modules
     assert not {m for m in modules if m.split(".")[0] in ("pytest", "_pytest", "hypothesis", "conftest")
                 or m.startswith("test_")}, sorted(modules)
 
@@ -213,7 +213,7 @@ def test_fuzz_message_class_lookup(name):
 
 
 def test_a_forged_far_ahead_seq_is_handled_without_an_exception():
-    from teleserver.protocol.messages import UINT64_MAX, SequenceTracker
+    from teleproto.messages import UINT64_MAX, SequenceTracker
 
     t = SequenceTracker()
     assert t.observe(5, 1)

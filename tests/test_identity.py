@@ -12,7 +12,7 @@ from core_rig import KEYS, MS, Operator, Rig, chunk, control, flange
 
 from teleserver.control.core import CoreConfig
 from teleserver.control.policy_source import PolicySourceConfig
-from teleserver.protocol.messages import Heartbeat
+from teleproto.messages import Heartbeat
 from teleserver.robot.robot import HOME
 
 

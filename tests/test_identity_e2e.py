@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from teleserver.protocol.messages import ControlReply, ControlRequest, OperatorHand, RecordReply, RecordRequest
+from teleproto.messages import ControlReply, ControlRequest, OperatorHand, RecordReply, RecordRequest
 
 from test_teleop_e2e import P0, MovableSource, client, teleop, wait_following, wait_for
 

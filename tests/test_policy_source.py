@@ -7,7 +7,7 @@ import pytest
 
 from teleserver.control.blend import Blend, max_blend_step, smoothstep
 from teleserver.control.policy_source import PolicySource, PolicySourceConfig, check_chunk, sample_chunk
-from teleserver.protocol.messages import PolicyAction
+from teleproto.messages import PolicyAction
 from teleserver.robot.robot import HOME
 
 MS = 1_000_000  # ns

@@ -31,7 +31,7 @@ from teleserver.control.arbitration import ArbiterConfig  # noqa: E402
 from teleserver.control.blend import smoothstep  # noqa: E402
 from teleserver.control.policy_source import PolicySourceConfig, sample_chunk  # noqa: E402
 from teleserver.drivers.sim import SimDriver, SimDriverConfig  # noqa: E402
-from teleserver.protocol.messages import PolicyAction, TwinSetpoint  # noqa: E402
+from teleproto.messages import PolicyAction, TwinSetpoint  # noqa: E402
 from teleserver.recording import topics  # noqa: E402
 from teleserver.recording.reader import read_recording  # noqa: E402
 from teleserver.recording.recorder import RecorderConfig  # noqa: E402
@@ -40,7 +40,7 @@ from teleserver.server.app import TeleServer  # noqa: E402
 from teleserver.server.config import ServerConfig  # noqa: E402
 from teleserver.server.runner import ServerThread  # noqa: E402
 from teleserver.sim.scene import SceneConfig  # noqa: E402
-from teleserver.transport.session import client_default, open_session, server_default  # noqa: E402
+from teleproto.session import client_default, open_session, server_default  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_teleop_e2e import SPAWN_WAIT_S, MovableSource, Recorder, client, free_port, wait_for  # noqa: E402

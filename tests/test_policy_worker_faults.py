@@ -23,12 +23,12 @@ from clients.teleclient import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.policy_source import PolicySourceConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
-from teleserver.protocol.messages import Heartbeat, PolicyAction, RobotStateMsg, Sequencer, TwinSetpoint
+from teleproto.messages import Heartbeat, PolicyAction, RobotStateMsg, Sequencer, TwinSetpoint
 from teleserver.robot.robot import HOME
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
-from teleserver.transport.session import client_default, open_session, server_default
+from teleproto.session import client_default, open_session, server_default
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_teleop_e2e import MovableSource, Recorder, free_port, wait_for  # noqa: E402

@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from teleserver.protocol import (
+from teleproto import (
     CAMERA_MAX_BYTES,
     MAX_BYTES,
     MESSAGE_TYPES,

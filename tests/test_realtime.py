@@ -88,7 +88,7 @@ SERVER = textwrap.dedent("""
     from teleserver.realtime import RealtimeConfig
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
-    from teleserver.transport.session import server_default
+    from teleproto.session import server_default
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # a policy inherited from the parent's thread
     cfg = ServerConfig(transport=server_default(int(sys.argv[2])), publish_cameras=False,
                        sim=SimDriverConfig(cameras=()), realtime=RealtimeConfig(mode=sys.argv[1], lock_memory=False))
@@ -161,7 +161,7 @@ def test_server_require_refuses_to_start_without_fifo():
 
 
 def test_the_viewer_shows_which_scheduling_applies_and_a_backend_fault():
-    from teleserver.protocol.messages import ServerStatus
+    from teleproto.messages import ServerStatus
     from teleserver.viewer.panels import status_markdown
 
     def shown(counters: dict) -> str:

@@ -22,7 +22,7 @@ import pytest
 from mcap.reader import make_reader
 from PIL import Image
 
-from teleserver.protocol.messages import (CameraFrameMsg, HapticCommand, OperatorHand, RobotStateMsg, ServerStatus,
+from teleproto.messages import (CameraFrameMsg, HapticCommand, OperatorHand, RobotStateMsg, ServerStatus,
                                           TwinSetpoint)
 from teleserver.recording import topics as T
 from teleserver.recording.reader import read_recording, recover

@@ -13,11 +13,12 @@ import time
 import numpy as np
 import pytest
 
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import CameraFrameMsg, RobotStateMsg, TwinSetpoint
+from teleproto.keys import Keys
+from teleproto.messages import CameraFrameMsg, RobotStateMsg, TwinSetpoint
 from teleserver.recording.recorder import RecorderConfig
-from teleserver.recording.replay import ReplayConfig, ReplaySource, replay
-from teleserver.transport.session import client_default, open_session, server_default
+from clients.sources.replay import ReplaySource
+from teleserver.recording.replay import ReplayConfig, replay
+from teleproto.session import client_default, open_session, server_default
 
 from test_dataset import record_known
 from test_teleop_e2e import (R_XR_TO_ROBOT, SPAWN_WAIT_S, MovableSource, P0, client, free_port, teleop,

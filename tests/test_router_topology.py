@@ -12,13 +12,13 @@ import sys
 import numpy as np
 import pytest
 
-from teleserver.protocol.messages import Heartbeat
+from teleproto.messages import Heartbeat
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
-from teleserver.transport.session import TransportConfig, open_session
+from teleproto.session import TransportConfig, open_session
 
 from test_security_e2e import RouterProcess
 from test_teleop_e2e import SPAWN_WAIT_S, Recorder, free_port, wait_for

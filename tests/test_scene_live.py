@@ -24,11 +24,11 @@ from policy.evaluate import EvalConfig, evaluate
 from policy.live_eval import LiveEvalConfig, LiveEvalError, live_evaluate, write_report
 from policy.worker import PolicyWorker, WorkerConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
-from teleserver.protocol.messages import Heartbeat, SceneReply
+from teleproto.messages import Heartbeat, SceneReply
 from teleserver.robot.robot import HOME
 from teleserver.sim.client import request_scene
 from teleserver.sim.scene import BlockSpec, SceneConfig
-from teleserver.transport.session import client_default
+from teleproto.session import client_default
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_teleop_e2e import WAIT_S, MovableSource, client, teleop, wait_following, wait_for  # noqa: E402
@@ -101,8 +101,8 @@ def test_scene_requests_refused_clearly(tmp_path):
     from teleserver.recording.recorder import RecorderConfig
 
     with teleop(recorder=RecorderConfig(directory=tmp_path)) as (server, session, rec, port):
-        from teleserver.protocol.messages import SceneRequest
-        from teleserver.transport.query import first_reply
+        from teleproto.messages import SceneRequest
+        from teleproto.query import first_reply
 
         bad = first_reply(session, server.keys.scene_reset("x"), Heartbeat(client_id="x", role="other"), SceneReply, WAIT_S)
         assert bad is not None and not bad.ok and "invalid request" in bad.reason
@@ -124,7 +124,7 @@ def test_scene_requests_refused_clearly(tmp_path):
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.server.runner import ServerThread
-    from teleserver.transport.session import client_default, open_session, server_default
+    from teleproto.session import client_default, open_session, server_default
     from test_teleop_e2e import free_port
 
     p = free_port()

@@ -12,7 +12,7 @@ import zenoh
 from cryptography import x509
 
 from teleserver.cli import main as teleserver_main
-from teleserver.protocol.keys import Keys
+from teleproto.keys import Keys
 from teleserver.security.acl import access_control
 from teleserver.security.ca import CertificateAuthority, CertSpec, common_name
 from teleserver.security.denials import DenialLog

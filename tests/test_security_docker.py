@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from clients.teleclient import build_parser as teleclient_parser
-from teleserver.cli import build_parser as teleserver_parser
+from teleserver.commands import build_parser as teleserver_parser
 from teleserver.cli import main as teleserver_main
 
 yaml = pytest.importorskip("yaml")

@@ -25,7 +25,7 @@ from clients.teleclient import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.client import request_control
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
-from teleserver.protocol.messages import ControlReply, ControlRequest, OperatorHand
+from teleproto.messages import ControlReply, ControlRequest, OperatorHand
 from teleserver.security.ca import CertificateAuthority, CertSpec
 from teleserver.security.deployment import DEFAULT_IDENTITIES, DeploymentSpec, create
 from teleserver.security.limits import RateLimits
@@ -33,7 +33,7 @@ from teleserver.security.roles import Identity
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
-from teleserver.transport.session import TransportConfig, TransportError, open_session
+from teleproto.session import TransportConfig, TransportError, open_session
 
 from test_teleop_e2e import (P0, R_XR_TO_ROBOT, SPAWN_WAIT_S, WAIT_S, MovableSource, Recorder, free_port,
                              wait_following, wait_for)

@@ -9,11 +9,11 @@ import socket
 import pytest
 
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
-from teleserver.protocol.messages import decode_any
+from teleproto.messages import decode_any
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
-from teleserver.transport.session import client_default, open_session, server_default
+from teleproto.session import client_default, open_session, server_default
 
 
 @pytest.fixture(scope="module")

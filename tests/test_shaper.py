@@ -16,8 +16,8 @@ import zenoh
 from teleserver.faults.shaper import (STREAMS, LinkModel, LinkShaper, ShapedSample, ShapedSession, ShaperConfig,
                                       stream_of)
 from teleserver.faults.spec import InjectSpecError, format_inject, parse_inject, parse_link
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import Heartbeat
+from teleproto.keys import Keys
+from teleproto.messages import Heartbeat
 
 pytestmark = pytest.mark.realtime
 

@@ -13,8 +13,8 @@ import pytest
 from teleserver import timing
 
 from clients.teleclient import SILENT_PERIODS, ClientConfig, TeleClient, describe_control
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import ServerStatus
+from teleproto.keys import Keys
+from teleproto.messages import ServerStatus
 
 
 def status(source: str = "operator", holder: str | None = "operator-1", seq: int = 0) -> ServerStatus:
@@ -128,7 +128,7 @@ def test_the_client_stamps_statuses_on_its_clock_and_every_line_shows_the_age(ca
 @pytest.mark.realtime
 def test_end_to_end_a_stopped_status_stream_turns_the_line_silent(capsys):
     """A real Zenoh session stands in for the server: statuses at 10 Hz, then none (the server died)."""
-    from teleserver.transport.session import client_default, open_session, server_default
+    from teleproto.session import client_default, open_session, server_default
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -181,7 +181,7 @@ def test_an_unanswered_control_request_does_not_stall_the_hand_stream():
     """A lossy link loses a control query's reply: the request waits out its timeout on a worker thread while the
     hands and heartbeats keep flowing (they used to stop for the 2 s timeout, and the server held on silence)."""
     from clients.sources.scripted import ScriptedConfig, ScriptedSource
-    from teleserver.transport.session import client_default, open_session, server_default
+    from teleproto.session import client_default, open_session, server_default
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

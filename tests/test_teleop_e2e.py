@@ -28,14 +28,14 @@ from teleserver.control.arbitration import ArbiterConfig
 from teleserver.drivers.composite import make_driver
 from teleserver.drivers.sim import SimDriverConfig
 from teleserver.drivers.sim_process import SimProcessConfig
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import OperatorHand, RobotStateMsg, ServerStatus, TwinSetpoint
+from teleproto.keys import Keys
+from teleproto.messages import OperatorHand, RobotStateMsg, ServerStatus, TwinSetpoint
 from teleserver.robot.kinematics import xarm7_dh_flange
-from teleserver.faults.harness import MovableSource  # one hand source for the suite (other tests import it here)
+from scenarios.harness import MovableSource  # one hand source for the suite (other tests import it here)
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
-from teleserver.transport.session import client_default, open_session, server_default
+from teleproto.session import client_default, open_session, server_default
 
 pytestmark = pytest.mark.realtime  # retried once on failure (tests/conftest.py)
 
@@ -331,7 +331,7 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         session.put(keys.heartbeat("operator-1"), b"\x93\x01\x02\x03", congestion_control=block)
         replies = list(session.get(keys.control("fuzz-1"), payload=b"not a request", timeout=2.0))
         assert replies and replies[0].ok is not None
-        from teleserver.protocol.messages import ControlReply
+        from teleproto.messages import ControlReply
 
         reply = ControlReply.decode(replies[0].ok.payload.to_bytes())
         assert not reply.ok and "invalid request" in reply.reason
@@ -354,7 +354,7 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
 
 
 def test_cameras_and_haptics_are_published():
-    from teleserver.protocol.messages import CameraFrameMsg, HapticCommand
+    from teleproto.messages import CameraFrameMsg, HapticCommand
 
     with teleop(cameras=("front", "wrist")) as (server, session, rec, port):
         frames, haptics = [], []

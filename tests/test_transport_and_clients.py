@@ -18,9 +18,9 @@ import pytest
 
 from clients.sources.scripted import ScriptedConfig, ScriptedSource
 from clients.sources.udp import DatagramError, UdpSource, parse_datagram
-from teleserver.protocol.messages import Heartbeat
-from teleserver.transport.session import TransportConfig, client_default, server_default, zenoh_config
-from teleserver.transport.slots import LatestSlot
+from teleproto.messages import Heartbeat
+from teleproto.session import TransportConfig, client_default, server_default, zenoh_config
+from teleproto.slots import LatestSlot
 
 from test_teleop_e2e import SPAWN_WAIT_S, free_port, teleop, wait_following, wait_for
 

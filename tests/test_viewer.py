@@ -25,12 +25,12 @@ import yourdfpy  # noqa: E402
 from test_teleop_e2e import (P0, SPAWN_WAIT_S, WAIT_S, MovableSource, client, free_port, teleop,  # noqa: E402
                              wait_following, wait_for)
 
-from teleserver.protocol.messages import Heartbeat  # noqa: E402
+from teleproto.messages import Heartbeat  # noqa: E402
 from teleserver.recording.reader import read_recording  # noqa: E402
 from teleserver.recording.recorder import RecorderConfig  # noqa: E402
 from teleserver.robot.robot import HOME  # noqa: E402
 from teleserver.robot.urdf import packaged_urdf_path  # noqa: E402
-from teleserver.transport.session import TransportConfig, client_default  # noqa: E402
+from teleproto.session import TransportConfig, client_default  # noqa: E402
 from teleserver.viewer import ViewerConfig  # noqa: E402
 from teleserver.viewer.app import Viewer  # noqa: E402
 from teleserver.viewer.live import LiveSource  # noqa: E402

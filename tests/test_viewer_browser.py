@@ -20,10 +20,10 @@ pytest.importorskip("viser", reason="the viewer needs viser (pip install 'viser>
 
 from PIL import Image  # noqa: E402
 
-from teleserver.protocol.messages import (CameraFrameMsg, HapticCommand, RobotStateMsg,  # noqa: E402
+from teleproto.messages import (CameraFrameMsg, HapticCommand, RobotStateMsg,  # noqa: E402
                                           ServerStatus, TwinSetpoint)
 from teleserver.robot.robot import HOME  # noqa: E402
-from teleserver.transport.slots import Stamped  # noqa: E402
+from teleproto.slots import Stamped  # noqa: E402
 from teleserver.viewer import ViewerConfig  # noqa: E402
 from teleserver.viewer.app import Viewer  # noqa: E402
 from teleserver.viewer.headless import HeadlessChromium, find_chromium  # noqa: E402

@@ -25,9 +25,9 @@ from clients.webxr import hand as handmath
 from clients.webxr import synthetic
 from clients.webxr.server import WebXRServerConfig
 from teleserver.faults.tcp_proxy import TcpProxy
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import CameraFrameMsg, HapticCommand, Heartbeat, OperatorHand, ServerStatus
-from teleserver.transport.session import client_default, open_session, server_default
+from teleproto.keys import Keys
+from teleproto.messages import CameraFrameMsg, HapticCommand, Heartbeat, OperatorHand, ServerStatus
+from teleproto.session import client_default, open_session, server_default
 from teleserver.viewer.headless import find_chromium
 from test_teleop_e2e import SPAWN_WAIT_S, WAIT_S, R_XR_TO_ROBOT, client, free_port, teleop, wait_following, wait_for
 from webxr_page import LEFT_AT, PageBrowser, hand_input, pinch_hold, yaw_quat

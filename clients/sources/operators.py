@@ -234,7 +234,7 @@ class OperatorSource:
 
     def attach(self, session, keys) -> None:
         """teleclient's hook: subscribe to what this operator perceives (glove, robot state, set-point)."""
-        from teleserver.protocol.messages import HapticCommand, ProtocolError, RobotStateMsg, TwinSetpoint
+        from teleproto.messages import HapticCommand, ProtocolError, RobotStateMsg, TwinSetpoint
 
         def feed(cls, fn):
             def on_sample(sample) -> None:

@@ -32,8 +32,8 @@ from clients.webxr.gesture import EngageGesture, GestureConfig
 from clients.webxr.messages import XRFrame
 from clients.webxr.server import WebXRServer, WebXRServerConfig
 from clients.webxr.smoothing import PoseSmoother, SmoothingConfig
-from teleserver.protocol.keys import Keys, validate_name
-from teleserver.protocol.messages import CameraFrameMsg, HapticCommand, ProtocolError, ServerStatus
+from teleproto.keys import Keys, validate_name
+from teleproto.messages import CameraFrameMsg, HapticCommand, ProtocolError, ServerStatus
 
 
 @dataclass(frozen=True)

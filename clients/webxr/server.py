@@ -32,7 +32,7 @@ from websockets.http11 import Request, Response
 
 from clients.webxr import messages
 from clients.webxr.certs import CertFiles, default_cert_dir, ensure_certificate, server_context
-from teleserver.transport.slots import Counters
+from teleproto.slots import Counters
 from web_assets import ASSET_DIR
 
 log = logging.getLogger(__name__)

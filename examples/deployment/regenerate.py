@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from teleserver.protocol.keys import Keys
+from teleproto.keys import Keys
 from teleserver.security.acl import access_control
 from teleserver.security.deployment import DEFAULT_IDENTITIES, DeploymentSpec
 from teleserver.security.limits import RateLimits, interceptors

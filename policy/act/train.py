@@ -12,6 +12,7 @@ import dataclasses
 import json
 import logging
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +25,6 @@ from policy.act import distributed
 from policy.act.config import PolicyConfig, TrainConfig
 from policy.act.data import ChunkDataset, normalization_stats
 from policy.act.model import ACTPolicy, count_parameters, masked_error
-from policy.cli import command_line
 from policy.dataset import DatasetConfig, EpisodeData, load_episodes
 
 log = logging.getLogger(__name__)
@@ -113,7 +113,7 @@ def _batches(loader: DataLoader, device: torch.device):
 
 
 def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False, progress: bool = True,
-          episodes: list[EpisodeData] | None = None) -> TrainResult:
+          episodes: list[EpisodeData] | None = None, command: list[str] | None = None) -> TrainResult:
     out = Path(out_dir)
     tc = cfg.train
     device = pick_device(tc.device)
@@ -164,7 +164,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         val_loader = DataLoader(val_ds, batch_size=max(tc.batch_size, 16), shuffle=False)
     meta = {"data": str(sources), "train_episodes": [e.episode_id for e in train_eps], "val_episodes": [e.episode_id for e in val_eps],
             "stats": {k: v.tolist() for k, v in stats.items()}, "weights_source": policy.model.weights_source,
-            "parameters": count_parameters(policy), "device": str(device), "command": command_line()}
+            "parameters": count_parameters(policy), "device": str(device), "command": list(sys.argv if command is None else command)}
     meta["world_size"] = 1 if ctx is None else ctx.world
     if main:
         (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"meta": meta}, indent=2, default=str))

@@ -10,9 +10,9 @@ import threading
 
 import zenoh
 
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import ControlReply, ControlRequest, ProtocolError, ServerStatus
-from teleserver.transport.query import first_reply
+from teleproto.keys import Keys
+from teleproto.messages import ControlReply, ControlRequest, ProtocolError, ServerStatus
+from teleproto.query import first_reply
 
 # `teleserver control` verbs -> (ControlRequest action, source)
 VERBS: dict[str, tuple[str, str | None]] = {

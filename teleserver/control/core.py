@@ -46,8 +46,8 @@ from teleserver.control.blend import Blend
 from teleserver.control.peers import ClockOffset, HandSample, Peer, PeerTable, PeerTableConfig
 from teleserver.control.policy_source import PolicySetpoint, PolicySource, PolicySourceConfig
 from teleserver.control.safety import SafetyConfig, SafetyFilter
-from teleserver.protocol.keys import parse_key, sender
-from teleserver.protocol.messages import (
+from teleproto.keys import parse_key, sender
+from teleproto.messages import (
     ControlReply,
     ControlRequest,
     Heartbeat,
@@ -60,7 +60,7 @@ from teleserver.protocol.messages import (
 from teleserver.recording import topics
 from teleserver.robot.transforms import matrix_to_quat
 from teleserver.server.stats import Rolling
-from teleserver.transport.slots import Counters
+from teleproto.slots import Counters
 from teleserver.twin.ik import TwinConfig, TwinIK
 from teleserver.twin.mapping import Clutch, ClutchConfig, fingers_to_hand_q, openxr_to_robot, quat_xyzw_to_matrix
 

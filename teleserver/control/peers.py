@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from teleserver.control.policy_source import PolicySource
-from teleserver.protocol.messages import UINT64_MAX, OperatorHand, SequenceTracker
+from teleproto.messages import UINT64_MAX, OperatorHand, SequenceTracker
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from typing import Literal
 
 import numpy as np
 
-from teleserver.protocol.messages import PolicyAction, SequenceTracker
+from teleproto.messages import PolicyAction, SequenceTracker
 from teleserver.robot.robot import N_JOINTS, joint_limits
 
 OfferKind = Literal["accepted", "stale", "expired", "invalid"]

@@ -12,7 +12,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from teleserver.protocol.messages import (
+from teleproto.messages import (
     MESSAGE_TYPES,
     CameraFrameMsg,
     ControlReply,

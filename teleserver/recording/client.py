@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import zenoh
 
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import RecordReply, RecordRequest
-from teleserver.transport.query import first_reply
+from teleproto.keys import Keys
+from teleproto.messages import RecordReply, RecordRequest
+from teleproto.query import first_reply
 
 
 def request_record(session: zenoh.Session, keys: Keys, client_id: str, action: str, *, label: str | None = None,

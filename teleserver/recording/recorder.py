@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
-from teleserver.protocol.messages import CameraFrameMsg, Message, RobotStateMsg
+from teleproto.messages import CameraFrameMsg, Message, RobotStateMsg
 from teleserver.recording import topics as T
 from teleserver.recording.schemas import RECORDING_SCHEMA_VERSION, compressed_image, frame_transforms, to_jsonable
 from teleserver.recording.writer import EpisodeWriter

@@ -1,8 +1,8 @@
 """Replaying a recording on Zenoh at its original timing (speed factor, loop, start / end times).
 
 `teleserver replay FILE` publishes the server-side streams (set-point, robot state, haptics, cameras, status), so
-viewers and tools see the episode as it happened; `teleclient --source replay` replays the operator's hand into a
-live server, so a recorded operator drives the robot again. Messages are re-validated and re-stamped (t_ns = now,
+viewers and tools see the episode as it happened; `teleclient --source replay` (clients/sources/replay.py) replays the operator's
+hand into a live server, so a recorded operator drives the robot again. Messages are re-validated and re-stamped (t_ns = now,
 so receivers' latency figures stay meaningful); sequence numbers are kept.
 """
 
@@ -16,11 +16,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import CameraFrameMsg, Message, OperatorHand, ProtocolError, message_class
+from teleproto.keys import Keys
+from teleproto.messages import CameraFrameMsg, Message, ProtocolError, message_class
 from teleserver.recording import topics as T
 from teleserver.recording.reader import RecordedMessage, read_recording
 
@@ -121,29 +120,3 @@ def replay(session: zenoh.Session, keys: Keys, path: str | Path, config: ReplayC
         for p in pubs.values():
             p.undeclare()
     return stats
-
-
-class ReplaySource:
-    """The operator half: the recorded hand, at its original timing, for `teleclient --source replay`."""
-
-    def __init__(self, path: str | Path, config: ReplayConfig = ReplayConfig()) -> None:
-        self.config = config
-        plan = schedule(path, {T.OPERATOR_HAND.name}, config)
-        if not plan:
-            raise ValueError(f"{path} has no {T.OPERATOR_HAND.name} messages to replay")
-        self._times = np.array([t for t, _ in plan])
-        self._hands = [OperatorHand.from_wire(m.data) for _, m in plan]
-        self.duration = float(self._times[-1])
-
-    def sample(self, t: float):
-        from clients.sources import HandSample
-
-        if self.config.loop and self.duration > 0:
-            t = t % self.duration
-        elif t > self.duration:
-            return None  # done: the client goes silent and the server holds
-        h = self._hands[max(0, int(np.searchsorted(self._times, t, side="right")) - 1)]
-        return HandSample(h.wrist_position, h.wrist_quaternion, h.flexion, h.thumb_abduction, h.engaged, h.frame)
-
-    def close(self) -> None:
-        pass

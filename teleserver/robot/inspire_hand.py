@@ -9,18 +9,10 @@ beyond the intermediate joint, thumb tip 25.3 mm beyond its distal joint, finger
 
 from __future__ import annotations
 
+from teleproto.layout import FINGERS  # noqa: F401  fingertip order used everywhere (forces, sites)
+from teleproto.layout import HAND_JOINT_NAMES as ACTUATED  # noqa: F401  the 6 hand entries of the 13-joint vector, our order
 from teleserver.robot.spec import Box, Capsule, Cylinder, Joint, Link, Mimic, Site
 
-FINGERS = ("thumb", "index", "middle", "ring", "pinky")  # fingertip order used everywhere (forces, sites)
-# Actuated DoF in our order (the 6 hand entries of the 13-joint vector).
-ACTUATED = (
-    "thumb_yaw_joint",
-    "thumb_pitch_joint",
-    "index_proximal_joint",
-    "middle_proximal_joint",
-    "ring_proximal_joint",
-    "pinky_proximal_joint",
-)
 # The hand's own register order (ANGLE_SET[0..5]): pinky, ring, middle, index, thumb bend, thumb rotation,
 # given as indices into ACTUATED.
 REGISTER_ORDER = (5, 4, 3, 2, 1, 0)

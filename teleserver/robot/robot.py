@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teleproto import layout
 from teleserver.robot import inspire_hand, xarm7
 from teleserver.robot.spec import RobotDescription
 
@@ -32,6 +33,7 @@ ARM_JOINT_NAMES = xarm7.ARM_JOINT_NAMES
 HAND_JOINT_NAMES = inspire_hand.ACTUATED
 JOINT_NAMES: tuple[str, ...] = ARM_JOINT_NAMES + HAND_JOINT_NAMES
 N_JOINTS = len(JOINT_NAMES)  # 13
+assert N_JOINTS == layout.N_JOINTS and len(ARM_JOINT_NAMES) == layout.N_ARM_JOINTS, "the model breaks the wire layout"
 FINGERS = inspire_hand.FINGERS
 FINGERTIP_SITES = tuple(f"{f}_tip" for f in FINGERS)
 FLANGE = xarm7.FLANGE

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from teleserver.protocol.keys import Keys
+from teleproto.keys import Keys
 from teleserver.security.roles import Identity, check_names, identity_rules, read_rules
 
 

@@ -19,7 +19,7 @@ import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from teleserver.protocol.keys import Keys
+from teleproto.keys import Keys
 from teleserver.security.acl import access_control
 from teleserver.security.ca import CertificateAuthority, CertSpec
 from teleserver.security.limits import RateLimits, interceptors

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import MAX_BYTES
+from teleproto.keys import Keys
+from teleproto.messages import MAX_BYTES
 
 
 @dataclass(frozen=True)

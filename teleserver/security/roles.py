@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from teleserver.protocol.keys import Keys, validate_name
+from teleproto.keys import Keys, validate_name
 
 Role = Literal["operator", "policy", "viewer", "recorder", "server"]
 ROLES: tuple[Role, ...] = ("operator", "policy", "viewer", "recorder", "server")

@@ -24,7 +24,7 @@ from typing import TextIO
 
 from teleserver.security.denials import DenialLog
 from teleserver.stop_signals import stop_on
-from teleserver.transport.exposure import check
+from teleproto.exposure import check
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"

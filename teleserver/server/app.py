@@ -39,8 +39,8 @@ from teleserver.control.arbitration import Arbiter
 from teleserver.control.core import REQUESTS, ControlCore, CoreConfig, Record, TickOutput
 from teleserver.drivers.base import BackendFault, CameraFrame, DriverError, RobotDriver
 from teleserver.haptics.glove import force_to_duty
-from teleserver.protocol.keys import Keys, sender
-from teleserver.protocol.messages import (
+from teleproto.keys import Keys, sender
+from teleproto.messages import (
     CameraFrameMsg,
     ControlReply,
     HapticCommand,
@@ -67,9 +67,9 @@ from teleserver.robot.urdf import to_urdf
 from teleserver.server.budget import RequestBudget
 from teleserver.server.config import ServerConfig
 from teleserver.server.stats import RateMeter, Rolling
-from teleserver.transport.session import open_session
+from teleproto.session import open_session
 from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
-from teleserver.transport.slots import Counters
+from teleproto.slots import Counters
 
 log = logging.getLogger(__name__)
 
@@ -393,7 +393,7 @@ class TeleServer:
                 versions[pkg] = md.version(pkg)
             except md.PackageNotFoundError:
                 pass
-        from teleserver.protocol.messages import SCHEMA_VERSION
+        from teleproto.messages import SCHEMA_VERSION
 
         versions["protocol_schema_version"] = str(SCHEMA_VERSION)
         return {

@@ -13,7 +13,7 @@ from teleserver.drivers.sim import SimDriverConfig
 from teleserver.realtime import RealtimeConfig
 from teleserver.server.budget import BudgetConfig
 from teleserver.recording.recorder import RecorderConfig
-from teleserver.transport.session import TransportConfig, server_default
+from teleproto.session import TransportConfig, server_default
 from teleserver.twin.ik import TwinConfig
 from teleserver.twin.mapping import ClutchConfig
 

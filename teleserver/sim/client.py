@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import zenoh
 
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import SceneReply, SceneRequest
-from teleserver.transport.query import first_reply
+from teleproto.keys import Keys
+from teleproto.messages import SceneReply, SceneRequest
+from teleproto.query import first_reply
 
 
 def request_scene(session: zenoh.Session, keys: Keys, client_id: str, action: str, seed: int | None = None,

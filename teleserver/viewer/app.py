@@ -20,10 +20,10 @@ from collections import deque
 
 import viser
 
-from teleserver.protocol.messages import ControlReply, Message, ProtocolError, RecordReply, ServerStatus
+from teleproto.messages import ControlReply, Message, ProtocolError, RecordReply, ServerStatus
 from teleserver.server.stats import RateMeter, Rolling
 from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
-from teleserver.transport.slots import Stamped
+from teleproto.slots import Stamped
 from teleserver.viewer.config import ViewerConfig
 from teleserver.viewer.panels import ViewerPanels, format_control_reply, format_record_reply
 from teleserver.viewer.scene import RobotScene

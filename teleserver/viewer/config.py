@@ -6,8 +6,8 @@ import ipaddress
 import os
 from dataclasses import dataclass, field
 
-from teleserver.protocol.keys import validate_name
-from teleserver.transport.session import TransportConfig, client_default
+from teleproto.keys import validate_name
+from teleproto.session import TransportConfig, client_default
 
 DEFAULT_HTTP_PORT = 8080
 

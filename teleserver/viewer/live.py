@@ -19,14 +19,14 @@ from typing import Callable, TypeVar
 import numpy as np
 import zenoh
 
-from teleserver.protocol.keys import Keys, parse_key
-from teleserver.protocol.messages import (CameraFrameMsg, ControlReply, ControlRequest, HapticCommand, Heartbeat,
+from teleproto.keys import Keys, parse_key
+from teleproto.messages import (CameraFrameMsg, ControlReply, ControlRequest, HapticCommand, Heartbeat,
                                           Message, ProtocolError, RecordReply, RobotStateMsg, SequenceTracker,
                                           Sequencer, ServerStatus, TwinSetpoint)
 from teleserver.recording.client import request_record
 from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
-from teleserver.transport.session import open_session
-from teleserver.transport.slots import Counters, LatestSlot
+from teleproto.session import open_session
+from teleproto.slots import Counters, LatestSlot
 from teleserver.viewer.config import ViewerConfig
 from teleserver.viewer.sources import SetpointHistory, Snapshot, ViewerSource
 

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Literal
 
 from teleserver.security.zconfig import identity_of
-from teleserver.transport.session import TransportConfig
+from teleproto.session import TransportConfig
 from teleserver.viewer.config import DEFAULT_HTTP_PORT, ViewerConfig
 from teleserver.viewer.sources import ViewerSource
 from teleserver.stop_signals import stop_on
@@ -141,7 +141,7 @@ def view_main(args: argparse.Namespace, transport: TransportConfig | None = None
 
 def cli_view(args: argparse.Namespace) -> int:
     """The body of `teleserver view` (args from add_viewer_args + add_transport_args)."""
-    from teleserver.transport.session import transport_from_args
+    from teleproto.session import transport_from_args
 
     return view_main(args, None if args.recording else transport_from_args(args, "client"))
 
@@ -165,7 +165,7 @@ def replay_viewer_main(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from teleserver.transport.session import add_transport_args
+    from teleproto.session import add_transport_args
 
     p = argparse.ArgumentParser(prog="teleserver view", description="browser viewer of a teleserver (viser)")
     add_viewer_args(p)

@@ -16,7 +16,7 @@ from typing import Callable, Mapping, Protocol
 import numpy as np
 import viser
 
-from teleserver.protocol.messages import CameraFrameMsg, ControlReply, RecordReply, ServerStatus
+from teleproto.messages import CameraFrameMsg, ControlReply, RecordReply, ServerStatus
 from teleserver.robot.robot import FINGERS
 from teleserver.viewer.config import ViewerConfig
 from teleserver.viewer.playback import SPEEDS

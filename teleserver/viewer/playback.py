@@ -16,11 +16,11 @@ from typing import Callable
 
 import numpy as np
 
-from teleserver.protocol.messages import Message, ProtocolError
+from teleproto.messages import Message, ProtocolError
 from teleserver.recording import topics as T
 from teleserver.recording.reader import RecordedMessage, read_recording
 from teleserver.recording.replay import SERVER_TOPICS, rebuild
-from teleserver.transport.slots import Stamped
+from teleproto.slots import Stamped
 from teleserver.viewer.sources import SetpointHistory, Snapshot, ViewerSource
 
 SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0)

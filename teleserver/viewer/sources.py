@@ -14,10 +14,10 @@ from typing import Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from teleserver.protocol.messages import (CameraFrameMsg, ControlReply, HapticCommand, RecordReply, RobotStateMsg,
+from teleproto.messages import (CameraFrameMsg, ControlReply, HapticCommand, RecordReply, RobotStateMsg,
                                           ServerStatus, TwinSetpoint)
 from teleserver.robot.robot import N_JOINTS
-from teleserver.transport.slots import Stamped
+from teleproto.slots import Stamped
 
 
 @dataclass(frozen=True)

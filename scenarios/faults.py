@@ -1,12 +1,12 @@
 """Fault scenarios against the real server (real-time simulator, 120 Hz tick) with a moving operator.
 
-Each `run_*` function builds its rig (`teleserver.faults.harness`), injects its fault, checks the shared invariants
+Each `run_*` function builds its rig (`scenarios.harness`), injects its fault, checks the shared invariants
 (tick rate, tracking, joint speeds, the safety filter's per-tick bound on every command the driver gets, no
 exception in a Zenoh callback) and its own expectations, and returns `Metrics` (`.passed`, `.failures`).
 `SCENARIOS` lists them by name: `benchmarks/faults.py` runs them all (or `--quick`) as a table,
 `tests/test_faults_scenarios.py` runs those marked `suite` as tests.
 
-    from teleserver.faults.scenarios import SCENARIOS
+    from scenarios.faults import SCENARIOS
     m = SCENARIOS["tcp + udp multilink, 20% loss on both from the start (lossy-link profile)"].run()
     print(m.passed, m.failures, m.notes)
 """
@@ -33,7 +33,7 @@ from clients.teleclient import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.faults import ProxyProcess
 from teleserver.faults.garbage import claimed_id, extreme_hands, garbage, huge_seq, rejected_by
-from teleserver.faults.harness import (
+from scenarios.harness import (
     HOLD_SLACK_MS,
     TICK_HZ,
     FakeSample,
@@ -59,10 +59,10 @@ from teleserver.faults.harness import (
 )
 from teleserver.faults.shaper import ShapedSession, ShaperConfig
 from teleserver.faults.spec import parse_inject, parse_link
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import ControlRequest, Heartbeat, OperatorHand, ProtocolError, RecordRequest
+from teleproto.keys import Keys
+from teleproto.messages import ControlRequest, Heartbeat, OperatorHand, ProtocolError, RecordRequest
 from teleserver.recording.recorder import RecorderConfig
-from teleserver.transport.session import TransportConfig, client_default, open_session
+from teleproto.session import TransportConfig, client_default, open_session
 
 LOSSY_START = "20%"  # the loss of the "from the start" links
 DEFAULT_SILENCE_S = ArbiterConfig().silence_timeout_s  # the deployment's silence timeout (and freshness window)

@@ -3,10 +3,10 @@
 docs/protocol.md is the language-neutral specification; this package is its Python implementation.
 """
 
-from teleserver.protocol.keys import (
+from teleproto.keys import (
     DEFAULT_ROBOT, PER_CLIENT, PREFIX, KeyInfo, Keys, is_valid_name, parse_key, sender, validate_name,
 )
-from teleserver.protocol.messages import (
+from teleproto.messages import (
     ACTIONS,
     CAMERA_MAX_BYTES,
     FRAMES,

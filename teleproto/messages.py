@@ -22,8 +22,8 @@ from typing import Any, ClassVar, NoReturn, TypeVar
 import msgpack
 import numpy as np
 
-from teleserver.protocol.keys import MAX_NAME_LEN, NAME_PATTERN, parse_key
-from teleserver.robot.robot import FINGERS, HAND_JOINT_NAMES, N_JOINTS
+from teleproto.keys import MAX_NAME_LEN, NAME_PATTERN, parse_key
+from teleproto.layout import FINGERS, HAND_JOINT_NAMES, N_FINGERS, N_HAND, N_JOINTS  # noqa: F401  (re-exported)
 
 SCHEMA_VERSION = 2  # 2: every message that acts travels on a key naming its sender (keys.PER_CLIENT)
 # What an older client is told (VersionMismatch's text, also in the replies a server sends it).
@@ -36,8 +36,6 @@ MAX_ACTION_CHUNK = 200
 UINT64_MAX = 2**64 - 1
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
-N_FINGERS = len(FINGERS)  # 5
-N_HAND = len(HAND_JOINT_NAMES)  # 6
 FRAMES = ("openxr", "robot")
 ROLES = ("operator", "policy", "viewer", "recorder", "other")
 SOURCES = ("operator", "policy", "hold")

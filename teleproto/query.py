@@ -6,7 +6,7 @@ from typing import TypeVar
 
 import zenoh
 
-from teleserver.protocol.messages import Message, ProtocolError
+from teleproto.messages import Message, ProtocolError
 
 M = TypeVar("M", bound=Message)
 

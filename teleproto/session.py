@@ -81,8 +81,8 @@ class ExposureRefused(TransportError):
 def open_session(tc: TransportConfig) -> zenoh.Session:
     """Open a Zenoh session. Close it (or use `with`) or the interpreter hangs at exit on Zenoh's threads.
     Raises TransportError (a ConnectionError) when it cannot connect, ExposureRefused (one) when it would
-    listen on the network without TLS and access control (see teleserver.transport.exposure)."""
-    from teleserver.transport.exposure import check
+    listen on the network without TLS and access control (see teleproto.exposure)."""
+    from teleproto.exposure import check
 
     conf = zenoh_config(tc)
     try:

@@ -1,5 +1,5 @@
 """The fault scenarios' harness: a real server (real-time simulator, 120 Hz tick) with probes, a moving operator,
-and the checks every scenario shares. Used by `teleserver.faults.scenarios` (the scenarios), `benchmarks/faults.py`
+and the checks every scenario shares. Used by `scenarios.faults` (the scenarios), `benchmarks/faults.py`
 (the report) and `tests/test_faults_scenarios.py` (the same scenarios as tests). Nothing here imports pytest or
 the tests.
 
@@ -36,15 +36,15 @@ from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.safety import SafetyConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.faults.shaper import ShapedSession, ShaperConfig
-from teleserver.protocol.keys import Keys
-from teleserver.protocol.messages import OperatorHand, ProtocolError, RobotStateMsg, ServerStatus, TwinSetpoint
+from teleproto.keys import Keys
+from teleproto.messages import OperatorHand, ProtocolError, RobotStateMsg, ServerStatus, TwinSetpoint
 from teleserver.recording.recorder import RecorderConfig
 from teleserver.robot.kinematics import xarm7_dh_flange
 from teleserver.robot.robot import JOINT_NAMES, joint_limits
 from teleserver.server.app import TeleServer
 from teleserver.server.config import ServerConfig
 from teleserver.server.runner import ServerThread
-from teleserver.transport.session import TransportConfig, client_default, open_session
+from teleproto.session import TransportConfig, client_default, open_session
 
 LIMITS = joint_limits()
 MAX_STEP = SafetyConfig().max_step()  # rad per tick, per joint
