@@ -63,7 +63,7 @@ def main() -> int:
     a = p.parse_args()
 
     import teleserver  # noqa: F401  (MUJOCO_GL)
-    from clients.teleclient import ClientConfig, TeleClient
+    from clients.client import ClientConfig, TeleClient
     from clients.sources import HandSample
     from teleserver.drivers.sim import SimDriver, SimDriverConfig
     from teleserver.server.app import TeleServer

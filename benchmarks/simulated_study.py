@@ -49,7 +49,7 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
                 place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None) -> EpisodeResult:
     """One recorded episode: a fresh server on its own loopback port, one simulated operator."""
     from clients.sources.operators import OperatorConfig, OperatorSource
-    from clients.teleclient import ClientConfig, TeleClient
+    from clients.client import ClientConfig, TeleClient
     from teleserver.control.arbitration import ArbiterConfig
     from teleserver.drivers.sim import SimDriver, SimDriverConfig
     from teleserver.recording.client import request_record

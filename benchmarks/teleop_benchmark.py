@@ -37,7 +37,7 @@ import msgpack
 import numpy as np
 
 from teleserver.control.arbitration import ArbiterConfig
-from teleserver.drivers.composite import make_driver
+from teleserver.drivers.registry import make_driver
 from teleserver.drivers.sim import SimDriverConfig
 from teleserver.drivers.sim_process import SimProcessConfig, WorkerConfig
 from teleserver.realtime import RealtimeConfig, make_thread_realtime

@@ -1,318 +1,51 @@
-"""`teleclient`: the operator-side shim. Publishes the operator's hand (from a source) to the server over Zenoh,
-with a heartbeat and a liveliness token, asks for control, and shows the haptic duty cycles it receives (the
-glove sink's role).
+"""`teleclient`: the operator-side shim as a command. Publishes the operator's hand (from a source) to the server
+over Zenoh, with a heartbeat and a liveliness token, asks for control, and shows the haptic duty cycles it receives.
+
+Every option is a field of `TeleclientConfig` (clients/config.py): `--config FILE.toml` loads a file (e.g.
+configs/secured-operator.toml), the flags override it, `--show-config` prints the result as TOML.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
-import math
+import sys
 import threading
-import time
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from pathlib import Path
 
-import numpy as np
-import zenoh
-
+from clients.client import ClientConfig, TeleClient
+from clients.config import FLAGS, TeleclientConfig
 from clients.sources import HandSource
-from teleserver.haptics.glove_profiles import NOVA, GloveProfile, get_glove_profile, glove_duty
-from teleproto.keys import Keys, validate_name
-from teleserver.control.client import request_control
-from teleproto.messages import (ControlReply, HapticCommand, Heartbeat, OperatorHand, ProtocolError,
-                                          Sequencer, ServerStatus)
-from teleserver.robot.robot import FINGERS
-from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
-from teleproto.session import (TransportConfig, add_transport_args, client_default, open_session,
-                                          transport_from_args)
-
-log = logging.getLogger(__name__)
-
-# The server counts as silent after this many status periods without a ServerStatus: its control state is then
-# shown as unknown (it may have held, another client may have taken over, it may be gone).
-SILENT_PERIODS = 3
-
-
-def describe_control(status: ServerStatus | None, received_at: float, now: float, period_s: float = 1.0) -> str:
-    """The control part of a status line, from the last ServerStatus, its arrival time and now (seconds, one
-    monotonic clock): the control state with the status's age while the server is heard; once no status came for
-    more than SILENT_PERIODS periods of `period_s`, that the server is silent, the last known state only as such."""
-    if status is None:
-        return "control=? (no status from the server yet)"
-    age = max(0.0, now - received_at)
-    known = f"{status.source}/{status.holder or 'nobody'}"
-    if age <= SILENT_PERIODS * period_s:
-        return f"control={known} (status {age:.1f} s old)"
-    return (f"control=? (last known {known}) server silent for {age:.1f} s: no status in over {SILENT_PERIODS} "
-            f"status periods ({SILENT_PERIODS * period_s:g} s); a server that is down commands nothing, one that no "
-            f"longer hears this client holds the robot (silence timeout)")
-
-
-@dataclass(frozen=True)
-class ClientConfig:
-    robot: str = "xarm7"
-    client_id: str = "operator-1"
-    operator_id: str = ""
-    rate_hz: float = 72.0  # Quest 3 display default
-    heartbeat_hz: float = 10.0
-    engage: bool = True  # ask for control once the source gives a hand (and again every retry_s while refused)
-    retry_s: float = 1.0
-    # Give control back after the source has given no hand for this long (a headset page closed, a replay ended),
-    # so that another operator or the policy can take over; asked for again with the next hand. 0: never.
-    idle_release_s: float = 5.0
-    print_hz: float = 1.0  # 0: quiet
-    # The server's status period (ServerConfig.status_rate_hz, 1 Hz by default): silent after SILENT_PERIODS of them.
-    status_period_s: float = 1.0
-    glove: GloveProfile = NOVA  # applied here, on the operator's side: brakes, gain, dead-band
-    transport: TransportConfig = field(default_factory=client_default)
-
-    def __post_init__(self) -> None:
-        validate_name(self.client_id, "client_id")
-        if not 1 <= self.rate_hz <= 500:
-            raise ValueError(f"rate_hz must be in [1, 500], got {self.rate_hz}")
-        if not (math.isfinite(self.idle_release_s) and self.idle_release_s >= 0):
-            raise ValueError(f"idle_release_s must be >= 0 s, got {self.idle_release_s}")
-        if not (math.isfinite(self.status_period_s) and 0.1 <= self.status_period_s <= 10):
-            raise ValueError(f"status_period_s must be in [0.1, 10] s, got {self.status_period_s}")
-
-
-@dataclass
-class ClientStats:
-    sent: int = 0
-    haptics: int = 0
-    rejected: int = 0
-    last_duty: np.ndarray = field(default_factory=lambda: np.zeros(5))  # the server's duty law
-    last_brake: np.ndarray = field(default_factory=lambda: np.zeros(5))  # what this glove's brakes get
-    last_reply: ControlReply | None = None
-    # (the client's clock at arrival, that status): one tuple, so the loop never pairs a status with another's time
-    status_rx: tuple[float, ServerStatus | None] = (0.0, None)
-    haptic_latency_ms: float = float("nan")  # robot state sample -> duty received here
-
-    @property
-    def last_status(self) -> ServerStatus | None:
-        return self.status_rx[1]
-
-
-class TeleClient:
-    def __init__(self, config: ClientConfig, source: HandSource, session: zenoh.Session | None = None,
-                 clock: Clock = SYSTEM_CLOCK) -> None:
-        self.config = config
-        self._clock = clock  # the loop's pacing and the status's arrival (tests pass a teleserver.timing.FakeClock)
-        self.source = source
-        self.keys = Keys(config.robot)
-        self._session = session
-        self._owns_session = session is None
-        self.stats = ClientStats()
-        self.engaged_control = False
-
-    def clock(self) -> float:
-        """Monotonic seconds on the client's clock."""
-        return self._clock.monotonic_ns() / 1e9
-
-    def _on_haptics(self, sample: zenoh.Sample) -> None:
-        try:
-            h = HapticCommand.decode(sample.payload.to_bytes())
-        except ProtocolError:
-            self.stats.rejected += 1
-            return
-        self.stats.haptics += 1
-        self.stats.last_duty = h.duty
-        self.stats.last_brake = glove_duty(h.forces, self.config.glove)
-        self.stats.haptic_latency_ms = (time.time_ns() - h.state_t_ns) / 1e6
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            self.stats.status_rx = (self.clock(), ServerStatus.decode(sample.payload.to_bytes()))
-        except ProtocolError:
-            self.stats.rejected += 1
-
-    def request(self, action: str, source: str | None = None, timeout_s: float = 2.0) -> ControlReply | None:
-        """Send a control request; the server's reply (None if no server answered in time)."""
-        assert self._session is not None
-        r = request_control(self._session, self.keys, self.config.client_id, action, source,
-                            operator_id=self.config.operator_id, timeout_s=timeout_s)
-        if r is not None:
-            self.stats.last_reply = r
-        return r
-
-    def run(self, stop: threading.Event, duration_s: float | None = None) -> ClientStats:
-        """Stream until `stop` is set (or for duration_s). Paced by a Pacer at rate_hz; control requests go out on
-        a worker thread, so a lost query or reply (a lossy link) never stalls the hands and heartbeats."""
-        cfg, k, clock = self.config, self.keys, self.clock
-        if self._session is None:
-            self._session = open_session(cfg.transport)
-        s = self._session
-        token = s.liveliness().declare_token(k.liveliness("operator", cfg.client_id))
-        hand_pub = s.declare_publisher(k.operator_hand(cfg.client_id),
-                                       congestion_control=zenoh.CongestionControl.DROP,
-                                       priority=zenoh.Priority.REAL_TIME, express=True)
-        hb_pub = s.declare_publisher(k.heartbeat(cfg.client_id))
-        subs = [s.declare_subscriber(k.haptics, self._on_haptics), s.declare_subscriber(k.status, self._on_status)]
-        attach = getattr(self.source, "attach", None)  # a source that shows feedback (WebXR: camera, haptics)
-        if callable(attach):
-            attach(s, k)
-        hand_seq, hb_seq = Sequencer(), Sequencer()
-        hb_period = 1.0 / cfg.heartbeat_hz
-        pacer = Pacer(cfg.rate_hz, self._clock)
-        t0 = clock()
-        next_hb = next_print = next_engage = t0
-        last_hand: float | None = None  # clock() at the source's last hand
-        engaged_at = 0.0  # clock() at the last engage reply (a status that arrived before it is out of date)
-        requests = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teleclient-control")
-        inflight: tuple[str, Future] | None = None  # one control request at a time
-        try:
-            while not stop.is_set():
-                now = clock()
-                t = now - t0
-                if duration_s is not None and t >= duration_s:
-                    break
-                sample = self.source.sample(t)
-                if sample is not None:
-                    last_hand = now
-                # Control only while somebody drives: not before the first hand (a WebXR page not connected yet),
-                # and given back after idle_release_s without one.
-                idle = last_hand is None or (cfg.idle_release_s > 0 and now - last_hand > cfg.idle_release_s)
-                if inflight is not None and inflight[1].done():
-                    action, r = inflight[0], inflight[1].result()
-                    inflight = None
-                    if action == "engage":
-                        self.engaged_control = bool(r and r.ok)
-                        engaged_at = clock()
-                        print(f"teleclient: engage -> {'ok' if self.engaged_control else 'refused'}: "
-                              f"{r.reason if r else 'no server answered'}", flush=True)
-                    elif r is not None:  # disengage; no answer: still the holder, ask again next time round
-                        self.engaged_control = False
-                        print(f"teleclient: no hand for {cfg.idle_release_s:g} s: disengage -> "
-                              f"{'ok' if r.ok else r.reason}", flush=True)
-                if (cfg.engage and not idle and not self.engaged_control and now >= next_engage
-                        and inflight is None):
-                    inflight = ("engage", requests.submit(self.request, "engage"))
-                    next_engage = now + cfg.retry_s
-                status_rx, status = self.stats.status_rx
-                if (self.engaged_control and status is not None and status_rx > engaged_at
-                        and status.holder != cfg.client_id):
-                    self.engaged_control = False  # lost control (taken over, a vanished hold): ask again
-                # Not while the policy drives for this operator: putting the headset down must not stop it (and if
-                # this status is out of date, the server keeps a driving policy on a disengage anyway).
-                if (self.engaged_control and idle and (status is None or status.source != "policy")
-                        and inflight is None):
-                    inflight = ("disengage", requests.submit(self.request, "disengage", None, 0.5))
-                if now >= next_hb:
-                    hb_pub.put(Heartbeat(client_id=cfg.client_id, role="operator", seq=hb_seq.next()).encode())
-                    next_hb += hb_period
-                if sample is not None:
-                    msg = OperatorHand(
-                        client_id=cfg.client_id, operator_id=cfg.operator_id, engaged=sample.engaged,
-                        frame=sample.frame, wrist_position=sample.wrist_position,
-                        wrist_quaternion=sample.wrist_quaternion, flexion=sample.flexion,
-                        thumb_abduction=sample.thumb_abduction, seq=hand_seq.next(),
-                        **({"t_ns": sample.t_ns} if sample.t_ns is not None else {}),
-                    )
-                    hand_pub.put(msg.encode())
-                    self.stats.sent += 1
-                if cfg.print_hz > 0 and now >= next_print:
-                    self._print(t, now)
-                    next_print += 1.0 / cfg.print_hz
-                pacer.wait(stop)
-        finally:
-            requests.shutdown(wait=True)  # an engage still in flight ends first: its answer decides below
-            if inflight is not None and inflight[0] == "engage" and inflight[1].done():
-                r = inflight[1].result()
-                self.engaged_control = self.engaged_control or bool(r and r.ok)
-            try:
-                if self.engaged_control:
-                    self.request("disengage", timeout_s=0.5)
-            finally:
-                for sub in subs:
-                    sub.undeclare()
-                detach = getattr(self.source, "detach", None)
-                if callable(detach):
-                    detach()
-                hand_pub.undeclare()
-                hb_pub.undeclare()
-                token.undeclare()
-                if self._owns_session:
-                    s.close()
-                self.source.close()
-        return self.stats
-
-    def _print(self, t: float, now: float) -> None:
-        st = self.stats
-        brakes = self.config.glove.fingers_with_brakes
-        bars = " ".join(f"{f[:2]}:{('#' * int(round(d * 10))) if b else '(none)':<10}"
-                        for f, d, b in zip(FINGERS, st.last_brake, brakes))
-        received_at, status = st.status_rx
-        control = describe_control(status, received_at, now, self.config.status_period_s)
-        print(f"t={t:6.1f}s sent={st.sent} {control} {self.config.glove.name} brakes {bars} "
-              "haptic_latency=" + ("-" if st.haptic_latency_ms != st.haptic_latency_ms
-                                   else f"{st.haptic_latency_ms:.1f}ms"),
-              flush=True)
+from teleserver.settings import SettingsError, add_flags, apply_flags, dump_config, load_config
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="teleclient", description="operator-side shim: hand source -> Zenoh -> server")
-    p.add_argument("--source", choices=("scripted", "udp", "replay", "webxr", "operator"), default="scripted",
-                   help="operator: a simulated operator doing the pick-and-place (clients.sources.operators)")
-    p.add_argument("--operator-model", default="expert", choices=("expert", "intermediate", "beginner"),
-                   help="operator source: skill (tremor, path noise, timing, how hard it grasps)")
-    p.add_argument("--grasp", default="sight", choices=("feel", "sight"),
-                   help="operator source: close until the glove duty reaches a threshold (feel) or to a fixed "
-                        "flexion (sight)")
-    p.add_argument("--file", default=None, help="replay source: the recording (.mcap) whose operator to replay")
-    p.add_argument("--speed", type=float, default=1.0, help="replay source: speed factor")
-    p.add_argument("--loop", action="store_true", help="replay source: start over at the end")
-    p.add_argument("--robot", default="xarm7")
-    p.add_argument("--client-id", default="operator-1")
-    p.add_argument("--operator-id", default="", help="who is operating (recorded with demonstrations)")
-    p.add_argument("--rate", type=float, default=72.0, help="publish rate [Hz] (headset rate; default 72)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="scripted source: trajectory seed; operator source: its noise and timing")
-    p.add_argument("--amplitude", type=float, default=1.0, help="scripted source: motion scale")
-    p.add_argument("--udp-bind", default="127.0.0.1:9870", help="udp source: HOST:PORT to receive JSON datagrams")
-    p.add_argument("--webxr-bind", default="127.0.0.1:8443",
-                   help="webxr source: HOST:PORT serving the headset page (0.0.0.0:8443 for a headset on Wi-Fi)")
-    p.add_argument("--webxr-host", action="append", default=[], metavar="NAME_OR_IP",
-                   help="webxr source: an address the headset uses, added to the certificate (repeatable)")
-    p.add_argument("--webxr-cert-dir", default=None, help="webxr source: certificate and token directory "
-                   "(default ~/.config/haptic-act/webxr)")
-    p.add_argument("--webxr-no-tls", action="store_true",
-                   help="webxr source: plain http (only for http://localhost, e.g. through adb reverse)")
-    p.add_argument("--webxr-camera", default="front", help="webxr source: the robot camera shown on the page")
-    p.add_argument("--webxr-smoothing-ms", type=float, default=30.0,
-                   help="webxr source: low-pass time constant [ms] (the lag it adds to a steady motion; 0: off)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--no-engage", action="store_true", help="do not ask for control")
-    p.add_argument("--idle-release", type=float, default=5.0, metavar="S",
-                   help="give control back after S s without a hand from the source (0: never)")
-    p.add_argument("--glove", default="nova", help="glove profile: dk1, nova or a profile JSON file")
-    p.add_argument("--inject", default=None, metavar="SPEC",
-                   help="inject latency / loss on this client's streams, e.g. 'operator=300ms+-60ms,loss=20%%'")
-    p.add_argument("--inject-seed", type=int, default=0)
-    p.add_argument("--quiet", action="store_true")
-    add_transport_args(p)
+    p = argparse.ArgumentParser(prog="teleclient", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", type=Path, default=None, metavar="FILE.toml",
+                   help="a configuration file (configs/secured-operator.toml); the flags below override it")
+    p.add_argument("--show-config", action="store_true",
+                   help="print the effective configuration (file, flags, defaults) as TOML and exit")
+    add_flags(p, FLAGS, TeleclientConfig, TeleclientConfig())
     return p
 
 
-def _webxr_source(args: argparse.Namespace) -> HandSource:
-    from clients.sources.webxr import WebXRSource, WebXRSourceConfig
-    from clients.webxr.server import WebXRServerConfig
-    from clients.webxr.smoothing import SmoothingConfig
+def config_from_args(args: argparse.Namespace) -> TeleclientConfig:
+    cfg = load_config(TeleclientConfig(), args.config) if args.config is not None else TeleclientConfig()
+    return apply_flags(cfg, FLAGS, args)
 
-    host, _, port = args.webxr_bind.rpartition(":")
-    tau = args.webxr_smoothing_ms / 1e3
+
+def _webxr_source(cfg: TeleclientConfig) -> HandSource:
+    from clients.sources.webxr import WebXRSource
+
     try:
-        cfg = WebXRSourceConfig(
-            server=WebXRServerConfig(host=host or "127.0.0.1", port=int(port), tls=not args.webxr_no_tls,
-                                     cert_dir=args.webxr_cert_dir, cert_names=tuple(args.webxr_host)),
-            smoothing=SmoothingConfig(position_tau_s=tau, rotation_tau_s=tau, fingers_tau_s=tau and max(tau, 0.05)),
-            camera=args.webxr_camera)
-        source = WebXRSource(cfg)
+        source = WebXRSource(cfg.source.webxr)
     except (ValueError, OSError) as e:
         raise SystemExit(f"teleclient: --source webxr: {e}") from None
-    srv = source.server
-    local = host in ("127.0.0.1", "localhost", "::1")
-    hosts = list(args.webxr_host) or ([] if local else ["<this machine's address>"])
+    srv, server_cfg = source.server, cfg.source.webxr.server
+    local = server_cfg.host in ("127.0.0.1", "localhost", "::1")
+    hosts = list(server_cfg.cert_names) or ([] if local else ["<this machine's address>"])
     print(f"teleclient: WebXR page on {srv.url}", flush=True)
     for h in hosts:
         print(f"teleclient:   on the headset open {srv.url_for(h)}", flush=True)
@@ -322,60 +55,71 @@ def _webxr_source(args: argparse.Namespace) -> HandSource:
     return source
 
 
+def make_source(cfg: TeleclientConfig) -> HandSource:
+    src = cfg.source
+    if src.kind == "scripted":
+        from clients.sources.scripted import ScriptedSource
+
+        return ScriptedSource(src.scripted)
+    if src.kind == "operator":
+        from clients.sources.operators import OperatorSource
+
+        return OperatorSource(src.operator)
+    if src.kind == "replay":
+        from clients.sources.replay import ReplaySource
+
+        if src.replay.file is None:
+            raise SystemExit("teleclient: --source replay needs --file RECORDING.mcap (source.replay.file)")
+        source = ReplaySource(src.replay.file, src.replay.playback)
+        print(f"teleclient: replaying {source.duration:.1f} s of operator input from {src.replay.file}", flush=True)
+        return source
+    if src.kind == "webxr":
+        return _webxr_source(cfg)
+    from clients.sources.udp import UdpSource
+
+    udp = UdpSource(src.udp.host, src.udp.port)
+    print(f"teleclient: listening for JSON datagrams on udp {udp.address[0]}:{udp.address[1]}", flush=True)
+    return udp
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except SettingsError as e:
+        raise SystemExit(f"teleclient: {e}") from None
+    if args.show_config:
+        origin = f"{args.config}, the flags given, the defaults" if args.config else "the flags given, the defaults"
+        sys.stdout.write(dump_config(cfg, f"teleclient: the effective configuration ({origin}).\n`teleclient "
+                                          "--config FILE` loads it back unchanged; \"none\" stands for no value."))
+        return 0
     logging.basicConfig(level=logging.WARNING)
-    if args.source == "scripted":
-        from clients.sources.scripted import ScriptedConfig, ScriptedSource
-
-        source: HandSource = ScriptedSource(ScriptedConfig(seed=args.seed, amplitude=args.amplitude))
-    elif args.source == "operator":
-        from clients.sources.operators import OperatorConfig, OperatorSource
-
-        source = OperatorSource(OperatorConfig(skill=args.operator_model, grasp=args.grasp, seed=args.seed))
-    elif args.source == "replay":
-        from clients.sources.replay import ReplaySource
-        from teleserver.recording.replay import ReplayConfig
-
-        if not args.file:
-            raise SystemExit("teleclient: --source replay needs --file RECORDING.mcap")
-        source = ReplaySource(args.file, ReplayConfig(speed=args.speed, loop=args.loop))
-        print(f"teleclient: replaying {source.duration:.1f} s of operator input from {args.file}", flush=True)
-    elif args.source == "webxr":
-        source = _webxr_source(args)
-    else:
-        from clients.sources.udp import UdpSource
-
-        host, _, port = args.udp_bind.rpartition(":")
-        source = UdpSource(host or "127.0.0.1", int(port))
-        print(f"teleclient: listening for JSON datagrams on udp {source.address[0]}:{source.address[1]}", flush=True)
-    cfg = ClientConfig(robot=args.robot, client_id=args.client_id, operator_id=args.operator_id, rate_hz=args.rate,
-                       engage=not args.no_engage, idle_release_s=args.idle_release, print_hz=0 if args.quiet else 1.0,
-                       glove=get_glove_profile(args.glove),
-                       transport=transport_from_args(args, "client"))
+    from teleserver.haptics.glove_profiles import get_glove_profile
     from teleserver.security.zconfig import check_client_id
 
     try:
-        check_client_id(cfg.transport.config_file, cfg.client_id)
+        client_cfg: ClientConfig = dataclasses.replace(cfg.client, glove=get_glove_profile(cfg.glove))
+        check_client_id(client_cfg.transport.config_file, client_cfg.client_id)
     except ValueError as e:
-        source.close()
         raise SystemExit(f"teleclient: {e}") from None
+    source = make_source(cfg)
     session = None
-    if args.inject:
+    if cfg.inject:
+        from teleproto.session import open_session
         from teleserver.faults.shaper import ShapedSession
         from teleserver.faults.spec import InjectSpecError, parse_inject
-        from teleproto.session import open_session
 
         try:
-            links = parse_inject(args.inject, seed=args.inject_seed)
+            links = parse_inject(cfg.inject, seed=cfg.inject_seed)
         except InjectSpecError as e:
+            source.close()
             raise SystemExit(f"teleclient: --inject: {e}") from None
-        session = ShapedSession(open_session(cfg.transport), links, cfg.robot)
+        session = ShapedSession(open_session(client_cfg.transport), links, client_cfg.robot)
     stop = threading.Event()
     from teleproto.session import TransportError
 
     try:
-        TeleClient(cfg, source, session=session).run(stop, args.duration)
+        TeleClient(client_cfg, source, session=session).run(stop, cfg.duration_s)
     except KeyboardInterrupt:
         stop.set()
     except TransportError as e:  # nothing listening, or a router that refused our credentials: one clear line

@@ -8,7 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
-from teleserver.commands.args import image_size
+from teleserver.settings.types import image_size
 
 
 def _cameras(text: str) -> tuple[str, ...]:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from clients.teleclient import ClientConfig, TeleClient
+from clients.client import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.faults import ProxyProcess
 from teleserver.faults.garbage import claimed_id, extreme_hands, garbage, huge_seq, rejected_by

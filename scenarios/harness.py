@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 
 from clients.sources import HandSample
-from clients.teleclient import ClientConfig, TeleClient
+from clients.client import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.safety import SafetyConfig
 from teleserver.drivers.sim import SimDriver, SimDriverConfig

@@ -199,7 +199,7 @@ def test_robot_limits_follow_the_joint4_variant():
 
 
 def test_make_driver_builds_each_backend():
-    from teleserver.drivers.composite import BACKENDS, make_driver
+    from teleserver.drivers.registry import BACKENDS, make_driver
 
     assert isinstance(make_driver("sim"), SimDriver)
     d = make_driver("xarm+inspire", arm=XArmConfig(ip="10.1.1.1", joint4="legacy"))

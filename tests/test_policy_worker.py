@@ -23,7 +23,7 @@ pytestmark = pytest.mark.realtime
 
 torch = pytest.importorskip("torch")
 
-from clients.teleclient import ClientConfig, TeleClient  # noqa: E402
+from clients.client import ClientConfig, TeleClient  # noqa: E402
 from policy.act.config import ModelConfig, PolicyConfig, TrainConfig  # noqa: E402
 from policy.act.train import train  # noqa: E402
 from policy.dataset import EpisodeData  # noqa: E402

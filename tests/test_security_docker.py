@@ -105,11 +105,13 @@ def test_compose_commands_exist_and_their_files_are_mounted(tmp_path):
 
 
 def test_the_viewer_is_published_on_loopback_only_and_exposing_it_is_explicit():
+    from teleserver.commands.serve import config_from_args
+
     server = _compose()["services"]["server"]
-    args = _parse(server["command"])
-    assert args.viewer_expose and args.viewer_host == "0.0.0.0"  # inside the container, said out loud
-    assert server["ports"] == [f"127.0.0.1:{args.viewer_port}:{args.viewer_port}"]  # the host: loopback only
-    assert str(args.viewer_zenoh_config) == "/deploy/viewer/viewer.json5"  # the viewer's own, read-only identity
+    viewer = config_from_args(_parse(server["command"])).viewer  # the configuration the command runs with
+    assert viewer.expose and viewer.host == "0.0.0.0"  # inside the container, said out loud
+    assert server["ports"] == [f"127.0.0.1:{viewer.port}:{viewer.port}"]  # the host: loopback only
+    assert str(viewer.zenoh_config) == "/deploy/viewer/viewer.json5"  # the viewer's own, read-only identity
 
 
 def test_docs_show_the_compose_commands_and_keys_stay_out_of_images():

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients.teleclient import ClientConfig, TeleClient
+from clients.client import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.client import request_control
 from teleserver.drivers.sim import SimDriver, SimDriverConfig

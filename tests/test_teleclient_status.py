@@ -12,7 +12,7 @@ import pytest
 
 from teleserver import timing
 
-from clients.teleclient import SILENT_PERIODS, ClientConfig, TeleClient, describe_control
+from clients.client import SILENT_PERIODS, ClientConfig, TeleClient, describe_control
 from teleproto.keys import Keys
 from teleproto.messages import ServerStatus
 

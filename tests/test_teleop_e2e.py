@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients.teleclient import ClientConfig, TeleClient
+from clients.client import ClientConfig, TeleClient
 from teleserver.control.arbitration import ArbiterConfig
-from teleserver.drivers.composite import make_driver
+from teleserver.drivers.registry import make_driver
 from teleserver.drivers.sim import SimDriverConfig
 from teleserver.drivers.sim_process import SimProcessConfig
 from teleproto.keys import Keys

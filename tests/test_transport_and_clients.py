@@ -228,7 +228,7 @@ def test_the_client_asks_for_control_only_while_its_source_gives_hands():
     """A source without a hand yet (a WebXR page not connected) must not hold control; after idle_release_s without
     a hand the client gives control back (another operator or the policy may take it), and asks again with the
     next hand."""
-    from clients.teleclient import ClientConfig, TeleClient
+    from clients.client import ClientConfig, TeleClient
     from test_teleop_e2e import MovableSource
 
     with teleop() as (server, session, rec, port):

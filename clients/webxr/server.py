@@ -61,7 +61,7 @@ class WebXRServerConfig:
     camera_hz: float = 12.0
     status_hz: float = 10.0
     ping_hz: float = 1.0
-    page_dir: str = field(default_factory=lambda: str(PAGE_DIR))
+    page_dir: str = field(default_factory=lambda: str(PAGE_DIR), metadata={"config": False})  # where installed
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:

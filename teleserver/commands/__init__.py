@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from teleserver.commands import control, network, recordings, robot, serve, viewer
+from teleserver.commands import config, control, network, recordings, robot, serve, viewer
 
-GROUPS = (serve, viewer, control, recordings, robot, network)
+GROUPS = (serve, config, viewer, control, recordings, robot, network)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teleserver.commands.args import nonneg_int, add_transport_args
+from teleserver.commands.args import add_transport_args
+from teleserver.settings.types import nonneg_int
 
 
 def _cmd_record(args: argparse.Namespace) -> int:

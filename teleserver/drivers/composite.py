@@ -22,21 +22,16 @@ import threading
 import time
 import weakref
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from teleserver.drivers.base import AppliedTarget, CameraFrame, DriverError, RobotDriver, RobotState
-from teleserver.drivers.inspire import InspireConfig, InspireHand
-from teleserver.drivers.sim import SimDriver, SimDriverConfig
+from teleserver.drivers.sim import SimDriver
 from teleserver.drivers.target import OutOfRange, validate_target
-from teleserver.drivers.xarm import XArmArm, XArmConfig
 from teleserver.haptics.calibration import ForceProfile, load_profile
 from teleserver.robot import inspire_hand
 from teleserver.robot.robot import JOINT_NAMES, JointLimits, build_robot
-
-if TYPE_CHECKING:
-    from teleserver.drivers.sim_process import SimProcessConfig
 
 N_ARM = 7
 ARM = slice(0, N_ARM)
@@ -334,47 +329,5 @@ class ArmHandDriver(RobotDriver):
             raise DriverError("arm+hand driver is not connected (use connect() or a with block)")
 
 
-# -- choosing a backend --------------------------------------------------------------------------------------------
-BACKENDS = ("sim", "xarm+inspire", "sim-arm+inspire", "xarm+sim-hand")
-
-
-LAYOUTS = ("split", "inprocess")
-
-
-def make_driver(backend: str, *, sim: SimDriverConfig | None = None, arm: XArmConfig | None = None,
-                hand: InspireConfig | None = None, profile: ForceProfile | str | None = None,
-                layout: str = "inprocess", sim_process: SimProcessConfig | None = None) -> RobotDriver:
-    """The RobotDriver for a backend name (BACKENDS). `profile` applies to the real hand (default Table 1).
-
-    layout (the "sim" backend): "split" runs the simulation (physics, cameras, JPEG encoding) in a process of its
-    own (teleserver.drivers.sim_process, configured by `sim_process`, whose `worker.sim` is replaced by `sim`);
-    "inprocess" runs it on threads of the caller's process. The mixed backends keep their simulated part in
-    process: it is the hand or the arm alone, with no cameras to render beside a real arm."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown robot backend {backend!r}; valid: {', '.join(BACKENDS)}")
-    if layout not in LAYOUTS:
-        raise ValueError(f"unknown layout {layout!r}; valid: {', '.join(LAYOUTS)}")
-    sim_cfg = sim or SimDriverConfig()
-    arm_cfg = arm or XArmConfig()
-    if backend == "sim" and layout == "split":
-        from teleserver.drivers.sim_process import SimProcessConfig, SimProcessDriver
-
-        proc_cfg = sim_process or SimProcessConfig()
-        return SimProcessDriver(dataclasses.replace(proc_cfg,
-                                                    worker=dataclasses.replace(proc_cfg.worker, sim=sim_cfg)))
-    if backend == "sim":
-        return SimDriver(sim_cfg)
-    if sim_cfg.mode != "realtime":
-        raise ValueError("a real part needs the simulator in realtime mode (one wall clock)")
-    limits = robot_limits(arm_cfg.joint4)
-    if backend == "xarm+inspire":
-        return ArmHandDriver(XArmArm(arm_cfg), InspireHand(hand or InspireConfig()), profile=profile, limits=limits)
-    if backend == "sim-arm+inspire":
-        return ArmHandDriver(SimArmPart(SimDriver(sim_cfg)), InspireHand(hand or InspireConfig()), profile=profile)
-    # A real arm: the simulated scene's cameras would show a simulated arm, so they are not rendered at all.
-    sim_only_hand = SimDriver(dataclasses.replace(sim_cfg, cameras=()))
-    return ArmHandDriver(XArmArm(arm_cfg), SimHandPart(sim_only_hand), profile=profile, limits=limits)
-
-
-__all__ = ["BACKENDS", "LAYOUTS", "ArmHandDriver", "ArmPart", "ArmSample", "HandPart", "HandSample", "SimArmPart", "SimHandPart",
-           "make_driver", "robot_limits"]
+__all__ = ["ArmHandDriver", "ArmPart", "ArmSample", "HandPart", "HandSample", "SimArmPart", "SimHandPart",
+           "robot_limits"]
