@@ -95,7 +95,8 @@ def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump(
 
 def test_scene_requests_refused_clearly(tmp_path):
     class NoScene(SimDriver):  # a driver without a scene (the real robot's)
-        reset_scene = None  # type: ignore[assignment]
+        def scene(self):  # the driver contract's answer for a backend with no scene
+            return None
         name = "xarm7+inspire"
 
     from teleserver.recording.recorder import RecorderConfig

@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -99,6 +99,28 @@ class CameraFrame:
 
 
 @dataclass(frozen=True)
+class EncodedFrame:
+    """A camera frame as JPEG, encoded where it was rendered (the simulator process)."""
+
+    camera: str
+    timestamp_ns: int  # capture (the clock of RobotState.timestamp_ns)
+    width: int
+    height: int
+    jpeg: bytes
+
+
+@runtime_checkable
+class SceneControl(Protocol):
+    """What a simulation offers besides the robot: a new episode of the task, and the episode's score so far.
+    Both return a SceneStatus (teleserver.drivers.sim): seed, block, simulated time, the task check."""
+
+    def reset_scene(self, seed: int | None = None) -> Any:
+        """The robot at HOME, the block drawn from `seed` (None: the next seed); blocks until done."""
+
+    def scene_status(self) -> Any: ...
+
+
+@dataclass(frozen=True)
 class BackendFault:
     """Why a driver cannot be commanded now: a backend process died (`fatal`) or stalled (it may recover)."""
 
@@ -107,10 +129,37 @@ class BackendFault:
 
 
 class RobotDriver(ABC):
+    """The contract between the server and a robot backend. Besides the abstract calls the server uses only what
+    is declared here, each with a default a backend overrides where it has more to say: `name`, `profile`,
+    `health`, `counters`, `read_jpeg_frames`, `scene`, `fault`, `restart`."""
+
     joint_names: tuple[str, ...] = JOINT_NAMES
     # Whether `restart` may bring a faulted backend back with the robot somewhere new (a simulation: the scene at
     # HOME). Real hardware never restarts by itself.
     restartable: bool = False
+    # The motor value -> N table the fingertip forces come from (a ForceProfile), recorded with every episode.
+    profile: Any = None
+
+    @property
+    def name(self) -> str:
+        """What the status and the recordings call this backend."""
+        return type(self).__name__
+
+    def health(self) -> dict[str, str]:
+        """Status lines of the backend's parts for the server status ({"arm": ..., "hand": ...}); non-blocking."""
+        return {}
+
+    def counters(self) -> dict[str, int]:
+        """Integer counters of the backend for the server status (published as driver.<name>); non-blocking."""
+        return {}
+
+    def read_jpeg_frames(self) -> dict[str, EncodedFrame] | None:
+        """The newest frames already JPEG-encoded by the backend, or None: the server encodes read_cameras()."""
+        return None
+
+    def scene(self) -> SceneControl | None:
+        """The simulation's scene control, or None for a backend with no scene to reset or score."""
+        return None
 
     @property
     @abstractmethod

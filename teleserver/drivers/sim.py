@@ -173,6 +173,9 @@ class SimDriver(RobotDriver):
         return stuck
 
     # -- the task's episodes ----------------------------------------------------------------------------------
+    def scene(self) -> "SimDriver":
+        return self
+
     def reset_scene(self, seed: int | None = None) -> SceneStatus:
         """A new episode: a fresh simulation with the robot at HOME, at rest, and the block drawn from `seed`
         (None: the current seed + 1). The joints jump there: the caller (the server) holds control and resets its

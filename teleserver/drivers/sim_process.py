@@ -37,6 +37,7 @@ import msgpack
 import numpy as np
 
 from teleserver.drivers.base import (
+    EncodedFrame,
     AppliedTarget, BackendFault, CameraFrame, DriverError, Pose, RobotDriver, RobotState,
 )
 from teleserver.drivers.sim import SceneStatus, SimDriverConfig, SimStats
@@ -123,17 +124,6 @@ def decode_state(data: bytes) -> tuple[RobotState, dict[str, Any]]:
 
 def encode_frames(frames: dict[str, tuple[int, int, int, bytes]]) -> bytes:
     return msgpack.packb({n: list(v) for n, v in frames.items()})
-
-
-@dataclass(frozen=True)
-class EncodedFrame:
-    """A camera frame as JPEG, encoded in the simulator process."""
-
-    camera: str
-    timestamp_ns: int  # capture (the clock of RobotState.timestamp_ns)
-    width: int
-    height: int
-    jpeg: bytes
 
 
 def decode_frames(data: bytes) -> dict[str, EncodedFrame]:
@@ -228,6 +218,9 @@ class SimProcessDriver(RobotDriver):
         return {n: f for n, f in decode_frames(got[1]).items() if f.timestamp_ns >= self._frames_after_ns}
 
     # -- the task's scene ----------------------------------------------------------------------------------------
+    def scene(self) -> "SimProcessDriver":
+        return self
+
     def reset_scene(self, seed: int | None = None) -> SceneStatus:
         self._frames_after_ns = self.clock.time_ns()
         return self._request("reset", seed)

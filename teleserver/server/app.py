@@ -126,7 +126,6 @@ class TeleServer:
         self._state_lock = threading.Lock()  # one state publish at a time; `_resetting` changes only between
         self._tick_stop = threading.Event()
         self._tick_ready = threading.Event()
-        self._jpeg_frames = getattr(driver, "read_jpeg_frames", None)  # a driver that encodes its own frames
         self._loop: asyncio.AbstractEventLoop | None = None
         self.started = asyncio.Event()
 
@@ -291,7 +290,7 @@ class TeleServer:
             return query.reply(key, SceneReply(ok=False, action=req.action, reason=why[:1000]).encode())
         self.counters.add(f"received.scene_{req.action}")
         if req.action == "status":
-            return query.reply(key, self._scene_reply("status", self.driver.scene_status(),  # type: ignore
+            return query.reply(key, self._scene_reply("status", self.driver.scene().scene_status(),  # type: ignore
                                                       "episode in progress").encode())
         assert self._loop is not None
         # The coroutine holds the query until it replies (a Zenoh query may be answered after its callback).
@@ -299,9 +298,8 @@ class TeleServer:
 
     def _scene_refusal(self, req: SceneRequest, resets: bool) -> str:
         """Why a scene request is refused ("" if it is not)."""
-        if not callable(getattr(self.driver, "reset_scene", None)):
-            return (f"the {getattr(self.driver, 'name', 'robot')} driver has no scene to reset or score (a simulation "
-                    "feature)")
+        if self.driver.scene() is None:
+            return f"the {self.driver.name} driver has no scene to reset or score (a simulation feature)"
         if req.action != "reset":
             return ""
         if not resets:
@@ -346,7 +344,7 @@ class TeleServer:
             with self._tick_lock, self._state_lock:  # not in the middle of a tick or a state publish
                 self._resetting = True
             try:
-                st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
+                st = await asyncio.to_thread(self.driver.scene().reset_scene, seed)  # type: ignore[union-attr]
                 epoch_ns = self.clock.time_ns()
                 q0 = (await asyncio.to_thread(self.driver.read_state)).q
                 with self._core_lock:  # before the tick runs again: no target of the old scene reaches the new
@@ -386,7 +384,7 @@ class TeleServer:
 
         from teleserver import __version__
 
-        profile = getattr(self.driver, "profile", None)
+        profile = self.driver.profile
         versions = {"teleserver": __version__, "python": platform.python_version()}
         for pkg in ("mujoco", "placo", "eclipse-zenoh", "mcap", "numpy"):
             try:
@@ -397,8 +395,7 @@ class TeleServer:
 
         versions["protocol_schema_version"] = str(SCHEMA_VERSION)
         return {
-            "robot": robot_metadata(self.config.robot, getattr(self.driver, "name", type(self.driver).__name__),
-                                    profile),
+            "robot": robot_metadata(self.config.robot, self.driver.name, profile),
             "config": config_metadata(self.config),
             "software": versions,
         }
@@ -604,7 +601,9 @@ class TeleServer:
         """Worker thread: the frames not sent yet, as messages (JPEG-encoded here unless the driver did it: the
         simulator process delivers EncodedFrames)."""
         try:
-            frames = self._jpeg_frames() if self._jpeg_frames is not None else self.driver.read_cameras()
+            frames = self.driver.read_jpeg_frames()
+            if frames is None:  # the server encodes them
+                frames = self.driver.read_cameras()
         except Exception as e:
             self.counters.add("errors.camera")
             log.debug("cameras unavailable: %s", e)
@@ -650,12 +649,9 @@ class TeleServer:
                 lat[f"{name}_{k}"] = v
         with self._core_lock:
             counters = self.core.status_counters()
-        health = getattr(self.driver, "health", None)
-        if callable(health):  # hardware parts: comms, error and status bits (non-blocking)
-            reason = f"{reason} | " + "; ".join(f"{k}: {v}" for k, v in health().items())
-        driver_counters = getattr(self.driver, "counters", None)
-        if callable(driver_counters):
-            counters |= {f"driver.{k}": int(v) for k, v in driver_counters().items()}
+        if health := self.driver.health():  # hardware parts: comms, error and status bits (non-blocking)
+            reason = f"{reason} | " + "; ".join(f"{k}: {v}" for k, v in health.items())
+        counters |= {f"driver.{k}": int(v) for k, v in self.driver.counters().items()}
         counters |= self.realtime.counters()
         counters["backend.fault"] = int(self.backend_fault is not None)
         if self.backend_fault is not None:
