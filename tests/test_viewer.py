@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import re
 import subprocess
+import sys
+import textwrap
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -322,6 +325,30 @@ def test_viewer_child_process_joins_the_server_as_a_viewer(live):
         assert proc.stop(timeout_s=WAIT_S) is not None
     wait_for(lambda: child.alive and not child.alive[-1], what="token gone on exit")
     child.close()
+
+
+def test_the_viewer_child_stops_when_its_server_is_killed(tmp_path):
+    """A server killed by SIGKILL cannot stop its viewer: the viewer notices it was re-parented and exits (it
+    would otherwise hold the viewer port and a CPU share forever)."""
+    parent = subprocess.Popen([sys.executable, "-c", textwrap.dedent("""
+        import sys, time
+        from teleproto.session import TransportConfig
+        from teleserver.viewer.main import ViewerProcess
+        v = ViewerProcess.for_server(robot="xarm7", transport=TransportConfig(listen=("tcp/127.0.0.1:9",)),
+                                     port=0, nice=0).start()
+        print(v.proc.pid, flush=True)
+        time.sleep(600)
+        """)], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        wait_for(lambda: Path(f"/proc/{child}/cmdline").exists() and b"teleserver.viewer" in
+                 Path(f"/proc/{child}/cmdline").read_bytes(), timeout_s=SPAWN_WAIT_S, what="the viewer child")
+        parent.kill()  # SIGKILL: no handler runs, nothing stops the child on the way out
+        parent.wait(timeout=WAIT_S)
+        wait_for(lambda: not Path(f"/proc/{child}").exists() or "Z" in Path(f"/proc/{child}/stat").read_text()
+                 .split(")")[1].split()[0], timeout_s=SPAWN_WAIT_S, what="the orphaned viewer to exit")
+    finally:
+        parent.kill()
 
 
 # ------------------------------------------------------------------------------------------------ units

@@ -60,6 +60,9 @@ def add_viewer_args(parser: argparse.ArgumentParser, mode: Literal["view", "serv
                    help="print the viewer's update rate and inputs every N seconds (0: never)")
     g.add_argument("--nice", type=int, default=0,
                    help="lower this process's CPU priority by N (serve starts the viewer with 10)")
+    g.add_argument("--parent", type=int, default=None, metavar="PID",
+                   help="stop when process PID is no longer this one's parent (serve passes its own: a server "
+                        "killed by SIGKILL leaves no viewer behind)")
 
 
 def config_from_args(args: argparse.Namespace, transport: TransportConfig | None = None) -> ViewerConfig:
@@ -116,6 +119,19 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def _stop_with_parent(stop: threading.Event, parent: int, period_s: float = 0.5) -> None:
+    """Set `stop` once `parent` is no longer this process's parent (it exited, even by SIGKILL: we are
+    re-parented), checked every `period_s` on a daemon thread."""
+
+    def watch() -> None:
+        while not stop.wait(period_s):
+            if os.getppid() != parent:
+                print(f"teleserver view: the server (pid {parent}) is gone; stopping", file=sys.stderr, flush=True)
+                stop.set()
+
+    threading.Thread(target=watch, name="viewer-parent-watch", daemon=True).start()
+
+
 def view_main(args: argparse.Namespace, transport: TransportConfig | None = None) -> int:
     """`teleserver view`: live (a Zenoh client of the server, `transport`) or, with --recording, playback."""
     if args.nice:
@@ -126,6 +142,8 @@ def view_main(args: argparse.Namespace, transport: TransportConfig | None = None
         print(f"teleserver view: {e}", file=sys.stderr)
         return 2
     stop = _stop_on_signals()
+    if args.parent is not None:
+        _stop_with_parent(stop, args.parent)
     source: ViewerSource
     if args.recording is not None:
         from teleserver.viewer.playback import RecordingSource
@@ -214,6 +232,7 @@ class ViewerProcess:
                    port: int = DEFAULT_HTTP_PORT, cameras: bool = True, nice: int = 10,
                    extra: list[str] | None = None, expose: bool = False) -> "ViewerProcess":
         args = ["--robot", robot, "--viewer-host", host, "--viewer-port", str(port), "--nice", str(nice),
+                "--parent", str(os.getpid()),
                 *viewer_transport_args(transport), *([] if cameras else ["--no-cameras"]),
                 *(["--viewer-expose"] if expose else []), *(extra or [])]
         return cls(args)
