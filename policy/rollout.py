@@ -128,14 +128,16 @@ class EpisodeRecorder:
                                  recorder_metadata(config, episode_meta), to_urdf(ROBOT))
         self.seq = {k: Sequencer() for k in ("state", "setpoint", "camera", "haptics")}
 
-    def start(self, seed: int, block: BlockSpec) -> None:
+    def start(self, seed: int, block: BlockSpec, t_ns: int) -> None:
+        """`t_ns`: the episode's simulated time at its start [ns] (every record of the file is on that clock)."""
         self._seed, self._block = seed, block
-        out = self.recorder.start(task="pick_place", operator_id=self.operator_id, notes=f"seed={seed}")
+        out = self.recorder.start(task="pick_place", operator_id=self.operator_id, notes=f"seed={seed}", t_ns=t_ns)
         if not out.ok:
             raise RuntimeError(f"cannot record: {out.reason}")
 
-    def stop(self, success: bool, notes: str) -> Path:
-        out = self.recorder.stop(label="success" if success else "failure", notes=notes)
+    def stop(self, success: bool, notes: str, t_ns: int) -> Path:
+        """`t_ns`: the simulated time at the end of the last control period [ns]."""
+        out = self.recorder.stop(label="success" if success else "failure", notes=notes, t_ns=t_ns)
         if not out.ok:
             raise RuntimeError(f"recording failed: {out.reason}")
         if out.counters.get("dropped", 0):
@@ -164,10 +166,12 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
     with drv:
         sim = drv.sim
         controller.reset(sim.block)
-        if record:
-            recorder.start(seed, sim.block)
-            base_ns = time.time_ns()
+        # Every record of the file is stamped in simulated time, counted from the wall clock at the start (which
+        # names the file). The episode ends once its last control period is simulated: one step after its data.
+        base_ns = time.time_ns()
         step_ns = int(round(1e9 / task.fps))
+        if record:
+            recorder.start(seed, sim.block, base_ns)
         sim_steps = int(round(task.dt / sim.timestep))
         for k in range(task.steps):
             state = drv.read_state()
@@ -186,7 +190,7 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
             drv.step(steps=sim_steps)
         result = drv.scene_status().result
     if record:
-        path = recorder.stop(result.success, f"seed={seed}; {result.reason}")
+        path = recorder.stop(result.success, f"seed={seed}; {result.reason}", base_ns + task.steps * step_ns)
     return EpisodeRollout(seed, controller.name, result, forces, qs, actions, path, time.perf_counter() - t_wall,
                           act_s)
 

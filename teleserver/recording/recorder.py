@@ -18,7 +18,7 @@ import re
 import threading
 import time
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
@@ -42,7 +42,7 @@ class RecorderConfig:
     queue_size: int = 8192  # items; ~20 s of all streams at their nominal rates
     chunk_size: int = 256 * 1024  # bytes per MCAP chunk: what a crash can lose from memory
     flush_period_s: float = 0.25
-    tf_rate_hz: float = 30.0  # link poses for Foxglove's 3D panel, from the robot state
+    tf_rate_hz: float = 30.0  # link poses for Foxglove's 3D panel, from the robot state (at most its rate)
     opener: Callable[[Path], BinaryIO] = _open_file  # the file boundary (tests inject failing files here)
 
     def __post_init__(self) -> None:
@@ -50,6 +50,34 @@ class RecorderConfig:
             raise ValueError("queue_size must be >= 16")
         if not 4096 <= self.chunk_size <= 64 * 1024 * 1024:
             raise ValueError("chunk_size must be in [4 KiB, 64 MiB]")
+        if not 0 < self.tf_rate_hz <= 1000:
+            raise ValueError(f"tf_rate_hz must be in (0, 1000] Hz, got {self.tf_rate_hz}")
+
+
+class Decimator:
+    """Keeps items of a stream at no more than `rate_hz` on average, and every item of a stream at that rate
+    whatever its jitter (a token bucket holding two periods of credit).
+
+    Credit grows with the items' time and each kept item spends one period of it, so a faster stream keeps one
+    item per period; a stream at the rate keeps all while its jitter spans less than a period (one late item
+    leaves the credit an early one needs); after a silence at most two items come close together. ("Keep once a
+    full period passed since the last" dropped every early item: ~19 Hz of a jittered 30 Hz stream.)
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period_ns = round(1e9 / rate_hz)
+        self._cap_ns = 2 * self.period_ns
+        self._credit_ns = self._cap_ns
+        self._last_ns: int | None = None
+
+    def keep(self, t_ns: int) -> bool:
+        if self._last_ns is not None:  # a clock that steps back adds no credit
+            self._credit_ns = min(self._cap_ns, self._credit_ns + max(0, t_ns - self._last_ns))
+        self._last_ns = t_ns if self._last_ns is None else max(self._last_ns, t_ns)
+        if self._credit_ns < self.period_ns:
+            return False
+        self._credit_ns -= self.period_ns
+        return True
 
 
 @dataclass(frozen=True)
@@ -71,11 +99,9 @@ class _Episode:
     task: str
     operator_id: str
     notes: str
+    tf: Decimator
     label: str = "unknown"
-    written: int = 0
     dropped: int = 0
-    last_tf_ns: int = 0
-    by_topic: dict[str, int] = field(default_factory=dict)
 
 
 class Recorder:
@@ -106,7 +132,7 @@ class Recorder:
         if not self._recording:
             return
         try:
-            self._queue.put_nowait(("msg", topic, item, log_time_ns or time.time_ns()))
+            self._queue.put_nowait(("msg", topic, item, time.time_ns() if log_time_ns is None else log_time_ns))
         except queue.Full:
             self.dropped_total += 1
             ep = self._episode
@@ -123,23 +149,25 @@ class Recorder:
             return RecorderOutcome(False, f"recorder did not answer: {e!r}", self._recording, None, "", {})
 
     def start(self, task: str = "pick_place", operator_id: str = "", notes: str = "", operator_group: str = "",
-              conditions: dict[str, str] | None = None) -> RecorderOutcome:
+              conditions: dict[str, str] | None = None, t_ns: int | None = None) -> RecorderOutcome:
         """`operator_group` (skill group) and `conditions` (e.g. {"haptic_feedback": "on"}) go into the episode's
-        metadata, so an analysis can group episodes by them."""
-        return self._call("start", task, operator_id, notes, operator_group, dict(conditions or {}))
+        metadata, so an analysis can group episodes by them. `t_ns` (here and in `label` / `stop`): the episode's
+        time of the request [ns], default the wall clock when the recorder does it; a lockstep simulation passes
+        its own time, as it does to `record`, so that every record of its file is on one clock."""
+        return self._call("start", task, operator_id, notes, operator_group, dict(conditions or {}), t_ns)
 
-    def stop(self, label: str | None = None, notes: str | None = None) -> RecorderOutcome:
-        return self._call("stop", label, notes)
+    def stop(self, label: str | None = None, notes: str | None = None, t_ns: int | None = None) -> RecorderOutcome:
+        return self._call("stop", label, notes, t_ns)
 
-    def label(self, label: str | None, notes: str | None = None) -> RecorderOutcome:
-        return self._call("label", label, notes)
+    def label(self, label: str | None, notes: str | None = None, t_ns: int | None = None) -> RecorderOutcome:
+        return self._call("label", label, notes, t_ns)
 
     def status(self) -> RecorderOutcome:
         return self._call("status")
 
     def close(self) -> None:
         """Finish the current episode (if any) and stop the thread."""
-        self._call("stop", None, None)
+        self._call("stop", None, None, None)
         self._queue.put(("quit",))
         self._thread.join(10)
 
@@ -176,13 +204,10 @@ class Recorder:
             w.write(topic, log_ns, compressed_image(item.capture_t_ns, item.camera, item.jpeg), item.capture_t_ns)
         elif isinstance(item, Message):
             w.write(topic, log_ns, to_jsonable(item.to_wire()), item.t_ns, type(item).__doc__ or "")
-            if isinstance(item, RobotStateMsg) and log_ns - ep.last_tf_ns >= 1e9 / self.config.tf_rate_hz:
-                ep.last_tf_ns = log_ns
+            if isinstance(item, RobotStateMsg) and ep.tf.keep(log_ns):
                 w.write(T.TF, log_ns, _robot_transforms(item.state_t_ns, item.q), item.state_t_ns)
         else:
             w.write(topic, log_ns, to_jsonable(item))
-        ep.written += 1
-        ep.by_topic[topic.name] = ep.by_topic.get(topic.name, 0) + 1
 
     def _fail(self, ep: _Episode, e: OSError) -> None:
         self.errors += 1
@@ -198,7 +223,7 @@ class Recorder:
 
     def _outcome(self, ok: bool, reason: str, ep: _Episode | None = None) -> RecorderOutcome:
         ep = ep or self._episode
-        counters = {"written": ep.written, "dropped": ep.dropped} if ep else {}
+        counters = {"written": ep.writer.messages, "dropped": ep.dropped} if ep else {}
         counters |= {"errors": self.errors, "dropped_total": self.dropped_total}
         return RecorderOutcome(ok, reason, self._recording, ep.episode_id if ep else
                                (self._last or {}).get("episode_id"), str(ep.path) if ep else
@@ -209,13 +234,13 @@ class Recorder:
             return self._outcome(True, f"recording {self._episode.episode_id}")
         return self._outcome(True, self.last_error or "not recording")
 
-    def _do_start(self, task: str, operator_id: str, notes: str, operator_group: str = "",
-                  conditions: dict[str, str] | None = None) -> RecorderOutcome:
+    def _do_start(self, task: str, operator_id: str, notes: str, operator_group: str,
+                  conditions: dict[str, str], t_ns: int | None) -> RecorderOutcome:
         if self._episode is not None:
             return self._outcome(False, f"already recording {self._episode.episode_id}; stop it first")
         if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", task):
             return self._outcome(False, f"task name {task!r} must match [A-Za-z0-9_-]{{1,64}}")
-        now = time.time_ns()
+        now = time.time_ns() if t_ns is None else t_ns
         stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now / 1e9))
         try:
             self.config.directory.mkdir(parents=True, exist_ok=True)
@@ -230,7 +255,7 @@ class Recorder:
                     if self._counter > 10_000:
                         raise
             writer = EpisodeWriter(stream, path, self.config.chunk_size, self.config.flush_period_s)
-            ep = _Episode(episode_id, path, writer, now, task, operator_id, notes)
+            ep = _Episode(episode_id, path, writer, now, task, operator_id, notes, Decimator(self.config.tf_rate_hz))
             writer.metadata("episode", {**{k: str(v) for k, v in (conditions or {}).items()},
                                         "episode_id": episode_id, "task": task, "operator_id": operator_id,
                                         "operator_group": operator_group, "notes": notes, "started_ns": str(now),
@@ -253,7 +278,7 @@ class Recorder:
         log.info("recording %s to %s", episode_id, path)
         return self._outcome(True, f"recording {episode_id}")
 
-    def _do_label(self, label: str | None, notes: str | None) -> RecorderOutcome:
+    def _do_label(self, label: str | None, notes: str | None, t_ns: int | None) -> RecorderOutcome:
         if label is not None and label not in LABELS:
             return self._outcome(False, f"label must be one of {LABELS}")
         ep = self._episode
@@ -264,14 +289,14 @@ class Recorder:
         if notes is not None:
             ep.notes = notes
         try:
-            ep.writer.write(T.EPISODE, time.time_ns(), {"event": "label", "episode_id": ep.episode_id,
+            ep.writer.write(T.EPISODE, time.time_ns() if t_ns is None else t_ns, {"event": "label", "episode_id": ep.episode_id,
                                                         "label": ep.label, "notes": ep.notes})
         except OSError as e:
             self._fail(ep, e)
             return self._outcome(False, self.last_error)
         return self._outcome(True, f"{ep.episode_id} labelled {ep.label}")
 
-    def _do_stop(self, label: str | None, notes: str | None) -> RecorderOutcome:
+    def _do_stop(self, label: str | None, notes: str | None, t_ns: int | None) -> RecorderOutcome:
         ep = self._episode
         if ep is None:
             return self._outcome(False, "not recording")
@@ -281,21 +306,24 @@ class Recorder:
             ep.label = label
         if notes is not None:
             ep.notes = notes
-        now = time.time_ns()
+        now = time.time_ns() if t_ns is None else t_ns
+        w = ep.writer
         try:
-            ep.writer.write(T.EPISODE, now, {"event": "stop", "episode_id": ep.episode_id, "label": ep.label,
-                                             "notes": ep.notes})
-            ep.writer.metadata("episode_end", {"stopped_ns": str(now), "label": ep.label, "notes": ep.notes,
-                                               "duration_s": f"{(now - ep.started_ns) / 1e9:.3f}",
-                                               "messages": str(ep.written), "dropped": str(ep.dropped),
-                                               "by_topic": json.dumps(ep.by_topic)})
-            ep.writer.finish()
+            w.write(T.EPISODE, now, {"event": "stop", "episode_id": ep.episode_id, "label": ep.label,
+                                     "notes": ep.notes})
+            # The counts are of every message record in the file, this stop event included (the file's summary
+            # statistics say the same); metadata and attachments are not messages.
+            w.metadata("episode_end", {"stopped_ns": str(now), "label": ep.label, "notes": ep.notes,
+                                       "duration_s": f"{(now - ep.started_ns) / 1e9:.3f}",
+                                       "messages": str(w.messages), "dropped": str(ep.dropped),
+                                       "by_topic": json.dumps(w.by_topic, sort_keys=True)})
+            w.finish()
         except OSError as e:
             self._fail(ep, e)
             return self._outcome(False, self.last_error, ep)
         self._finish_bookkeeping(ep)
-        log.info("stopped %s (%d messages, %d dropped, %s)", ep.episode_id, ep.written, ep.dropped, ep.label)
-        return self._outcome(True, f"saved {ep.episode_id} ({ep.written} messages, {ep.dropped} dropped, "
+        log.info("stopped %s (%d messages, %d dropped, %s)", ep.episode_id, w.messages, ep.dropped, ep.label)
+        return self._outcome(True, f"saved {ep.episode_id} ({w.messages} messages, {ep.dropped} dropped, "
                                    f"label {ep.label})", ep)
 
 

@@ -70,6 +70,11 @@ class EpisodeWriter:
             self.flush()
             self._last_flush = now
 
+    @property
+    def by_topic(self) -> dict[str, int]:
+        """Messages written so far per topic (they sum to `messages`)."""
+        return dict(self._seq)
+
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
 
