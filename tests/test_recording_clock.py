@@ -45,12 +45,12 @@ def record_states(tmp_path: Path, times_ns: np.ndarray) -> str:
 
 
 def jittered(rate_hz: float, seconds: float, jitter_ms: float, seed: int, gap_at_s: float | None = None):
-    """A paced stream's times [ns]: k / rate plus uniform jitter of +- jitter_ms, optionally a 0.5 s silence."""
+    """A paced stream's times [ns]: k / rate plus uniform jitter of +- jitter_ms, optionally a 1 s silence."""
     rng = np.random.default_rng(seed)
     k = np.arange(int(rate_hz * seconds))
     t = T0_NS + np.round(1e9 * k / rate_hz + rng.uniform(-1e6 * jitter_ms, 1e6 * jitter_ms, len(k)))
     if gap_at_s is not None:
-        t = t[(t < T0_NS + gap_at_s * 1e9) | (t >= T0_NS + (gap_at_s + 0.5) * 1e9)]
+        t = t[(t < T0_NS + gap_at_s * 1e9) | (t >= T0_NS + (gap_at_s + 1.0) * 1e9)]
     return np.sort(t).astype(np.int64)
 
 
@@ -61,20 +61,36 @@ def rate_hz(times_ns) -> float:
 @pytest.mark.parametrize("in_hz, jitter_ms", [(30.0, 12.0), (30.0, 3.0), (120.0, 3.0), (20.0, 12.0)])
 def test_tf_is_written_at_its_rate_whatever_the_jitter(tmp_path, in_hz, jitter_ms):
     """States at or below 30 Hz: every one gets its transforms (the old 'a full period since the last' rule kept
-    ~19 Hz of a jittered 30 Hz stream); faster states: 30 Hz +- 1, also after a 0.5 s silence."""
-    times = jittered(in_hz, 10.0, jitter_ms, seed=int(in_hz + jitter_ms), gap_at_s=5.0)
+    ~19 Hz of a jittered 30 Hz stream); faster states: 30 Hz +- 1, also after a 1 s silence."""
+    times = jittered(in_hz, 20.0, jitter_ms, seed=int(in_hz + jitter_ms), gap_at_s=10.0)
     _, msgs, _, _ = read_mcap(record_states(tmp_path, times))
     tf = np.array([t for topic, t in msgs if topic == T.TF.name])
     states = np.array([t for topic, t in msgs if topic == T.ROBOT_STATE.name])
     assert len(states) == len(times)
     if in_hz <= 30.0:
         np.testing.assert_array_equal(tf, states)
-    before = tf[tf < T0_NS + 5e9]
-    after = tf[tf >= T0_NS + 5.5e9]
+    before = tf[tf < T0_NS + 10e9]
+    after = tf[tf >= T0_NS + 11e9]
     assert rate_hz(before) == pytest.approx(min(in_hz, 30.0), abs=1.0)
     assert rate_hz(after) == pytest.approx(min(in_hz, 30.0), abs=1.0)
     first_second = after[after < after[0] + 1e9]
-    assert len(first_second) <= min(in_hz, 30.0) + 2  # no catching up after the silence: one extra at most
+    assert len(first_second) <= min(in_hz, 30.0) + 1  # no catching up after the silence
+
+
+@pytest.mark.parametrize("stall_ms", [100, 300])
+def test_tf_keeps_every_state_of_a_stalling_state_thread(tmp_path, stall_ms):
+    """A 30 Hz paced loop that stalls, then publishes the states it owes 2 ms apart and goes on on its grid (as
+    teleserver.timing.Pacer does): every state gets its transforms."""
+    period = 1e9 / 30
+    due = T0_NS + np.round(period * np.arange(300))
+    times = due.copy()
+    owed = int(stall_ms * 1e6 // period)
+    for k in range(20, 280, 40):
+        times[k:k + owed + 1] = due[k] + stall_ms * 1e6 + 2e6 * np.arange(owed + 1)
+    times = np.sort(times).astype(np.int64)
+    _, msgs, _, _ = read_mcap(record_states(tmp_path, times))
+    tf = np.array([t for topic, t in msgs if topic == T.TF.name])
+    np.testing.assert_array_equal(tf, times)
 
 
 def test_episode_end_counts_every_message_in_the_file(tmp_path):

@@ -55,28 +55,27 @@ class RecorderConfig:
 
 
 class Decimator:
-    """Keeps items of a stream at no more than `rate_hz` on average, and every item of a stream at that rate
-    whatever its jitter (a token bucket holding two periods of credit).
+    """Keeps items of a stream at `rate_hz` on average: every item of a stream at that rate whatever its jitter,
+    one per period of a faster one.
 
-    Credit grows with the items' time and each kept item spends one period of it, so a faster stream keeps one
-    item per period; a stream at the rate keeps all while its jitter spans less than a period (one late item
-    leaves the credit an early one needs); after a silence at most two items come close together. ("Keep once a
-    full period passed since the last" dropped every early item: ~19 Hz of a jittered 30 Hz stream.)
+    A grid of due times, as the paced loops that produce the stream keep (teleserver.timing.Pacer): an item is
+    kept unless it is more than a period ahead of the next due time, and each kept item moves that time on by a
+    period, so jitter spanning less than a period, and late items (a stalled loop catching up), lose nothing.
+    An item more than `catch_up_s` behind restarts the grid at itself (no catching up after a silence). ("Keep
+    once a full period passed since the last" dropped every early item: ~19 Hz of a jittered 30 Hz stream.)
     """
 
-    def __init__(self, rate_hz: float) -> None:
+    def __init__(self, rate_hz: float, catch_up_s: float = 0.5) -> None:
         self.period_ns = round(1e9 / rate_hz)
-        self._cap_ns = 2 * self.period_ns
-        self._credit_ns = self._cap_ns
-        self._last_ns: int | None = None
+        self._catch_up_ns = round(catch_up_s * 1e9)
+        self._due_ns: int | None = None  # when the next item is due
 
     def keep(self, t_ns: int) -> bool:
-        if self._last_ns is not None:  # a clock that steps back adds no credit
-            self._credit_ns = min(self._cap_ns, self._credit_ns + max(0, t_ns - self._last_ns))
-        self._last_ns = t_ns if self._last_ns is None else max(self._last_ns, t_ns)
-        if self._credit_ns < self.period_ns:
+        if self._due_ns is not None and t_ns < self._due_ns - self.period_ns:
             return False
-        self._credit_ns -= self.period_ns
+        if self._due_ns is None or t_ns > self._due_ns + self._catch_up_ns:
+            self._due_ns = t_ns
+        self._due_ns += self.period_ns
         return True
 
 
