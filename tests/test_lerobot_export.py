@@ -349,23 +349,42 @@ def test_readable_by_pandas_and_datasets_when_installed(exported):
     assert len(ds) == info["total_frames"]
 
 
-def test_loads_with_lerobot_when_installed(exported):
-    pytest.importorskip("lerobot")
+def _torchcodec_missing() -> str:
+    """Why LeRobot's default video backend cannot run here ("" if it can)."""
+    try:
+        import torchcodec.decoders  # noqa: F401  (loads libtorchcodec, which links FFmpeg's shared libraries)
+    except ImportError:
+        return "torchcodec is not installed (pip install torchcodec, or LeRobot's own dependencies)"
+    except (OSError, RuntimeError) as e:
+        return (f"torchcodec cannot load FFmpeg's shared libraries (libavutil.so.56..60, FFmpeg 4..8): install them "
+                f"(Debian / Ubuntu: apt-get install ffmpeg) or use video_backend='pyav' ({type(e).__name__})")
+    return ""
+
+
+@pytest.mark.parametrize("backend", ["torchcodec", "pyav"])
+def test_loads_with_lerobot_when_installed(exported, backend):
+    """LeRobot 0.4 (pip install lerobot) reads the export and decodes its video with either backend: torchcodec,
+    LeRobot's default, needs FFmpeg's shared libraries on the system; pyav brings its own FFmpeg."""
+    pytest.importorskip("lerobot", reason="LeRobot is not installed (pip install 'lerobot>=0.4'; it pins its torch)")
+    if backend == "torchcodec" and (why := _torchcodec_missing()):
+        pytest.skip(why)
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
     except ImportError:  # older layout
         from lerobot.common.datasets.lerobot_dataset import LeRobotDataset
     out, report = exported
-    ds = LeRobotDataset("local/xarm7_inspire_test", root=out)
+    ds = LeRobotDataset("local/xarm7_inspire_test", root=out, video_backend=backend)
     info = read_info(out)
     assert len(ds) == info["total_frames"] and ds.num_episodes == 3 and ds.fps == FPS
     item = ds[len(ds) - 1]  # the last frame of the last episode: a seek into the concatenated video
     assert tuple(item["observation.state"].shape) == (13,)
     assert tuple(item["observation.force"].shape) == (5,)
     assert tuple(item[CAM].shape) == (3, 24, 32)
+    _, last_frame = decode(out / f"videos/{CAM}/chunk-000/file-000.mp4")[-1]  # the file's last frame, by PyAV
+    got = np.round(item[CAM].numpy().transpose(1, 2, 0) * 255)
+    assert np.abs(got - last_frame).max() <= 1  # the frame asked for (identical with LeRobot 0.4.4's backends)
     last_task = report.sources[-1]["task"]
     assert item["task"] == TASKS.get(last_task, last_task)
-
 
 
 def test_the_export_leaves_the_caller_s_thread_scheduling_as_it_was(episodes, tmp_path):
