@@ -276,7 +276,8 @@ def test_server_records_a_teleoperated_episode(tmp_path):
             r = request_record(session, server.keys, "viewer", "start", operator_id="alice", notes="demo 1")
             assert r is not None and r.ok and r.recording, r
             # Published from now on = recorded: wait for enough of each stream (counted, not timed).
-            tick0, states0, status0 = rec.last_tick(), len(rec.states), len(rec.status)
+            # The server's tick, not the newest set-point received (that may lag it): every later one is recorded.
+            tick0, states0, status0 = server.core.tick, len(rec.states), len(rec.status)
             hands0 = server.status().counters.get("received.operator_hand", 0)
             frames0 = dict(frames)
             rec.wait_ticks(264, after=tick0)

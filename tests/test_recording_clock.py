@@ -31,13 +31,16 @@ def read_mcap(path: str | Path):
     return summary, msgs, meta, atts
 
 
+def state(t_ns: int, k: int) -> RobotStateMsg:
+    return RobotStateMsg(q=HOME, dq=np.zeros(13), motor_values=np.zeros(6), fingertip_forces=np.zeros(5),
+                         state_t_ns=t_ns, t_ns=t_ns, seq=k)
+
+
 def record_states(tmp_path: Path, times_ns: np.ndarray) -> str:
-    r = Recorder(RecorderConfig(directory=tmp_path), lambda: {}, to_urdf(ROBOT))
+    r = Recorder(RecorderConfig(directory=tmp_path), dict, to_urdf(ROBOT))
     assert r.start(t_ns=int(times_ns[0])).ok
     for k, t in enumerate(times_ns):
-        t = int(t)
-        r.record(T.ROBOT_STATE, RobotStateMsg(q=HOME, dq=np.zeros(13), motor_values=np.zeros(6),
-                                              fingertip_forces=np.zeros(5), state_t_ns=t, t_ns=t, seq=k), t)
+        r.record(T.ROBOT_STATE, state(int(t), k), int(t))
     out = r.stop("success", t_ns=int(times_ns[-1]))
     r.close()
     assert out.ok and out.counters["dropped"] == 0
@@ -97,10 +100,8 @@ def test_episode_end_counts_every_message_in_the_file(tmp_path):
     times = jittered(120.0, 2.0, 3.0, seed=1)
     r = Recorder(RecorderConfig(directory=tmp_path), lambda: {"robot": {"name": "xarm7"}}, to_urdf(ROBOT))
     assert r.start(t_ns=int(times[0])).ok
-    for k, t in enumerate(times):
-        t = int(t)
-        r.record(T.ROBOT_STATE, RobotStateMsg(q=HOME, dq=np.zeros(13), motor_values=np.zeros(6),
-                                              fingertip_forces=np.zeros(5), state_t_ns=t, t_ns=t, seq=k), t)
+    for k, t in enumerate(times.tolist()):
+        r.record(T.ROBOT_STATE, state(t, k), t)
         if k % 60 == 0:
             r.record(T.CONTROL, {"source": "operator", "holder": "op", "reason": "test"}, t)
     assert r.label("success", t_ns=int(times[-1])).ok

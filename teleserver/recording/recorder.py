@@ -288,8 +288,8 @@ class Recorder:
         if notes is not None:
             ep.notes = notes
         try:
-            ep.writer.write(T.EPISODE, time.time_ns() if t_ns is None else t_ns, {"event": "label", "episode_id": ep.episode_id,
-                                                        "label": ep.label, "notes": ep.notes})
+            ep.writer.write(T.EPISODE, time.time_ns() if t_ns is None else t_ns,
+                            {"event": "label", "episode_id": ep.episode_id, "label": ep.label, "notes": ep.notes})
         except OSError as e:
             self._fail(ep, e)
             return self._outcome(False, self.last_error)
