@@ -4,11 +4,16 @@ trained policy to the teleoperation server over Zenoh."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
 
+from teleproto.messages import TASK_VARIANTS
 from teleserver.commands.args import image_size
+
+TASK_HELP = ("task variant: pick_place (the paper's), fragile (the block breaks above a force drawn per seed), "
+             "heavy (a slippery block that slips below one)")
 
 
 def _cameras(text: str) -> tuple[str, ...]:
@@ -20,7 +25,10 @@ def cmd_collect(a: argparse.Namespace) -> int:
     from policy.rollout import RolloutConfig
     from policy.scripted import ScriptedConfig
 
-    cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(cameras=a.cameras, camera_size=a.camera_size),
+    from teleserver.sim.task import TaskConfig
+
+    cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(TaskConfig(variant=a.task), cameras=a.cameras,
+                                                          camera_size=a.camera_size),
                         ScriptedConfig(grasp_force_n=a.grasp_force))
     collect(a.out, cfg, command=a.argv)
     return 0
@@ -34,6 +42,7 @@ def cmd_train(a: argparse.Namespace) -> int:
                  epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, lr_backbone=a.lr, loss=a.loss, seed=a.seed,
                  kl_weight=a.kl_weight, device=a.device, pretrained=a.pretrained,
                  checkpoint_every=a.checkpoint_every, workers=a.workers)
+    cfg = dataclasses.replace(cfg, task=a.task)
     r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress, command=a.argv)
     last = r.history[-1] if r.history else {}
     print(f"trained {a.model} for {r.epochs} epochs ({r.steps} steps) in {r.seconds:.0f} s: final loss "
@@ -46,7 +55,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
                      camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
-                     live=tuple(a.live), scripted=a.scripted)
+                     live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume)
     report = evaluate(a.checkpoints, a.names, a.out, cfg, command=a.argv)
     print(report["markdown_path"])
     return 0
@@ -87,7 +96,7 @@ def cmd_live_eval(a: argparse.Namespace) -> int:
 
     extra = {} if a.duration is None else {"duration_s": a.duration}
     cfg = LiveEvalConfig(name=a.name, seeds=tuple(range(a.seed, a.seed + a.episodes)), client_id=a.client_id,
-                         robot=a.robot, **extra)
+                         robot=a.robot, task=a.task, **extra)
     try:
         with open_session(transport_from_args(a, "client")) as session:
             result = live_evaluate(session, cfg)
@@ -138,12 +147,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--cameras", type=_cameras, default=("front",), help="comma-separated (front,wrist)")
     c.add_argument("--camera-size", type=image_size, default=(240, 320), help="rendered HxW (default 240x320)")
     c.add_argument("--grasp-force", type=float, default=1.0, help="the demonstrator's grasp force target [N]")
+    c.add_argument("--task", choices=TASK_VARIANTS, default="pick_place", help=TASK_HELP)
     c.set_defaults(func=cmd_collect)
 
     t = sub.add_parser("train", help="train ACT or Haptic-ACT on recorded episodes")
     t.add_argument("data", help="folder of .mcap episodes (teleoperated or collected); successful ones are used")
     t.add_argument("--out", type=Path, required=True, help="checkpoint folder")
     t.add_argument("--model", choices=("act", "haptic-act"), default="haptic-act")
+    t.add_argument("--task", choices=TASK_VARIANTS, default="pick_place",
+                   help="the task the demonstrations are of, recorded in the checkpoint (eval rolls out on it)")
     t.add_argument("--preset", choices=("paper", "cpu-small"), default="paper",
                    help="paper: the published configuration; cpu-small: fits a 2-core CPU (docs/policy.md)")
     t.add_argument("--epochs", type=int)
@@ -169,6 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", type=Path, required=True, help="report folder")
     e.add_argument("-n", "--episodes", type=int, default=20)
     e.add_argument("--seed", type=int, default=1000, help="rollout i uses seed + i (held-out block poses)")
+    e.add_argument("--task", choices=TASK_VARIANTS, default=None,
+                   help="the task variant to roll out (default: the checkpoints', pick_place without any)")
     e.add_argument("--scripted", action=argparse.BooleanOptionalAction, default=True,
                    help="also roll out the scripted demonstrator on the same seeds")
     e.add_argument("--demos", type=Path, help="a folder of recorded demonstrations to include as a group")
@@ -180,6 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--camera-size", type=image_size, default=(240, 320))
     e.add_argument("--device", default="auto")
     e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
+    e.add_argument("--resume", action="store_true",
+                   help="keep every rollout in OUT/rollouts/ and reuse the ones already there (an interrupted run)")
     e.add_argument("--eager", action="store_true",
                    help="run the eager model, not the frozen inference path (the same actions within 1e-4 rad)")
     e.set_defaults(func=cmd_eval)
@@ -214,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--client-id", default="operator-1", help="act as this client (the holder, if an operator "
                                                               "holds control; default operator-1)")
     le.add_argument("--robot", default="xarm7")
+    le.add_argument("--task", choices=TASK_VARIANTS, default="pick_place", help="every reset's " + TASK_HELP)
     le.add_argument("--out", type=Path, default=None, help="write report.md and results.json here")
     add_transport_args(le)
     le.set_defaults(func=cmd_live_eval)

@@ -36,25 +36,28 @@ def collect(out_dir: str | Path, config: CollectConfig = CollectConfig(), log=pr
     """Record `config.episodes` scripted episodes into `out_dir`; `command` (default sys.argv) goes in the summary."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    task = config.rollout.task
+    current: dict[str, dict[str, str]] = {}  # the episode's drawn task, in its file's metadata
     rec = EpisodeRecorder(out, config.rollout, operator_id="scripted",
-                          extra_metadata=lambda: {"scripted": {"json": json.dumps(asdict(config.scripted))}})
+                          extra_metadata=lambda: {"scripted": {"json": json.dumps(asdict(config.scripted))}} | current)
     rows = []
     t0 = time.perf_counter()
     try:
         for i in range(config.episodes):
             seed = config.seed + i
+            current["task"] = {k: str(v) for k, v in task.episode(seed).to_dict().items()}
             ctl = ScriptedController(config.scripted, config.rollout.task, config.rollout.scene())
             ep = run_episode(seed, ctl, config.rollout, rec)
             r = ep.result
             rows.append({"seed": seed, "success": r.success, "reason": r.reason, "events": asdict(r.events),
-                         "file": ep.path.name if ep.path else None,
+                         "file": ep.path.name if ep.path else None, "task": r.task, "peak_force_n": r.peak_force_n,
                          "mean_grasp_force_n": _mean_contact_force(ep.forces_n)})
             log(f"episode {i + 1}/{config.episodes} seed {seed}: {'success' if r.success else 'FAILURE'} "
                 f"({r.reason}) {ep.wall_s:.1f} s")
     finally:
         rec.close()
     ok = sum(r["success"] for r in rows)
-    summary = {"episodes": len(rows), "successes": ok, "success_rate": ok / len(rows),
+    summary = {"task": task.variant, "episodes": len(rows), "successes": ok, "success_rate": ok / len(rows),
                "seconds": time.perf_counter() - t0, "config": json.loads(json.dumps(asdict(config), default=str)),
                "command": list(sys.argv if command is None else command), "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

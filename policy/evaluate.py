@@ -17,18 +17,19 @@ import json
 import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from itertools import combinations
 from pathlib import Path
 
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, run_episode
-from teleserver.sim.task import TaskConfig
+from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
 from teleserver.analysis.grasp import grasp_phase
 from teleserver.analysis.report import image_link, markdown_table, write_report
-from teleserver.analysis.stats import Comparison, compare, significance_marks, summarize
+from teleserver.analysis.stats import (Comparison, Rate, compare, compare_rates, significance_marks, summarize,
+                                       wilson)
 from teleserver.robot.robot import FINGERS
 
 
@@ -46,10 +47,14 @@ class EvalConfig:
     live: tuple[Path, ...] = ()  # `policy live-eval` results.json files, one group each
     scripted: bool = True
     contact_threshold_n: float = 0.05
+    task: str | None = None  # the task variant (None: the checkpoints' own, pick_place without checkpoints)
+    resume: bool = False  # keep every rollout in OUT/rollouts/*.jsonl and reuse those already there
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError("episodes must be >= 1")
+        if self.task is not None:
+            check_variant(self.task)
 
 
 @dataclass
@@ -65,6 +70,18 @@ class GroupResult:
     curves: list[np.ndarray]  # grasp-phase force series (T_i, 5)
     act_ms_median: float | None = None
     source: str = ""
+    tasks: list[dict] = field(default_factory=list)  # per episode: the variant, its drawn threshold (EpisodeTask)
+    peak_forces_n: list[float] = field(default_factory=list)  # per episode: the robot's peak force on the block
+    members: list[str] = field(default_factory=list)  # a pooled group: its per-seed groups
+    pooled_in: str = ""  # a training seed's group: the pooled group it is part of (compared only there)
+
+    @property
+    def rate(self) -> Rate:
+        return wilson(self.successes, self.episodes)
+
+    @property
+    def broke(self) -> int:
+        return sum(e.get("broke") is not None for e in self.events)
 
     @property
     def success_rate(self) -> float:
@@ -86,17 +103,62 @@ def _group(name: str, forces_list: list[np.ndarray], dt: float, threshold: float
                        act_ms, source)
 
 
-def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfig, log=print) -> GroupResult:
-    eps: list[EpisodeRollout] = []
+def _episode_row(ep: EpisodeRollout, key: dict) -> dict:
+    r = ep.result
+    return {"key": key, "seed": ep.seed, "success": r.success, "reason": r.reason, "events": asdict(r.events),
+            "task": r.task, "peak_force_n": r.peak_force_n, "act_ms_median": round(float(np.median(ep.act_s)) * 1e3, 3),
+            "forces_n": np.round(ep.forces_n, 4).tolist()}
+
+
+def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfig, log=print,
+                   cache: Path | None = None, key: dict | None = None) -> GroupResult:
+    """`cfg.episodes` rollouts of `controller`. With `cache` (a JSON-lines file) every episode is appended as it
+    ends and the episodes already there under the same `key` (what the controller and the rollouts are) are
+    read back instead of run again: an interrupted evaluation resumes where it stopped."""
+    key = json.loads(json.dumps(key or {}, default=str))
+    done: dict[int, dict] = {}
+    if cache is not None and cache.exists():
+        for line in cache.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:  # a line cut short by the interruption
+                continue
+            if row.get("key") == key:
+                done[row["seed"]] = row
+    rows = []
     for i in range(cfg.episodes):
-        ep = run_episode(cfg.seed + i, controller, rollout)
-        eps.append(ep)
-        log(f"{name}: episode {i + 1}/{cfg.episodes} seed {ep.seed}: "
+        seed = cfg.seed + i
+        if seed in done:
+            rows.append(done[seed])
+            continue
+        ep = run_episode(seed, controller, rollout)
+        rows.append(_episode_row(ep, key))
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            with cache.open("a") as f:
+                f.write(json.dumps(rows[-1], separators=(",", ":")) + "\n")
+        log(f"{name}: episode {i + 1}/{cfg.episodes} seed {seed}: "
             f"{'success' if ep.result.success else 'failure'} ({ep.result.reason}) {ep.wall_s:.1f} s")
-    act_ms = float(np.median(np.concatenate([e.act_s for e in eps])) * 1e3)
-    return _group(name, [e.forces_n for e in eps], rollout.task.dt, cfg.contact_threshold_n,
-                  sum(e.result.success for e in eps), [e.seed for e in eps],
-                  [asdict(e.result.events) for e in eps], [e.result.reason for e in eps], act_ms)
+    act_ms = float(np.median([r["act_ms_median"] for r in rows]))
+    g = _group(name, [np.array(r["forces_n"], dtype=float).reshape(-1, len(FINGERS)) for r in rows], rollout.task.dt,
+               cfg.contact_threshold_n, sum(bool(r["success"]) for r in rows), [r["seed"] for r in rows],
+               [r["events"] for r in rows], [r["reason"] for r in rows], act_ms)
+    g.tasks, g.peak_forces_n = [r["task"] for r in rows], [r["peak_force_n"] for r in rows]
+    return g
+
+
+def pooled(name: str, members: list[GroupResult]) -> GroupResult:
+    """One model's checkpoints (training seeds) as one group: every episode of every member."""
+    cat = (lambda xs: np.concatenate(xs) if xs else np.zeros((0, len(FINGERS))))
+    g = GroupResult(name, sum(m.successes for m in members), sum(m.episodes for m in members),
+                    [s for m in members for s in m.seeds], [e for m in members for e in m.events],
+                    [r for m in members for r in m.reasons], cat([m.episode_means for m in members]),
+                    cat([m.samples for m in members]), [c for m in members for c in m.curves],
+                    float(np.median([m.act_ms_median for m in members if m.act_ms_median is not None] or [np.nan])),
+                    f"pooled over {len(members)} training seeds: " + ", ".join(m.name for m in members),
+                    [t for m in members for t in m.tasks], [p for m in members for p in m.peak_forces_n])
+    g.members = [m.name for m in members]
+    return g
 
 
 def demos_group(folder: Path, cfg: EvalConfig, rate_hz: float) -> GroupResult:
@@ -150,21 +212,37 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
 
     commands = [shlex.join(sys.argv if command is None else command)]
     # (the training and collection commands follow, read from the checkpoints and the demonstrations' summary)
-    task = TaskConfig()
+    variant = cfg.task
+    trained_for: dict[str, str] = {}
+    task = TaskConfig(variant=variant or "pick_place")
     for i, ck in enumerate(checkpoints):
         runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads,
                                                   optimised=not cfg.eager))
         name = names[i] if names else runner.name
         if runner.training_command:
             commands.append(shlex.join(runner.training_command))
-        task = TaskConfig(fps=runner.cfg.rate_hz)
+        trained_for[str(ck)] = runner.cfg.task
+        if cfg.task is None and len(set(trained_for.values())) > 1:
+            raise ValueError(f"the checkpoints were trained for different tasks ({trained_for}): give --task")
+        task = TaskConfig(fps=runner.cfg.rate_hz, variant=variant or runner.cfg.task)
         rollout = RolloutConfig(task=task, cameras=runner.cameras, camera_size=cfg.camera_size)
-        g = rollouts_group(name, PolicyController(runner), cfg, rollout, log)
-        g.source = f"{ck} (epoch {runner.epoch})"
+        n_same = sum(n == name for n in names) if names else 1
+        label = f"{name}#{sum(n == name for n in names[:i]) + 1}" if n_same > 1 else name
+        key = {"checkpoint": str(Path(ck).resolve()), "epoch": runner.epoch, "task": task.variant,
+               "ensemble_m": cfg.ensemble_m, "query_every": cfg.query_every, "camera_size": cfg.camera_size,
+               "eager": cfg.eager}
+        g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
+        g.source = f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed})"
+        g.pooled_in = name if n_same > 1 else ""
         groups.append(g)
+    for name in dict.fromkeys(g.pooled_in for g in groups if g.pooled_in):  # names in order, once
+        members = [g for g in groups if g.pooled_in == name]
+        at = next(i for i, g in enumerate(groups) if g is members[-1])
+        groups.insert(at + 1, pooled(name, members))
     if cfg.scripted:
         rollout = RolloutConfig(task=task, cameras=(), camera_size=cfg.camera_size)
-        groups.append(rollouts_group("scripted", ScriptedController(task=task), cfg, rollout, log))
+        groups.append(rollouts_group("scripted", ScriptedController(task=task), cfg, rollout, log,
+                                     _cache(out, cfg, "scripted"), {"scripted": True, "task": task.variant}))
     for path in cfg.live:
         g, command = live_group(path, cfg)
         if any(g.name == other.name for other in groups):
@@ -179,17 +257,22 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
             commands.append(shlex.join(json.loads(summary.read_text())["command"]))
     if not groups:
         raise ValueError("nothing to evaluate: give checkpoints, --scripted, --live or --demos")
-    comparisons = compare_groups(groups)
+    comparisons = compare_groups([g for g in groups if not g.pooled_in])
     report = _write(groups, comparisons, cfg, out, commands, time.perf_counter() - t0,
-                    rollouts=bool(checkpoints) or cfg.scripted)
+                    rollouts=bool(checkpoints) or cfg.scripted, task=task)
     return report
 
 
+def _cache(out: Path, cfg: EvalConfig, label: str) -> Path | None:
+    return out / "rollouts" / f"{label}.jsonl" if cfg.resume else None
+
+
 def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: Path, commands: list[str],
-           seconds: float, rollouts: bool = True) -> dict:
+           seconds: float, rollouts: bool = True, task: TaskConfig = TaskConfig()) -> dict:
     figs = {}
-    per_ep = {g.name: g.episode_means for g in groups if len(g.episode_means)}
-    samples = {g.name: g.samples for g in groups if len(g.samples)}
+    main = [g for g in groups if not g.pooled_in]  # training seeds' groups appear in the tables, not the figures
+    per_ep = {g.name: g.episode_means for g in main if len(g.episode_means)}
+    samples = {g.name: g.samples for g in main if len(g.samples)}
     if per_ep:
         marks = {k: c["per_episode"] for k, c in comparisons.items() if k[0] in per_ep and k[1] in per_ep}
         figs["bar"] = plots.bar_chart(per_ep, out / "mean_force_per_episode.png",
@@ -197,7 +280,7 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         smarks = {k: c["per_sample"] for k, c in comparisons.items() if k[0] in samples and k[1] in samples}
         figs["box"] = plots.box_plot_per_finger(samples, out / "force_boxplot.png",
                                                 "Fingertip force during the grasp (all samples)", comparisons=smarks)
-        figs["curves"] = plots.mean_force_curves({g.name: g.curves for g in groups if g.curves},
+        figs["curves"] = plots.mean_force_curves({g.name: g.curves for g in main if g.curves},
                                                  out / "mean_force_curves.png", dt_s=1.0 / TaskConfig().fps,
                                                  title="Mean fingertip force over the grasp")
     rows = []
@@ -205,9 +288,12 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         means = [summarize(g.episode_means[:, i]).mean if len(g.episode_means) else float("nan")
                  for i in range(len(FINGERS))]
         total = float(np.nanmean(g.episode_means.sum(1))) if len(g.episode_means) else float("nan")
-        rows.append([g.name, f"{g.successes}/{g.episodes} ({100 * g.success_rate:.1f} %)", len(g.episode_means),
+        r = g.rate
+        ci = "" if g.episodes == 0 else f"{100 * r.low:.1f}-{100 * r.high:.1f} %"
+        rows.append([g.name, f"{g.successes}/{g.episodes} ({100 * g.success_rate:.1f} %)", ci, len(g.episode_means),
                      *[f"{m:.3f}" for m in means], f"{total:.3f}"])
-    table = markdown_table(["group", "success", "grasps", *[f"{f} [N]" for f in FINGERS], "sum [N]"], rows)
+    table = markdown_table(["group", "success", "95 % CI (Wilson)", "grasps", *[f"{f} [N]" for f in FINGERS],
+                            "sum [N]"], rows)
     setup = []
     if rollouts:
         setup.append(f"Rollouts: {cfg.episodes} per group, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} (block pose "
@@ -221,8 +307,41 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                      "results.json (forces: the robot states' 30 Hz, resampled to 50 Hz).")
     setup.append(f"Forces: the grasp phase (first sustained contact, total force > {cfg.contact_threshold_n} N, to "
                  "release). " + "; ".join(f"{g.name}: {g.source}" for g in groups if g.source))
+    if task.variant != "pick_place":
+        lo, hi = task.break_force_n if task.variant == "fragile" else task.slip_force_n
+        what = ("breaks when the robot's summed normal force on it exceeds a limit" if task.variant == "fragile"
+                else f"is heavy and slippery (friction {task.heavy_friction:g}): a summed grip under its slip force "
+                     "cannot hold it; slip force")
+        setup.insert(0, f"Task: {task.variant}: the block {what} drawn per seed from {lo:g}-{hi:g} N (each episode's "
+                        "value is in report.json, groups[].tasks).")
+    pooled_note = ("Groups named NAME#k are one training seed each; NAME pools their episodes (the comparisons use "
+                   "the pooled groups; pooling treats every episode as independent, so a spread between training "
+                   "seeds, visible in their rows, is not in its interval). " if any(g.members for g in groups) else "")
     sections = [("Setup", " ".join(setup)),
-                ("Success rate and mean fingertip force per finger (mean of per-episode grasp means)", table)]
+                ("Success rate and mean fingertip force per finger (mean of per-episode grasp means)",
+                 pooled_note + table)]
+    outcomes = []
+    for g in groups:
+        if not g.events:
+            continue
+        drops = sum(e.get("drop") is not None for e in g.events)
+        never = sum(e.get("lift") is None for e in g.events)
+        peaks = [p for p in g.peak_forces_n if p is not None]
+        outcomes.append([g.name, g.successes, g.broke, drops, never,
+                         f"{np.median(peaks):.2f}" if peaks else "", f"{max(peaks):.2f}" if peaks else ""])
+    if outcomes:
+        sections.append(("Outcomes per group", markdown_table(
+            ["group", "successes", "broke", "dropped", "never lifted", "median peak force [N]", "max peak force [N]"],
+            outcomes)))
+    rate_cmp = {(a, b): compare_rates(a, ga.successes, ga.episodes, b, gb.successes, gb.episodes)
+                for (a, b) in comparisons
+                for ga, gb in [(next(g for g in groups if g.name == a), next(g for g in groups if g.name == b))]}
+    if rate_cmp:
+        sections.append(("Success rates: Fisher's exact test (two-sided) and Wilson intervals", markdown_table(
+            ["a", "b", "a", "b", "b - a [points]", "p (Fisher)", "marks", "intervals overlap"],
+            [[a, b, c.rate_a.text(), c.rate_b.text(), f"{100 * c.diff:+.1f}", _fmt_p(c.p_fisher),
+              significance_marks(c.p_fisher), "yes" if c.intervals_overlap else "no"]
+             for (a, b), c in rate_cmp.items()])))
     for (a, b), c in comparisons.items():
         rws = []
         for i, f in enumerate(FINGERS):
@@ -237,8 +356,13 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
     if figs:
         sections.append(("Figures", "\n\n".join(image_link(p, out, k) for k, p in figs.items())))
     data = {"config": asdict(cfg), "seconds": seconds,
+            "task": asdict(task),
+            "success_comparisons": {f"{a} vs {b}": c.to_dict() for (a, b), c in rate_cmp.items()},
             "groups": [{"name": g.name, "source": g.source, "successes": g.successes, "episodes": g.episodes,
-                        "success_rate": g.success_rate, "seeds": g.seeds, "events": g.events, "reasons": g.reasons,
+                        "success_rate": g.success_rate, "wilson_95": [g.rate.low, g.rate.high],
+                        "members": g.members, "pooled_in": g.pooled_in, "tasks": g.tasks,
+                        "peak_force_n": g.peak_forces_n,
+                        "seeds": g.seeds, "events": g.events, "reasons": g.reasons,
                         "act_ms_median": g.act_ms_median,
                         "episode_mean_force_n": g.episode_means.tolist(),
                         "per_finger_episode_summary": [summarize(g.episode_means[:, i]).to_dict()
@@ -249,7 +373,8 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
             "comparisons": {f"{a} vs {b}": {k: [x.to_dict() for x in v] for k, v in c.items()}
                             for (a, b), c in comparisons.items()},
             "figures": {k: p.name for k, p in figs.items()}}
-    md, js = write_report(out, "Policy evaluation: pick-and-place in simulation", sections, data, commands)
+    title = "pick-and-place" if task.variant == "pick_place" else f"the {task.variant} pick-and-place"
+    md, js = write_report(out, f"Policy evaluation: {title} in simulation", sections, data, commands)
     return {"markdown_path": str(md), "json_path": str(js), "data": data}
 
 

@@ -29,7 +29,7 @@ from teleserver.control.client import request_control
 from teleproto.keys import Keys
 from teleproto.messages import ProtocolError, RobotStateMsg, SceneReply
 from teleserver.sim.client import describe, request_scene
-from teleserver.sim.task import TaskConfig
+from teleserver.sim.task import TaskConfig, check_variant
 
 
 class LiveEvalError(RuntimeError):
@@ -45,8 +45,10 @@ class LiveEvalConfig:
     robot: str = "xarm7"
     settle_s: float = 0.5  # after the reset, before handing over: the cameras' first frames of the new scene
     timeout_s: float = 10.0  # per request
+    task: str = "pick_place"  # the task variant every reset asks for (teleserver.sim.task)
 
     def __post_init__(self) -> None:
+        check_variant(self.task)
         if not self.seeds or any(s < 0 for s in self.seeds):
             raise ValueError(f"seeds must be a non-empty list of integers >= 0, got {self.seeds}")
         if not 0.5 <= self.duration_s <= 600:
@@ -64,6 +66,8 @@ class LiveEpisode:
     block: list[float]  # x, y [m], yaw [rad], half edge [m]
     elapsed_s: float  # simulated time from the reset to the score
     control: str  # what the server said when control was handed to the policy
+    task: str = "pick_place"
+    task_forces_n: dict[str, float] = field(default_factory=dict)  # the drawn threshold, the peak force [N]
     forces_n: list[list[float]] = field(default_factory=list)  # (T, 5) fingertip forces at 50 Hz from the reset
 
 
@@ -123,7 +127,8 @@ class _ForceLog:
 
 
 def _scene(session: zenoh.Session, cfg: LiveEvalConfig, action: str, seed: int | None = None) -> SceneReply:
-    reply = request_scene(session, Keys(cfg.robot), cfg.client_id, action, seed, cfg.timeout_s)
+    reply = request_scene(session, Keys(cfg.robot), cfg.client_id, action, seed, cfg.timeout_s,
+                          task=cfg.task if action == "reset" else None)
     if reply is None:
         raise LiveEvalError("no server answered the scene request (is `teleserver serve` running, on the "
                             "simulated robot, on this port / router?)")
@@ -153,7 +158,8 @@ def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[st
             request_control(session, keys, cfg.client_id, "hold", timeout_s=cfg.timeout_s)
             f = forces.since(t_reset_ns, rate)
             ep = LiveEpisode(seed, score.success, score.result, dict(score.events), [float(v) for v in score.block],
-                             score.elapsed_s, ctl.reason, np.round(f, 4).tolist())
+                             score.elapsed_s, ctl.reason, score.task,
+                             {k: round(v, 4) for k, v in score.forces_n.items()}, np.round(f, 4).tolist())
             out.episodes.append(ep)
             log(f"episode seed {seed}: {describe(score)}")
     finally:

@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 from PIL import Image
 
-from teleserver.sim.task import TaskConfig, TaskResult
+from teleserver.sim.task import EpisodeTask, TaskConfig, TaskResult
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.haptics.glove import force_to_duty
 from teleproto.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
@@ -66,7 +66,9 @@ class Controller(Protocol):
     name: str
     needs_images: bool
 
-    def reset(self, block: BlockSpec) -> None: ...
+    def reset(self, block: BlockSpec, task: EpisodeTask) -> None:
+        """A new episode; `block` and `task` (its drawn threshold) are privileged: only the scripted demonstrator
+        may look."""
 
     def act(self, obs: Observation) -> np.ndarray: ...
 
@@ -163,7 +165,8 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
     t_wall = time.perf_counter()
     with drv:
         sim = drv.sim
-        controller.reset(sim.block)
+        episode_task = drv.scene_status().task
+        controller.reset(sim.block, episode_task)
         if record:
             recorder.start(seed, sim.block)
             base_ns = time.time_ns()
@@ -222,8 +225,8 @@ class ScriptedController:
 
         self.demo = ScriptedPickPlace(config or ScriptedConfig(), task, scene)
 
-    def reset(self, block: BlockSpec) -> None:
-        self.demo.reset(block)
+    def reset(self, block: BlockSpec, task: EpisodeTask | None = None) -> None:
+        self.demo.reset(block, task=task)
 
     def act(self, obs: Observation) -> np.ndarray:
         return self.demo.act(obs.step, obs.q, obs.forces_n)

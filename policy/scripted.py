@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from teleserver.sim.task import TaskConfig, block_yaw_mod_quarter
+from teleserver.sim.task import EpisodeTask, TaskConfig, block_yaw_mod_quarter
 from teleserver.robot import inspire_hand
 from teleserver.robot.robot import ARM_JOINT_NAMES, HOME
 from teleserver.sim.scene import BlockSpec, SceneConfig
@@ -52,8 +52,19 @@ class ScriptedConfig:
     # Yaw of the hand's finger axis [rad]: the quarter turn closest to it is chosen (70 deg: hand yaws in 25..115 deg,
     # where the arm reaches the grasp without a wrist limit; fingers pointing straight ahead fail the IK).
     preferred_yaw: float = math.radians(70.0)
+    # The force-critical variants (privileged, like the block's pose: the episode's drawn threshold) replace
+    # grasp_force_n by a target for the three grasping fingers' summed force: 1/3 of it per finger.
+    fragile_fraction: float = 0.6  # fragile: the summed target as a fraction of the block's break force
+    heavy_margin: float = 1.6  # heavy: the summed target as a multiple of the block's slip force
+    # fragile: a slower touch (the first contact's impact is what breaks a soft block): the fingers pre-close to
+    # this fraction of the way to closed during the reach, then close at fragile_close_speed
+    fragile_preshape: float = 0.5
+    fragile_close_speed: float = 0.3
 
     def __post_init__(self) -> None:
+        if not 0.05 <= self.fragile_fraction < 1 or not 1 <= self.heavy_margin <= 5:
+            raise ValueError(f"need fragile_fraction in [0.05, 1), heavy_margin in [1, 5], got "
+                             f"{self.fragile_fraction}, {self.heavy_margin}")
         if not 0.05 <= self.grasp_force_n <= 10:
             raise ValueError(f"grasp_force_n must be in [0.05, 10] N, got {self.grasp_force_n}")
         if not 0 < self.close_speed <= 1:
@@ -86,8 +97,17 @@ class ScriptedPickPlace:
         self._bounds *= scale  # the phases fill the episode, whatever its length
         self.phase = "approach"
 
-    def reset(self, block: BlockSpec, q0: np.ndarray = HOME) -> None:
+    def reset(self, block: BlockSpec, q0: np.ndarray = HOME, task: EpisodeTask | None = None) -> None:
+        """A new episode; `task` (the drawn threshold of a force-critical variant) sets the grasp's force target."""
         c = self.config
+        # Each closing finger stops at this force; three of them (thumb, index, middle) carry the grasp.
+        self._finger_target_n = c.grasp_force_n
+        self._preshape, self._speed = 0.0, 1.0  # _speed scales close_speed
+        if task is not None and task.break_force_n is not None:
+            self._finger_target_n = c.fragile_fraction * task.break_force_n / 3
+            self._preshape, self._speed = c.fragile_preshape, c.fragile_close_speed / c.close_speed
+        elif task is not None and task.slip_force_n is not None:
+            self._finger_target_n = c.heavy_margin * task.slip_force_n / 3
         self._ik.reset(q0)
         quarter = block_yaw_mod_quarter(block.yaw)
         yaw = min((quarter + k * math.pi / 2 for k in range(-2, 3)), key=lambda y: abs(y - c.preferred_yaw))
@@ -132,15 +152,19 @@ class ScriptedPickPlace:
         t = (step + 1) * self.task.dt  # the set-point is where the robot should be at the next step
         i, _ = self._phase_at(t)
         self.phase = PHASES[i][0]
-        if self.phase in ("approach", "reach"):
+        if self.phase == "reach" and self._preshape > 0:
+            _, u = self._phase_at(t)
+            self._hand = _OPEN + min_jerk(u) * self._preshape * (_CLOSED - _OPEN)
+            self._hand[0] = _OPEN[0]
+        elif self.phase in ("approach", "reach"):
             self._hand = _OPEN.copy()
         elif self.phase in ("close", "lift", "carry", "lower"):
             self._hand[0] = _OPEN[0]
             for dof in range(1, 6):
                 f = forces_n[_FORCE_OF_DOF[dof]]
                 # Close until the target force; squeeze a little more if the contact slackens (the block slips).
-                if f < (self.config.grasp_force_n if self.phase == "close" else 0.5 * self.config.grasp_force_n):
-                    self._hand[dof] = min(self._hand[dof] + self._close_step[dof], _CLOSED[dof])
+                if f < (self._finger_target_n if self.phase == "close" else 0.5 * self._finger_target_n):
+                    self._hand[dof] = min(self._hand[dof] + self._close_step[dof] * self._speed, _CLOSED[dof])
         else:  # release, retreat
             self._hand = _OPEN.copy()
         return self._ik.step(self.target_pose(t), self._hand)

@@ -44,7 +44,8 @@ RECORD_ACTIONS = ("start", "stop", "label", "status")
 LABELS = ("success", "failure", "unknown")
 HAPTICS_SWITCH = ("on", "off")  # the server's glove feedback switch
 SCENE_ACTIONS = ("reset", "status")
-TASK_EVENTS = ("grasp", "lift", "release", "drop")
+TASK_EVENTS = ("grasp", "lift", "release", "drop", "broke")
+TASK_VARIANTS = ("pick_place", "fragile", "heavy")  # the simulated task's variants (teleserver.sim.task)
 JPEG_SOI = b"\xff\xd8"
 
 
@@ -713,6 +714,7 @@ class SceneRequest(Message, tag="scene_request"):
     client_id: str = _f(_NAME)
     action: str = _f(_choice(SCENE_ACTIONS))
     seed: int | None = _f(_Int(0, 2**63 - 1, optional=True), default=None)
+    task: str | None = _f(_choice(TASK_VARIANTS, optional=True), default=None)  # reset: the variant (None: as is)
 
 
 @dataclass(frozen=True, eq=False)
@@ -732,6 +734,10 @@ class SceneReply(Message, tag="scene_reply"):
     success: bool = _f(_Bool(), default=False)
     result: str = _f(_Str(max_len=1024), default="")
     events: dict[str, int] = _f(_Table(_Int(0, INT64_MAX), max_entries=len(TASK_EVENTS)), default_factory=dict)
+    task: str = _f(_choice(TASK_VARIANTS), default="pick_place")
+    # the episode's drawn threshold [N]: break_force_n (fragile), slip_force_n (heavy); peak_force_n: the robot's
+    # largest summed normal force on the block so far
+    forces_n: dict[str, float] = _f(_Table(_Float(lo=0.0), max_entries=4), default_factory=dict)
 
     def _check(self) -> None:
         unknown = sorted(set(self.events) - set(TASK_EVENTS))

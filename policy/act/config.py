@@ -83,6 +83,12 @@ class PolicyConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     rate_hz: float = 50.0  # the policy's control rate (the dataset is resampled to it)
+    task: str = "pick_place"  # the task variant it is trained for (teleserver.sim.task); eval rolls it out on it
+
+    def __post_init__(self) -> None:
+        from teleserver.sim.task import check_variant
+
+        check_variant(self.task)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -92,7 +98,7 @@ class PolicyConfig:
         m = dict(d["model"])
         m["cameras"] = tuple(m["cameras"])
         m["image_size"] = tuple(m["image_size"])
-        return cls(ModelConfig(**m), TrainConfig(**d["train"]), d.get("rate_hz", 50.0))
+        return cls(ModelConfig(**m), TrainConfig(**d["train"]), d.get("rate_hz", 50.0), d.get("task", "pick_place"))
 
 
 def paper(haptic: bool = True) -> PolicyConfig:

@@ -116,7 +116,7 @@ class PolicyController:
         self.runner = runner
         self.name = runner.name
 
-    def reset(self, block: BlockSpec) -> None:  # the policy does not see the block's pose
+    def reset(self, block: BlockSpec, task=None) -> None:  # the policy sees neither the block's pose nor its limit
         self.runner.reset()
 
     def act(self, obs) -> np.ndarray:

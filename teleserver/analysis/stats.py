@@ -123,3 +123,95 @@ def compare(a_name: str, a: ArrayLike, b_name: str, b: ArrayLike) -> Comparison:
     ts, ps = _ttest(x, y, True)
     tw, pw = _ttest(x, y, False)
     return Comparison(a_name, b_name, int(x.size), int(y.size), ma, mb, diff, rel, ts, ps, tw, pw, cohen_d(x, y))
+
+
+# -- success rates ---------------------------------------------------------------------------------------------
+Z_95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+
+
+@dataclass(frozen=True)
+class Rate:
+    """A success rate with its Wilson score interval (95 % by default)."""
+
+    successes: int
+    n: int
+    rate: float  # successes / n (nan when n == 0)
+    low: float
+    high: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def text(self) -> str:
+        """'21/25 (84 %, 95 % CI 65-94 %)'."""
+        if self.n == 0:
+            return "0/0"
+        return (f"{self.successes}/{self.n} ({100 * self.rate:.0f} %, 95 % CI {100 * self.low:.0f}-"
+                f"{100 * self.high:.0f} %)")
+
+
+def wilson(successes: int, n: int, z: float = Z_95) -> Rate:
+    """The Wilson score interval of a binomial proportion (Wilson 1927; Newcombe 1998, method 3): unlike the
+    normal approximation it stays inside [0, 1] and keeps its coverage near 0 and n successes."""
+    if n < 0 or not 0 <= successes <= max(n, 0):
+        raise ValueError(f"need 0 <= successes <= n, got {successes}/{n}")
+    if n == 0:
+        nan = float("nan")
+        return Rate(0, 0, nan, nan, nan)
+    p = successes / n
+    z2 = z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    # exact ends at 0 and n (the formula gives them up to rounding)
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return Rate(successes, n, p, low, high)
+
+
+def fisher_exact(a_successes: int, a_n: int, b_successes: int, b_n: int) -> float:
+    """Two-sided p of Fisher's exact test on the 2x2 table [[a_s, a_n - a_s], [b_s, b_n - b_s]]: the summed
+    hypergeometric probability of every table with the same margins no more likely than the observed one (the
+    convention of R's fisher.test and scipy.stats.fisher_exact). 1.0 when a margin is empty."""
+    for s, n in ((a_successes, a_n), (b_successes, b_n)):
+        if not 0 <= s <= n:
+            raise ValueError(f"need 0 <= successes <= n, got {s}/{n}")
+    k = a_successes + b_successes  # column margin: successes in all
+    if a_n == 0 or b_n == 0 or k == 0 or k == a_n + b_n:
+        return 1.0
+    lo, hi = max(0, k - b_n), min(k, a_n)
+
+    def log_p(x: int) -> float:  # hypergeometric: x successes of a's a_n among k of a_n + b_n
+        return (math.lgamma(a_n + 1) - math.lgamma(x + 1) - math.lgamma(a_n - x + 1)
+                + math.lgamma(b_n + 1) - math.lgamma(k - x + 1) - math.lgamma(b_n - k + x + 1)
+                - math.lgamma(a_n + b_n + 1) + math.lgamma(k + 1) + math.lgamma(a_n + b_n - k + 1))
+
+    observed = log_p(a_successes)
+    # "no more likely": with a relative tolerance, as R and scipy, so that ties are not lost to rounding
+    total = sum(math.exp(lp) for x in range(lo, hi + 1) if (lp := log_p(x)) <= observed + 1e-7)
+    return min(1.0, total)
+
+
+@dataclass(frozen=True)
+class RateComparison:
+    """Group b's success rate against group a's: the difference, Fisher's exact p, whether the intervals overlap."""
+
+    a: str
+    b: str
+    rate_a: Rate
+    rate_b: Rate
+    diff: float  # rate_b - rate_a
+    p_fisher: float
+    intervals_overlap: bool
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["marks"] = significance_marks(self.p_fisher)
+        return d
+
+
+def compare_rates(a_name: str, a_successes: int, a_n: int, b_name: str, b_successes: int, b_n: int
+                  ) -> RateComparison:
+    ra, rb = wilson(a_successes, a_n), wilson(b_successes, b_n)
+    overlap = not (ra.high < rb.low or rb.high < ra.low)
+    return RateComparison(a_name, b_name, ra, rb, rb.rate - ra.rate, fisher_exact(a_successes, a_n, b_successes, b_n),
+                          overlap)

@@ -7,6 +7,7 @@ import argparse
 import sys
 
 from teleserver.commands.args import nonneg_int, add_transport_args
+from teleproto.messages import TASK_VARIANTS
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
@@ -69,7 +70,8 @@ def _cmd_scene(args: argparse.Namespace) -> int:
     check_client_id(args.zenoh_config, args.client_id)  # ValueError (one line from main): the router would refuse it
     with open_session(transport_from_args(args, "client")) as session:
         reply = request_scene(session, Keys(args.robot), args.client_id, args.action,
-                              seed=args.seed if args.action == "reset" else None, timeout_s=args.timeout)
+                              seed=args.seed if args.action == "reset" else None, timeout_s=args.timeout,
+                              task=args.task if args.action == "reset" else None)
     if reply is None:
         print("scene: no server answered (is `teleserver serve` running on this port / router?)", file=sys.stderr)
         return 2
@@ -122,6 +124,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                      "the block rests in the basket, released, after a lift).")
     scn.add_argument("action", choices=("reset", "status"))
     scn.add_argument("--seed", type=nonneg_int, default=None, help="the episode's seed (reset; default: next)")
+    scn.add_argument("--task", choices=TASK_VARIANTS, default=None,
+                     help="reset: the task variant (pick_place, fragile: breaks above a drawn force, heavy: slips "
+                          "below one; default: the current one)")
     scn.add_argument("--client-id", default="operator-1", help="who asks (recorded with the reset)")
     scn.add_argument("--robot", default="xarm7")
     scn.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the server [s]")

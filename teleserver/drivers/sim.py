@@ -32,7 +32,7 @@ from teleserver.robot.robot import joint_limits
 from teleserver.sim.physics import MujocoSim, motor_values_from_sim
 from teleserver.sim.render import CameraRig
 from teleserver.sim.scene import CAMERAS, BlockSpec, SceneConfig
-from teleserver.sim.task import TaskConfig, TaskMonitor, TaskResult
+from teleserver.sim.task import EpisodeTask, TaskConfig, TaskMonitor, TaskResult, check_variant
 from teleserver.timing import SYSTEM_CLOCK, Clock, Pacer
 
 log = logging.getLogger(__name__)
@@ -75,6 +75,7 @@ class SceneStatus:
     block: BlockSpec
     elapsed_s: float  # simulated [s]
     result: TaskResult
+    task: EpisodeTask = field(default_factory=lambda: EpisodeTask("pick_place", 0))  # its variant and threshold
 
 
 @dataclass
@@ -136,7 +137,7 @@ class SimDriver(RobotDriver):
             if self._sim is not None:
                 return
             self._physics_error = self._camera_error = None
-            self._install(MujocoSim(self.config.scene, self.config.seed, self.config.hand_speed))
+            self._install(self._new_sim(self.config.seed, self.config.task))
 
     def disconnect(self) -> None:
         with self._lifecycle:
@@ -173,9 +174,13 @@ class SimDriver(RobotDriver):
         return stuck
 
     # -- the task's episodes ----------------------------------------------------------------------------------
-    def reset_scene(self, seed: int | None = None) -> SceneStatus:
+    def _new_sim(self, seed: int, task: TaskConfig) -> MujocoSim:
+        return MujocoSim(self.config.scene, seed, self.config.hand_speed, block_physics=task.episode(seed).block_physics)
+
+    def reset_scene(self, seed: int | None = None, task: str | None = None) -> SceneStatus:
         """A new episode: a fresh simulation with the robot at HOME, at rest, and the block drawn from `seed`
-        (None: the current seed + 1). The joints jump there: the caller (the server) holds control and resets its
+        (None: the current seed + 1), of the task variant `task` (None: the current one; teleserver.sim.task).
+        The joints jump there: the caller (the server) holds control and resets its
         twin to the new state. Until the new simulation is in place `read_state` returns the old, frozen one;
         a target sent meanwhile is dropped with it. Realtime cameras: the first new frame comes after the
         renderer's set-up (~0.1-1 s); `read_cameras` returns {} until then."""
@@ -184,13 +189,14 @@ class SimDriver(RobotDriver):
             seed = self.config.seed + 1 if seed is None else seed
             if not 0 <= seed <= MAX_SEED:
                 raise ValueError(f"seed must be in [0, {MAX_SEED}], got {seed}")
+            task_cfg = self.config.task if task is None else replace(self.config.task, variant=check_variant(task))
             # Built first (~0.1 s), while the old simulation runs on: a failure here changes nothing.
-            sim = MujocoSim(self.config.scene, seed, self.config.hand_speed)
+            sim = self._new_sim(seed, task_cfg)
             stuck = self._stop_threads()
             if stuck:  # a thread that will not stop cannot be left running beside a new one: fail for good
                 self._physics_error = DriverError(f"simulation threads did not stop within 5 s: {stuck}")
                 raise self._physics_error
-            self.config = replace(self.config, seed=seed)
+            self.config = replace(self.config, seed=seed, task=task_cfg)
             if self._rig is not None:  # lockstep: built on the old model (another block size)
                 self._rig.close()
                 self._rig = None
@@ -205,7 +211,7 @@ class SimDriver(RobotDriver):
             task, sim = self._task, self.sim
             assert task is not None
             return SceneStatus(self.config.seed, self._episode, sim.block, self._task_steps * sim.timestep,
-                               task.result())
+                               task.result(), task.episode)
 
     def _start_task(self, sim: MujocoSim) -> None:
         self._task = TaskMonitor(sim, self.config.task)

@@ -228,9 +228,9 @@ class SimProcessDriver(RobotDriver):
         return {n: f for n, f in decode_frames(got[1]).items() if f.timestamp_ns >= self._frames_after_ns}
 
     # -- the task's scene ----------------------------------------------------------------------------------------
-    def reset_scene(self, seed: int | None = None) -> SceneStatus:
+    def reset_scene(self, seed: int | None = None, task: str | None = None) -> SceneStatus:
         self._frames_after_ns = self.clock.time_ns()
-        return self._request("reset", seed)
+        return self._request("reset", (seed, task))
 
     def scene_status(self) -> SceneStatus:
         return self._request("scene_status", None)

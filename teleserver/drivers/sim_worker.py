@@ -115,7 +115,7 @@ def _serve(conn: Connection, driver: ExportingSimDriver, parent: int) -> None:
             return
         try:
             if op == "reset":
-                st = driver.reset_scene(arg)
+                st = driver.reset_scene(*arg)  # (seed, task variant)
                 with driver._lock:  # the new scene's state is in the slot before the reply
                     driver.discard_targets()
                     driver.write_state()

@@ -320,13 +320,15 @@ class TeleServer:
     def _scene_reply(action: str, st, why: str) -> SceneReply:
         b, r = st.block, st.result
         events = {k: v for k, v in vars(r.events).items() if v is not None}
+        forces = {k: v for k in ("break_force_n", "slip_force_n") if (v := getattr(st.task, k)) is not None}
         return SceneReply(ok=True, action=action, reason=why, seed=st.seed, episode=st.episode,
                           block=np.array([b.x, b.y, b.yaw, b.half_size]), elapsed_s=max(0.0, st.elapsed_s),
-                          success=r.success, result=r.reason[:1000], events=events)
+                          success=r.success, result=r.reason[:1000], events=events, task=st.task.variant,
+                          forces_n=forces | {"peak_force_n": r.peak_force_n})
 
     async def _reset_and_reply(self, query: zenoh.Query, key: str, req: SceneRequest) -> None:
         try:
-            st = await self._reset_scene(req.client_id, req.seed)
+            st = await self._reset_scene(req.client_id, req.seed, req.task)
             reply = self._scene_reply("reset", st, f"scene reset by {req.client_id}; control held")
         except Exception as e:  # a bad seed, a driver failure: say so; control stays held
             self.counters.add("errors.scene")
@@ -337,7 +339,7 @@ class TeleServer:
         except Exception as e:  # the client gave up waiting, or the session is closing
             log.debug("scene reply not sent: %s", e)
 
-    async def _reset_scene(self, client_id: str, seed: int | None):
+    async def _reset_scene(self, client_id: str, seed: int | None, task: str | None = None):
         """On the event loop, one at a time: hold, reset the simulation, put the twin (and every source's state)
         where the robot now is. The tick sends nothing meanwhile, so no target of the old scene reaches the new
         one, and policy chunks answering an observation from before the reset are dropped as stale."""
@@ -346,7 +348,7 @@ class TeleServer:
             with self._tick_lock, self._state_lock:  # not in the middle of a tick or a state publish
                 self._resetting = True
             try:
-                st = await asyncio.to_thread(self.driver.reset_scene, seed)  # type: ignore[attr-defined]
+                st = await asyncio.to_thread(self.driver.reset_scene, seed, task)  # type: ignore[attr-defined]
                 epoch_ns = self.clock.time_ns()
                 q0 = (await asyncio.to_thread(self.driver.read_state)).q
                 with self._core_lock:  # before the tick runs again: no target of the old scene reaches the new
@@ -359,7 +361,8 @@ class TeleServer:
         log.info("scene reset by %s: seed %d, block at (%.3f, %.3f) m, yaw %.2f rad, half edge %.3f m", client_id,
                  st.seed, b.x, b.y, b.yaw, b.half_size)
         self._record(topics.EPISODE, {"event": "scene_reset", "seed": st.seed, "by": client_id,
-                                      "block": {"x": b.x, "y": b.y, "yaw": b.yaw, "half_size": b.half_size}})
+                                      "block": {"x": b.x, "y": b.y, "yaw": b.yaw, "half_size": b.half_size},
+                                      "task": st.task.to_dict()})
         return st
 
     def set_haptics(self, enabled: bool, by: str = "") -> None:

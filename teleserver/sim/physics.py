@@ -12,7 +12,7 @@ import numpy as np
 from teleserver.drivers.base import Pose
 from teleserver.robot import inspire_hand
 from teleserver.robot.robot import FINGERS, HAND_JOINT_NAMES, HOME, JOINT_NAMES, ROBOT, full_joint_positions
-from teleserver.sim.scene import BlockSpec, SceneConfig, build_model
+from teleserver.sim.scene import BlockPhysics, BlockSpec, SceneConfig, build_model
 
 # Bodies whose contacts count as each fingertip's force (FINGERS order): the distal phalanges.
 FINGERTIP_BODIES = ("thumb_distal_link",) + tuple(f"{f}_intermediate_link" for f in FINGERS[1:])
@@ -22,15 +22,16 @@ class MujocoSim:
     """The scene's model and data, with the 13-joint interface of the drivers."""
 
     def __init__(
-        self, config: SceneConfig, seed: int, hand_speed: float = 1.0, *, model: mujoco.MjModel | None = None
+        self, config: SceneConfig, seed: int, hand_speed: float = 1.0, *, model: mujoco.MjModel | None = None,
+        block_physics: BlockPhysics | None = None,
     ) -> None:
         """`hand_speed` in (0, 1] scales the hand servos' slew rate, like the hand's SPEED_SET / 1000.
         `model` replaces the compiled scene (tests that add instruments to it); the block spec still comes from
-        `seed`."""
+        `seed`. `block_physics`: a task variant's block (None: the pick-and-place one)."""
         if not 0 < hand_speed <= 1:
             raise ValueError(f"hand_speed must be in (0, 1], got {hand_speed}")
-        self.config = config
-        self.model, self.block = build_model(config, seed)
+        self.config, self.seed, self.block_physics = config, seed, block_physics
+        self.model, self.block = build_model(config, seed, block_physics)
         if model is not None:
             self.model = model
         self.data = mujoco.MjData(self.model)

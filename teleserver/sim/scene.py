@@ -62,6 +62,23 @@ class BlockSpec:
 
 
 @dataclass(frozen=True)
+class BlockPhysics:
+    """The block's mass, friction and colour, when a task variant sets them (teleserver.sim.task: fragile, heavy).
+    `priority` 1 makes the block's friction the one of its every contact (MuJoCo otherwise takes the larger of the
+    two geoms', and the fingertips' 1.2 would win over a slippery block)."""
+
+    mass_kg: float
+    friction: float  # sliding friction coefficient
+    rgba: tuple[float, float, float, float]
+    priority: int = 1
+    contact_timeconst_s: float = 0.02  # MuJoCo's solref time constant: larger is a softer block (default 0.02)
+
+    def __post_init__(self) -> None:
+        if not 0 < self.mass_kg <= 5 or not 0 < self.friction <= 3:
+            raise ValueError(f"block mass {self.mass_kg} kg / friction {self.friction} out of (0, 5] / (0, 3]")
+
+
+@dataclass(frozen=True)
 class SceneConfig:
     timestep: float = 0.002  # s (500 Hz physics)
     camera_height: int = 480  # px
@@ -93,7 +110,8 @@ def _v(*xs: float) -> str:
     return " ".join(f"{x:.9g}" for x in xs)
 
 
-def scene_xml(config: SceneConfig, block: BlockSpec) -> str:
+def scene_xml(config: SceneConfig, block: BlockSpec, physics: BlockPhysics | None = None) -> str:
+    """The scene's MJCF; `physics` None: the pick-and-place task's block (config.block_mass, red)."""
     root = ET.Element("mujoco", model="haptic_act_pick_place")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
     ET.SubElement(
@@ -132,8 +150,11 @@ def scene_xml(config: SceneConfig, block: BlockSpec) -> str:
     body = ET.SubElement(world, "body", name="block", pos=_v(block.x, block.y, s),
                          quat=_v(math.cos(block.yaw / 2), 0, 0, math.sin(block.yaw / 2)))
     ET.SubElement(body, "freejoint", name="block_free")
-    ET.SubElement(body, "geom", name="block", type="box", size=_v(s, s, s), mass=f"{config.block_mass:g}",
-                  rgba="0.85 0.15 0.12 1", friction="1.0 0.01 0.0005", condim="4", **scene_contact)
+    looks = ({"mass": f"{config.block_mass:g}", "rgba": "0.85 0.15 0.12 1", "friction": "1.0 0.01 0.0005"}
+             if physics is None else
+             {"mass": f"{physics.mass_kg:.6g}", "rgba": _v(*physics.rgba), "friction": f"{physics.friction:.6g} 0.01 0.0005",
+              "priority": str(physics.priority), "solref": f"{physics.contact_timeconst_s:.6g} 1"})
+    ET.SubElement(body, "geom", name="block", type="box", size=_v(s, s, s), **looks, condim="4", **scene_contact)
     ET.SubElement(world, "camera", name="front", pos="1.3 0 0.8", xyaxes=_look_at((1.3, 0, 0.8), (0.3, 0.05, 0.18)),
                   fovy="55")
     # Robot (with its actuators and couplings), then the wrist camera on the hand.
@@ -152,11 +173,12 @@ def scene_xml(config: SceneConfig, block: BlockSpec) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def build_model(config: SceneConfig, seed: int) -> tuple[mujoco.MjModel, BlockSpec]:
+def build_model(config: SceneConfig, seed: int, physics: BlockPhysics | None = None
+                ) -> tuple[mujoco.MjModel, BlockSpec]:
     block = BlockSpec.sample(seed, config.block)
-    model = mujoco.MjModel.from_xml_string(scene_xml(config, block))
+    model = mujoco.MjModel.from_xml_string(scene_xml(config, block, physics))
     model.mat_reflectance[:] = 0.0
     return model, block
 
 
-__all__ = ["CAMERAS", "BlockSampling", "BlockSpec", "SceneConfig", "build_model", "scene_xml"]
+__all__ = ["CAMERAS", "BlockPhysics", "BlockSampling", "BlockSpec", "SceneConfig", "build_model", "scene_xml"]
