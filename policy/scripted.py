@@ -55,7 +55,7 @@ class ScriptedConfig:
     # The force-critical variants (privileged, like the block's pose: the episode's drawn threshold) replace
     # grasp_force_n by a target for the three grasping fingers' summed force: 1/3 of it per finger.
     fragile_fraction: float = 0.6  # fragile: the summed target as a fraction of the block's break force
-    heavy_margin: float = 1.6  # heavy: the summed target as a multiple of the block's slip force
+    heavy_margin: float = 2.0  # heavy: the summed target as a multiple of the block's slip force
     # fragile: a slower touch (the first contact's impact is what breaks a soft block): the fingers pre-close to
     # this fraction of the way to closed during the reach, then close at fragile_close_speed
     fragile_preshape: float = 0.5

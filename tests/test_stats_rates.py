@@ -1,0 +1,42 @@
+"""Success-rate statistics: Wilson intervals and Fisher's exact test against published values and scipy."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+from scipy.stats import fisher_exact as scipy_fisher
+
+from teleserver.analysis.stats import compare_rates, fisher_exact, wilson
+
+
+def test_wilson_matches_published_intervals():
+    # Newcombe (1998), Stat. Med. 17:857, Table I, method 3 (Wilson score): 81/263 -> 0.2553-0.3662,
+    # 15/148 -> 0.0624-0.1605, 0/20 -> 0-0.1611, 1/29 -> 0.0061-0.1718
+    for (k, n), (lo, hi) in {(81, 263): (0.2553, 0.3662), (15, 148): (0.0624, 0.1605), (0, 20): (0.0, 0.1611),
+                             (1, 29): (0.0061, 0.1718)}.items():
+        r = wilson(k, n)
+        assert (round(r.low, 4), round(r.high, 4)) == (lo, hi)
+    assert wilson(10, 10).high == 1.0 and wilson(0, 10).low == 0.0
+    assert wilson(21, 25).text() == "21/25 (84 %, 95 % CI 65-94 %)"
+    with pytest.raises(ValueError, match="successes <= n"):
+        wilson(5, 4)
+
+
+def test_fisher_matches_the_tea_tasting_and_scipy():
+    assert fisher_exact(3, 4, 1, 4) == pytest.approx(0.4857142857, rel=1e-9)  # Fisher's lady tasting tea
+    assert fisher_exact(0, 10, 0, 10) == 1.0 and fisher_exact(0, 0, 3, 5) == 1.0
+    rng = random.Random(19)
+    for _ in range(500):
+        an, bn = rng.randint(1, 120), rng.randint(1, 120)
+        a, b = rng.randint(0, an), rng.randint(0, bn)
+        assert fisher_exact(a, an, b, bn) == pytest.approx(scipy_fisher([[a, an - a], [b, bn - b]]).pvalue,
+                                                           rel=1e-9, abs=1e-300)
+
+
+def test_compare_rates_says_when_the_goal_of_20_points_is_met():
+    # 50 episodes each: 40 vs 25 successes is 30 points apart, separated (p ~0.0025) with disjoint intervals
+    c = compare_rates("act", 25, 50, "haptic-act", 40, 50)
+    assert c.diff == pytest.approx(0.3) and c.p_fisher < 0.01 and not c.intervals_overlap
+    near = compare_rates("act", 21, 25, "haptic-act", 21, 25)
+    assert near.p_fisher == pytest.approx(1.0) and near.intervals_overlap
