@@ -109,6 +109,21 @@ def cmd_live_eval(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_study(a: argparse.Namespace) -> int:
+    from policy.study import BUDGETS, StudyConfig, study
+
+    over = {k: v for k, v in {"demos": a.demos, "train_seeds": a.train_seeds, "eval_episodes": a.episodes,
+                              "eval_seed": a.seed, "preset": a.preset, "epochs": a.epochs, "device": a.device,
+                              "threads": a.threads, "collect_workers": a.collect_workers,
+                              "camera_size": a.camera_size, "image_size": a.image_size}.items() if v is not None}
+    if a.chunk_execution:
+        over["temporal_ensemble"] = None
+    cfg = StudyConfig(**({"task": a.task} | BUDGETS[a.budget] | over))
+    report = study(a.out, cfg, command=a.argv)
+    print(report["markdown_path"])
+    return 0
+
+
 def _task_name(text: str) -> tuple[str, str]:
     task, sep, instruction = text.partition("=")
     if not sep or not task or not instruction:
@@ -199,6 +214,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--eager", action="store_true",
                    help="run the eager model, not the frozen inference path (the same actions within 1e-4 rad)")
     e.set_defaults(func=cmd_eval)
+
+    st = sub.add_parser("study", help="collect, train ACT and Haptic-ACT from several seeds, evaluate, report: "
+                                      "one resumable command (docs/policy.md)")
+    st.add_argument("--task", choices=TASK_VARIANTS, default="fragile", help=TASK_HELP)
+    st.add_argument("--out", type=Path, required=True, help="the study's folder (run again to resume)")
+    st.add_argument("--budget", choices=("tiny", "cpu"), default="cpu",
+                    help="tiny: a few minutes, checks the pipeline; cpu: cpu-small, 50 demonstrations, seeds 0,1, "
+                         "50 held-out episodes (the options below override either)")
+    st.add_argument("--preset", choices=("paper", "cpu-small"))
+    st.add_argument("--demos", type=int, help="scripted demonstrations (seeds 0..N-1)")
+    st.add_argument("--train-seeds", type=lambda s: tuple(int(x) for x in s.split(",")), help="e.g. 0,1,2")
+    st.add_argument("-n", "--episodes", type=int, help="held-out evaluation episodes per checkpoint")
+    st.add_argument("--seed", type=int, help="the first held-out seed (default 1000)")
+    st.add_argument("--epochs", type=int)
+    st.add_argument("--image-size", type=image_size, help="HxW the model sees (default the preset's)")
+    st.add_argument("--camera-size", type=image_size, help="HxW rendered (default 240x320)")
+    st.add_argument("--device", help="auto (default), cpu, cuda")
+    st.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
+    st.add_argument("--collect-workers", type=int, help="parallel collection processes (default 1)")
+    st.add_argument("--chunk-execution", action="store_true", help="evaluate without temporal ensembling")
+    st.set_defaults(func=cmd_study)
 
     from teleproto.session import add_transport_args
 

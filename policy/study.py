@@ -1,0 +1,149 @@
+"""`policy study`: the whole comparison from seeds, resumable: collect scripted demonstrations of a task, train
+ACT and Haptic-ACT from several training seeds, evaluate every checkpoint (and the scripted demonstrator) on
+held-out seeds, and write the report (per seed and pooled per model: Wilson intervals, Fisher's exact test, the
+force statistics of `policy eval`).
+
+OUT/demos/part-K (collection; `collect_workers` processes, each a contiguous range of seeds), OUT/ckpt/MODEL-sSEED
+(training), OUT/report (evaluation, its rollouts kept in OUT/report/rollouts/ as they finish). Run it again after
+an interruption and it goes on where it stopped: a part whose summary.json is written is done, a training resumes
+from its last.pt (a finished one is skipped), an evaluation reuses the rollouts already on disk.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from teleserver.sim.task import check_variant
+
+log = logging.getLogger(__name__)
+
+MODELS = ("act", "haptic-act")
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    task: str = "fragile"
+    demos: int = 50  # scripted demonstrations, seeds 0..demos-1
+    train_seeds: tuple[int, ...] = (0, 1)  # every model is trained once per seed
+    eval_episodes: int = 50  # per checkpoint, seeds eval_seed.. (held out)
+    eval_seed: int = 1000
+    preset: str = "cpu-small"
+    epochs: int | None = None  # None: the preset's
+    image_size: tuple[int, int] | None = None  # None: the preset's
+    batch_size: int | None = None
+    device: str = "auto"
+    threads: int | None = 1  # torch CPU threads in training and evaluation
+    temporal_ensemble: float | None = 0.01  # evaluation (the live server's default); None: chunk execution
+    camera_size: tuple[int, int] = (240, 320)  # rendered (collection and evaluation)
+    collect_workers: int = 1  # parallel collection processes
+
+    def __post_init__(self) -> None:
+        check_variant(self.task)
+        if self.demos < 1 or self.eval_episodes < 1 or not self.train_seeds or self.collect_workers < 1:
+            raise ValueError("demos, eval_episodes, collect_workers >= 1 and at least one training seed needed")
+        if len(set(self.train_seeds)) != len(self.train_seeds):
+            raise ValueError(f"training seeds repeat: {self.train_seeds}")
+
+
+# Budgets: `tiny` checks the pipeline end to end in a few minutes of a 2-core CPU (its numbers mean nothing).
+BUDGETS = {
+    "tiny": dict(demos=2, train_seeds=(0,), eval_episodes=2, epochs=2, image_size=(48, 64), batch_size=2,
+                 camera_size=(96, 128)),
+    "cpu": dict(),  # the defaults: cpu-small, 50 demonstrations, 2 seeds, 50 held-out episodes
+}
+
+
+def _collect(out: Path, cfg: StudyConfig, log_fn) -> list[Path]:
+    """The demonstrations' files; each part is collected by `policy collect` in a process of its own."""
+    parts, n, k = [], cfg.demos, cfg.collect_workers
+    bounds = [round(i * n / k) for i in range(k + 1)]
+    procs = []
+    for i in range(k):
+        lo, hi = bounds[i], bounds[i + 1]
+        if hi <= lo:
+            continue
+        part = out / "demos" / f"part-{i}"
+        parts.append(part)
+        summary = part / "summary.json"
+        if summary.exists() and json.loads(summary.read_text()).get("task", "pick_place") == cfg.task:
+            continue
+        for stale in part.glob("*.mcap"):  # an interrupted part starts again
+            stale.unlink()
+        cmd = [sys.executable, "-m", "policy.cli", "collect", "--out", str(part), "-n", str(hi - lo), "--seed",
+               str(lo), "--task", cfg.task, "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}"]
+        log_fn(f"collect: seeds {lo}..{hi - 1} -> {part}")
+        env = os.environ | {"OMP_NUM_THREADS": "1"}
+        procs.append((subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL), part))
+    for p, part in procs:
+        if p.wait() != 0:
+            raise RuntimeError(f"collecting {part} failed (exit {p.returncode}); run the study again to retry")
+    return sorted(f for part in parts for f in part.glob("*.mcap"))
+
+
+def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int, log_fn) -> Path:
+    import torch
+
+    from policy.act.config import preset
+    from policy.act.train import train
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    pcfg = preset(cfg.preset, haptic=model == "haptic-act", epochs=cfg.epochs, image_size=cfg.image_size,
+                  batch_size=cfg.batch_size, seed=seed, device=cfg.device)
+    pcfg = replace(pcfg, task=cfg.task)
+    folder = out / "ckpt" / f"{model}-s{seed}"
+    last = folder / "last.pt"
+    if last.exists() and torch.load(last, map_location="cpu", weights_only=False)["epoch"] + 1 >= pcfg.train.epochs:
+        log_fn(f"train {model} seed {seed}: done ({last})")
+        return last
+    log_fn(f"train {model} seed {seed}: {pcfg.train.epochs} epochs -> {folder}")
+    # the equivalent `policy train` command, for the report
+    command = ["policy", "train", str(out / "demos"), "--out", str(folder), "--model", model, "--task", cfg.task,
+               "--preset", cfg.preset, "--seed", str(seed), "--epochs", str(pcfg.train.epochs)]
+    r = train(files, folder, pcfg, resume=True, progress=False, command=command)
+    log_fn(f"train {model} seed {seed}: {r.epochs} epochs in {r.seconds:.0f} s, best validation {r.best_val:.4f}")
+    return last
+
+
+def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, command: list[str] | None = None
+          ) -> dict:
+    """Run (or resume) the study into `out_dir`; returns `policy eval`'s report (markdown_path, json_path, data)."""
+    from policy.evaluate import EvalConfig, evaluate
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.json").write_text(json.dumps({"config": asdict(cfg), "command": command or sys.argv}, indent=1))
+    cost: dict[str, float] = {}
+    t = time.perf_counter()
+    files = _collect(out, cfg, log_fn)
+    if not files:
+        raise RuntimeError("no demonstrations were collected")
+    cost["collect_s"] = time.perf_counter() - t
+    ckpts, names = [], []
+    for model in MODELS:
+        for seed in cfg.train_seeds:
+            t = time.perf_counter()
+            ckpts.append(_train(files, out, cfg, model, seed, log_fn))
+            names.append(model)
+            cost[f"train_{model}_s{seed}_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    ecfg = EvalConfig(episodes=cfg.eval_episodes, seed=cfg.eval_seed, ensemble_m=cfg.temporal_ensemble,
+                      camera_size=cfg.camera_size, device=cfg.device, threads=cfg.threads, demos=None,
+                      task=cfg.task, resume=True)
+    report = evaluate(ckpts, names, out / "report", ecfg, log=log_fn, command=command or sys.argv)
+    cost["evaluate_s"] = time.perf_counter() - t
+    # this run's cost (a resumed run counts only what it did)
+    (out / "cost.json").write_text(json.dumps({k: round(v, 1) for k, v in cost.items()}, indent=1))
+    log_fn(f"study: report {report['markdown_path']}; this run's cost [s]: "
+           + ", ".join(f"{k} {v:.0f}" for k, v in cost.items()))
+    return report
+
+
+__all__ = ["BUDGETS", "MODELS", "StudyConfig", "study"]
