@@ -4,7 +4,7 @@
 # held-out seeds, and the report copied to docs/results/gpu-paper-TASK/ (checkpoints stay in WORK).
 #
 #   scripts/gpu_study.sh                 # on the GPU machine (16 cores: 14 collection processes)
-#   scripts/gpu_study.sh --dry-run       # anywhere: the same steps on the CPU with the tiny budget (~2-4 min)
+#   scripts/gpu_study.sh --dry-run       # anywhere: the same steps on the CPU with the tiny budget (~5 min here)
 #
 # Environment overrides: TASK (fragile), EPOCHS (400), SEEDS (0), EPISODES (25), DEMOS (50), WORKERS (14),
 # WORK (runs/gpu-paper-TASK), PYTHON (.venv/bin/python). Run it again after an interruption: it resumes.
