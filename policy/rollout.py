@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 from PIL import Image
 
-from teleserver.sim.task import TaskConfig, TaskResult
+from teleserver.sim.task import EpisodeTask, TaskConfig, TaskResult
 from teleserver.drivers.sim import SimDriver, SimDriverConfig
 from teleserver.haptics.glove import force_to_duty
 from teleproto.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
@@ -66,7 +66,9 @@ class Controller(Protocol):
     name: str
     needs_images: bool
 
-    def reset(self, block: BlockSpec) -> None: ...
+    def reset(self, block: BlockSpec, task: EpisodeTask) -> None:
+        """A new episode; `block` and `task` (its drawn threshold) are privileged: only the scripted demonstrator
+        may look."""
 
     def act(self, obs: Observation) -> np.ndarray: ...
 
@@ -114,6 +116,7 @@ class EpisodeRecorder:
     def __init__(self, directory: Path, config: RolloutConfig, operator_id: str,
                  extra_metadata: Callable[[], dict[str, dict[str, str]]] | None = None) -> None:
         self.operator_id = operator_id
+        self.task = config.task.variant  # the recording's task id: datasets and exports select by it
         self._seed: int | None = None
         self._block: BlockSpec | None = None
 
@@ -131,7 +134,7 @@ class EpisodeRecorder:
     def start(self, seed: int, block: BlockSpec, t_ns: int) -> None:
         """`t_ns`: the episode's simulated time at its start [ns] (every record of the file is on that clock)."""
         self._seed, self._block = seed, block
-        out = self.recorder.start(task="pick_place", operator_id=self.operator_id, notes=f"seed={seed}", t_ns=t_ns)
+        out = self.recorder.start(task=self.task, operator_id=self.operator_id, notes=f"seed={seed}", t_ns=t_ns)
         if not out.ok:
             raise RuntimeError(f"cannot record: {out.reason}")
 
@@ -165,7 +168,8 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
     t_wall = time.perf_counter()
     with drv:
         sim = drv.sim
-        controller.reset(sim.block)
+        episode_task = drv.scene_status().task
+        controller.reset(sim.block, episode_task)
         # Every record of the file is stamped in simulated time, counted from the wall clock at the start (which
         # names the file). The episode ends once its last control period is simulated: one step after its data.
         base_ns = time.time_ns()
@@ -226,8 +230,8 @@ class ScriptedController:
 
         self.demo = ScriptedPickPlace(config or ScriptedConfig(), task, scene)
 
-    def reset(self, block: BlockSpec) -> None:
-        self.demo.reset(block)
+    def reset(self, block: BlockSpec, task: EpisodeTask | None = None) -> None:
+        self.demo.reset(block, task=task)
 
     def act(self, obs: Observation) -> np.ndarray:
         return self.demo.act(obs.step, obs.q, obs.forces_n)

@@ -114,8 +114,9 @@ class SceneControl(Protocol):
     """What a simulation offers besides the robot: a new episode of the task, and the episode's score so far.
     Both return a SceneStatus (teleserver.drivers.sim): seed, block, simulated time, the task check."""
 
-    def reset_scene(self, seed: int | None = None) -> Any:
-        """The robot at HOME, the block drawn from `seed` (None: the next seed); blocks until done."""
+    def reset_scene(self, seed: int | None = None, task: str | None = None) -> Any:
+        """The robot at HOME, the block drawn from `seed` (None: the next seed), of task variant `task` (None: the
+        current one; teleserver.sim.task); blocks until done."""
 
     def scene_status(self) -> Any: ...
 

@@ -221,9 +221,9 @@ class SimProcessDriver(RobotDriver):
     def scene(self) -> "SimProcessDriver":
         return self
 
-    def reset_scene(self, seed: int | None = None) -> SceneStatus:
+    def reset_scene(self, seed: int | None = None, task: str | None = None) -> SceneStatus:
         self._frames_after_ns = self.clock.time_ns()
-        return self._request("reset", seed)
+        return self._request("reset", (seed, task))
 
     def scene_status(self) -> SceneStatus:
         return self._request("scene_status", None)
