@@ -4,7 +4,6 @@ trained policy to the teleoperation server over Zenoh."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -35,19 +34,31 @@ def cmd_collect(a: argparse.Namespace) -> int:
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    from policy.act.config import preset
     from policy.act.train import train
+    from policy.commands import train_config
 
-    cfg = preset(a.preset, haptic=a.model == "haptic-act", cameras=a.cameras, image_size=a.image_size,
-                 epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, lr_backbone=a.lr, loss=a.loss, seed=a.seed,
-                 kl_weight=a.kl_weight, device=a.device, pretrained=a.pretrained,
-                 checkpoint_every=a.checkpoint_every, workers=a.workers)
-    cfg = dataclasses.replace(cfg, task=a.task)
+    cfg = train_config(a)
+    if a.show_config:
+        sys.stdout.write(_shown(cfg, a, "policy train"))
+        return 0
+    if a.data is None or a.out is None:
+        raise ValueError("give DATA (a folder of episodes) and --out DIR")
     r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress, command=a.argv)
     last = r.history[-1] if r.history else {}
-    print(f"trained {a.model} for {r.epochs} epochs ({r.steps} steps) in {r.seconds:.0f} s: final loss "
+    name = "haptic-act" if cfg.model.haptic else "act"
+    print(f"trained {name} for {r.epochs} epochs ({r.steps} steps) in {r.seconds:.0f} s: final loss "
           f"{last.get('loss', float('nan')):.4f}, best validation {r.best_val:.4f}; checkpoints in {r.out_dir}")
     return 0
+
+
+def _shown(cfg, a: argparse.Namespace, command: str) -> str:
+    from teleserver.settings import dump_config
+
+    origin = f"{a.config}, the flags given" if a.config else "the flags given"
+    if command == "policy train":
+        origin = f"the {a.preset} preset, {origin}"
+    return dump_config(cfg, f"{command}: the effective configuration ({origin}, the defaults).\n`{command} "
+                            "--config FILE` loads it back unchanged; \"none\" stands for no value.")
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
@@ -63,28 +74,28 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
 def cmd_serve(a: argparse.Namespace) -> int:
     import signal
-
-    from teleserver.stop_signals import stop_on
     import threading
 
-    from policy.worker import PolicyWorker, WorkerConfig
-    from teleproto.session import transport_from_args
-
-    if (a.checkpoint is None) != a.scripted:
-        raise ValueError("give --checkpoint PATH or --scripted (exactly one)")
-    if a.checkpoint is not None and not a.checkpoint.is_file():
-        raise FileNotFoundError(f"no checkpoint at {a.checkpoint}")
+    from policy.commands import serve_config
+    from policy.worker import PolicyWorker
     from teleserver.security.zconfig import check_client_id
+    from teleserver.stop_signals import stop_on
 
-    check_client_id(a.zenoh_config, a.client_id)  # ValueError: a client id the router would refuse
-    cfg = WorkerConfig(a.checkpoint, robot=a.robot, client_id=a.client_id, transport=transport_from_args(a, "client"),
-                       max_rate_hz=a.max_rate, threads=a.threads, device=a.device,
-                       print_hz=0.0 if a.quiet else a.print_hz, answers_path=a.answers_out, scripted=a.scripted)
-    worker = PolicyWorker(cfg)
+    cfg = serve_config(a)
+    if a.show_config:
+        sys.stdout.write(_shown(cfg, a, "policy serve"))
+        return 0
+    w = cfg.worker
+    if (w.checkpoint is None) != w.scripted:
+        raise ValueError("give --checkpoint PATH or --scripted (exactly one)")
+    if w.checkpoint is not None and not w.checkpoint.is_file():
+        raise FileNotFoundError(f"no checkpoint at {w.checkpoint}")
+    check_client_id(w.transport.config_file, w.client_id)  # ValueError: a client id the router would refuse
+    worker = PolicyWorker(w)
     stop = threading.Event()
     stop_on(stop, signal.SIGTERM)
     try:
-        worker.run(stop, a.duration)
+        worker.run(stop, cfg.duration_s)
     except KeyboardInterrupt:
         pass
     return 0
@@ -165,27 +176,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--task", choices=TASK_VARIANTS, default="pick_place", help=TASK_HELP)
     c.set_defaults(func=cmd_collect)
 
+    from policy.commands import add_serve_config_args, add_train_config_args
+
     t = sub.add_parser("train", help="train ACT or Haptic-ACT on recorded episodes")
-    t.add_argument("data", help="folder of .mcap episodes (teleoperated or collected); successful ones are used")
-    t.add_argument("--out", type=Path, required=True, help="checkpoint folder")
-    t.add_argument("--model", choices=("act", "haptic-act"), default="haptic-act")
-    t.add_argument("--task", choices=TASK_VARIANTS, default="pick_place",
-                   help="the task the demonstrations are of, recorded in the checkpoint (eval rolls out on it)")
-    t.add_argument("--preset", choices=("paper", "cpu-small"), default="paper",
-                   help="paper: the published configuration; cpu-small: fits a 2-core CPU (docs/policy.md)")
-    t.add_argument("--epochs", type=int)
-    t.add_argument("--batch-size", type=int)
-    t.add_argument("--lr", type=float)
-    t.add_argument("--loss", choices=("mse", "l1"))
-    t.add_argument("--kl-weight", type=float)
-    t.add_argument("--cameras", type=_cameras)
-    t.add_argument("--image-size", type=image_size, help="HxW the model sees")
-    t.add_argument("--seed", type=int)
-    t.add_argument("--checkpoint-every", type=int)
-    t.add_argument("--device", help="auto (cuda when present), cpu, cuda, cuda:1 ...")
-    t.add_argument("--workers", type=int, help="DataLoader worker processes (default 0: in the training process)")
-    t.add_argument("--pretrained", action=argparse.BooleanOptionalAction, default=None,
-                   help="ImageNet weights for ResNet18 (default: the preset's)")
+    t.add_argument("data", nargs="?", help="folder of .mcap episodes (teleoperated or collected); successful ones "
+                                           "are used")
+    t.add_argument("--out", type=Path, help="checkpoint folder")
+    add_train_config_args(t)
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=cmd_train)
@@ -239,21 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     from teleproto.session import add_transport_args
 
     s = sub.add_parser("serve", help="serve a trained policy to the teleoperation server (docs/policy-worker.md)")
-    s.add_argument("--checkpoint", type=Path, help="a checkpoint file (.pt) from policy train")
-    s.add_argument("--scripted", action="store_true",
-                   help="serve the scripted demonstrator instead (simulation: it reads the block from the server's "
-                        "scene): checks the deployed path without a trained model")
-    s.add_argument("--client-id", default="policy-1", help="this worker's id on the wire (default policy-1)")
-    s.add_argument("--robot", default="xarm7", help="the robot's key prefix tele/<robot>/ (default xarm7)")
-    s.add_argument("--max-rate", type=float, default=30.0, help="forward passes per second at most (default 30)")
-    s.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    s.add_argument("--device", default="cpu", help="cpu (default), cuda, auto ...")
-    s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    s.add_argument("--print-hz", type=float, default=0.2, help="status line rate (default every 5 s)")
-    s.add_argument("--quiet", action="store_true", help="no status line")
-    s.add_argument("--answers-out", type=Path, default=None,
-                   help="at exit, write the last 10000 answers (observation, frame, publication times) as JSON lines")
-    add_transport_args(s)
+    add_serve_config_args(s)
     s.set_defaults(func=cmd_serve)
 
     le = sub.add_parser("live-eval", help="score a running policy worker through the live server: scene reset, "

@@ -47,7 +47,7 @@ class WorkerConfig:
     shared with the server and its simulator). max_frame_age_s: a camera frame captured longer than this before
     the state is not used (the worker waits for a fresh one rather than act on a stale image)."""
 
-    checkpoint: Path | None  # None: `scripted` must be set
+    checkpoint: Path | None = None  # the worker needs this or `scripted`
     robot: str = "xarm7"
     client_id: str = "policy-1"
     transport: TransportConfig = field(default_factory=client_default)
@@ -61,8 +61,8 @@ class WorkerConfig:
     scripted: bool = False  # serve the scripted demonstrator instead of a checkpoint (simulation only)
 
     def __post_init__(self) -> None:
-        if (self.checkpoint is None) != self.scripted:
-            raise ValueError("give a checkpoint or scripted=True (exactly one)")
+        if self.checkpoint is not None and self.scripted:
+            raise ValueError("give a checkpoint or scripted=True, not both")
         validate_name(self.client_id, "client_id")
         validate_name(self.robot, "robot name")
         if not (math.isfinite(self.max_rate_hz) and 0.1 <= self.max_rate_hz <= 1000):
@@ -139,8 +139,9 @@ class PolicyWorker:
             from policy.scripted_planner import ScriptedPlanner
 
             self.planner: Planner = ScriptedPlanner(client_id=config.client_id)
+        elif config.checkpoint is None:
+            raise ValueError("give a checkpoint or scripted=True (exactly one)")
         else:
-            assert config.checkpoint is not None
             self.planner = CheckpointPlanner(config.checkpoint, config.device, config.threads)
         if self.planner.chunk > MAX_ACTION_CHUNK:
             raise ValueError(f"the policy's chunk ({self.planner.chunk}) exceeds the protocol's {MAX_ACTION_CHUNK}")

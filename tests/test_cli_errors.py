@@ -37,11 +37,12 @@ def test_bad_server_options_are_one_clear_line(args, text):
 
 
 def test_policy_serve_needs_a_checkpoint_or_scripted():
-    for args in ([], ["--scripted", "--checkpoint", "x.pt"]):
+    for args, text in (([], "give --checkpoint PATH or --scripted (exactly one)"),
+                       (["--scripted", "--checkpoint", "x.pt"], "give a checkpoint or scripted=True, not both")):
         p = subprocess.run([sys.executable, "-m", "policy.cli", "serve", "--duration", "1", *args],
                            capture_output=True, text=True, timeout=60)
         assert p.returncode == 2, p.stderr
-        assert "give --checkpoint PATH or --scripted (exactly one)" in p.stderr and "Traceback" not in p.stderr
+        assert text in p.stderr and "Traceback" not in p.stderr
 
 
 def test_status_lines_print_a_dash_before_there_is_a_figure():

@@ -206,6 +206,54 @@ def test_the_shipped_examples_load_and_say_what_they_claim():
     assert op.client.transport.mode == "client" and op.client.transport.listen == ()
     assert op.client.transport.config_file == Path("deploy/operator/operator.json5")
     assert op.source.kind == "webxr"
-    for path in CONFIGS.glob("*.toml"):  # every example names the command it is for on its first line
+    assert len(list(CONFIGS.rglob("*.toml"))) >= 5
+    for path in CONFIGS.rglob("*.toml"):  # every example names the command it is for on its first line
         first = path.read_text().splitlines()[0]
         assert first.startswith(("# teleserver serve --config", "# teleclient --config", "# policy ")), path
+
+
+# ------------------------------------------------------------------------------------------------- policy
+def policy_args(argv: list[str]):
+    from policy.cli import build_parser as policy_parser
+
+    return policy_parser().parse_args(argv)
+
+
+@pytest.mark.parametrize("name", ["paper", "cpu-small"])
+def test_the_act_presets_as_files_are_the_presets(name):
+    from policy.act.config import PolicyConfig, preset
+
+    assert load_config(PolicyConfig(), CONFIGS / "act" / f"{name}.toml") == preset(name, haptic=True)
+
+
+def test_policy_train_preset_then_file_then_flags(tmp_path):
+    from policy.commands import train_config
+
+    path = tmp_path / "t.toml"
+    path.write_text("task = 'fragile'\n[train]\nepochs = 77\nlr = 0.002\n[model]\nhidden = 128\nheads = 4\n")
+    cfg = train_config(policy_args(["train", "--preset", "cpu-small", "--config", str(path), "--model", "act",
+                                    "--epochs", "5", "--image-size", "64x80"]))
+    assert cfg.task == "fragile" and cfg.train.lr == 0.002 and cfg.model.hidden == 128  # the file
+    assert cfg.train.epochs == 5 and not cfg.model.haptic and cfg.model.image_size == (64, 80)  # the flags
+    assert cfg.model.ff == 1024 and cfg.train.checkpoint_every == 50  # the preset (cpu-small), not the paper's
+    assert train_config(policy_args(["train", "--lr", "0.5"])).train.lr_backbone == 0.5  # one flag, two fields
+    with pytest.raises(SettingsError, match="--task: unknown task 'glass'; choose from pick_place, fragile"):
+        train_config(policy_args(["train", "--task", "glass"]))
+
+
+def test_policy_serve_config_and_its_errors(tmp_path):
+    from policy.commands import ServeWorkerConfig, serve_config
+
+    cfg = serve_config(policy_args(["serve", "--checkpoint", "x.pt", "--client-id", "policy-2", "--quiet",
+                                    "--port", "7700"]))
+    assert cfg.worker.checkpoint == Path("x.pt") and cfg.worker.print_hz == 0 and not cfg.worker.scripted
+    assert cfg.worker.transport.connect == ("tcp/127.0.0.1:7700",)
+    assert roundtrip(cfg, tmp_path) == cfg
+    with pytest.raises(SettingsError, match="not both"):
+        serve_config(policy_args(["serve", "--checkpoint", "x.pt", "--scripted"]))
+    path = tmp_path / "w.toml"
+    path.write_text("[worker]\nthreds = 2\n")
+    p = subprocess.run([sys.executable, "-m", "policy.cli", "serve", "--config", str(path)], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and "unknown key 'worker.threds' (did you mean 'threads'?)" in p.stderr, p.stderr
+    assert ServeWorkerConfig().worker.print_hz == 0.2  # the command's status line every 5 s (a library's: none)

@@ -132,7 +132,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return 2
     driver = registry.build(cfg.backend, sim=config.sim, sim_process=SimProcessConfig(worker=WorkerConfig(
         jpeg_quality=config.jpeg_quality,
-        physics_priority=config.realtime.priority - 1 if config.realtime.mode != "off" else None)))
+        physics_priority=config.realtime.priority - 1 if config.realtime.mode != "off" else None,
+        lock_memory=config.realtime.mode != "off" and config.realtime.lock_memory)))
     shaped = None
     if cfg.run.inject:  # latency / loss injection on named streams (docs/faults.md)
         from teleproto.session import open_session

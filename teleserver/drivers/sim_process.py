@@ -67,6 +67,9 @@ class WorkerConfig:
     # 480x640 cameras takes about a core of this 2-core machine, and must yield to the control process, its Zenoh
     # I/O and the physics. 0: as the rest.
     camera_nice: int = 10
+    # mlockall in the simulator process too (where permitted): a real-time physics thread that page-faults on a
+    # library page evicted by heavy disk I/O elsewhere waits for the disk, and the server sees a stall.
+    lock_memory: bool = False
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from teleserver.drivers.base import CameraFrame
 from teleserver.drivers.sim import SimDriver
 from teleserver.drivers.sim_process import WorkerConfig, decode_target, encode_frames, encode_state
 from teleserver.ipc.slot import SharedSlot, SlotError
-from teleserver.realtime import make_thread_realtime, renice_threads, thread_policy
+from teleserver.realtime import lock_memory, make_thread_realtime, renice_threads, thread_policy
 
 log = logging.getLogger("teleserver.sim_worker")
 
@@ -46,6 +46,7 @@ class ExportingSimDriver(SimDriver):
         self.frames_callback = self._publish_frames
         self.frame_errors = 0
         self._reniced = False
+        self.memory_locked = False
 
 
     def _stepped(self, n: int) -> None:  # the physics thread, under the physics lock
@@ -124,6 +125,7 @@ def _serve(conn: Connection, driver: ExportingSimDriver, parent: int) -> None:
                 out = driver.scene_status()
             elif op == "info":
                 out = {"pid": os.getpid(), "physics": driver.physics_policy, "frame_errors": driver.frame_errors,
+                       "memory_locked": driver.memory_locked,
                        "camera_error": repr(driver._camera_error) if driver._camera_error else ""}
             elif op == "hang":  # tests: the simulator stops answering and stepping (a stuck process)
                 driver._lock.acquire()
@@ -164,6 +166,11 @@ def main(argv: list[str] | None = None) -> int:
     deadline = time.monotonic() + 30.0  # the parent waits start_timeout_s (60 s) in all
     while driver.camera_names and not driver._frames and driver._camera_error is None and time.monotonic() < deadline:
         time.sleep(0.01)
+    if config.lock_memory:  # after the renderer's set-up: its buffers are among the pages kept resident
+        why = lock_memory()
+        driver.memory_locked = why is None
+        if why:
+            log.info("simulator memory not locked: %s", why)
     with driver._lock:
         driver.write_state()
     conn.send((0, "ready", {"pid": os.getpid(), "cameras": driver.camera_names, "profile": driver.profile}))

@@ -41,10 +41,13 @@ def describe(server: TeleServer) -> list[str]:
         cams = (f"; cameras {', '.join(w.sim.cameras)} at {w.sim.camera_rate_hz:g} Hz, JPEG encoded there"
                 if w.sim.cameras else "")
         try:
-            physics = f" at {d.info()['physics']}"
+            info = d.info()
+            physics = f" at {info['physics']}"
+            locked = ", memory locked" if info.get("memory_locked") else ""
         except Exception:  # a simulator that does not answer now: the line without it
-            physics = ""
-        out += [f"process simulator (pid {d.pid}): physics and cameras, shared memory with the control process",
+            physics = locked = ""
+        out += [f"process simulator (pid {d.pid}): physics and cameras, shared memory with the control process"
+                f"{locked}",
                 *[line + (physics if "sim-physics" in line else "") for line in _sim_threads(w.sim)],
                 f"  state written for the control process at {w.state_rate_hz:g} Hz{cams}",
                 "  main thread: requests (scene reset, status, stop); exits with the server"]

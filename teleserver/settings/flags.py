@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
-from teleserver.settings.tree import SettingsError, _optional, convert, field_type, get_path, set_path
+from teleserver.settings.tree import SettingsError, _optional, convert, field_type, get_path, set_paths
 
 T = TypeVar("T")
 _UNSET = object()
@@ -97,11 +97,11 @@ def apply(config: T, flags: Sequence[Flag], args: argparse.Namespace) -> T:
             continue
         value = getattr(args, f.dest)
         values = value if len(f.paths) > 1 else (value,)
-        for path, v in zip(f.paths, values, strict=True):
-            try:
-                config = set_path(config, path, convert(field_type(type(config), path), v, f.names[-1]))
-            except SettingsError as e:
-                raise SettingsError(f"{f.names[-1]}: {e}") from None
+        try:
+            config = set_paths(config, {path: convert(field_type(type(config), path), v, path)
+                                        for path, v in zip(f.paths, values, strict=True)})
+        except SettingsError as e:
+            raise SettingsError(f"{f.names[-1]}: {e}") from None
     return config
 
 

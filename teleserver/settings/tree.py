@@ -171,25 +171,31 @@ def to_dict(obj: Any) -> dict[str, Any]:
     return out
 
 
-def set_path(obj: T, path: str, value: Any) -> T:
-    """`obj` with the dotted field `path` set to `value` (already of the field's type), validated on the way up."""
-    head, _, rest = path.partition(".")
-    if not rest:
-        try:
-            return dataclasses.replace(obj, **{head: value})
-        except (ValueError, TypeError) as e:
-            raise SettingsError(str(e)) from None
-    child = getattr(obj, head)
-    if child is None:
-        child = _optional(config_fields(type(obj))[head])[0]()
-    return set_path_child(obj, head, set_path(child, rest, value))
-
-
-def set_path_child(obj: T, name: str, child: Any) -> T:
+def set_paths(obj: T, values: dict[str, Any]) -> T:
+    """`obj` with the dotted fields of `values` set (already of the fields' types), all of one dataclass at once,
+    so that fields validated together (a choice and what it needs) change together."""
+    here: dict[str, Any] = {}
+    below: dict[str, dict[str, Any]] = {}
+    for path, value in values.items():
+        head, _, rest = path.partition(".")
+        if rest:
+            below.setdefault(head, {})[rest] = value
+        else:
+            here[head] = value
+    for head, sub in below.items():
+        child = getattr(obj, head)
+        if child is None:
+            child = _optional(config_fields(type(obj))[head])[0]()
+        here[head] = set_paths(child, sub)
     try:
-        return dataclasses.replace(obj, **{name: child})
+        return dataclasses.replace(obj, **here)
     except (ValueError, TypeError) as e:
         raise SettingsError(str(e)) from None
+
+
+def set_path(obj: T, path: str, value: Any) -> T:
+    """`obj` with the dotted field `path` set to `value` (already of the field's type)."""
+    return set_paths(obj, {path: value})
 
 
 def get_path(obj: Any, path: str) -> Any:
