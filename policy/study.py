@@ -43,11 +43,14 @@ class StudyConfig:
     temporal_ensemble: float | None = 0.01  # evaluation (the live server's default); None: chunk execution
     camera_size: tuple[int, int] = (240, 320)  # rendered (collection and evaluation)
     collect_workers: int = 1  # parallel collection processes
+    eval_workers: int = 1  # parallel evaluation processes (each a contiguous range of the held-out seeds)
 
     def __post_init__(self) -> None:
         check_variant(self.task)
-        if self.demos < 1 or self.eval_episodes < 1 or not self.train_seeds or self.collect_workers < 1:
-            raise ValueError("demos, eval_episodes, collect_workers >= 1 and at least one training seed needed")
+        if (self.demos < 1 or self.eval_episodes < 1 or not self.train_seeds or self.collect_workers < 1
+                or self.eval_workers < 1):
+            raise ValueError("demos, eval_episodes, collect_workers, eval_workers >= 1 and at least one training "
+                             "seed needed")
         if len(set(self.train_seeds)) != len(self.train_seeds):
             raise ValueError(f"training seeds repeat: {self.train_seeds}")
 
@@ -112,6 +115,39 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     return last
 
 
+def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyConfig, log_fn) -> None:
+    """The rollouts of `eval_workers` `policy eval` processes, each a contiguous range of the held-out seeds into
+    OUT/report/parts/part-K (resumable as any evaluation), merged into OUT/report/rollouts, where the final
+    evaluation reads them back under the same keys instead of rolling them out again."""
+    n, k = cfg.eval_episodes, cfg.eval_workers
+    bounds = [round(i * n / k) for i in range(k + 1)]
+    procs = []
+    for i in range(k):
+        lo, hi = bounds[i], bounds[i + 1]
+        if hi <= lo:
+            continue
+        part = out / "report" / "parts" / f"part-{i}"
+        cmd = [sys.executable, "-m", "policy.cli", "eval", *map(str, ckpts), "--names", ",".join(names),
+               "--out", str(part), "-n", str(hi - lo), "--seed", str(cfg.eval_seed + lo), "--task", cfg.task,
+               "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}", "--device", cfg.device, "--resume"]
+        if cfg.threads:
+            cmd += ["--threads", str(cfg.threads)]
+        if cfg.temporal_ensemble is not None:
+            cmd += ["--temporal-ensemble", repr(cfg.temporal_ensemble)]
+        log_fn(f"evaluate: seeds {cfg.eval_seed + lo}..{cfg.eval_seed + hi - 1} -> {part}")
+        env = os.environ | {"OMP_NUM_THREADS": str(cfg.threads or 1)}
+        procs.append((subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL), part))
+    for p, part in procs:
+        if p.wait() != 0:
+            raise RuntimeError(f"evaluating {part} failed (exit {p.returncode}); run the study again to retry")
+    merged = out / "report" / "rollouts"
+    merged.mkdir(parents=True, exist_ok=True)
+    for _, part in procs:  # a seed merged twice (a resumed study) is read once: the rows are keyed by seed
+        for f in sorted((part / "rollouts").glob("*.jsonl")):
+            with (merged / f.name).open("a") as dst:
+                dst.write(f.read_text())
+
+
 def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, command: list[str] | None = None
           ) -> dict:
     """Run (or resume) the study into `out_dir`; returns `policy eval`'s report (markdown_path, json_path, data)."""
@@ -134,6 +170,8 @@ def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, c
             names.append(model)
             cost[f"train_{model}_s{seed}_s"] = time.perf_counter() - t
     t = time.perf_counter()
+    if cfg.eval_workers > 1:
+        _evaluate_parts(ckpts, names, out, cfg, log_fn)
     ecfg = EvalConfig(episodes=cfg.eval_episodes, seed=cfg.eval_seed, ensemble_m=cfg.temporal_ensemble,
                       camera_size=cfg.camera_size, device=cfg.device, threads=cfg.threads, demos=None,
                       task=cfg.task, resume=True)

@@ -31,3 +31,20 @@ def test_tiny_study_runs_end_to_end_pools_seeds_and_resumes(tmp_path):
     assert {p.name: p.read_text() for p in (tmp_path / "report" / "rollouts").glob("*.jsonl")} == rollouts
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
     assert json.loads((tmp_path / "report" / "report.json").read_text())["data"]["groups"] == data["groups"]
+
+
+def test_parallel_evaluation_splits_the_seeds_and_the_report_reads_their_rollouts_back(tmp_path):
+    """eval_workers > 1: `policy eval` processes roll disjoint seed ranges out; the final evaluation reads every
+    rollout back under the same keys (it rolls nothing out itself), so the report is that of one process."""
+    cfg = StudyConfig(**(BUDGETS["tiny"] | {"task": "fragile", "eval_episodes": 2, "eval_workers": 2}))
+    study(tmp_path, cfg, log_fn=lambda s: None, command=["policy", "study", "--budget", "tiny"])
+    parts = sorted((tmp_path / "report" / "parts").iterdir())
+    assert [p.name for p in parts] == ["part-0", "part-1"]
+    seeds = {p.name: [json.loads(ln)["seed"] for ln in (p / "rollouts" / "act.jsonl").read_text().splitlines()]
+             for p in parts}
+    assert seeds == {"part-0": [1000], "part-1": [1001]}
+    groups = {g["name"]: g for g in json.loads((tmp_path / "report" / "report.json").read_text())["data"]["groups"]}
+    assert groups["act"]["episodes"] == groups["haptic-act"]["episodes"] == groups["scripted"]["episodes"] == 2
+    for name in ("act", "haptic-act", "scripted"):
+        merged = (tmp_path / "report" / "rollouts" / f"{name}.jsonl").read_text().splitlines()
+        assert sorted(json.loads(ln)["seed"] for ln in merged) == [1000, 1001], name  # nothing appended again
