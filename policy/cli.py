@@ -66,7 +66,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
                      camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
-                     live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume)
+                     live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume,
+                     obs_delay_s=a.obs_delay_ms / 1e3, query_hz=a.query_hz)
     report = evaluate(a.checkpoints, a.names, a.out, cfg, command=a.argv)
     print(report["markdown_path"])
     return 0
@@ -205,6 +206,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="temporal ensembling with weight exp(-M i) (ACT: 0.01); default: chunk execution")
     e.add_argument("--query-every", type=int, help="chunk execution: steps between queries (default the chunk)")
     e.add_argument("--camera-size", type=image_size, default=(240, 320))
+    e.add_argument("--obs-delay-ms", type=float, default=0.0, metavar="MS",
+                   help="latency-aware rollouts: each chunk answers an observation MS old when used, its first "
+                        "actions skipped, as the live server aligns chunks to their observation (default 0)")
+    e.add_argument("--query-hz", type=float, default=None, metavar="HZ",
+                   help="latency-aware rollouts: a new chunk at most HZ times a second (the live worker answers the "
+                        "30 Hz robot state; default: every step)")
     e.add_argument("--device", default="auto")
     e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
     e.add_argument("--resume", action="store_true",

@@ -49,12 +49,19 @@ class EvalConfig:
     contact_threshold_n: float = 0.05
     task: str | None = None  # the task variant (None: the checkpoints' own, pick_place without checkpoints)
     resume: bool = False  # keep every rollout in OUT/rollouts/*.jsonl and reuse those already there
+    # Latency-aware rollouts (the live path's timing in lockstep): the observation each chunk answers is this old
+    # when it is used [s] (live: the camera frame's age + Zenoh + the forward pass), and chunks come at most at
+    # query_hz (live: the 30 Hz robot state). 0 / None: a fresh query every step.
+    obs_delay_s: float = 0.0
+    query_hz: float | None = None
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError("episodes must be >= 1")
         if self.task is not None:
             check_variant(self.task)
+        if not 0 <= self.obs_delay_s <= 1 or (self.query_hz is not None and not 0.1 <= self.query_hz <= 1000):
+            raise ValueError("obs_delay_s must be in [0, 1] s and query_hz in [0.1, 1000] Hz")
 
 
 @dataclass
@@ -218,6 +225,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     for i, ck in enumerate(checkpoints):
         runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads,
                                                   optimised=not cfg.eager))
+        if cfg.obs_delay_s or cfg.query_hz:
+            runner.use_live_timing(cfg.obs_delay_s, cfg.query_hz)
         name = names[i] if names else runner.name
         if runner.training_command:
             commands.append(shlex.join(runner.training_command))
@@ -231,6 +240,9 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         key = {"checkpoint": str(Path(ck).resolve()), "epoch": runner.epoch, "task": task.variant,
                "ensemble_m": cfg.ensemble_m, "query_every": cfg.query_every, "camera_size": cfg.camera_size,
                "eager": cfg.eager}
+        if runner.config.live_timing:  # (absent otherwise: the rollouts cached before these options still match)
+            key |= {"obs_delay_steps": runner.config.obs_delay_steps,
+                    "query_period_steps": runner.config.query_period_steps}
         g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
         g.source = f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed})"
         g.pooled_in = name if n_same > 1 else ""
@@ -299,6 +311,11 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         setup.append(f"Rollouts: {cfg.episodes} per group, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} (block pose "
                      f"and size per seed), {TaskConfig().steps} steps at {TaskConfig().fps:g} FPS; chunk execution"
                      + ("" if cfg.ensemble_m is None else f" with temporal ensembling m={cfg.ensemble_m}")
+                     + ("" if not (cfg.obs_delay_s or cfg.query_hz) else
+                        f"; the live path's timing: each chunk answers an observation {cfg.obs_delay_s * 1e3:g} ms "
+                        f"old, a chunk at most every {1 / cfg.query_hz * 1e3:.1f} ms" if cfg.query_hz else
+                        f"; the live path's timing: each chunk answers an observation {cfg.obs_delay_s * 1e3:g} ms "
+                        "old")
                      + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}.")
     if cfg.live:
         setup.append("Live groups (`policy live-eval`): through `teleserver serve` on the realtime simulation, per "

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +27,25 @@ class InferenceConfig:
     device: str = "auto"
     threads: int | None = None  # torch CPU threads (None: torch's default)
     optimised: bool = True  # the frozen inference path (policy.act.fast); False: the eager model
+    # The live path's timing, in control steps (latency-aware lockstep evaluation): the observation a chunk answers
+    # is `obs_delay_steps` old when the chunk is used (camera frame age + transport + the forward pass), and a new
+    # chunk comes at most every `query_period_steps` (the worker answers the 30 Hz robot state: 50/30 steps at
+    # 50 FPS). Each chunk is aligned to its observation's step, as the server aligns it to obs_t_ns, so its first
+    # actions are never used. 0 and 1: query every step with the newest observation (the lockstep default).
+    obs_delay_steps: int = 0
+    query_period_steps: float = 1.0
 
     def __post_init__(self) -> None:
         if self.ensemble_m is not None and self.ensemble_m < 0:
             raise ValueError("ensemble_m must be >= 0")
         if self.query_every is not None and self.query_every < 1:
             raise ValueError("query_every must be >= 1")
+        if self.obs_delay_steps < 0 or not self.query_period_steps >= 1:
+            raise ValueError("obs_delay_steps must be >= 0 and query_period_steps >= 1")
+
+    @property
+    def live_timing(self) -> bool:
+        return self.obs_delay_steps > 0 or self.query_period_steps != 1.0
 
 
 class PolicyRunner:
@@ -57,6 +70,14 @@ class PolicyRunner:
         self.query_s: deque[float] = deque(maxlen=10_000)  # seconds per forward pass, the newest
         self.reset()
 
+    def use_live_timing(self, obs_delay_s: float, query_hz: float | None) -> None:
+        """Run as the live path does (InferenceConfig.obs_delay_steps / query_period_steps), from seconds and a
+        rate, converted with the policy's own control rate; then a fresh episode."""
+        rate = self.cfg.rate_hz
+        self.config = replace(self.config, obs_delay_steps=round(obs_delay_s * rate),
+                              query_period_steps=max(1.0, rate / query_hz) if query_hz else 1.0)
+        self.reset()
+
     @property
     def cameras(self) -> tuple[str, ...]:
         return self.cfg.model.cameras
@@ -66,6 +87,8 @@ class PolicyRunner:
         self._plan: np.ndarray | None = None  # chunk execution: the current chunk and where we are in it
         self._plan_i = 0
         self._chunks: deque[tuple[int, np.ndarray]] = deque()  # ensembling: (step queried, chunk)
+        self._obs: deque[tuple] = deque(maxlen=self.config.obs_delay_steps + 1)  # live timing: the last observations
+        self._next_query = 0.0  # live timing: the step from which the next query may be made
 
     def _images(self, images: dict[str, np.ndarray]) -> torch.Tensor:
         h, w = self.cfg.model.image_size
@@ -93,6 +116,8 @@ class PolicyRunner:
     def act(self, q: np.ndarray, forces_n: np.ndarray, images: dict[str, np.ndarray]) -> np.ndarray:
         k = self._step
         self._step += 1
+        if self.config.live_timing:
+            return self._act_live(k, q, forces_n, images)
         if self.config.ensemble_m is not None:
             self._chunks.append((k, self.query(q, forces_n, images)))
             while self._chunks and self._chunks[0][0] <= k - self.chunk:
@@ -105,6 +130,28 @@ class PolicyRunner:
         a = self._plan[self._plan_i]
         self._plan_i += 1
         return a
+
+    def _act_live(self, k: int, q: np.ndarray, forces_n: np.ndarray, images: dict[str, np.ndarray]) -> np.ndarray:
+        """Step k as the live path runs it: at most one query per `query_period_steps`, answering the observation
+        of step k - obs_delay_steps, its chunk aligned to that step; then the chunks that cover step k, ensembled
+        (oldest weight 1, as the server's policy source) or the newest alone (chunk queue). Before the first chunk
+        covers a step the robot holds where it is (the live server holds until one arrives)."""
+        d = self.config.obs_delay_steps
+        self._obs.append((q, forces_n, images))
+        if k >= d and k >= self._next_query:
+            self._chunks.append((k - d, self.query(*self._obs[0])))
+            while self._next_query <= k:
+                self._next_query += self.config.query_period_steps
+        while self._chunks and self._chunks[0][0] <= k - self.chunk:
+            self._chunks.popleft()
+        if not self._chunks:
+            return np.asarray(q, dtype=np.float64)
+        if self.config.ensemble_m is None:
+            s, c = self._chunks[-1]
+            return c[k - s]
+        preds = np.stack([c[k - s] for s, c in self._chunks])  # oldest first
+        w = np.exp(-self.config.ensemble_m * np.arange(len(preds)))
+        return (w[:, None] * preds).sum(0) / w.sum()
 
 
 class PolicyController:
