@@ -217,3 +217,36 @@ def test_serve_lists_its_processes_and_ctrl_c_stops_them_all():
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_a_stall_is_judged_only_over_time_the_control_process_was_looking():
+    """On the driver's own clock (injected): a child that writes nothing while the control process checks every
+    tick is stalled after stall_timeout_s; but when the control process itself did not run for longer than half
+    of it (a paused VM, a loaded machine: then the child most likely did not run either), the child's silence
+    over that gap is not counted, and the window starts again at the first check after it."""
+    from teleserver.timing import FakeClock
+
+    clock = FakeClock(start_ns=10**12)
+    d = SimProcessDriver(SimProcessConfig(stall_timeout_s=0.15, worker=WorkerConfig(sim=SimDriverConfig(cameras=()))),
+                         clock=clock)
+    with d:
+        os.kill(d.pid, signal.SIGSTOP)  # nothing new in the state slot from here on
+        try:
+            time.sleep(0.05)  # (a write in flight lands before the first check)
+            assert d.fault() is None
+            for _ in range(18):  # ticks of 8.3 ms: 150 ms of checking
+                clock.advance(1 / 120)
+                assert d.fault() is None
+            clock.advance(1 / 120)
+            fault = d.fault()
+            assert fault is not None and not fault.fatal and "stalled" in fault.reason
+            clock.advance(0.8)  # the control process was not scheduled for 0.8 s
+            assert d.fault() is None  # no evidence over that gap: a new window
+            for _ in range(17):
+                clock.advance(1 / 120)
+                assert d.fault() is None
+            clock.advance(2 / 120)
+            assert d.fault() is not None  # and stalled again after a full window of looking
+        finally:
+            os.kill(d.pid, signal.SIGCONT)
+        wait_for(lambda: d.fault() is None, what="new states after SIGCONT")

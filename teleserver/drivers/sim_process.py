@@ -157,6 +157,7 @@ class SimProcessDriver(RobotDriver):
         self._state_version = 0  # of the state decoded last
         self._seen_version = 0  # the state slot's version when fault() last saw it change
         self._state_seen_ns = 0  # monotonic [ns] of that change
+        self._checked_ns = 0  # monotonic [ns] of the last fault() call
         self._last_state: tuple[RobotState, dict[str, Any]] | None = None
         self._read_lock = threading.Lock()
         self.restarts = 0
@@ -247,9 +248,16 @@ class SimProcessDriver(RobotDriver):
             how = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
             return BackendFault(f"simulator process (pid {proc.pid}) exited ({how})", fatal=True)
         slots = self._slots
+        now = self.clock.monotonic_ns()
         if slots is not None and (v := slots[1].version) != self._seen_version:  # a version, not a decode
-            self._seen_version, self._state_seen_ns = v, self.clock.monotonic_ns()
-        stalled_ns = self.clock.monotonic_ns() - self._state_seen_ns
+            self._seen_version, self._state_seen_ns = v, now
+        elif now - self._checked_ns > self.process_config.stall_timeout_s * 0.5e9:
+            # This process did not look for over half the timeout (it was not scheduled: a paused VM, a loaded
+            # machine): the child's silence over that time is no evidence (it was most likely not scheduled
+            # either), so its window starts again now. Checked every tick, a real stall is seen in the timeout.
+            self._state_seen_ns = now
+        self._checked_ns = now
+        stalled_ns = now - self._state_seen_ns
         if stalled_ns > self.process_config.stall_timeout_s * 1e9:
             return BackendFault(f"simulator process (pid {proc.pid}) stalled: no state for {stalled_ns / 1e9:.2f} s",
                                 fatal=False)
@@ -357,6 +365,7 @@ class SimProcessDriver(RobotDriver):
             raise DriverError(f"simulator process failed to start: {e}") from e
         self._state_version, self._last_state = 0, None
         self._seen_version, self._state_seen_ns = slots[1].version, self.clock.monotonic_ns()
+        self._checked_ns = self._state_seen_ns
         self._read_state()
         log.info("simulator process started (pid %d)", proc.pid)
 
