@@ -41,7 +41,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     if a.show_config:
         sys.stdout.write(_shown(cfg, a, "policy train"))
         return 0
-    if a.data is None or a.out is None:
+    if not a.data or a.out is None:
         raise ValueError("give DATA (a folder of episodes) and --out DIR")
     r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress, command=a.argv)
     last = r.history[-1] if r.history else {}
@@ -108,7 +108,7 @@ def cmd_live_eval(a: argparse.Namespace) -> int:
 
     extra = {} if a.duration is None else {"duration_s": a.duration}
     cfg = LiveEvalConfig(name=a.name, seeds=tuple(range(a.seed, a.seed + a.episodes)), client_id=a.client_id,
-                         robot=a.robot, task=a.task, **extra)
+                         robot=a.robot, task=a.task, record=a.record, **extra)
     try:
         with open_session(transport_from_args(a, "client")) as session:
             result = live_evaluate(session, cfg)
@@ -181,8 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     from policy.commands import add_serve_config_args, add_train_config_args
 
     t = sub.add_parser("train", help="train ACT or Haptic-ACT on recorded episodes")
-    t.add_argument("data", nargs="?", help="folder of .mcap episodes (teleoperated or collected); successful ones "
-                                           "are used")
+    t.add_argument("data", nargs="*", help="folders (or files) of .mcap episodes: demonstrations, teleoperated "
+                                           "or collected, and recorded rollouts; the successful ones are used")
     t.add_argument("--out", type=Path, help="checkpoint folder")
     add_train_config_args(t)
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
@@ -260,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--robot", default="xarm7")
     le.add_argument("--task", choices=TASK_VARIANTS, default="pick_place", help="every reset's " + TASK_HELP)
     le.add_argument("--out", type=Path, default=None, help="write report.md and results.json here")
+    le.add_argument("--record", action="store_true",
+                    help="record every episode with the server's recorder, labelled with its score (rollouts as "
+                         "training data: `policy train DEMOS RECORDINGS ...` uses the successful ones)")
     add_transport_args(le)
     le.set_defaults(func=cmd_live_eval)
     ex = sub.add_parser("export-lerobot", help="export recorded episodes as a LeRobot v3.0 dataset")

@@ -123,14 +123,19 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
 
 
 def episode_paths(sources: str | Path | Iterable[str | Path]) -> list[Path]:
-    """MCAP files from a folder (sorted, recovered files preferred over their truncated originals) or a list."""
-    if isinstance(sources, (str, Path)) and Path(sources).is_dir():
-        files = sorted(Path(sources).glob("*.mcap"))
-        recovered = {f.name.replace(".recovered.mcap", ".mcap") for f in files if f.name.endswith(".recovered.mcap")}
-        return [f for f in files if f.name not in recovered]
-    if isinstance(sources, (str, Path)):
-        return [Path(sources)]
-    return [Path(s) for s in sources]
+    """MCAP files from a folder (sorted, recovered files preferred over their truncated originals), a file, or a
+    list of either (demonstrations and recorded rollouts together), in that order."""
+    out: list[Path] = []
+    for source in [sources] if isinstance(sources, (str, Path)) else sources:
+        path = Path(source)
+        if path.is_dir():
+            files = sorted(path.glob("*.mcap"))
+            recovered = {f.name.replace(".recovered.mcap", ".mcap") for f in files
+                         if f.name.endswith(".recovered.mcap")}
+            out += [f for f in files if f.name not in recovered]
+        else:
+            out.append(path)
+    return out
 
 
 def load_episodes(sources: str | Path | Iterable[str | Path], config: DatasetConfig = DatasetConfig(),

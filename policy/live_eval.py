@@ -46,6 +46,10 @@ class LiveEvalConfig:
     settle_s: float = 0.5  # after the reset, before handing over: the cameras' first frames of the new scene
     timeout_s: float = 10.0  # per request
     task: str = "pick_place"  # the task variant every reset asks for (teleserver.sim.task)
+    # Record every episode with the server's recorder (rollouts as data): started after the reset, stopped after
+    # the score and labelled with it (success / failure), the task variant as its task, the policy's name as its
+    # operator; a source switch during the episode (an operator taking over) is in the file as an intervention.
+    record: bool = False
 
     def __post_init__(self) -> None:
         check_variant(self.task)
@@ -69,6 +73,7 @@ class LiveEpisode:
     task: str = "pick_place"
     task_forces_n: dict[str, float] = field(default_factory=dict)  # the drawn threshold, the peak force [N]
     forces_n: list[list[float]] = field(default_factory=list)  # (T, 5) fingertip forces at 50 Hz from the reset
+    recording: str = ""  # the episode's file on the server's machine (record=True), else ""
 
 
 @dataclass
@@ -137,6 +142,17 @@ def _scene(session: zenoh.Session, cfg: LiveEvalConfig, action: str, seed: int |
     return reply
 
 
+def _record(session: zenoh.Session, cfg: LiveEvalConfig, action: str, **kw):
+    from teleserver.recording.client import request_record
+
+    reply = request_record(session, Keys(cfg.robot), cfg.client_id, action, task=cfg.task,
+                           operator_id=f"policy:{cfg.name}", timeout_s=cfg.timeout_s, **kw)
+    if reply is None or not reply.ok:
+        raise LiveEvalError(f"the server did not {action} recording the episode: "
+                            + (reply.reason if reply is not None else "no answer"))
+    return reply
+
+
 def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[str], None] = print) -> LiveEvalResult:
     """Run every seed's episode; holds control at the end, whatever happens."""
     keys = Keys(cfg.robot)
@@ -148,6 +164,8 @@ def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[st
             reset = _scene(session, cfg, "reset", seed)
             t_reset_ns = reset.t_ns - int(reset.elapsed_s * 1e9)  # the server's clock, like the states'
             time.sleep(cfg.settle_s)
+            if cfg.record:
+                _record(session, cfg, "start", notes=f"live-eval {cfg.name} seed {seed}")
             ctl = request_control(session, keys, cfg.client_id, "set_source", "policy", timeout_s=cfg.timeout_s)
             if ctl is None or not ctl.ok:
                 raise LiveEvalError("the server did not hand control to the policy: "
@@ -156,10 +174,14 @@ def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[st
             time.sleep(cfg.duration_s)
             score = _scene(session, cfg, "status")
             request_control(session, keys, cfg.client_id, "hold", timeout_s=cfg.timeout_s)
+            path = ""
+            if cfg.record:
+                path = _record(session, cfg, "stop", label="success" if score.success else "failure",
+                               notes=f"live-eval {cfg.name} seed {seed}: {score.result}").path
             f = forces.since(t_reset_ns, rate)
             ep = LiveEpisode(seed, score.success, score.result, dict(score.events), [float(v) for v in score.block],
                              score.elapsed_s, ctl.reason, score.task,
-                             {k: round(v, 4) for k, v in score.forces_n.items()}, np.round(f, 4).tolist())
+                             {k: round(v, 4) for k, v in score.forces_n.items()}, np.round(f, 4).tolist(), path)
             out.episodes.append(ep)
             log(f"episode seed {seed}: {describe(score)}")
     finally:

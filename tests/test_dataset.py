@@ -90,3 +90,18 @@ def test_label_and_task_filters(tmp_path):
     assert len(load_episodes(tmp_path, DatasetConfig(labels=None))) == 3
     assert [e.task for e in load_episodes(tmp_path, DatasetConfig(tasks=("stack",)))] == ["stack"]
     assert [e.label for e in load_episodes(tmp_path, DatasetConfig(labels=("failure",)))] == ["failure"]
+
+
+def test_episode_paths_take_folders_and_files_together(tmp_path):
+    """`policy train DEMOS ROLLOUTS`: every folder's episodes (recovered copies preferred), then loose files."""
+    from policy.dataset import episode_paths
+
+    demos, rollouts = tmp_path / "demos", tmp_path / "rollouts"
+    for folder, names in ((demos, ("b.mcap", "a.mcap")), (rollouts, ("r.mcap", "r.recovered.mcap", "notes.txt"))):
+        folder.mkdir()
+        for n in names:
+            (folder / n).write_bytes(b"")
+    extra = tmp_path / "one.mcap"
+    assert episode_paths([demos, str(rollouts), extra]) == [demos / "a.mcap", demos / "b.mcap",
+                                                            rollouts / "r.recovered.mcap", extra]
+    assert episode_paths(demos) == [demos / "a.mcap", demos / "b.mcap"] and episode_paths(extra) == [extra]

@@ -140,8 +140,12 @@ def test_scene_requests_refused_clearly(tmp_path):
 
 
 def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
-    """The deployed path picks and places the block and the server scores it; then the CLI's report files."""
-    with teleop() as (server, session, rec, port):
+    """The deployed path picks and places the block and the server scores it, recording the episode labelled with
+    the score (rollouts as data); then the CLI's report files."""
+    from policy.dataset import DatasetConfig, load_episodes
+    from teleserver.recording.recorder import RecorderConfig
+
+    with teleop(recorder=RecorderConfig(directory=tmp_path / "rollouts")) as (server, session, rec, port):
         lines: list[str] = []
         with scripted_worker(port) as worker:
             # The policy is driving an episode when live-eval resets the scene for the next one: nothing of the
@@ -153,8 +157,8 @@ def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
             wait_for(lambda: np.abs(rec.last_setpoint().q - HOME).max() > 0.02, what="the scripted worker driving")
             assert server.arbiter.state[0] == "policy"
             t0 = time.monotonic()
-            result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3, timeout_s=WAIT_S),
-                                   log=lines.append)
+            result = live_evaluate(session, LiveEvalConfig(seeds=(1000,), settle_s=0.3, timeout_s=WAIT_S,
+                                                           record=True), log=lines.append)
             wall_s = time.monotonic() - t0
             vanished = server.counters.snapshot().get("liveliness.vanished", 0)
         # (the worker is gone: its token has vanished at the server, so nobody can hand control to a policy now)
@@ -165,6 +169,10 @@ def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
         assert {"grasp", "lift", "release"} <= set(ep.events) and "drop" not in ep.events
         assert ep.events["grasp"] < ep.events["lift"] < ep.events["release"] <= 400
         assert "demo-pol" in ep.control, ep.control  # the handover named the worker that drove
+        # The rollout as a training episode: one file, labelled with the server's score, the policy as operator.
+        (recorded,) = load_episodes(tmp_path / "rollouts", DatasetConfig(cameras=(), labels=None))
+        assert str(recorded.path) == ep.recording and recorded.label == "success" and recorded.task == "pick_place"
+        assert len(recorded.q) > 100
         assert server.arbiter.state[0] == "hold"  # left held
         assert worker.counters.snapshot()["published"] > 0
         assert lines and "SUCCESS" in lines[0]
