@@ -13,12 +13,18 @@ LeRobot in the same run. Random weights (the cost does not depend on them).
 
 Default run: the paper model and cpu-small, two cameras at 240x320 and 480x640 (inference), batch-8 training
 steps. `--compare-lerobot`: the issue's configuration (paper model, one camera at 240x320, Haptic-ACT and ACT).
-`--json`: one JSON line per configuration and path: impl, model, cameras, image_size, infer_ms, train_step_s.
+`--json`: one JSON line per configuration and path: impl, model, cameras, image_size, infer_ms, train_step_s, with
+device, threads, torch (and params under `--compare-lerobot`).
 
-LeRobot pins its own torch: install it beside the project in a virtual environment of its own and run this script
-there with the project on PYTHONPATH, e.g. `python -m venv /tmp/lr && /tmp/lr/bin/pip install lerobot && PYTHONPATH=.
-/tmp/lr/bin/python benchmarks/policy_benchmark.py --compare-lerobot` (that venv needs the project's few imports:
-numpy, torchvision).
+LeRobot pins its own torch (0.4.4: torch 2.10, ~8 GB with its CUDA wheels): install it beside the project in a
+virtual environment of its own and run this script there with the project on PYTHONPATH; our imports need one
+package more there, mcap (numpy, torchvision and Pillow come with LeRobot):
+
+    python3.11 -m venv /tmp/lrvenv && /tmp/lrvenv/bin/pip install 'lerobot>=0.4,<0.5' 'mcap>=1.2,<2'
+    PYTHONPATH=. /tmp/lrvenv/bin/python benchmarks/policy_benchmark.py --compare-lerobot [--threads 1] [--json]
+
+Our numbers from that venv are on LeRobot's torch; run the same command with .venv/bin/python for ours on the
+project's torch (docs/policy.md, "Cost", has both).
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ from collections.abc import Callable
 
 import torch
 
-from policy.act.config import TrainConfig, cpu_small, paper
+from policy.act.config import ModelConfig, TrainConfig, cpu_small, paper
 from policy.act.fast import FastACT
 from policy.act.model import ACTPolicy, count_parameters
 from policy.act.train import make_optimizer, prepare_for_training
@@ -111,8 +117,10 @@ def lerobot_available() -> bool:
 
 
 def lerobot_policy(cfg, device):
-    """LeRobot's ACTPolicy configured as `cfg` (ResNet18 random init, the forces as a 5-D environment state).
-    Written against LeRobot 0.4's API (lerobot.policies.act); not exercised where lerobot is not installed."""
+    """LeRobot's ACTPolicy configured as `cfg` (ResNet18 random init, the forces as a 5-D environment state), as
+    LeRobot 0.4.4 (lerobot.policies.act) builds it: the same 83.9 M parameters as ours for the paper model. Its
+    normalisation lives in LeRobot's processor pipeline, outside the model, and is not timed (ours is inside the
+    model and timed: a few elementwise passes over the image)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy as LeRobotACT
@@ -127,7 +135,8 @@ def lerobot_policy(cfg, device):
                      output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(cfg.action_dim,))},
                      chunk_size=cfg.chunk, n_action_steps=cfg.chunk, dim_model=cfg.hidden, n_heads=cfg.heads,
                      dim_feedforward=cfg.ff, n_encoder_layers=cfg.enc_layers, n_decoder_layers=cfg.dec_layers,
-                     latent_dim=cfg.latent, pretrained_backbone_weights=None, device=str(device))
+                     n_vae_encoder_layers=cfg.enc_layers, latent_dim=cfg.latent, dropout=cfg.dropout,
+                     kl_weight=10.0, pretrained_backbone_weights=None, device=str(device), push_to_hub=False)
     return LeRobotACT(lcfg).to(device)
 
 
@@ -153,7 +162,9 @@ def lerobot_inference_fn(cfg, device) -> Callable[[], object]:
 
 def lerobot_train_fn(cfg, device, batch: int = 8) -> Callable[[], object]:
     policy = lerobot_policy(cfg, device).train()
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-5)
+    # LeRobot's own optimiser: its ACT preset (AdamW, lr 1e-5, weight decay 1e-4) over its parameter groups
+    # (the backbone's learning rate apart), as ours; neither step clips the gradients.
+    opt = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     b = _lerobot_batch(cfg, _inputs(cfg, batch, device))
 
     def step():
@@ -170,10 +181,17 @@ def _name(cfg) -> str:
     return "Haptic-ACT" if cfg.haptic else "ACT"
 
 
-def _row(impl: str, cfg, infer_s: float | None, train_s: float | None) -> dict:
-    return {"impl": impl, "model": _name(cfg), "cameras": len(cfg.cameras), "image_size": list(cfg.image_size),
-            "infer_ms": None if infer_s is None else round(1e3 * infer_s, 1),
-            "train_step_s": None if train_s is None else round(train_s, 3)}
+def _row(impl: str, cfg, infer_s: float | None, train_s: float | None, params: int | None = None) -> dict:
+    r = {"impl": impl, "model": _name(cfg), "cameras": len(cfg.cameras), "image_size": list(cfg.image_size),
+         "infer_ms": None if infer_s is None else round(1e3 * infer_s, 1),
+         "train_step_s": None if train_s is None else round(train_s, 3)}
+    return r if params is None else r | {"params": params}
+
+
+def paper_model(haptic: bool) -> ModelConfig:
+    """The issue-20 configuration: the paper's model (ModelConfig's defaults, as `paper()`), one camera at 240x320,
+    random weights. Built without PolicyConfig, whose task check imports mujoco, which LeRobot's venv lacks."""
+    return ModelConfig(haptic=haptic, image_size=(240, 320), pretrained=False)
 
 
 def compare(a, device) -> list[dict]:
@@ -182,7 +200,7 @@ def compare(a, device) -> list[dict]:
         print("lerobot is not importable here: ours alone (see this script's docstring to install it beside)")
     rows = []
     for haptic in (True, False):
-        cfg = dataclasses.replace(paper(haptic).model, image_size=(240, 320), pretrained=False)
+        cfg = paper_model(haptic)
         fns = inference_fns(cfg, device)
         if have_lerobot:
             fns["lerobot"] = lerobot_inference_fn(cfg, device)
@@ -194,14 +212,17 @@ def compare(a, device) -> list[dict]:
                 tf["lerobot"] = lerobot_train_fn(cfg, device)
             train = _alternate(tf, max(2, a.repeats // 3), device)
             del tf
-        rows += [_row(k, cfg, infer[k], train.get(k)) for k in infer]
+        params = {"ours": count_parameters(ACTPolicy(cfg))}
+        if have_lerobot:
+            params["lerobot"] = count_parameters(lerobot_policy(cfg, device))
+        rows += [_row(k, cfg, infer[k], train.get(k), params[k.split("-")[0]]) for k in infer]
     return rows
 
 
 def print_compare(rows: list[dict]) -> None:
-    print("| model | impl | inference batch 1 [ms] | x ours-eager | x lerobot | train step batch 8 [s] | "
+    print("| model | impl | params | inference batch 1 [ms] | x ours-eager | x lerobot | train step batch 8 [s] | "
           "x ours-eager | x lerobot |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         base = {x["impl"]: x for x in rows if x["model"] == r["model"]}
 
@@ -210,7 +231,7 @@ def print_compare(rows: list[dict]) -> None:
                 return "-"
             return f"{r[key] / base[ref][key]:.2f}"
         t = "-" if r["train_step_s"] is None else f"{r['train_step_s']:.2f}"
-        print(f"| {r['model']} | {r['impl']} | {r['infer_ms']:.1f} | {ratio('infer_ms', 'ours-eager')} | "
+        print(f"| {r['model']} | {r['impl']} | {r['params'] / 1e6:.2f} M | {r['infer_ms']:.1f} | {ratio('infer_ms', 'ours-eager')} | "
               f"{ratio('infer_ms', 'lerobot')} | {t} | {ratio('train_step_s', 'ours-eager')} | "
               f"{ratio('train_step_s', 'lerobot')} |")
 
