@@ -162,7 +162,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     if val_eps:
         val_ds = ChunkDataset(val_eps, cfg.model.cameras, cfg.model.chunk, tc.seed, fixed_steps=8)
         val_loader = DataLoader(val_ds, batch_size=max(tc.batch_size, 16), shuffle=False)
-    data = str(sources) if isinstance(sources, (str, Path)) else ", ".join(map(str, sources))
+    data = ", ".join(map(str, sources)) if isinstance(sources, (list, tuple)) else str(sources)
     meta = {"data": data, "train_episodes": [e.episode_id for e in train_eps], "val_episodes": [e.episode_id for e in val_eps],
             "stats": {k: v.tolist() for k, v in stats.items()}, "weights_source": policy.model.weights_source,
             "parameters": count_parameters(policy), "device": str(device), "command": list(sys.argv if command is None else command)}
