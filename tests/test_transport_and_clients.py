@@ -46,13 +46,20 @@ class Lines:
     """A child's output lines, read on a thread as they come."""
 
     def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
         self.lines: list[str] = []
         self._t = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
         self._t.start()
 
     def wait(self, *words: str, timeout_s: float = SPAWN_WAIT_S) -> str:
-        return wait_for(lambda: next((ln for ln in list(self.lines) if all(w in ln for w in words)), None),
-                        timeout_s, f"a line with {words}: {''.join(self.lines[-5:])}")
+        try:
+            return wait_for(lambda: next((ln for ln in list(self.lines) if all(w in ln for w in words)), None),
+                            timeout_s, f"a line with {words}")
+        except AssertionError as e:
+            if self.proc.poll() is None:  # still running but silent: every thread's stack (serve's SIGUSR1)
+                self.proc.send_signal(signal.SIGUSR1)
+                time.sleep(2.0)
+            raise AssertionError(f"{e}; its last output:\n{''.join(self.lines[-80:])}") from None
 
     def text(self) -> str:
         self._t.join(10)
@@ -206,6 +213,8 @@ def test_serve_and_teleclient_stop_cleanly_on_ctrl_c():
     try:
         server_out = Lines(server)
         server_out.wait("serving robot")
+        server.send_signal(signal.SIGUSR1)  # a stack dump of every thread, for a server that goes silent; it goes on
+        server_out.wait("(most recent call first)")
         client = subprocess.Popen([sys.executable, "-m", "clients.teleclient", "--port", str(port)],
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=ctrl_c_works)
         client_out = Lines(client)
