@@ -127,7 +127,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import faulthandler
 
-    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID`: every thread's stack, to stderr
+    try:  # `kill -USR1 PID`: every thread's stack, to stderr
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (ValueError, OSError):  # a stderr with no file descriptor (serve called in-process, output captured)
+        pass
     config = cfg.effective_server()
     if cfg.viewer.enabled and not cfg.viewer.expose and not is_loopback_host(cfg.viewer.host):
         print(f"teleserver serve: --viewer-host {cfg.viewer.host} is not loopback: anyone who reaches the page can "
