@@ -63,15 +63,16 @@ BUDGETS = {
 }
 
 
+def _ranges(n: int, k: int) -> list[tuple[int, int, int]]:
+    """(part, first, end) of `n` items split into `k` contiguous, non-empty parts of near-equal size."""
+    bounds = [round(i * n / k) for i in range(k + 1)]
+    return [(i, bounds[i], bounds[i + 1]) for i in range(k) if bounds[i + 1] > bounds[i]]
+
+
 def _collect(out: Path, cfg: StudyConfig, log_fn) -> list[Path]:
     """The demonstrations' files; each part is collected by `policy collect` in a process of its own."""
-    parts, n, k = [], cfg.demos, cfg.collect_workers
-    bounds = [round(i * n / k) for i in range(k + 1)]
-    procs = []
-    for i in range(k):
-        lo, hi = bounds[i], bounds[i + 1]
-        if hi <= lo:
-            continue
+    parts, procs = [], []
+    for i, lo, hi in _ranges(cfg.demos, cfg.collect_workers):
         part = out / "demos" / f"part-{i}"
         parts.append(part)
         summary = part / "summary.json"
@@ -119,13 +120,8 @@ def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyCo
     """The rollouts of `eval_workers` `policy eval` processes, each a contiguous range of the held-out seeds into
     OUT/report/parts/part-K (resumable as any evaluation), merged into OUT/report/rollouts, where the final
     evaluation reads them back under the same keys instead of rolling them out again."""
-    n, k = cfg.eval_episodes, cfg.eval_workers
-    bounds = [round(i * n / k) for i in range(k + 1)]
     procs = []
-    for i in range(k):
-        lo, hi = bounds[i], bounds[i + 1]
-        if hi <= lo:
-            continue
+    for i, lo, hi in _ranges(cfg.eval_episodes, cfg.eval_workers):
         part = out / "report" / "parts" / f"part-{i}"
         cmd = [sys.executable, "-m", "policy.cli", "eval", *map(str, ckpts), "--names", ",".join(names),
                "--out", str(part), "-n", str(hi - lo), "--seed", str(cfg.eval_seed + lo), "--task", cfg.task,

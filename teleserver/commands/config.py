@@ -7,13 +7,10 @@ import sys
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
-    from teleserver.commands.serve import config_from_args, show
-    from teleserver.settings import SettingsError
+    from teleserver.commands.serve import effective_or_error, show
 
-    try:
-        cfg = config_from_args(args)
-    except SettingsError as e:
-        print(f"teleserver config: {e}", file=sys.stderr)
+    cfg = effective_or_error(args, "teleserver config")
+    if cfg is None:
         return 2
     sys.stdout.write(show(cfg, args.config))
     return 0

@@ -104,6 +104,15 @@ def show(cfg: ServeConfig, source: Path | None) -> str:
                             "`teleserver serve --config FILE` loads it back unchanged; \"none\" stands for no value.")
 
 
+def effective_or_error(args: argparse.Namespace, prog: str) -> ServeConfig | None:
+    """The configuration `args` give, or None after printing why not (one line, `prog: ...`)."""
+    try:
+        return config_from_args(args)
+    except SettingsError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import asyncio
     import logging
@@ -115,10 +124,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from teleserver.server.layout import describe
     from teleserver.viewer.config import is_loopback_host
 
-    try:
-        cfg = config_from_args(args)
-    except SettingsError as e:
-        print(f"teleserver serve: {e}", file=sys.stderr)
+    cfg = effective_or_error(args, "teleserver serve")
+    if cfg is None:
         return 2
     if args.show_config:
         sys.stdout.write(show(cfg, args.config))
