@@ -40,6 +40,8 @@ def fmt(x: float, digits: int = 1) -> str:
 def row(m: Metrics) -> str:
     over = "0" if m.over_speed_rad_s == 0 else f"{m.over_speed_rad_s:.2f} ({m.over_speed_joint})"
     verdict = "pass" if m.passed else "FAIL: " + "; ".join(m.failures)
+    if m.slow:
+        verdict += " (slow here: " + "; ".join(m.slow) + ")"
     return (f"| {m.scenario} | {fmt(m.tick_rate_hz, 0)} | {over} | {fmt(m.step_ratio, 3)} | {fmt(m.twin_err_mm, 2)} | "
             f"{fmt(m.measured_err_mm, 2)} | {fmt(m.hold_delay_ms, 0)} | {m.rejected} / {m.stale} / {m.lost} | "
             f"{m.reanchors} | {m.callback_errors} | {verdict} |")
