@@ -4,7 +4,7 @@ held-out seeds, and write the report (per seed and pooled per model: Wilson inte
 force statistics of `policy eval`).
 
 OUT/demos/part-K (collection; `collect_workers` processes, each a contiguous range of seeds), OUT/ckpt/MODEL-sSEED
-(training), OUT/report (evaluation, its rollouts kept in OUT/report/rollouts/ as they finish). Run it again after
+(training; `train_workers` trainings at a time, each in a process of its own), OUT/report (evaluation, its rollouts kept in OUT/report/rollouts/ as they finish). Run it again after
 an interruption and it goes on where it stopped: a part whose summary.json is written is done, a training resumes
 from its last.pt (a finished one is skipped), an evaluation reuses the rollouts already on disk.
 """
@@ -17,6 +17,7 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -44,13 +45,14 @@ class StudyConfig:
     camera_size: tuple[int, int] = (240, 320)  # rendered (collection and evaluation)
     collect_workers: int = 1  # parallel collection processes
     eval_workers: int = 1  # parallel evaluation processes (each a contiguous range of the held-out seeds)
+    train_workers: int = 1  # trainings at a time (model x seed), each a spawned process with `threads` threads
 
     def __post_init__(self) -> None:
         check_variant(self.task)
         if (self.demos < 1 or self.eval_episodes < 1 or not self.train_seeds or self.collect_workers < 1
-                or self.eval_workers < 1):
-            raise ValueError("demos, eval_episodes, collect_workers, eval_workers >= 1 and at least one training "
-                             "seed needed")
+                or self.eval_workers < 1 or self.train_workers < 1):
+            raise ValueError("demos, eval_episodes, collect_workers, eval_workers, train_workers >= 1 and at least "
+                             "one training seed needed")
         if len(set(self.train_seeds)) != len(self.train_seeds):
             raise ValueError(f"training seeds repeat: {self.train_seeds}")
 
@@ -116,6 +118,45 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     return last
 
 
+def _timed_train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int) -> tuple[Path, float]:
+    """One training in a worker process (spawned: nothing of the parent's torch or renderer state); its log lines
+    are prefixed with the model and seed so that parallel trainings stay readable."""
+    t = time.perf_counter()
+    last = _train(files, out, cfg, model, seed, lambda line: print(line, flush=True))
+    return last, time.perf_counter() - t
+
+
+def _train_all(files: list[Path], out: Path, cfg: StudyConfig, log_fn, cost: dict[str, float]
+               ) -> tuple[list[Path], list[str]]:
+    """Every model x training seed, in MODELS x train_seeds order; up to `train_workers` at a time."""
+    jobs = [(model, seed) for model in MODELS for seed in cfg.train_seeds]
+    names = [m for m, _ in jobs]
+    if cfg.train_workers == 1 or len(jobs) == 1:
+        ckpts = []
+        for model, seed in jobs:
+            t = time.perf_counter()
+            ckpts.append(_train(files, out, cfg, model, seed, log_fn))
+            cost[f"train_{model}_s{seed}_s"] = time.perf_counter() - t
+        return ckpts, names
+    import multiprocessing
+
+    log_fn(f"train: {len(jobs)} trainings, {cfg.train_workers} at a time")
+    env_threads = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = str(cfg.threads or 1)  # read by each spawned worker's torch at import
+    try:
+        with ProcessPoolExecutor(cfg.train_workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_timed_train, files, out, cfg, model, seed) for model, seed in jobs]
+            results = [f.result() for f in futures]  # a failed training raises here; run the study again to resume
+    finally:
+        if env_threads is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = env_threads
+    for (model, seed), (_, seconds) in zip(jobs, results):
+        cost[f"train_{model}_s{seed}_s"] = seconds
+    return [last for last, _ in results], names
+
+
 def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyConfig, log_fn) -> None:
     """The rollouts of `eval_workers` `policy eval` processes, each a contiguous range of the held-out seeds into
     OUT/report/parts/part-K (resumable as any evaluation), merged into OUT/report/rollouts, where the final
@@ -158,13 +199,7 @@ def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, c
     if not files:
         raise RuntimeError("no demonstrations were collected")
     cost["collect_s"] = time.perf_counter() - t
-    ckpts, names = [], []
-    for model in MODELS:
-        for seed in cfg.train_seeds:
-            t = time.perf_counter()
-            ckpts.append(_train(files, out, cfg, model, seed, log_fn))
-            names.append(model)
-            cost[f"train_{model}_s{seed}_s"] = time.perf_counter() - t
+    ckpts, names = _train_all(files, out, cfg, log_fn, cost)
     t = time.perf_counter()
     if cfg.eval_workers > 1:
         _evaluate_parts(ckpts, names, out, cfg, log_fn)

@@ -4,6 +4,7 @@ evaluation pooled per model, and a second run that resumes from everything on di
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 from policy.study import BUDGETS, StudyConfig, study
 
@@ -48,3 +49,29 @@ def test_parallel_evaluation_splits_the_seeds_and_the_report_reads_their_rollout
     for name in ("act", "haptic-act", "scripted"):
         merged = (tmp_path / "report" / "rollouts" / f"{name}.jsonl").read_text().splitlines()
         assert sorted(json.loads(ln)["seed"] for ln in merged) == [1000, 1001], name  # nothing appended again
+
+
+def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path):
+    """train_workers > 1: each model x seed trains in a spawned process; the weights are those of the same trainings
+    run one after another in this process (same seeds, one thread), and the order of the checkpoints is kept."""
+    import torch
+
+    from policy.study import _collect, _train_all
+
+    cfg = StudyConfig(**(BUDGETS["tiny"] | {"task": "fragile", "train_seeds": (0, 1)}))
+    files = _collect(tmp_path / "shared", cfg, lambda s: None)
+    got = {}
+    for workers in (1, 2):
+        cost: dict[str, float] = {}
+        ckpts, names = _train_all(files, tmp_path / f"w{workers}", replace(cfg, train_workers=workers),
+                                  lambda s: None, cost)
+        assert names == ["act", "act", "haptic-act", "haptic-act"]
+        assert [p.parent.name for p in ckpts] == ["act-s0", "act-s1", "haptic-act-s0", "haptic-act-s1"]
+        assert set(cost) == {f"train_{m}_s{s}_s" for m in ("act", "haptic-act") for s in (0, 1)}
+        got[workers] = [torch.load(p, map_location="cpu", weights_only=False)["state_dict"] for p in ckpts]
+    for seq, par in zip(got[1], got[2]):
+        assert seq.keys() == par.keys()
+        for k in seq:
+            assert torch.allclose(seq[k].float(), par[k].float(), atol=1e-5), k
+    # the training seed matters (so the comparison above is not between equal models by construction)
+    assert any(not torch.allclose(got[1][0][k].float(), got[1][1][k].float()) for k in got[1][0])
