@@ -30,6 +30,7 @@ project's torch (docs/policy.md, "Cost", has both).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import statistics
@@ -41,6 +42,7 @@ import torch
 from policy.act.config import ModelConfig, TrainConfig, cpu_small, paper
 from policy.act.fast import FastACT
 from policy.act.model import ACTPolicy, count_parameters
+from policy.act.precision import MixedPrecision
 from policy.act.train import make_optimizer, prepare_for_training
 
 
@@ -87,22 +89,24 @@ def inference_fns(cfg, device) -> dict[str, Callable[[], object]]:
             "ours-optimised": lambda: frozen.predict(x["state"], x["images"], x["forces"])}
 
 
-def _train_step_fn(policy, opt, x) -> Callable[[], object]:
-    def step():
-        loss = policy.loss(x, "mse", 10.0)["loss"]
+def _train_step_fn(policy, opt, x, amp: MixedPrecision) -> Callable[[], object]:
+    def step():  # as policy.act.train takes it, without the gradient clipping (LeRobot's step has none)
+        with amp.autocast():
+            loss = policy.loss(x, "mse", 10.0)["loss"]
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        amp.step(loss, opt, policy.parameters(), None)
     return step
 
 
 def train_fns(cfg, device, batch: int = 8) -> dict[str, Callable[[], object]]:
+    """ours-eager: the step before issue 20; ours-optimised: `policy train`'s default (float32); ours-bf16:
+    `policy train --amp bf16` (bfloat16 autocast; fast where the CPU has AVX512-BF16 / AMX, or on a GPU)."""
     x = _inputs(cfg, batch, device)
     out = {}
     for impl, tc in (("ours-eager", TrainConfig(lr=1e-5, channels_last=False, fused_optimizer=False)),
-                     ("ours-optimised", TrainConfig(lr=1e-5))):
+                     ("ours-optimised", TrainConfig(lr=1e-5)), ("ours-bf16", TrainConfig(lr=1e-5, amp="bf16"))):
         policy = prepare_for_training(ACTPolicy(cfg).to(device), tc).train()
-        out[impl] = _train_step_fn(policy, make_optimizer(policy, tc), x)
+        out[impl] = _train_step_fn(policy, make_optimizer(policy, tc), x, MixedPrecision(tc.amp, device))
     return out
 
 
@@ -160,18 +164,28 @@ def lerobot_inference_fn(cfg, device) -> Callable[[], object]:
     return infer
 
 
-def lerobot_train_fn(cfg, device, batch: int = 8) -> Callable[[], object]:
+def lerobot_train_fn(cfg, device, batch: int = 8, amp: bool = False) -> Callable[[], object]:
+    """amp: LeRobot's `--policy.use_amp=true`, which its training script runs as `torch.autocast(device.type)`
+    around the forward pass (bfloat16 on a CPU, float16 with a GradScaler on CUDA)."""
     policy = lerobot_policy(cfg, device).train()
     # LeRobot's own optimiser: its ACT preset (AdamW, lr 1e-5, weight decay 1e-4) over its parameter groups
     # (the backbone's learning rate apart), as ours; neither step clips the gradients.
     opt = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     b = _lerobot_batch(cfg, _inputs(cfg, batch, device))
 
+    scaler = torch.amp.GradScaler(device.type) if amp and device.type == "cuda" else None
+
     def step():
-        loss, _ = policy.forward(b)
+        with torch.autocast(device.type) if amp else contextlib.nullcontext():
+            loss, _ = policy.forward(b)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        if scaler is None:
+            loss.backward()
+            opt.step()
+        else:
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
     return step
 
 
@@ -210,12 +224,14 @@ def compare(a, device) -> list[dict]:
             tf = train_fns(cfg, device)
             if have_lerobot:
                 tf["lerobot"] = lerobot_train_fn(cfg, device)
+                tf["lerobot-amp"] = lerobot_train_fn(cfg, device, amp=True)
             train = _alternate(tf, max(2, a.repeats // 3), device)
             del tf
         params = {"ours": count_parameters(ACTPolicy(cfg))}
         if have_lerobot:
             params["lerobot"] = count_parameters(lerobot_policy(cfg, device))
-        rows += [_row(k, cfg, infer[k], train.get(k), params[k.split("-")[0]]) for k in infer]
+        impls = list(infer) + [k for k in train if k not in infer]
+        rows += [_row(k, cfg, infer.get(k), train.get(k), params[k.split("-")[0]]) for k in impls]
     return rows
 
 
@@ -231,7 +247,8 @@ def print_compare(rows: list[dict]) -> None:
                 return "-"
             return f"{r[key] / base[ref][key]:.2f}"
         t = "-" if r["train_step_s"] is None else f"{r['train_step_s']:.2f}"
-        print(f"| {r['model']} | {r['impl']} | {r['params'] / 1e6:.2f} M | {r['infer_ms']:.1f} | {ratio('infer_ms', 'ours-eager')} | "
+        i = "-" if r["infer_ms"] is None else f"{r['infer_ms']:.1f}"
+        print(f"| {r['model']} | {r['impl']} | {r['params'] / 1e6:.2f} M | {i} | {ratio('infer_ms', 'ours-eager')} | "
               f"{ratio('infer_ms', 'lerobot')} | {t} | {ratio('train_step_s', 'ours-eager')} | "
               f"{ratio('train_step_s', 'lerobot')} |")
 
@@ -256,8 +273,8 @@ def default_tables(a, device) -> list[dict]:
         return rows
     if not a.json:
         print()
-        print("| model | config | cameras | image | eager step [s] | optimised step [s] | ratio |")
-        print("|---|---|---|---|---|---|---|")
+        print("| model | config | cameras | image | eager step [s] | optimised step [s] | ratio | bf16 step [s] | ratio |")
+        print("|---|---|---|---|---|---|---|---|---|")
     for name, preset, size, cams in (("paper", paper, (240, 320), two), ("cpu-small", cpu_small, (96, 128), ("front",)),
                                      ("paper", paper, (480, 640), ("front",))):
         cfg = dataclasses.replace(preset(True).model, cameras=cams, image_size=size, pretrained=False)
@@ -265,7 +282,8 @@ def default_tables(a, device) -> list[dict]:
         rows += [_row(k, cfg, None, v) for k, v in t.items()]
         if not a.json:
             print(f"| Haptic-ACT | {name} | {len(cams)} | {size[0]}x{size[1]} | {t['ours-eager']:.3f} | "
-                  f"{t['ours-optimised']:.3f} | {t['ours-optimised'] / t['ours-eager']:.2f} |")
+                  f"{t['ours-optimised']:.3f} | {t['ours-optimised'] / t['ours-eager']:.2f} | {t['ours-bf16']:.3f} | "
+                  f"{t['ours-bf16'] / t['ours-eager']:.2f} |")
     return rows
 
 

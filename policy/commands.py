@@ -53,6 +53,7 @@ TRAIN_FLAGS: list[Flag] = [
     flag("--checkpoint-every", "train.checkpoint_every", "epochs between checkpoints"),
     flag("--device", "train.device", "auto (cuda when present), cpu, cuda, cuda:1 ..."),
     flag("--workers", "train.workers", "DataLoader worker processes (0: in the training process)"),
+    flag("--amp", "train.amp", "mixed precision: bf16 (CPU with AVX512-BF16 / AMX, or GPU), fp16 (CUDA, scaled)"),
     flag("--pretrained", "model.pretrained", "ImageNet weights for ResNet18", const=True),
     flag("--no-pretrained", "model.pretrained", "random ResNet18 weights", const=False),
 ]

@@ -63,6 +63,7 @@ class TrainConfig:
     workers: int = 0  # DataLoader workers (0: in the training process)
     channels_last: bool = True  # the ResNets' weights and activations channels-last (oneDNN's native layout)
     fused_optimizer: bool = True  # AdamW's fused kernel (one pass over every parameter) where torch has it
+    amp: Literal["off", "bf16", "fp16"] = "off"  # mixed precision (policy/act/precision.py); fp16: CUDA only
     device: str = "auto"  # auto: cuda when available, else cpu
 
     def __post_init__(self) -> None:
@@ -76,6 +77,8 @@ class TrainConfig:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.kl_weight < 0:
             raise ValueError("kl_weight must be >= 0")
+        if self.amp not in ("off", "bf16", "fp16"):
+            raise ValueError(f"amp must be 'off', 'bf16' or 'fp16', got {self.amp!r}")
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from policy.act import distributed
 from policy.act.config import PolicyConfig, TrainConfig
 from policy.act.data import ChunkDataset, normalization_stats
 from policy.act.model import ACTPolicy, count_parameters, masked_error
+from policy.act.precision import MixedPrecision
 from policy.dataset import DatasetConfig, EpisodeData, load_episodes
 
 log = logging.getLogger(__name__)
@@ -132,6 +133,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     stats = normalization_stats(train_eps)
     policy = prepare_for_training(ACTPolicy(cfg.model, stats).to(device), tc)
     opt = make_optimizer(policy, tc)
+    amp = MixedPrecision(tc.amp, device)
     history: list[dict] = []
     start_epoch, best_val, steps = 0, math.inf, 0
     last = out / "last.pt"
@@ -141,6 +143,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
             raise ValueError(f"{last}: the checkpoint's model configuration differs from the requested one")
         policy.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
+        amp.load_state_dict(ckpt.get("grad_scaler"))
         start_epoch, history = ckpt["epoch"] + 1, ckpt["history"]
         best_val, steps = ckpt.get("best_val", math.inf), ckpt.get("steps", 0)
         torch.set_rng_state(ckpt["torch_rng"])
@@ -186,17 +189,16 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         sums = {"loss": 0.0, "recon": 0.0, "kl": 0.0}
         n = 0
         for batch in _batches(loader, device):
-            if ctx is None:
-                terms = policy.loss(batch, tc.loss, tc.kl_weight)
-                loss, size = terms["loss"], len(batch["state"])
-                values = {k: float(v.detach()) for k, v in terms.items()}
-            else:
-                loss, values, size = distributed.sharded_step(ddp, batch, tc.loss, tc.kl_weight, tc.seed, steps,
-                                                              cfg.model.latent, ctx, device)
+            with amp.autocast():
+                if ctx is None:
+                    terms = policy.loss(batch, tc.loss, tc.kl_weight)
+                    loss, size = terms["loss"], len(batch["state"])
+                    values = {k: float(v.detach()) for k, v in terms.items()}
+                else:
+                    loss, values, size = distributed.sharded_step(ddp, batch, tc.loss, tc.kl_weight, tc.seed,
+                                                                  steps, cfg.model.latent, ctx, device)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
-            opt.step()
+            amp.step(loss, opt, policy.parameters(), tc.grad_clip)
             steps += 1
             for k in sums:
                 sums[k] += values[k] * size
@@ -213,7 +215,8 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
             best = ({k: v.detach().to("cpu", copy=True) for k, v in policy.state_dict().items()},
                     dict(extra, history=list(history)))
         if main and ((epoch + 1) % tc.checkpoint_every == 0 or last_epoch):
-            save_checkpoint(last, policy, cfg, optimizer=opt.state_dict(), best_val=best_val, **extra)
+            save_checkpoint(last, policy, cfg, optimizer=opt.state_dict(), best_val=best_val,
+                            grad_scaler=amp.state_dict(), **extra)
             if best is not None:
                 _save_state(out / "best.pt", best[0], cfg, best_val=best_val, **best[1])
                 best = None
