@@ -139,13 +139,23 @@ def test_overfits_one_short_episode(tmp_path):
     assert (tmp_path / "last.pt").exists() and (tmp_path / "history.json").exists()
 
 
-def test_resume_continues_where_training_stopped(tmp_path):
+def test_resume_is_exact(tmp_path):
     ep = synthetic_episode(n=30)
     base = TrainConfig(lr=1e-3, batch_size=4, epochs=2, val_fraction=0.0, checkpoint_every=1, device="cpu")
     train(None, tmp_path, PolicyConfig(TINY, base), progress=False, episodes=[ep] * 4)
     r = train(None, tmp_path, PolicyConfig(TINY, dataclasses.replace(base, epochs=4)), resume=True, progress=False,
               episodes=[ep] * 4)
     assert [h["epoch"] for h in r.history] == [0, 1, 2, 3]
+    # exact: the same losses and weights as 4 epochs in one go (batch order, CVAE noise, dropout and AdamW's state
+    # all continue where they stopped)
+    whole = train(None, tmp_path / "whole", PolicyConfig(TINY, dataclasses.replace(base, epochs=4)), progress=False,
+                  episodes=[ep] * 4)
+    for a, b in zip(whole.history, r.history):
+        assert a == pytest.approx(b, rel=1e-6, abs=1e-9), (a, b)
+    w_whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=False)["state_dict"]
+    w_resumed = torch.load(tmp_path / "last.pt", weights_only=False)["state_dict"]
+    for k, v in w_whole.items():
+        torch.testing.assert_close(w_resumed[k], v, rtol=1e-6, atol=1e-7, msg=k)
     with pytest.raises(ValueError, match="model configuration"):
         train(None, tmp_path, PolicyConfig(dataclasses.replace(TINY, hidden=32), dataclasses.replace(base, epochs=5)),
               resume=True, progress=False, episodes=[ep] * 4)

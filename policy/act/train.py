@@ -186,6 +186,9 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     for epoch in range(start_epoch, tc.epochs):
         policy.train()
         ds.set_epoch(epoch)
+        # the epoch's batch order a function of (seed, epoch), not of the epochs this process ran before it: a
+        # resumed training draws the batches the uninterrupted one draws (test_resume_is_exact)
+        gen.manual_seed(tc.seed * 1_000_003 + epoch)
         sums = {"loss": 0.0, "recon": 0.0, "kl": 0.0}
         n = 0
         for batch in _batches(loader, device):
