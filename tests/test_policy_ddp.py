@@ -24,25 +24,26 @@ SCRIPT = textwrap.dedent("""
     from policy.act.train import train
     from tests.test_act_model import TINY, synthetic_episode
 
-    out = sys.argv[1]
+    out, epochs, resume = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "resume"
     eps = [synthetic_episode(seed=s) for s in range(7)]
     # dropout 0: each process draws its own dropout masks, the one thing a data-parallel run cannot share
     cfg = PolicyConfig(dataclasses.replace(TINY, dropout=0.0),
-                       TrainConfig(lr=1e-3, lr_backbone=1e-3, batch_size=4, epochs=3, val_fraction=0.0,
+                       TrainConfig(lr=1e-3, lr_backbone=1e-3, batch_size=4, epochs=epochs, val_fraction=0.0,
                                    checkpoint_every=1))
-    r = train(None, out, cfg, progress=False, episodes=eps)  # 7 samples an epoch: global batches of 4 and 3
+    r = train(None, out, cfg, resume=resume, progress=False, episodes=eps)  # 7 samples an epoch: global batches of 4 and 3
     if torch.distributed.is_initialized() is False and r is not None:
         print(json.dumps({"history": r.history}))
 """)
 
 
-def _torchrun(tmp_path: Path, nproc: int, name: str) -> tuple[list[dict], dict]:
+def _torchrun(tmp_path: Path, nproc: int, name: str, epochs: int = 3, resume: bool = False
+              ) -> tuple[list[dict], dict]:
     script = tmp_path / "run.py"
     script.write_text(SCRIPT)
     out = tmp_path / name
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-                        str(script), str(out)], check=False, cwd=ROOT, env=env, capture_output=True, text=True,
+                        str(script), str(out), str(epochs), "resume" if resume else "new"], check=False, cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, f"exit {r.returncode}\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}"
     ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
@@ -67,3 +68,13 @@ def test_two_gloo_processes_train_as_one_process_on_the_same_global_batch(tmp_pa
 
     policy, _, _ = load_checkpoint(ROOT / tmp_path / "two" / "last.pt")  # a plain process loads a DDP checkpoint
     assert not policy.training
+    # Interrupted after 2 epochs and resumed by the same torchrun command to 3: the uninterrupted run's losses and
+    # weights (the batch order, the CVAE noise from (seed, step) and AdamW's state all continue).
+    _torchrun(tmp_path, 2, "resumed", epochs=2)
+    resumed, ckpt3 = _torchrun(tmp_path, 2, "resumed", epochs=3, resume=True)
+    assert [r["epoch"] for r in resumed] == [0, 1, 2]
+    for a, b in zip(two, resumed):
+        for k in ("loss", "recon", "kl"):
+            assert b[k] == pytest.approx(a[k], rel=1e-6, abs=1e-9), (k, a, b)
+    for k, v in ckpt2["state_dict"].items():
+        torch.testing.assert_close(ckpt3["state_dict"][k], v, rtol=1e-6, atol=1e-7, msg=k)
