@@ -53,6 +53,18 @@ class EpisodeData:
     def __len__(self) -> int:
         return len(self.t)
 
+    @property
+    def variant(self) -> str | None:
+        """The simulated task variant the episode is of (pick_place, fragile, heavy): the drawn task's record of a
+        `policy collect` file, else the episode's task name when it is a variant's (live-eval recordings); None for
+        recordings that name no variant (the real robot, free-text tasks)."""
+        from teleproto.messages import TASK_VARIANTS
+
+        drawn = self.metadata.get("task", {}).get("variant")
+        if drawn:
+            return drawn
+        return self.task if self.task in TASK_VARIANTS else None
+
 
 class EpisodeError(ValueError):
     pass

@@ -181,3 +181,21 @@ def test_temporal_ensembling_and_chunk_execution(tmp_path, monkeypatch):
     r = PolicyRunner(tmp_path / "c.pt", InferenceConfig(query_every=2, device="cpu"))
     out = [r.act(*obs)[0] for _ in range(4)]
     assert out == [0.0, 100.0, 2.0, 102.0]  # query at steps 0 and 2, play each chunk's first two actions
+
+
+def test_training_refuses_demonstrations_of_another_task_variant(tmp_path):
+    """--task fragile on pick_place demonstrations is an error that names the files and the way out; episodes that
+    name no variant (the real robot, free-text tasks) pass, and the drawn task's record wins over the name."""
+    from policy.act.train import check_task
+
+    ep = synthetic_episode(n=20)
+    drawn = dataclasses.replace(ep, path=Path("demo-007.mcap"), task="pick the block",
+                                metadata={"task": {"variant": "fragile", "break_force_n": "2.1"}})
+    real = dataclasses.replace(ep, task="pick the block")
+    assert (ep.variant, drawn.variant, real.variant) == ("pick_place", "fragile", None)
+    check_task([drawn, real], "fragile")
+    cfg = PolicyConfig(TINY, TrainConfig(epochs=1, val_fraction=0.0, device="cpu"), task="heavy")
+    with pytest.raises(ValueError, match=r"2 of 3 episodes are of task fragile/pick_place, not --task heavy "
+                                         r"\(synthetic, demo-007.mcap\); train with --task fragile"):
+        train(None, tmp_path, cfg, progress=False, episodes=[ep, drawn, real])
+    assert not (tmp_path / "last.pt").exists()

@@ -44,6 +44,17 @@ def load_training_episodes(sources, cfg: PolicyConfig) -> list[EpisodeData]:
                                                 labels=("success",)))
 
 
+def check_task(episodes: list[EpisodeData], task: str) -> None:
+    """Refuse demonstrations of another task variant than the one trained for (`--task`): a fragile-block policy
+    trained on pick_place grasps would be evaluated on a task it never saw. Episodes that name no variant pass."""
+    other = [e for e in episodes if e.variant is not None and e.variant != task]
+    if other:
+        kinds = sorted({e.variant for e in other})
+        names = ", ".join(e.path.name for e in other[:3]) + (" ..." if len(other) > 3 else "")
+        raise ValueError(f"{len(other)} of {len(episodes)} episodes are of task {'/'.join(kinds)}, not --task {task} "
+                         f"({names}); train with --task {kinds[0]} or on demonstrations of {task}")
+
+
 def split(episodes: list[EpisodeData], val_fraction: float, seed: int) -> tuple[list[EpisodeData], list[EpisodeData]]:
     n = len(episodes)
     n_val = 0 if n < 2 or val_fraction == 0 else max(1, int(round(n * val_fraction)))
@@ -129,6 +140,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     episodes = episodes if episodes is not None else load_training_episodes(sources, cfg)
     if not episodes:
         raise ValueError(f"no successful episodes in {sources}")
+    check_task(episodes, cfg.task)
     train_eps, val_eps = split(episodes, tc.val_fraction, tc.seed)
     stats = normalization_stats(train_eps)
     policy = prepare_for_training(ACTPolicy(cfg.model, stats).to(device), tc)
@@ -254,5 +266,5 @@ def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, k
     return total / max(n, 1)
 
 
-__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "load_checkpoint", "load_training_episodes", "make_optimizer",
+__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_task", "load_checkpoint", "load_training_episodes", "make_optimizer",
            "pick_device", "prepare_for_training", "save_checkpoint", "split", "train"]
