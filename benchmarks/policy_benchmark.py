@@ -6,8 +6,10 @@ forward, backward, AdamW), for our eager model, our optimised paths, and (`--com
 
 Paths ("impl"): ours-eager (ACTPolicy.predict; the training step as before issue 20: contiguous ResNets, unfused
 AdamW), ours-optimised (inference: policy.act.fast.FastACT, what `policy serve` / `policy eval` run; training:
-channels-last ResNets and fused AdamW, what `policy train` runs), lerobot (LeRobot's ACTPolicy with the same
-configuration, a 5-D environment state standing in for the forces; only when `lerobot` is importable).
+channels-last ResNets and fused AdamW, what `policy train` runs), ours-bf16 (training only: `policy train --amp
+bf16`), lerobot (LeRobot's ACTPolicy with the same configuration, a 5-D environment state standing in for the
+forces; only when `lerobot` is importable), lerobot-amp (training only: LeRobot's `--policy.use_amp=true`, autocast
+around its forward pass).
 The paths are alternated repeat by repeat, so a busy machine slows them alike; the ratios are to ours-eager /
 LeRobot in the same run. Random weights (the cost does not depend on them).
 
