@@ -7,6 +7,11 @@ operator and skill group), and the operator grasps by feel with feedback on and 
 
     .venv/bin/python benchmarks/simulated_study.py --episodes 6 -o study_out
     .venv/bin/python benchmarks/simulated_study.py --episodes 2 --skills expert --no-place   # a quick look
+    .venv/bin/python benchmarks/simulated_study.py --task fragile --episodes 8 -o study_fragile
+
+`--task fragile|heavy` runs the force-critical variants (teleserver.sim.task; the threshold drawn from the scene
+seed): the block breaks above its force limit, or slips out below its slip force, and the episode's label is the
+server's task check (a broken block fails even in the basket).
 
 Prints the analysis' summary line (means, relative difference, p-values) and where the report is.
 """
@@ -34,6 +39,7 @@ class EpisodeResult:
     feedback: str
     scene_seed: int
     label: str
+    reason: str  # the label's why (the task check's reason, or the lift-and-hold check's)
     wall_s: float
     stopped_closure: float | None
     max_duty: float
@@ -46,8 +52,10 @@ def _free_port() -> int:
 
 
 def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, operator_seed: int,
-                place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None) -> EpisodeResult:
-    """One recorded episode: a fresh server on its own loopback port, one simulated operator."""
+                place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None,
+                task: str = "pick_place") -> EpisodeResult:
+    """One recorded episode: a fresh server on its own loopback port, one simulated operator, on task variant
+    `task`."""
     from clients.sources.operators import OperatorConfig, OperatorSource
     from clients.client import ClientConfig, TeleClient
     from teleserver.control.arbitration import ArbiterConfig
@@ -57,6 +65,7 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.server.runner import ServerThread
+    from teleserver.sim.task import TaskConfig, check_variant
     from teleproto.session import client_default, open_session, server_default
 
     t0 = time.monotonic()
@@ -64,7 +73,8 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
     # A 1 s silence timeout: this shared VM stalls processes for ~300 ms at times (not a study condition).
     cfg = ServerConfig(transport=server_default(port), publish_cameras=False,
                        arbiter=ArbiterConfig(silence_timeout_s=1.0),
-                       sim=SimDriverConfig(mode="realtime", seed=scene_seed, cameras=()),
+                       sim=SimDriverConfig(mode="realtime", seed=scene_seed, cameras=(),
+                                           task=TaskConfig(variant=check_variant(task))),
                        recorder=RecorderConfig(directory=out_dir))
     server = TeleServer(cfg, SimDriver(cfg.sim))
     grasp = "feel" if feedback == "on" else "sight"
@@ -73,7 +83,7 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
     with ServerThread(server):
         session = open_session(client_default(port))
         try:
-            r = request_record(session, server.keys, "study", "start", operator_id=who, operator_group=skill,
+            r = request_record(session, server.keys, "study", "start", operator_id=who, operator_group=skill, task=task,
                                haptics=feedback, notes=f"simulated {skill}, grasp by {grasp}, scene {scene_seed}")
             if r is None or not r.ok:
                 raise RuntimeError(f"record start refused: {r.reason if r else 'no answer'}")
@@ -85,33 +95,34 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
             end = time.monotonic() + timeout_s
             while not source.done and time.monotonic() < end and th.is_alive():
                 time.sleep(0.05)
-            label = _label(source, place)
-            done = request_record(session, server.keys, "study", "stop", label=label)
+            label, reason = _label(source, place, server.driver.scene().scene_status().result)
+            done = request_record(session, server.keys, "study", "stop", label=label, notes=reason)
             stop.set()
             th.join(5)
         finally:
             session.close()
     if done is None or not done.ok:
         raise RuntimeError(f"record stop failed: {done.reason if done else 'no answer'}")
-    return EpisodeResult(done.path, skill, feedback, scene_seed, label, time.monotonic() - t0,
+    return EpisodeResult(done.path, skill, feedback, scene_seed, label, reason, time.monotonic() - t0,
                          source.log.stopped_closure, source.log.max_duty)
 
 
-def _label(source, place: bool) -> str:
-    """success: the block ended in the basket (place) or is held up (no place); failure otherwise."""
-    from clients.sources.operators import BASKET_XY
-
-    blk = source._block  # the newest block pose the operator saw
-    if not source.done or blk is None:
-        return "failure"
+def _label(source, place: bool, result) -> tuple[str, str]:
+    """(label, why). place: the server's task check (teleserver.sim.task: in the basket, released, at rest, and
+    on fragile not broken). Lift and hold (no place): the block held up and, on fragile, not broken."""
+    if not source.done:
+        return "failure", "the operator did not finish in time"
     if place:
-        inside = abs(blk[0] - BASKET_XY[0]) < 0.08 and abs(blk[1] - BASKET_XY[1]) < 0.08 and blk[2] < 0.07
-        return "success" if inside else "failure"
-    return "success" if blk[2] > 0.05 else "failure"
+        return ("success" if result.success else "failure"), result.reason
+    if result.events.broke is not None:
+        return "failure", "the block broke"
+    blk = source._block  # the newest block pose the operator saw
+    held = blk is not None and blk[2] > 0.05
+    return ("success", "held up") if held else ("failure", "not held up")
 
 
 def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), episodes: int = 3,
-              place: bool = True, seed: int = 0, log=print) -> list[EpisodeResult]:
+              place: bool = True, seed: int = 0, log=print, task: str = "pick_place") -> list[EpisodeResult]:
     """`episodes` per skill and condition, conditions alternated (off, on, off, ...) like a counterbalanced study."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
@@ -119,8 +130,9 @@ def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), e
         for k in range(episodes):
             for feedback in (("off", "on") if k % 2 == 0 else ("on", "off")):
                 scene = SCENE_SEEDS[k % len(SCENE_SEEDS)]
-                r = run_episode(out_dir, skill, feedback, scene, operator_seed=seed * 1000 + k, place=place)
-                log(f"study: {skill:12s} feedback {feedback:3s} scene {scene}: {r.label:7s} "
+                r = run_episode(out_dir, skill, feedback, scene, operator_seed=seed * 1000 + k, place=place,
+                                task=task)
+                log(f"study: {skill:12s} feedback {feedback:3s} scene {scene}: {r.label:7s} ({r.reason}) "
                     f"closure {r.stopped_closure or 0:.2f} max duty {r.max_duty:.2f} ({r.wall_s:.1f} s) {r.path}")
                 results.append(r)
     return results
@@ -133,16 +145,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skills", nargs="+", default=["expert", "beginner"])
     p.add_argument("--no-place", action="store_true", help="lift and hold instead of the full pick-and-place")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default="pick_place", choices=("pick_place", "fragile", "heavy"),
+                   help="task variant (the force-critical ones: fragile, heavy)")
     args = p.parse_args(argv)
     import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
     from teleserver.analysis.study import AnalysisConfig, analyze_main
 
     t0 = time.monotonic()
     rec_dir = args.output / "recordings"
-    results = run_study(rec_dir, tuple(args.skills), args.episodes, not args.no_place, args.seed)
+    results = run_study(rec_dir, tuple(args.skills), args.episodes, not args.no_place, args.seed, task=args.task)
     walls = [r.wall_s for r in results]
-    print(f"study: {len(results)} episodes in {time.monotonic() - t0:.0f} s (median {np.median(walls):.1f} s each), "
-          f"{sum(r.label == 'success' for r in results)} successes")
+    print(f"study: {len(results)} episodes of {args.task} in {time.monotonic() - t0:.0f} s (median "
+          f"{np.median(walls):.1f} s each), {sum(r.label == 'success' for r in results)} successes")
+    for skill in args.skills:
+        for fb in ("off", "on"):
+            rs = [r for r in results if r.skill == skill and r.feedback == fb]
+            print(f"  {skill} feedback {fb}: {sum(r.label == 'success' for r in rs)}/{len(rs)} successes; failures: "
+                  + (", ".join(sorted({r.reason for r in rs if r.label != 'success'})) or "none"))
     return analyze_main([rec_dir], args.output / "report", AnalysisConfig(),
                         ["teleserver", "analyze", str(rec_dir), "-o", str(args.output / "report")])
 

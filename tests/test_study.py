@@ -45,3 +45,16 @@ def test_simulated_study_shows_lower_force_with_feedback(tmp_path):
     for finger in ("thumb", "index"):
         f = result.comparison("condition", finger)
         assert f.mean_b < f.mean_a and np.isfinite(f.t_student), f
+
+
+def test_a_grasp_by_sight_breaks_the_fragile_block_and_the_server_says_so(tmp_path):
+    """--task fragile: the block's limit (1.5-3 N, drawn from the scene seed) is below what a grasp by sight
+    presses (~3.5-6 N); the episode's label comes from the server's task check (broken), and the recording names
+    its variant, so that `policy train --task` can check it."""
+    from benchmarks.simulated_study import run_episode
+
+    r = run_episode(tmp_path, "expert", "off", 101, operator_seed=0, place=False, task="fragile")
+    assert (r.label, r.reason) == ("failure", "the block broke"), r
+    rec = read_recording(r.path)
+    assert rec.metadata["episode"]["task"] == "fragile"
+    assert rec.metadata["episode_end"]["label"] == "failure" and "broke" in rec.metadata["episode_end"]["notes"]
