@@ -127,7 +127,7 @@ def cmd_study(a: argparse.Namespace) -> int:
     over = {k: v for k, v in {"demos": a.demos, "train_seeds": a.train_seeds, "eval_episodes": a.episodes,
                               "eval_seed": a.seed, "preset": a.preset, "epochs": a.epochs, "device": a.device,
                               "threads": a.threads, "collect_workers": a.collect_workers,
-                              "eval_workers": a.eval_workers, "train_workers": a.train_workers,
+                              "eval_workers": a.eval_workers, "train_workers": a.train_workers, "amp": a.amp,
                               "camera_size": a.camera_size, "image_size": a.image_size}.items() if v is not None}
     if a.chunk_execution:
         over["temporal_ensemble"] = None
@@ -239,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
     st.add_argument("--collect-workers", type=int, help="parallel collection processes (default 1)")
     st.add_argument("--eval-workers", type=int, help="parallel evaluation processes (default 1)")
+    st.add_argument("--amp", choices=("off", "bf16", "fp16"),
+                    help="training precision (policy train --amp; default off: float32)")
     st.add_argument("--train-workers", type=int,
                     help="trainings at a time, each a process with --threads threads (default 1)")
     st.add_argument("--chunk-execution", action="store_true", help="evaluate without temporal ensembling")

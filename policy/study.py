@@ -46,6 +46,7 @@ class StudyConfig:
     collect_workers: int = 1  # parallel collection processes
     eval_workers: int = 1  # parallel evaluation processes (each a contiguous range of the held-out seeds)
     train_workers: int = 1  # trainings at a time (model x seed), each a spawned process with `threads` threads
+    amp: str = "off"  # training precision (TrainConfig.amp): off (float32), bf16, fp16 (CUDA)
 
     def __post_init__(self) -> None:
         check_variant(self.task)
@@ -103,7 +104,7 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
         torch.set_num_threads(cfg.threads)
     pcfg = preset(cfg.preset, haptic=model == "haptic-act", epochs=cfg.epochs, image_size=cfg.image_size,
                   batch_size=cfg.batch_size, seed=seed, device=cfg.device)
-    pcfg = replace(pcfg, task=cfg.task)
+    pcfg = replace(pcfg, task=cfg.task, train=replace(pcfg.train, amp=cfg.amp))
     folder = out / "ckpt" / f"{model}-s{seed}"
     last = folder / "last.pt"
     if last.exists() and torch.load(last, map_location="cpu", weights_only=False)["epoch"] + 1 >= pcfg.train.epochs:
@@ -112,7 +113,7 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     log_fn(f"train {model} seed {seed}: {pcfg.train.epochs} epochs -> {folder}")
     # the equivalent `policy train` command, for the report
     command = ["policy", "train", str(out / "demos"), "--out", str(folder), "--model", model, "--task", cfg.task,
-               "--preset", cfg.preset, "--seed", str(seed), "--epochs", str(pcfg.train.epochs)]
+               "--preset", cfg.preset, "--seed", str(seed), "--epochs", str(pcfg.train.epochs), "--amp", cfg.amp]
     r = train(files, folder, pcfg, resume=True, progress=False, command=command)
     log_fn(f"train {model} seed {seed}: {r.epochs} epochs in {r.seconds:.0f} s, best validation {r.best_val:.4f}")
     return last

@@ -75,3 +75,9 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path):
             assert torch.allclose(seq[k].float(), par[k].float(), atol=1e-5), k
     # the training seed matters (so the comparison above is not between equal models by construction)
     assert any(not torch.allclose(got[1][0][k].float(), got[1][1][k].float()) for k in got[1][0])
+    # --amp bf16 reaches the spawned trainings: recorded in the checkpoint, and other arithmetic than float32's
+    ckpts, _ = _train_all(files, tmp_path / "bf16", replace(cfg, train_workers=2, train_seeds=(0,), amp="bf16"),
+                          lambda s: None, {})
+    bf16 = torch.load(ckpts[0], map_location="cpu", weights_only=False)
+    assert bf16["config"]["train"]["amp"] == "bf16"
+    assert any(not torch.allclose(bf16["state_dict"][k].float(), got[1][0][k].float()) for k in got[1][0])
