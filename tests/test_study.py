@@ -58,3 +58,19 @@ def test_a_grasp_by_sight_breaks_the_fragile_block_and_the_server_says_so(tmp_pa
     rec = read_recording(r.path)
     assert rec.metadata["episode"]["task"] == "fragile"
     assert rec.metadata["episode_end"]["label"] == "failure" and "broke" in rec.metadata["episode_end"]["notes"]
+
+
+def test_care_scales_the_feel_threshold_only():
+    """OperatorConfig.care: the duty an operator means to stop at, x care (the same draw of its noise); its closure
+    by sight does not change (it cannot see force); outside (0, 1] is refused."""
+    import pytest
+
+    from clients.sources.operators import SKILLS, OperatorConfig, OperatorSource
+
+    plain = OperatorSource(OperatorConfig(skill="expert", grasp="feel", seed=3))
+    gentle = OperatorSource(OperatorConfig(skill="expert", grasp="feel", seed=3, care=0.5))
+    assert gentle.threshold == pytest.approx(plain.threshold - 0.5 * SKILLS["expert"].duty_threshold, abs=1e-12)
+    assert gentle.sight_closure == plain.sight_closure
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="care"):
+            OperatorConfig(care=bad)

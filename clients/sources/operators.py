@@ -122,6 +122,9 @@ class OperatorConfig:
     scale: float = 1.0  # the server's clutch scale (robot m per hand m)
     hold_s: float = 0.4  # keep the closure this long before lifting
     place: bool = True  # carry the block to the basket and release it; False: lift it and hold (short episodes)
+    # feel: the duty it means to stop at, x this (< 1: a gentler touch, as for a block it knows to be fragile). By
+    # sight it cannot see force, so its closure is what it judges enough to hold the block, care or not.
+    care: float = 1.0
 
     def __post_init__(self) -> None:
         get_skill(self.skill)
@@ -131,6 +134,8 @@ class OperatorConfig:
             raise ValueError(f"scale must be in (0, 10], got {self.scale}")
         if self.settle_s < 0 or self.hold_s < 0:
             raise ValueError("settle_s and hold_s must be >= 0")
+        if not 0 < self.care <= 1:
+            raise ValueError(f"care must be in (0, 1], got {self.care}")
 
 
 def _rz(a: float) -> np.ndarray:
@@ -199,7 +204,8 @@ class OperatorSource:
         sk = self.skill
         self._tremor_phase = rng.uniform(0, 2 * math.pi, size=(2, 4))
         self._tremor_f = sk.tremor_hz * np.array([1.0, 1.37])
-        self.threshold = float(np.clip(rng.normal(sk.duty_threshold, sk.duty_threshold_sd), 0.05, 0.95))
+        self.threshold = float(np.clip(rng.normal(sk.duty_threshold * self.config.care, sk.duty_threshold_sd),
+                                       0.05, 0.95))
         self.sight_closure = float(np.clip(rng.normal(sk.sight_closure, sk.sight_closure_sd), 0.5, 1.0))
         self._duty: np.ndarray | None = None
         self._flange: tuple[np.ndarray, np.ndarray] | None = None  # (position (3,), quaternion wxyz)
