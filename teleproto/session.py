@@ -12,7 +12,7 @@ import argparse
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import zenoh
 
@@ -32,6 +32,9 @@ class TransportConfig:
     # Listen on a non-loopback endpoint without TLS and access control anyway (exposure.py): off, such a
     # session refuses to open.
     insecure: bool = False
+    # A deployment file that names a Zenoh file takes that file's endpoints (as `--zenoh-config` does), not the
+    # defaults' loopback one; `listen` / `connect` in the same table still apply on top.
+    SETTINGS_IMPLIES: ClassVar[dict[str, dict[str, tuple]]] = {"config_file": {"listen": (), "connect": ()}}
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):

@@ -195,6 +195,21 @@ def test_fields_that_are_not_configuration_are_neither_written_nor_accepted(tmp_
         from_dict(ServeConfig(), {"server": {"recorder": {"opener": "open"}}})
 
 
+def test_a_zenoh_file_in_a_transport_table_brings_its_own_endpoints(tmp_path):
+    """As `--zenoh-config`: a table that names a Zenoh file drops the default loopback endpoints (which would
+    override the file's); endpoints the same table names still apply."""
+    path = tmp_path / "d.toml"
+    path.write_text('[server.transport]\nconfig_file = "deploy/server.json5"\n')
+    t = load_config(ServeConfig(), path).server.transport
+    assert (t.config_file, t.listen, t.connect) == (Path("deploy/server.json5"), (), ())
+    assert ServeConfig().server.transport.listen  # the default without a file is the loopback endpoint
+    path.write_text('[server.transport]\nconfig_file = "s.json5"\nlisten = ["tcp/127.0.0.1:7501"]\n')
+    assert load_config(ServeConfig(), path).server.transport.listen == ("tcp/127.0.0.1:7501",)
+    path.write_text('[client.transport]\nmode = "client"\nconfig_file = "op.json5"\n')
+    t = load_config(TeleclientConfig(), path).client.transport
+    assert (t.listen, t.connect) == ((), ())
+
+
 # ---------------------------------------------------------------------------------------------- the examples
 def test_the_shipped_examples_load_and_say_what_they_claim():
     sim = load_config(ServeConfig(), CONFIGS / "sim.toml")

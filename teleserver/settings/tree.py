@@ -127,6 +127,11 @@ def from_dict(base: T, data: dict[str, Any], prefix: str = "") -> T:
     cls = type(base)
     fields = config_fields(cls)
     changes: dict[str, Any] = {}
+    # A key that implies others (a class's SETTINGS_IMPLIES, e.g. a Zenoh file implies its own endpoints): the
+    # implied fields take these values unless the same table sets them too, as the matching flag does.
+    for name, implied in getattr(cls, "SETTINGS_IMPLIES", {}).items():
+        if name in data:
+            changes.update({k: v for k, v in implied.items() if k not in data})
     for name, value in data.items():
         key = f"{prefix}{name}"
         if name not in fields:
