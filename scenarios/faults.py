@@ -254,8 +254,10 @@ def run_hand_stream_stops(name: str = "hand stream stops 1 s (heartbeats go on)"
             return m
         t_frozen = time.monotonic()
         m.hold_delay_ms = (t_frozen - r.hand_arrivals[-1][0]) * 1e3
-        m.expect(timeout * 1e3 - 20 <= m.hold_delay_ms <= timeout * 1e3 + HOLD_SLACK_MS,
+        m.expect(timeout * 1e3 - 20 <= m.hold_delay_ms,
                  f"froze {m.hold_delay_ms:.0f} ms after the last hand arrived (timeout {timeout * 1e3:.0f} ms)")
+        m.expect_speed(m.hold_delay_ms <= timeout * 1e3 + HOLD_SLACK_MS,
+                       f"froze {m.hold_delay_ms:.0f} ms after the last hand (> timeout + {HOLD_SLACK_MS:.0f} ms)")
         m.expect(r.server.arbiter.state[0] == "operator", "hand silence alone must not end control")
         frozen = r.rec.wait_setpoints_since(t_frozen, 6)[-1]
         src.position = src.position + np.array([0.1, 0.05, -0.05])  # the hand reappears elsewhere
