@@ -11,8 +11,9 @@
 # with no .venv there it uses the image's python3 (3.12, torch) and installs .whl/ into /tmp/site, unpacks .gl/
 # (NVIDIA's EGL through libglvnd), and leaves a tarball of the results and the log in $OUT for the tool to return.
 # Environment overrides: TASK (fragile), EPOCHS (400), SEEDS (0), EPISODES (25), DEMOS (50), WORKERS (14),
-# EVAL_WORKERS (12), WORK (runs/gpu-paper-TASK), PYTHON (.venv/bin/python, else python3). Run it again after an
-# interruption: it resumes.
+# EVAL_WORKERS (12), TRAIN_WORKERS (2: ACT and Haptic-ACT train at once on the one GPU), AMP (bf16: mixed
+# precision, policy train --amp; off for float32), WORK (runs/gpu-paper-TASK), PYTHON (.venv/bin/python, else
+# python3). Run it again after an interruption: it resumes.
 # The time split is an estimate, not a measurement (no GPU has run it yet): collection ~1 min, training
 # 2 x EPOCHS x ceil(45 / 8) steps (400 epochs: ~2.3 k steps per model), evaluation 3 x EPISODES rollouts at the
 # render + forward-pass rate of the machine. Lower EPOCHS / EPISODES if the first run shows it will not fit.
@@ -38,7 +39,8 @@ export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 if [[ "${1:-}" == "--dry-run" ]]; then
     WORK=${WORK:-$(mktemp -d)/gpu-study-dry-run}
     exec env OMP_NUM_THREADS=1 nice -n 19 "$PYTHON" -m policy.cli study --task "$TASK" --budget tiny \
-        --preset paper --image-size 48x64 --device cpu --collect-workers 2 --eval-workers 2 --out "$WORK"
+        --preset paper --image-size 48x64 --device cpu --collect-workers 2 --eval-workers 2 \
+        --train-workers "${TRAIN_WORKERS:-2}" --amp "${AMP:-bf16}" --out "$WORK"
 fi
 WORK=${WORK:-runs/gpu-paper-$TASK}
 RESULTS=docs/results/gpu-paper-$TASK
@@ -46,7 +48,8 @@ start=$(date +%s)
 mkdir -p "$(dirname "$WORK")"
 OMP_NUM_THREADS=1 "$PYTHON" -m policy.cli study --task "$TASK" --preset paper --device cuda --threads 1 \
     --demos "${DEMOS:-50}" --train-seeds "${SEEDS:-0}" --epochs "${EPOCHS:-400}" -n "${EPISODES:-25}" \
-    --collect-workers "${WORKERS:-14}" --eval-workers "${EVAL_WORKERS:-12}" --out "$WORK" 2>&1 | tee "$WORK.log"
+    --collect-workers "${WORKERS:-14}" --eval-workers "${EVAL_WORKERS:-12}" --train-workers "${TRAIN_WORKERS:-2}" \
+    --amp "${AMP:-bf16}" --out "$WORK" 2>&1 | tee "$WORK.log"
 mkdir -p "$RESULTS"
 cp "$WORK"/report/*.md "$WORK"/report/*.json "$WORK"/report/*.png "$WORK"/study.json "$WORK"/cost.json "$RESULTS"/
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$RESULTS/gpu.txt" 2>/dev/null || true
