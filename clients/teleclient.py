@@ -84,6 +84,9 @@ def make_source(cfg: TeleclientConfig) -> HandSource:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from teleserver.realtime import drop_inherited_realtime
+
+    drop_inherited_realtime("teleclient")
     try:
         cfg = config_from_args(args)
     except SettingsError as e:

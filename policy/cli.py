@@ -294,6 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     a = build_parser().parse_args(argv)
     a.argv = ["policy", *argv]  # the command as a user would type it, for reports and checkpoints
+    from teleserver.realtime import drop_inherited_realtime
+
+    drop_inherited_realtime("policy")
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL (via mujoco) logs its optional module at INFO
     try:

@@ -11,6 +11,9 @@ def main(argv: list[str] | None = None) -> int:
     from teleproto.session import ExposureRefused
 
     args = build_parser().parse_args(argv)
+    from teleserver.realtime import drop_inherited_realtime
+
+    drop_inherited_realtime("teleserver")
     try:
         return int(args.func(args))
     except ExposureRefused as e:  # would listen on the network unsecured: one clear line

@@ -65,12 +65,23 @@ class RealtimeConfig:
             raise ValueError(f"switch_interval_s must be in [1e-5, 0.1] s, got {self.switch_interval_s}")
 
 
+# Processes started from a real-time thread (a simulator, an encoder, a policy evaluation) begin at SCHED_OTHER:
+# SCHED_RESET_ON_FORK keeps a thread's real-time policy its own instead of every child's.
+_RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
+
+
+def _policy(tid: int = 0) -> int:
+    """The scheduling policy of thread `tid` (0: the calling one) without the reset-on-fork flag."""
+    return os.sched_getscheduler(tid) & ~_RESET_ON_FORK
+
+
 def make_thread_realtime(priority: int) -> str | None:
-    """SCHED_FIFO at `priority` for the calling thread; None on success, else why not (EPERM, no such API)."""
+    """SCHED_FIFO at `priority` for the calling thread, not inherited by the processes it starts; None on success,
+    else why not (EPERM, no such API)."""
     if not hasattr(os, "sched_setscheduler"):
         return "this system has no sched_setscheduler (not Linux)"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_param(priority))
         return None
     except PermissionError:
         return "not permitted (needs root or CAP_SYS_NICE, e.g. docker run --cap-add SYS_NICE)"
@@ -82,7 +93,7 @@ def thread_policy() -> str:
     """The calling thread's scheduling policy, e.g. 'SCHED_FIFO 80' or 'SCHED_OTHER nice 0'."""
     if not hasattr(os, "sched_getscheduler"):
         return "unknown"
-    pol = os.sched_getscheduler(0)
+    pol = _policy()
     if pol in (os.SCHED_FIFO, os.SCHED_RR):
         name = "SCHED_FIFO" if pol == os.SCHED_FIFO else "SCHED_RR"
         return f"{name} {os.sched_getparam(0).sched_priority}"
@@ -109,9 +120,9 @@ def raise_threads(prefixes: tuple[str, ...], priority: int) -> dict[str, str]:
         try:
             with open(f"/proc/self/task/{tid}/comm") as f:
                 name = f.read().strip()
-            if not name.startswith(prefixes) or os.sched_getscheduler(int(tid)) in (os.SCHED_FIFO, os.SCHED_RR):
+            if not name.startswith(prefixes) or _policy(int(tid)) in (os.SCHED_FIFO, os.SCHED_RR):
                 continue
-            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO | _RESET_ON_FORK, os.sched_param(priority))
             out[name] = f"SCHED_FIFO {priority}"
         except PermissionError:
             out[name] = "not permitted"
@@ -157,6 +168,28 @@ def keep_thread_scheduling() -> Iterator[None]:
                 os.sched_setscheduler(0, policy, param)
         except OSError as e:  # lowering is always permitted; anything else is said, not raised
             log.warning("could not restore the thread's scheduling: %s", e)
+
+
+def drop_inherited_realtime(command: str | None = None) -> str | None:
+    """A command's first step: the calling (main) thread back to SCHED_OTHER if it began real-time, inherited from
+    the thread that started the process (a library such as SVT-AV1 raises the thread that opens it to SCHED_FIFO
+    99). Our real-time threads raise themselves (`make_thread_realtime`); everything else of ours is normal work
+    that must not starve the machine. Returns what was dropped (e.g. 'SCHED_FIFO 99'), None if nothing was; with
+    `command`, says so on stderr in one line."""
+    if not hasattr(os, "sched_getscheduler"):
+        return None
+    if _policy() not in (os.SCHED_FIFO, os.SCHED_RR):
+        return None
+    found = thread_policy()
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # lowering is always permitted
+    except OSError as e:
+        log.warning("could not drop the inherited %s: %s", found, e)
+        return None
+    if command:
+        print(f"{command}: started at {found}, inherited from the process that started it: dropped to SCHED_OTHER "
+              "(real-time threads raise themselves)", file=sys.stderr)
+    return found
 
 
 def lock_memory() -> str | None:
@@ -274,5 +307,5 @@ def restore_process(report: RealtimeReport) -> None:
         report.switch_interval_before_s = None
 
 
-__all__ = ["GcScheduler", "keep_thread_scheduling", "RealtimeConfig", "RealtimeReport", "apply_process_realtime", "lock_memory",
+__all__ = ["GcScheduler", "drop_inherited_realtime", "keep_thread_scheduling", "RealtimeConfig", "RealtimeReport", "apply_process_realtime", "lock_memory",
            "make_thread_realtime", "raise_threads", "renice_threads", "restore_process", "thread_policy", "ZENOH_THREADS"]

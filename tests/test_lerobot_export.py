@@ -56,13 +56,17 @@ def read_info(root):
 
 
 def opens(encoder, height, width):
-    try:
-        ctx = av.CodecContext.create(encoder, "w")
-        ctx.width, ctx.height, ctx.pix_fmt, ctx.time_base = width, height, "yuv420p", Fraction(1, FPS)
-        ctx.open()
-        return True
-    except Exception:
-        return False
+    """Whether this build's `encoder` opens at this size (on this thread: SVT-AV1 sets its scheduling, undone)."""
+    from teleserver.realtime import keep_thread_scheduling
+
+    with keep_thread_scheduling():
+        try:
+            ctx = av.CodecContext.create(encoder, "w")
+            ctx.width, ctx.height, ctx.pix_fmt, ctx.time_base = width, height, "yuv420p", Fraction(1, FPS)
+            ctx.open()
+            return True
+        except Exception:
+            return False
 
 
 def decode(path):

@@ -18,7 +18,14 @@ import threading
 
 import pytest
 
-from teleserver.realtime import GcScheduler, RealtimeConfig, RealtimeReport, make_thread_realtime, thread_policy
+from teleserver.realtime import (
+    GcScheduler,
+    RealtimeConfig,
+    RealtimeReport,
+    drop_inherited_realtime,
+    make_thread_realtime,
+    thread_policy,
+)
 
 
 def _fifo_permitted() -> bool:
@@ -53,6 +60,73 @@ def test_fifo_applies_to_the_calling_thread_only():
         assert "not permitted" in why or "refused" in why
         assert policy.startswith("SCHED_OTHER")
     assert thread_policy() == before  # this thread is untouched either way
+
+
+def _in_a_thread(fn):
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(fn()))
+    t.start()
+    t.join()
+    return out[0]
+
+
+CHILD_POLICY = "import os; print(os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0))"
+
+
+def test_a_real_time_thread_starts_its_children_at_normal_priority():
+    """SCHED_RESET_ON_FORK: a process started from the tick thread (or any of ours made real-time) does not
+    inherit SCHED_FIFO; a thread raised by other means (here plain sched_setscheduler, as SVT-AV1 does) passes it
+    on, which is what the commands' drop_inherited_realtime undoes."""
+    if not _fifo_permitted():
+        pytest.skip("SCHED_FIFO is not permitted here: there is nothing to inherit")
+
+    def child_policy(raise_thread) -> tuple[int, str]:
+        raise_thread()
+        out = subprocess.run([sys.executable, "-c", CHILD_POLICY], capture_output=True, text=True, check=True)
+        return int(out.stdout), thread_policy()
+
+    ours = _in_a_thread(lambda: child_policy(lambda: make_thread_realtime(15)))
+    assert ours == (os.SCHED_OTHER, "SCHED_FIFO 15")
+    plain = _in_a_thread(lambda: child_policy(lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(15))))
+    assert plain == (os.SCHED_FIFO, "SCHED_FIFO 15")
+
+
+def test_every_command_drops_an_inherited_real_time_policy():
+    """`teleserver`, `teleclient` and `policy` started from a SCHED_FIFO thread that passes it on (a library that
+    raised the thread, as SVT-AV1 does) run at SCHED_OTHER and say so once; the function alone reports it."""
+    if not _fifo_permitted():
+        pytest.skip("SCHED_FIFO is not permitted here: there is nothing to inherit")
+
+    def dropped_in_a_fifo_thread():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(15))
+        return drop_inherited_realtime(), thread_policy()
+
+    found, now = _in_a_thread(dropped_in_a_fifo_thread)
+    assert found == "SCHED_FIFO 15" and now.startswith("SCHED_OTHER")
+    assert drop_inherited_realtime() is None  # nothing to drop on this thread
+
+    bindir = os.path.dirname(sys.executable)
+    probe = ("import os, sys, runpy; sys.argv = [sys.argv[1], *sys.argv[2:]]; "
+             "import atexit; atexit.register(lambda: print('policy-at-exit', "
+             "os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0), file=sys.stderr)); "
+             "runpy.run_path(sys.argv[0], run_name='__main__')")
+
+    def run_from_fifo(command: list[str]):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(15))
+        try:
+            return subprocess.run([sys.executable, "-c", probe, os.path.join(bindir, command[0]), *command[1:]],
+                                  capture_output=True, text=True, timeout=120)
+        finally:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    for command in (["teleserver", "config", "show"], ["teleclient", "--show-config"],
+                    ["policy", "train", "--show-config"]):
+        r = _in_a_thread(lambda c=command: run_from_fifo(c))
+        assert r.returncode == 0, (command, r.stderr[-2000:])
+        lines = [ln for ln in r.stderr.splitlines() if "inherited from the process that started it" in ln]
+        assert lines == [f"{command[0]}: started at SCHED_FIFO 15, inherited from the process that started it: "
+                         "dropped to SCHED_OTHER (real-time threads raise themselves)"], r.stderr[-2000:]
+        assert f"policy-at-exit {os.SCHED_OTHER}" in r.stderr, r.stderr[-2000:]
 
 
 def test_gc_scheduler_collects_between_ticks_only_and_restores_the_collector():
