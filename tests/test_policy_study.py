@@ -61,23 +61,22 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path):
     cfg = StudyConfig(**(BUDGETS["tiny"] | {"task": "fragile", "train_seeds": (0, 1)}))
     files = _collect(tmp_path / "shared", cfg, lambda s: None)
     got = {}
-    for workers in (1, 2):
+    for workers, amp in ((1, "off"), (3, "off"), (2, "bf16")):
         cost: dict[str, float] = {}
-        ckpts, names = _train_all(files, tmp_path / f"w{workers}", replace(cfg, train_workers=workers),
+        ckpts, names = _train_all(files, tmp_path / f"w{workers}", replace(cfg, train_workers=workers, amp=amp),
                                   lambda s: None, cost)
         assert names == ["act", "act", "haptic-act", "haptic-act"]
         assert [p.parent.name for p in ckpts] == ["act-s0", "act-s1", "haptic-act-s0", "haptic-act-s1"]
         assert set(cost) == {f"train_{m}_s{s}_s" for m in ("act", "haptic-act") for s in (0, 1)}
-        got[workers] = [torch.load(p, map_location="cpu", weights_only=False)["state_dict"] for p in ckpts]
-    for seq, par in zip(got[1], got[2]):
-        assert seq.keys() == par.keys()
-        for k in seq:
-            assert torch.allclose(seq[k].float(), par[k].float(), atol=1e-5), k
+        got[workers] = [torch.load(p, map_location="cpu", weights_only=False) for p in ckpts]
+    seq, par = ([c["state_dict"] for c in got[w]] for w in (1, 3))
+    for a, b in zip(seq, par):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
     # the training seed matters (so the comparison above is not between equal models by construction)
-    assert any(not torch.allclose(got[1][0][k].float(), got[1][1][k].float()) for k in got[1][0])
+    assert any(not torch.allclose(seq[0][k].float(), seq[1][k].float()) for k in seq[0])
     # --amp bf16 reaches the spawned trainings: recorded in the checkpoint, and other arithmetic than float32's
-    ckpts, _ = _train_all(files, tmp_path / "bf16", replace(cfg, train_workers=2, train_seeds=(0,), amp="bf16"),
-                          lambda s: None, {})
-    bf16 = torch.load(ckpts[0], map_location="cpu", weights_only=False)
-    assert bf16["config"]["train"]["amp"] == "bf16"
-    assert any(not torch.allclose(bf16["state_dict"][k].float(), got[1][0][k].float()) for k in got[1][0])
+    bf16 = got[2][0]
+    assert bf16["config"]["train"]["amp"] == "bf16" and got[1][0]["config"]["train"]["amp"] == "off"
+    assert any(not torch.allclose(bf16["state_dict"][k].float(), seq[0][k].float()) for k in seq[0])
