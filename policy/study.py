@@ -119,9 +119,25 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     return last
 
 
+def _name_log_lines(job: str) -> None:
+    """In a spawned training process (no logging configured), log INFO lines to stderr named by `job`; a pool
+    process runs several jobs, so each renames them."""
+    root = logging.getLogger()
+    handler = next((h for h in root.handlers if getattr(h, "study_job", False)), None)
+    if handler is None:
+        if root.handlers:  # configured by someone else (a training in this process): leave it
+            return
+        handler = logging.StreamHandler()
+        handler.study_job = True  # type: ignore[attr-defined]
+        root.addHandler(handler)
+        root.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter(f"%(levelname)s [{job}] %(name)s: %(message)s"))
+
+
 def _timed_train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int) -> tuple[Path, float]:
     """One training in a worker process (spawned: nothing of the parent's torch or renderer state); its log lines
     are prefixed with the model and seed so that parallel trainings stay readable."""
+    _name_log_lines(f"{model} s{seed}")
     t = time.perf_counter()
     last = _train(files, out, cfg, model, seed, lambda line: print(line, flush=True))
     return last, time.perf_counter() - t

@@ -51,7 +51,7 @@ def test_parallel_evaluation_splits_the_seeds_and_the_report_reads_their_rollout
         assert sorted(json.loads(ln)["seed"] for ln in merged) == [1000, 1001], name  # nothing appended again
 
 
-def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path):
+def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path, capfd):
     """train_workers > 1: each model x seed trains in a spawned process; the weights are those of the same trainings
     run one after another in this process (same seeds, one thread), and the order of the checkpoints is kept."""
     import torch
@@ -69,6 +69,9 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path):
         assert [p.parent.name for p in ckpts] == ["act-s0", "act-s1", "haptic-act-s0", "haptic-act-s1"]
         assert set(cost) == {f"train_{m}_s{s}_s" for m in ("act", "haptic-act") for s in (0, 1)}
         got[workers] = [torch.load(p, map_location="cpu", weights_only=False) for p in ckpts]
+    # each spawned training logs its progress, named by its job
+    err = capfd.readouterr().err
+    assert "INFO [haptic-act s1] policy.act.train: epoch 2/2" in err, err[-3000:]
     seq, par = ([c["state_dict"] for c in got[w]] for w in (1, 3))
     for a, b in zip(seq, par):
         assert a.keys() == b.keys()
