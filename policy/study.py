@@ -4,8 +4,9 @@ held-out seeds, and write the report (per seed and pooled per model: Wilson inte
 force statistics of `policy eval`).
 
 OUT/demos/part-K (collection; `collect_workers` processes, each a contiguous range of seeds), OUT/ckpt/MODEL-sSEED
-(training; `train_workers` trainings at a time, each in a process of its own), OUT/report (evaluation, its rollouts kept in OUT/report/rollouts/ as they finish). Run it again after
-an interruption and it goes on where it stopped: a part whose summary.json is written is done, a training resumes
+(training; `train_workers` trainings at a time, each in a process of its own), OUT/report (evaluation, its
+rollouts kept in OUT/report/rollouts/ as they finish). Run it again after an interruption and it goes on where it
+stopped: a part whose summary.json is written is done, a training resumes
 from its last.pt (a finished one is skipped), an evaluation reuses the rollouts already on disk.
 """
 
@@ -20,6 +21,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 from teleserver.sim.task import check_variant
 
@@ -46,7 +48,7 @@ class StudyConfig:
     collect_workers: int = 1  # parallel collection processes
     eval_workers: int = 1  # parallel evaluation processes (each a contiguous range of the held-out seeds)
     train_workers: int = 1  # trainings at a time (model x seed), each a spawned process with `threads` threads
-    amp: str = "off"  # training precision (TrainConfig.amp): off (float32), bf16, fp16 (CUDA)
+    amp: Literal["off", "bf16", "fp16"] = "off"  # training precision (TrainConfig.amp); fp16: CUDA only
 
     def __post_init__(self) -> None:
         check_variant(self.task)
