@@ -136,6 +136,13 @@ def _name_log_lines(job: str) -> None:
     handler.setFormatter(logging.Formatter(f"%(levelname)s [{job}] %(name)s: %(message)s"))
 
 
+def _worker_threads(threads: int) -> None:
+    """A training process's torch threads (parallel trainings share the cores: one each unless asked)."""
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def _timed_train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int) -> tuple[Path, float]:
     """One training in a worker process (spawned: nothing of the parent's torch or renderer state); its log lines
     are prefixed with the model and seed so that parallel trainings stay readable."""
@@ -160,17 +167,10 @@ def _train_all(files: list[Path], out: Path, cfg: StudyConfig, log_fn, cost: dic
     import multiprocessing
 
     log_fn(f"train: {len(jobs)} trainings, {cfg.train_workers} at a time")
-    env_threads = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = str(cfg.threads or 1)  # read by each spawned worker's torch at import
-    try:
-        with ProcessPoolExecutor(cfg.train_workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(_timed_train, files, out, cfg, model, seed) for model, seed in jobs]
-            results = [f.result() for f in futures]  # a failed training raises here; run the study again to resume
-    finally:
-        if env_threads is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = env_threads
+    with ProcessPoolExecutor(cfg.train_workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_worker_threads, initargs=(cfg.threads or 1,)) as pool:
+        futures = [pool.submit(_timed_train, files, out, cfg, model, seed) for model, seed in jobs]
+        results = [f.result() for f in futures]  # a failed training raises here; run the study again to resume
     for (model, seed), (_, seconds) in zip(jobs, results):
         cost[f"train_{model}_s{seed}_s"] = seconds
     return [last for last, _ in results], names

@@ -29,11 +29,7 @@ from teleserver.realtime import (
 
 
 def _fifo_permitted() -> bool:
-    out: list[str | None] = []
-    t = threading.Thread(target=lambda: out.append(make_thread_realtime(10)))
-    t.start()
-    t.join()
-    return out[0] is None
+    return _in_a_thread(lambda: make_thread_realtime(10)) is None
 
 
 def test_config_is_validated():
