@@ -54,6 +54,8 @@ TRAIN_FLAGS: list[Flag] = [
     flag("--device", "train.device", "auto (cuda when present), cpu, cuda, cuda:1 ..."),
     flag("--workers", "train.workers", "DataLoader worker processes (0: in the training process)"),
     flag("--amp", "train.amp", "mixed precision: bf16 (CPU with AVX512-BF16 / AMX, or GPU), fp16 (CUDA, scaled)"),
+    flag("--corrections", "train.corrections", "DAgger: also the rollouts an operator took over (live-eval "
+         "recordings), trained on the operator's steps only, whatever their label", const=True),
     flag("--pretrained", "model.pretrained", "ImageNet weights for ResNet18", const=True),
     flag("--no-pretrained", "model.pretrained", "random ResNet18 weights", const=False),
 ]

@@ -4,13 +4,18 @@ Each stream is sampled on a regular grid at `rate_hz` by its source timestamp (z
 at or before each grid time): robot state by `state_t_ns`, cameras by their capture time, the twin set-point (the
 action target) by its creation time. The grid starts once every stream has produced a sample and ends at the last
 robot state, so no array entry is extrapolated.
+
+Rollouts as data (DAgger): every step also keeps who drove the set-point (`sources`: operator, policy, hold). With
+`DatasetConfig.corrections`, a recorded policy rollout in which an operator took over is kept whatever its label,
+and only the operator's steps are marked expert (`EpisodeData.expert`): training imitates the corrections, never
+the policy's own actions (HG-DAgger, Kelly et al. 2019).
 """
 
 from __future__ import annotations
 
 import base64
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable
 
@@ -28,6 +33,9 @@ class DatasetConfig:
     image_size: tuple[int, int] | None = None  # (height, width) to resize to; None keeps the recorded size
     labels: tuple[str, ...] | None = ("success",)  # keep episodes with these labels; None keeps all
     tasks: tuple[str, ...] | None = None  # keep these tasks; None keeps all
+    # Also keep policy rollouts with an intervention (an operator's steps) whatever their label, and mark only
+    # those steps expert; a rollout the operator never corrected is dropped, demonstrations are as without it.
+    corrections: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.rate_hz <= 1000:
@@ -49,6 +57,10 @@ class EpisodeData:
     actions: np.ndarray  # (N, 13) rad, the twin's set-point: what the robot was told to do
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (N, H, W, 3) uint8
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    sources: np.ndarray | None = None  # (N,) str: who drove the set-point at each step (operator, policy, hold)
+    # (N,) bool: the steps whose set-point is an expert's, from which training draws its chunks (the rest of a
+    # chunk is masked); None: every step (demonstrations)
+    expert: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -122,6 +134,7 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
     q = np.array([states[i].data["q"] for i in si])
     forces = np.array([states[i].data["fingertip_forces"] for i in si])
     actions = np.array([setpoints[i].data["q"] for i in ai])
+    sources = np.array([setpoints[i].data.get("source", "operator") for i in ai])
     images = {}
     for c, (tc, frames) in cams.items():
         idx = _hold(tc, grid)
@@ -130,8 +143,19 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
     return EpisodeData(
         episode_id=ep.get("episode_id", path.stem), path=path, label=episode_label(meta, rec.topic(T.EPISODE.name)),
         task=ep.get("task", ""), operator_id=ep.get("operator_id", ""), t=(grid - grid[0]) / 1e9, q=q,
-        forces=forces, actions=actions, images=images, metadata=meta,
+        forces=forces, actions=actions, images=images, metadata=meta, sources=sources,
     )
+
+
+def is_rollout(ep: EpisodeData) -> bool:
+    """A recorded policy rollout: the policy drove at least one step (a demonstration has none)."""
+    return ep.sources is not None and bool((ep.sources == "policy").any())
+
+
+def corrections_of(ep: EpisodeData) -> EpisodeData | None:
+    """A rollout with its operator's steps marked expert, or None when no operator drove any step of it."""
+    operator = ep.sources == "operator"
+    return replace(ep, expert=operator) if operator.any() else None
 
 
 def episode_paths(sources: str | Path | Iterable[str | Path]) -> list[Path]:
@@ -152,13 +176,19 @@ def episode_paths(sources: str | Path | Iterable[str | Path]) -> list[Path]:
 
 def load_episodes(sources: str | Path | Iterable[str | Path], config: DatasetConfig = DatasetConfig(),
                   ) -> list[EpisodeData]:
-    """Every episode that passes the label and task filters (unreadable files raise EpisodeError)."""
+    """Every episode that passes the label and task filters (unreadable files raise EpisodeError); with
+    `config.corrections`, the corrected rollouts too (their operator's steps, whatever their label)."""
     out = []
     for p in episode_paths(sources):
         ep = load_episode(p, config)
-        if config.labels is not None and ep.label not in config.labels:
-            continue
         if config.tasks is not None and ep.task not in config.tasks:
+            continue
+        if config.corrections and is_rollout(ep):
+            corrected = corrections_of(ep)
+            if corrected is not None:
+                out.append(corrected)
+            continue
+        if config.labels is not None and ep.label not in config.labels:
             continue
         out.append(ep)
     return out

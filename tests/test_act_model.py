@@ -112,6 +112,40 @@ def test_normalisation_round_trip_and_statistics():
     assert abs(float(policy.norm("state", torch.as_tensor(q, dtype=torch.float32)).mean())) < 1e-4
 
 
+def test_corrected_rollouts_train_on_the_operators_steps_only(tmp_path):
+    """DAgger: chunks of a corrected rollout start at its expert steps only, the steps where the policy drove again
+    inside a chunk are masked, validation samples and normalisation use expert steps, and `policy train` records
+    which episodes were corrected rollouts."""
+    demo = synthetic_episode(n=40)
+    expert = np.zeros(40, dtype=bool)
+    expert[20:] = True
+    expert[30:35] = False  # the operator handed back to the policy, then took over again
+    fixed = dataclasses.replace(synthetic_episode(n=40, seed=1), episode_id="rollout-1", label="failure",
+                                expert=expert)
+    ds = ChunkDataset([fixed], ("front",), chunk=10, seed=0)
+    starts = {}
+    for epoch in range(300):
+        ds.set_epoch(epoch)
+        starts.setdefault(ds.index(0)[1], epoch)
+    assert set(starts) == set(np.flatnonzero(expert).tolist())  # every expert step, nothing else
+    ds.set_epoch(starts[25])
+    np.testing.assert_array_equal(ds[0]["is_pad"].numpy(), ~expert[25:35])  # 30-34: the policy's, masked
+    ds.set_epoch(starts[37])
+    np.testing.assert_array_equal(ds[0]["is_pad"].numpy(), np.arange(37, 47) >= 40)  # past the end, as ever
+    val = ChunkDataset([fixed], ("front",), chunk=10, fixed_steps=4)
+    assert [val.index(i)[1] for i in range(4)] == [20, 25, 29, 39]  # evenly over the 15 expert steps
+    np.testing.assert_allclose(normalization_stats([fixed])["actions_mean"], fixed.actions[expert].mean(0),
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="no expert step"):
+        ChunkDataset([dataclasses.replace(fixed, expert=np.zeros(40, dtype=bool))], ("front",), chunk=10)
+    cfg = PolicyConfig(TINY, TrainConfig(epochs=2, batch_size=2, val_fraction=0.0, device="cpu", corrections=True))
+    train(None, tmp_path, cfg, progress=False, episodes=[demo, fixed])
+    import json
+
+    meta = json.loads((tmp_path / "config.json").read_text())
+    assert meta["meta"]["corrected_rollouts"] == ["rollout-1"] and meta["train"]["corrections"] is True
+
+
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     torch.manual_seed(0)
     ep = synthetic_episode()

@@ -24,9 +24,9 @@ def jpeg_of(value: int) -> bytes:
     return buf.getvalue()
 
 
-def record_known(tmp_path, label="success", task="pick_place", seconds=2.0):
-    """State at 30 Hz with q[0] = its own time [s]; set-points at 120 Hz with q[1] = time; camera at 30 Hz whose
-    red channel encodes the frame index (offset 5 ms)."""
+def record_known(tmp_path, label="success", task="pick_place", seconds=2.0, source=lambda t_s: "operator"):
+    """State at 30 Hz with q[0] = its own time [s]; set-points at 120 Hz with q[1] = time, driven by
+    `source(time)`; camera at 30 Hz whose red channel encodes the frame index (offset 5 ms)."""
     r = Recorder(RecorderConfig(directory=tmp_path), lambda: {}, to_urdf(ROBOT))
     assert r.start(task=task).ok
     n_state, n_sp = int(30 * seconds), int(120 * seconds)
@@ -35,7 +35,7 @@ def record_known(tmp_path, label="success", task="pick_place", seconds=2.0):
         t = T0 + int(k * 1e9 / 120)
         q = HOME.copy()
         q[1] = k / 120
-        events.append((t, T.SETPOINT, TwinSetpoint(q=q, source="operator", tick=k, flange_position=[0.4, 0, 0.4],
+        events.append((t, T.SETPOINT, TwinSetpoint(q=q, source=source(k / 120), tick=k, flange_position=[0.4, 0, 0.4],
                                                    flange_quaternion=[1, 0, 0, 0], t_ns=t)))
     for k in range(n_state):
         t = T0 + int(k * 1e9 / 30)
@@ -90,6 +90,29 @@ def test_label_and_task_filters(tmp_path):
     assert len(load_episodes(tmp_path, DatasetConfig(labels=None))) == 3
     assert [e.task for e in load_episodes(tmp_path, DatasetConfig(tasks=("stack",)))] == ["stack"]
     assert [e.label for e in load_episodes(tmp_path, DatasetConfig(labels=("failure",)))] == ["failure"]
+
+
+def test_corrected_rollouts_keep_the_operator_steps_whatever_their_label(tmp_path):
+    """DAgger: with `corrections`, a policy rollout an operator took over at 0.5 s is kept although it failed, and
+    only its steps after the take-over are expert; a rollout nobody corrected is dropped, successful or not;
+    demonstrations pass the label filter as before. Without it, nothing changes."""
+    took_over = lambda t: "policy" if t < 0.5 else "operator"  # noqa: E731
+    record_known(tmp_path, "success", seconds=1.0)  # a demonstration
+    record_known(tmp_path, "failure", seconds=1.0)  # a failed demonstration: dropped as ever
+    record_known(tmp_path, "failure", task="rollout_corrected", seconds=1.0, source=took_over)
+    record_known(tmp_path, "success", task="rollout_alone", seconds=1.0, source=lambda t: "policy")
+    record_known(tmp_path, "failure", task="rollout_held", seconds=1.0,
+                 source=lambda t: "policy" if t < 0.5 else "hold")
+    plain = load_episodes(tmp_path, DatasetConfig())
+    assert [e.task for e in plain] == ["pick_place", "rollout_alone"] and all(e.expert is None for e in plain)
+    eps = {e.task: e for e in load_episodes(tmp_path, DatasetConfig(corrections=True))}
+    assert sorted(eps) == ["pick_place", "rollout_corrected"]
+    assert eps["pick_place"].expert is None and (eps["pick_place"].sources == "operator").all()
+    fixed = eps["rollout_corrected"]
+    assert fixed.label == "failure" and fixed.expert.dtype == bool
+    # The grid's set-point at each step is the newest at or before it: expert from the first one at >= 0.5 s.
+    np.testing.assert_array_equal(fixed.expert, fixed.actions[:, 1] >= 0.5 - 1e-9)
+    assert 0 < fixed.expert.sum() < len(fixed)
 
 
 def test_episode_paths_take_folders_and_files_together(tmp_path):

@@ -64,6 +64,9 @@ class TrainConfig:
     channels_last: bool = True  # the ResNets' weights and activations channels-last (oneDNN's native layout)
     fused_optimizer: bool = True  # AdamW's fused kernel (one pass over every parameter) where torch has it
     amp: Literal["off", "bf16", "fp16"] = "off"  # mixed precision (policy/act/precision.py); fp16: CUDA only
+    # DAgger: also train on recorded policy rollouts an operator corrected, on the operator's steps only
+    # (policy.dataset.DatasetConfig.corrections); demonstrations are used as without it
+    corrections: bool = False
     device: str = "auto"  # auto: cuda when available, else cpu
 
     def __post_init__(self) -> None:

@@ -2,7 +2,9 @@
 
 An epoch draws one random step from every episode (as ACT's EpisodicDataset); the draw is seeded by (seed, epoch,
 index), so a run is repeatable and a resumed run continues the same sequence. Chunks that run past the episode's
-end are padded with its last set-point and marked in `is_pad`, so the loss ignores them.
+end are padded with its last set-point and marked in `is_pad`, so the loss ignores them. An episode with an expert
+mask (a corrected rollout, policy.dataset) gives chunks that start at its expert steps only, and the non-expert
+steps inside a chunk (the policy driving again after the operator let go) are masked the same way.
 """
 
 from __future__ import annotations
@@ -17,15 +19,21 @@ STD_FLOOR = 1e-2  # ACT clips the std: a constant signal (an unused finger) must
 
 
 def normalization_stats(episodes: list[EpisodeData]) -> dict[str, np.ndarray]:
-    """Mean / std of joint positions, fingertip forces and actions over every step of `episodes`."""
+    """Mean / std of joint positions, fingertip forces and actions over every step of `episodes` that training
+    can draw (the expert steps of a corrected rollout)."""
     if not episodes:
         raise ValueError("no episodes to compute normalisation statistics from")
     out = {}
     for key, attr in (("state", "q"), ("forces", "forces"), ("actions", "actions")):
-        x = np.concatenate([getattr(e, attr) for e in episodes]).astype(np.float64)
+        x = np.concatenate([getattr(e, attr)[_starts(e)] for e in episodes]).astype(np.float64)
         out[f"{key}_mean"] = x.mean(0).astype(np.float32)
         out[f"{key}_std"] = np.maximum(x.std(0), STD_FLOOR).astype(np.float32)
     return out
+
+
+def _starts(e: EpisodeData) -> np.ndarray:
+    """The steps a chunk may start at: the expert ones, or all."""
+    return np.arange(len(e)) if e.expert is None else np.flatnonzero(e.expert)
 
 
 class ChunkDataset(Dataset):
@@ -39,6 +47,8 @@ class ChunkDataset(Dataset):
             missing = [c for c in cameras if c not in e.images]
             if missing:
                 raise ValueError(f"episode {e.episode_id} has no images of cameras {missing}")
+            if not len(_starts(e)):
+                raise ValueError(f"episode {e.episode_id} has no expert step to train on")
         self.episodes, self.cameras, self.chunk, self.seed = episodes, cameras, chunk, seed
         self.fixed_steps = fixed_steps
         self.epoch = 0
@@ -52,23 +62,25 @@ class ChunkDataset(Dataset):
     def index(self, i: int) -> tuple[EpisodeData, int]:
         if self.fixed_steps:
             e = self.episodes[i // self.fixed_steps]
-            j = i % self.fixed_steps
-            return e, int(round(j * (len(e) - 1) / max(self.fixed_steps - 1, 1)))
+            starts, j = _starts(e), i % self.fixed_steps
+            return e, int(starts[int(round(j * (len(starts) - 1) / max(self.fixed_steps - 1, 1)))])
         e = self.episodes[i]
-        t = int(np.random.default_rng((self.seed, self.epoch, i)).integers(len(e)))
-        return e, t
+        starts = _starts(e)
+        return e, int(starts[np.random.default_rng((self.seed, self.epoch, i)).integers(len(starts))])
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         e, t = self.index(i)
         n = len(e)
-        idx = np.minimum(np.arange(t, t + self.chunk), n - 1)
+        steps = np.arange(t, t + self.chunk)
+        idx = np.minimum(steps, n - 1)
+        pad = steps >= n if e.expert is None else (steps >= n) | ~e.expert[idx]
         images = np.stack([e.images[c][t] for c in self.cameras])  # (C, H, W, 3) uint8
         return {
             "state": torch.as_tensor(e.q[t], dtype=torch.float32),
             "forces": torch.as_tensor(e.forces[t], dtype=torch.float32),
             "images": torch.from_numpy(images).permute(0, 3, 1, 2),  # uint8: the model scales it on the device
             "actions": torch.as_tensor(e.actions[idx], dtype=torch.float32),
-            "is_pad": torch.as_tensor(np.arange(t, t + self.chunk) >= n),
+            "is_pad": torch.as_tensor(pad),
         }
 
 

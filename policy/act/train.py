@@ -41,7 +41,7 @@ def pick_device(name: str = "auto") -> torch.device:
 def load_training_episodes(sources, cfg: PolicyConfig) -> list[EpisodeData]:
     m = cfg.model
     return load_episodes(sources, DatasetConfig(rate_hz=cfg.rate_hz, cameras=m.cameras, image_size=m.image_size,
-                                                labels=("success",)))
+                                                labels=("success",), corrections=cfg.train.corrections))
 
 
 def check_task(episodes: list[EpisodeData], task: str) -> None:
@@ -139,7 +139,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     torch.manual_seed(tc.seed)
     episodes = episodes if episodes is not None else load_training_episodes(sources, cfg)
     if not episodes:
-        raise ValueError(f"no successful episodes in {sources}")
+        raise ValueError(f"no successful episodes{' or corrected rollouts' if tc.corrections else ''} in {sources}")
     check_task(episodes, cfg.task)
     train_eps, val_eps = split(episodes, tc.val_fraction, tc.seed)
     stats = normalization_stats(train_eps)
@@ -182,10 +182,12 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
             "stats": {k: v.tolist() for k, v in stats.items()}, "weights_source": policy.model.weights_source,
             "parameters": count_parameters(policy), "device": str(device), "command": list(sys.argv if command is None else command)}
     meta["world_size"] = 1 if ctx is None else ctx.world
+    meta["corrected_rollouts"] = [e.episode_id for e in episodes if e.expert is not None]
     if main:
         (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"meta": meta}, indent=2, default=str))
-    log.info("training %s: %d train / %d val episodes, %.1f M parameters, backbone %s, %s",
+    log.info("training %s: %d train / %d val episodes%s, %.1f M parameters, backbone %s, %s",
              "Haptic-ACT" if cfg.model.haptic else "ACT", len(train_eps), len(val_eps),
+             f" ({len(meta['corrected_rollouts'])} corrected rollouts)" if tc.corrections else "",
              meta["parameters"] / 1e6, policy.model.weights_source, device)
     bar = None
     if progress:
