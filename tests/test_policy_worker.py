@@ -26,7 +26,7 @@ torch = pytest.importorskip("torch")
 from clients.client import ClientConfig, TeleClient  # noqa: E402
 from policy.act.config import ModelConfig, PolicyConfig, TrainConfig  # noqa: E402
 from policy.act.train import train  # noqa: E402
-from policy.dataset import EpisodeData  # noqa: E402
+from policy.dataset import DatasetConfig, EpisodeData, load_episodes  # noqa: E402
 from teleserver.control.arbitration import ArbiterConfig  # noqa: E402
 from teleserver.control.blend import smoothstep  # noqa: E402
 from teleserver.control.policy_source import PolicySourceConfig, sample_chunk  # noqa: E402
@@ -180,7 +180,7 @@ def follows_a_chunk(prev: TwinSetpoint, sp: TwinSetpoint, chunks: list[PolicyAct
 def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_jump(checkpoint, tmp_path):
     limits = joint_limits()
     with policy_server(tmp_path) as (server, session, wire, port), \
-            client(port, src := MovableSource(), client_id="op-1") as op, worker(checkpoint, port) as proc:
+            client(port, MovableSource(), client_id="op-1") as op, worker(checkpoint, port) as proc:
         wait_for(lambda: server.arbiter.state[:2] == ("operator", "op-1"), what="op-1 engaged")
         wait_for_chunks(server, proc)
         assert server.recorder.start("pick_place", "tester").ok
@@ -275,6 +275,11 @@ def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_j
     assert "taking over from policy policy-t" in changes[-1]["reason"]
     assert len(rec.topic(topics.POLICY_ACTION.name)) > 20
     assert {m.data["source"] for m in rec.topic(topics.SETPOINT.name)} >= {"operator", "policy"}
+    # DAgger: the file as `policy train --corrections` reads it (labels=(): kept only as a corrected rollout): the
+    # operator's steps after the take-over are expert, the policy's are not.
+    (ep,) = load_episodes([stop.path], DatasetConfig(cameras=(), labels=(), corrections=True))
+    assert (ep.sources == "policy").any() and not ep.expert[ep.sources == "policy"].any()
+    assert ep.expert[-1] and ep.expert.sum() == (ep.sources == "operator").sum()
 
 
 def test_a_killed_worker_leads_to_hold_within_the_timeout(checkpoint, tmp_path):
