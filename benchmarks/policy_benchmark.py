@@ -7,7 +7,8 @@ forward, backward, AdamW), for our eager model, our optimised paths, and (`--com
 Paths ("impl"): ours-eager (ACTPolicy.predict; the training step as before issue 20: contiguous ResNets, unfused
 AdamW), ours-optimised (inference: policy.act.fast.FastACT, what `policy serve` / `policy eval` run; training:
 channels-last ResNets and fused AdamW, what `policy train` runs), ours-bf16 (training only: `policy train --amp
-bf16`), lerobot (LeRobot's ACTPolicy with the same configuration, a 5-D environment state standing in for the
+bf16`), ours-fp16 (CUDA only, training: `--amp fp16`), ours-compiled (`--compile`: torch.compile of the eager model's
+predict, and of the bf16 training step's forward pass; timing only), lerobot (LeRobot's ACTPolicy with the same configuration, a 5-D environment state standing in for the
 forces; only when `lerobot` is importable), lerobot-amp (training only: LeRobot's `--policy.use_amp=true`, autocast
 around its forward pass).
 The paths are alternated repeat by repeat, so a busy machine slows them alike; the ratios are to ours-eager /
@@ -38,6 +39,7 @@ import json
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
@@ -83,12 +85,18 @@ def _alternate(fns: dict[str, Callable[[], object]], repeats: int, device) -> di
 
 # --- ours ---
 
-def inference_fns(cfg, device) -> dict[str, Callable[[], object]]:
+def inference_fns(cfg, device, compile: bool = False) -> dict[str, Callable[[], object]]:
+    """compile: also ours-compiled, the eager model's predict under torch.compile (timing only: not a path that
+    `policy serve` runs, and not checked against the 1e-4 rad bound)."""
     policy = ACTPolicy(cfg).to(device).eval()
     frozen = FastACT(policy)
     x = _inputs(cfg, 1, device)
-    return {"ours-eager": lambda: policy.predict(x["state"], x["images"], x["forces"]),
-            "ours-optimised": lambda: frozen.predict(x["state"], x["images"], x["forces"])}
+    out = {"ours-eager": lambda: policy.predict(x["state"], x["images"], x["forces"]),
+           "ours-optimised": lambda: frozen.predict(x["state"], x["images"], x["forces"])}
+    if compile:
+        compiled = torch.compile(policy.predict)
+        out["ours-compiled"] = lambda: compiled(x["state"], x["images"], x["forces"])
+    return out
 
 
 def _train_step_fn(policy, opt, x, amp: MixedPrecision) -> Callable[[], object]:
@@ -100,14 +108,23 @@ def _train_step_fn(policy, opt, x, amp: MixedPrecision) -> Callable[[], object]:
     return step
 
 
-def train_fns(cfg, device, batch: int = 8) -> dict[str, Callable[[], object]]:
+def train_fns(cfg, device, batch: int = 8, compile: bool = False) -> dict[str, Callable[[], object]]:
     """ours-eager: the step before issue 20; ours-optimised: `policy train`'s default (float32); ours-bf16:
-    `policy train --amp bf16` (bfloat16 autocast; fast where the CPU has AVX512-BF16 / AMX, or on a GPU)."""
+    `policy train --amp bf16` (bfloat16 autocast; fast where the CPU has AVX512-BF16 / AMX, or on a GPU);
+    ours-fp16 (CUDA only): `--amp fp16`, float16 with the gradient scaler; ours-compiled (`compile`): ours-bf16
+    with the loss's forward pass under torch.compile (not a `policy train` option: timing only)."""
     x = _inputs(cfg, batch, device)
+    configs = [("ours-eager", TrainConfig(lr=1e-5, channels_last=False, fused_optimizer=False)),
+               ("ours-optimised", TrainConfig(lr=1e-5)), ("ours-bf16", TrainConfig(lr=1e-5, amp="bf16"))]
+    if device.type == "cuda":
+        configs.append(("ours-fp16", TrainConfig(lr=1e-5, amp="fp16")))
+    if compile:
+        configs.append(("ours-compiled", TrainConfig(lr=1e-5, amp="bf16")))
     out = {}
-    for impl, tc in (("ours-eager", TrainConfig(lr=1e-5, channels_last=False, fused_optimizer=False)),
-                     ("ours-optimised", TrainConfig(lr=1e-5)), ("ours-bf16", TrainConfig(lr=1e-5, amp="bf16"))):
+    for impl, tc in configs:
         policy = prepare_for_training(ACTPolicy(cfg).to(device), tc).train()
+        if impl == "ours-compiled":
+            policy.loss = torch.compile(policy.loss)
         out[impl] = _train_step_fn(policy, make_optimizer(policy, tc), x, MixedPrecision(tc.amp, device))
     return out
 
@@ -217,13 +234,13 @@ def compare(a, device) -> list[dict]:
     rows = []
     for haptic in (True, False):
         cfg = paper_model(haptic)
-        fns = inference_fns(cfg, device)
+        fns = inference_fns(cfg, device, a.compile)
         if have_lerobot:
             fns["lerobot"] = lerobot_inference_fn(cfg, device)
         infer = _alternate(fns, a.repeats, device)
         train: dict[str, float] = {}
         if not a.no_train:
-            tf = train_fns(cfg, device)
+            tf = train_fns(cfg, device, compile=a.compile)
             if have_lerobot:
                 tf["lerobot"] = lerobot_train_fn(cfg, device)
                 tf["lerobot-amp"] = lerobot_train_fn(cfg, device, amp=True)
@@ -298,6 +315,10 @@ def main() -> None:
     p.add_argument("--compare-lerobot", action="store_true",
                    help="the issue-20 configuration, ours vs LeRobot's ACT (ours alone without lerobot)")
     p.add_argument("--json", action="store_true", help="one JSON line per configuration and path")
+    p.add_argument("--json-out", type=Path, default=None, metavar="FILE",
+                   help="also write the JSON lines to FILE (with the table printed)")
+    p.add_argument("--compile", action="store_true",
+                   help="with --compare-lerobot: also ours-compiled rows (torch.compile; minutes of compilation)")
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -306,10 +327,12 @@ def main() -> None:
         print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads, median of "
               f"{a.repeats} (training: {max(2, a.repeats // 3)}), paths alternated")
     rows = compare(a, device) if a.compare_lerobot else default_tables(a, device)
+    lines = [json.dumps(r | {"device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__})
+             for r in rows]
+    if a.json_out is not None:
+        a.json_out.write_text("".join(f"{line}\n" for line in lines))
     if a.json:
-        for r in rows:
-            print(json.dumps(r | {"device": str(device), "threads": torch.get_num_threads(),
-                                  "torch": torch.__version__}))
+        print("\n".join(lines))
     elif a.compare_lerobot:
         print_compare(rows)
 

@@ -10,7 +10,7 @@
 # On the lent machine (device tool): command "bash scripts/gpu_study.sh", carry [".whl", ".gl"], timeout 600;
 # with no .venv there it uses the image's python3 (3.12, torch) and installs .whl/ into /tmp/site, unpacks .gl/
 # (NVIDIA's EGL through libglvnd), and leaves a tarball of the results and the log in $OUT for the tool to return.
-# Environment overrides: TASK (fragile), EPOCHS (400), SEEDS (0), EPISODES (25), DEMOS (50), WORKERS (14),
+# Environment overrides: BENCH_S (90: the policy benchmark's bound, 0 skips it), COMPILE (unset), TASK (fragile), EPOCHS (400), SEEDS (0), EPISODES (25), DEMOS (50), WORKERS (14),
 # EVAL_WORKERS (12), TRAIN_WORKERS (2: ACT and Haptic-ACT train at once on the one GPU), AMP (bf16: mixed
 # precision, policy train --amp; off for float32), WORK (runs/gpu-paper-TASK), PYTHON (.venv/bin/python, else
 # python3). Run it again after an interruption: it resumes.
@@ -36,6 +36,20 @@ else
     export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 fi
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+RESULTS=docs/results/gpu-paper-$TASK
+start=$(date +%s)
+# Issue 20 on the GPU first, bounded (BENCH_S seconds, 0 skips it): our inference and training step of the paper
+# model (float32, bf16, fp16; COMPILE=1 adds torch.compile rows, minutes of compilation). LeRobot is not installed
+# there (it pins its own torch); its rows are the CPU runs'. The dry run checks the plumbing: inference, 2 repeats.
+bench=(--compare-lerobot --repeats 20 --device cuda)
+[[ "${1:-}" == "--dry-run" ]] && bench=(--compare-lerobot --repeats 2 --device cpu --no-train) && RESULTS=$(mktemp -d)
+if (( ${BENCH_S:-90} > 0 )); then
+    mkdir -p "$RESULTS"
+    timeout "${BENCH_S:-90}" "$PYTHON" benchmarks/policy_benchmark.py "${bench[@]}" ${COMPILE:+--compile} \
+        --json-out "$RESULTS/policy_benchmark.jsonl" 2>&1 | tee "$RESULTS/policy_benchmark.md" \
+        || echo "policy benchmark: stopped (BENCH_S=${BENCH_S:-90} s) or failed; the study goes on"
+    if [[ -n "$RETURN" ]]; then cp "$RESULTS"/policy_benchmark.* "$RETURN"/ 2>/dev/null || true; fi
+fi
 if [[ "${1:-}" == "--dry-run" ]]; then
     WORK=${WORK:-$(mktemp -d)/gpu-study-dry-run}
     exec env OMP_NUM_THREADS=1 nice -n 19 "$PYTHON" -m policy.cli study --task "$TASK" --budget tiny \
@@ -43,8 +57,6 @@ if [[ "${1:-}" == "--dry-run" ]]; then
         --train-workers "${TRAIN_WORKERS:-2}" --amp "${AMP:-bf16}" --out "$WORK"
 fi
 WORK=${WORK:-runs/gpu-paper-$TASK}
-RESULTS=docs/results/gpu-paper-$TASK
-start=$(date +%s)
 mkdir -p "$(dirname "$WORK")"
 OMP_NUM_THREADS=1 "$PYTHON" -m policy.cli study --task "$TASK" --preset paper --device cuda --threads 1 \
     --demos "${DEMOS:-50}" --train-seeds "${SEEDS:-0}" --epochs "${EPOCHS:-400}" -n "${EPISODES:-25}" \
@@ -55,6 +67,6 @@ cp "$WORK"/report/*.md "$WORK"/report/*.json "$WORK"/report/*.png "$WORK"/study.
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$RESULTS/gpu.txt" 2>/dev/null || true
 echo "$(( $(date +%s) - start )) s in all" | tee -a "$RESULTS/gpu.txt"
 if [[ -n "$RETURN" ]]; then  # the device tool returns at most 8 files: one tarball and the log
-    tar czf "$RETURN/gpu-paper-$TASK.tgz" -C docs/results "gpu-paper-$TASK"
+    tar czf "$RETURN/gpu-paper-$TASK.tgz" -C docs/results "gpu-paper-$TASK"  # the benchmark's files too
     cp "$WORK.log" "$RETURN/study.log"
 fi
