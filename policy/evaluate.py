@@ -54,6 +54,7 @@ class EvalConfig:
     # query_hz (live: the 30 Hz robot state). 0 / None: a fresh query every step.
     obs_delay_s: float = 0.0
     query_hz: float | None = None
+    camera_age_s: float = 0.0  # the camera frames are this much older again than the state (live: 26-46 ms p50)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -62,6 +63,20 @@ class EvalConfig:
             check_variant(self.task)
         if not 0 <= self.obs_delay_s <= 1 or (self.query_hz is not None and not 0.1 <= self.query_hz <= 1000):
             raise ValueError("obs_delay_s must be in [0, 1] s and query_hz in [0.1, 1000] Hz")
+        if not 0 <= self.camera_age_s <= 1:
+            raise ValueError(f"camera_age_s must be in [0, 1] s, got {self.camera_age_s}")
+
+
+def _live_timing_text(cfg: EvalConfig) -> str:
+    """The report's words for the latency-aware options ("" without them)."""
+    if not (cfg.obs_delay_s or cfg.query_hz or cfg.camera_age_s):
+        return ""
+    out = f"; the live path's timing: each chunk answers an observation {cfg.obs_delay_s * 1e3:g} ms old"
+    if cfg.camera_age_s:
+        out += f", its camera frames {cfg.camera_age_s * 1e3:g} ms older"
+    if cfg.query_hz:
+        out += f", a chunk at most every {1 / cfg.query_hz * 1e3:.1f} ms"
+    return out
 
 
 @dataclass
@@ -225,8 +240,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     for i, ck in enumerate(checkpoints):
         runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads,
                                                   optimised=not cfg.eager))
-        if cfg.obs_delay_s or cfg.query_hz:
-            runner.use_live_timing(cfg.obs_delay_s, cfg.query_hz)
+        if cfg.obs_delay_s or cfg.query_hz or cfg.camera_age_s:
+            runner.use_live_timing(cfg.obs_delay_s, cfg.query_hz, cfg.camera_age_s)
         name = names[i] if names else runner.name
         if runner.training_command:
             commands.append(shlex.join(runner.training_command))
@@ -243,6 +258,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         if runner.config.live_timing:  # (absent otherwise: the rollouts cached before these options still match)
             key |= {"obs_delay_steps": runner.config.obs_delay_steps,
                     "query_period_steps": runner.config.query_period_steps}
+            if runner.config.camera_delay_steps:  # (likewise: the caches of delays without it still match)
+                key["camera_delay_steps"] = runner.config.camera_delay_steps
         g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
         g.source = f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed})"
         g.pooled_in = name if n_same > 1 else ""
@@ -311,12 +328,7 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         setup.append(f"Rollouts: {cfg.episodes} per group, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} (block pose "
                      f"and size per seed), {TaskConfig().steps} steps at {TaskConfig().fps:g} FPS; chunk execution"
                      + ("" if cfg.ensemble_m is None else f" with temporal ensembling m={cfg.ensemble_m}")
-                     + ("" if not (cfg.obs_delay_s or cfg.query_hz) else
-                        f"; the live path's timing: each chunk answers an observation {cfg.obs_delay_s * 1e3:g} ms "
-                        f"old, a chunk at most every {1 / cfg.query_hz * 1e3:.1f} ms" if cfg.query_hz else
-                        f"; the live path's timing: each chunk answers an observation {cfg.obs_delay_s * 1e3:g} ms "
-                        "old")
-                     + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}.")
+                     + _live_timing_text(cfg) + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}.")
     if cfg.live:
         setup.append("Live groups (`policy live-eval`): through `teleserver serve` on the realtime simulation, per "
                      "episode a scene reset, a settling pause, the handover to the running policy worker, driving for "

@@ -89,3 +89,31 @@ def test_chunks_come_at_most_at_the_query_rate(checkpoint, episode):
     assert all(1 <= b - a <= 2 for a, b in zip(steps_queried, steps_queried[1:]))
     with pytest.raises(ValueError, match="query_period_steps"):
         InferenceConfig(query_period_steps=0.5)
+
+
+def test_camera_frames_older_than_the_state(checkpoint, episode):
+    """camera_delay_steps: a query answers the state and forces of step k - d with the frames of step k - d - dc,
+    and its chunk is aligned to the state's step; none before both exist."""
+    d, dc = 2, 3
+    runner = PolicyRunner(checkpoint, InferenceConfig(ensemble_m=None, device="cpu"))
+    runner.use_live_timing(obs_delay_s=0.04, query_hz=None, camera_age_s=0.06)
+    assert (runner.config.obs_delay_steps, runner.config.camera_delay_steps) == (d, dc)
+    frames: list[int] = []
+    query = runner.query
+
+    def spy(q, forces, images):  # which step's frame (the images' brightness encodes time)
+        frames.append(int(np.flatnonzero((episode.images["front"] == images["front"]).all(axis=(1, 2, 3)))[0]))
+        return query(q, forces, images)
+
+    runner.query = spy
+    actions, asked = roll(runner, episode)
+    assert asked == list(range(dc, STEPS - d)) and frames == [t - dc for t in asked]
+    for k in range(d + dc):  # hold until a frame that old exists
+        np.testing.assert_array_equal(actions[k], episode.q[k])
+    ref = PolicyRunner(checkpoint, InferenceConfig(device="cpu"))
+    for k in (d + dc, STEPS - 1):
+        t = k - d
+        chunk = ref.query(episode.q[t], episode.forces[t], {"front": episode.images["front"][t - dc]})
+        np.testing.assert_allclose(actions[k], chunk[d], rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="camera_delay_steps"):
+        InferenceConfig(camera_delay_steps=-1)

@@ -32,20 +32,23 @@ class InferenceConfig:
     # chunk comes at most every `query_period_steps` (the worker answers the 30 Hz robot state: 50/30 steps at
     # 50 FPS). Each chunk is aligned to its observation's step, as the server aligns it to obs_t_ns, so its first
     # actions are never used. 0 and 1: query every step with the newest observation (the lockstep default).
+    # `camera_delay_steps`: the camera frames a chunk sees are this much older again than its state and forces
+    # (live: the worker pairs a state with that cycle's frames, rendered and JPEG-coded before it; docs/policy.md).
     obs_delay_steps: int = 0
     query_period_steps: float = 1.0
+    camera_delay_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.ensemble_m is not None and self.ensemble_m < 0:
             raise ValueError("ensemble_m must be >= 0")
         if self.query_every is not None and self.query_every < 1:
             raise ValueError("query_every must be >= 1")
-        if self.obs_delay_steps < 0 or not self.query_period_steps >= 1:
-            raise ValueError("obs_delay_steps must be >= 0 and query_period_steps >= 1")
+        if self.obs_delay_steps < 0 or self.camera_delay_steps < 0 or not self.query_period_steps >= 1:
+            raise ValueError("obs_delay_steps and camera_delay_steps must be >= 0 and query_period_steps >= 1")
 
     @property
     def live_timing(self) -> bool:
-        return self.obs_delay_steps > 0 or self.query_period_steps != 1.0
+        return self.obs_delay_steps > 0 or self.camera_delay_steps > 0 or self.query_period_steps != 1.0
 
 
 class PolicyRunner:
@@ -70,12 +73,13 @@ class PolicyRunner:
         self.query_s: deque[float] = deque(maxlen=10_000)  # seconds per forward pass, the newest
         self.reset()
 
-    def use_live_timing(self, obs_delay_s: float, query_hz: float | None) -> None:
-        """Run as the live path does (InferenceConfig.obs_delay_steps / query_period_steps), from seconds and a
-        rate, converted with the policy's own control rate; then a fresh episode."""
+    def use_live_timing(self, obs_delay_s: float, query_hz: float | None, camera_age_s: float = 0.0) -> None:
+        """Run as the live path does (InferenceConfig.obs_delay_steps / query_period_steps / camera_delay_steps),
+        from seconds and a rate, converted with the policy's own control rate; then a fresh episode."""
         rate = self.cfg.rate_hz
         self.config = replace(self.config, obs_delay_steps=round(obs_delay_s * rate),
-                              query_period_steps=max(1.0, rate / query_hz) if query_hz else 1.0)
+                              query_period_steps=max(1.0, rate / query_hz) if query_hz else 1.0,
+                              camera_delay_steps=round(camera_age_s * rate))
         self.reset()
 
     @property
@@ -87,7 +91,8 @@ class PolicyRunner:
         self._plan: np.ndarray | None = None  # chunk execution: the current chunk and where we are in it
         self._plan_i = 0
         self._chunks: deque[tuple[int, np.ndarray]] = deque()  # ensembling: (step queried, chunk)
-        self._obs: deque[tuple] = deque(maxlen=self.config.obs_delay_steps + 1)  # live timing: the last observations
+        # live timing: the last observations, back to the oldest a query can use (its camera frames)
+        self._obs: deque[tuple] = deque(maxlen=self.config.obs_delay_steps + self.config.camera_delay_steps + 1)
         self._next_query = 0.0  # live timing: the step from which the next query may be made
 
     def _images(self, images: dict[str, np.ndarray]) -> torch.Tensor:
@@ -132,14 +137,16 @@ class PolicyRunner:
         return a
 
     def _act_live(self, k: int, q: np.ndarray, forces_n: np.ndarray, images: dict[str, np.ndarray]) -> np.ndarray:
-        """Step k as the live path runs it: at most one query per `query_period_steps`, answering the observation
-        of step k - obs_delay_steps, its chunk aligned to that step; then the chunks that cover step k, ensembled
-        (oldest weight 1, as the server's policy source) or the newest alone (chunk queue). Before the first chunk
-        covers a step the robot holds where it is (the live server holds until one arrives)."""
-        d = self.config.obs_delay_steps
+        """Step k as the live path runs it: at most one query per `query_period_steps`, answering the state and
+        forces of step k - obs_delay_steps and the camera frames of camera_delay_steps before that, its chunk
+        aligned to the state's step; then the chunks that cover step k, ensembled (oldest weight 1, as the
+        server's policy source) or the newest alone (chunk queue). Before the first chunk covers a step the robot
+        holds where it is (the live server holds until one arrives)."""
+        d, dc = self.config.obs_delay_steps, self.config.camera_delay_steps
         self._obs.append((q, forces_n, images))
-        if k >= d and k >= self._next_query:
-            self._chunks.append((k - d, self.query(*self._obs[0])))
+        if k >= d + dc and k >= self._next_query:
+            q_d, forces_d, _ = self._obs[-1 - d]
+            self._chunks.append((k - d, self.query(q_d, forces_d, self._obs[0][2])))
             while self._next_query <= k:
                 self._next_query += self.config.query_period_steps
         while self._chunks and self._chunks[0][0] <= k - self.chunk:
