@@ -7,7 +7,9 @@ OUT/demos/part-K (collection; `collect_workers` processes, each a contiguous ran
 (training; `train_workers` trainings at a time, each in a process of its own), OUT/report (evaluation, its
 rollouts kept in OUT/report/rollouts/ as they finish). Run it again after an interruption and it goes on where it
 stopped: a part whose summary.json is written is done, a training resumes
-from its last.pt (a finished one is skipped), an evaluation reuses the rollouts already on disk.
+from its last.pt (a finished one is skipped), an evaluation reuses the rollouts already on disk. Every process it
+starts ends with it (`die_with_parent`), however it ends: a study killed and started again never has two
+trainings of one checkpoint running at once.
 """
 
 from __future__ import annotations
@@ -28,6 +30,24 @@ from teleserver.sim.task import check_variant
 log = logging.getLogger(__name__)
 
 MODELS = ("act", "haptic-act")
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """In a child process: be sent SIGTERM when the process that started it ends (Linux's PR_SET_PDEATHSIG; a
+    no-op elsewhere), and end now if it has already gone. Without it, a study killed by a signal its children do
+    not get (`kill PID`, an OOM kill) leaves its trainings running, writing the checkpoints a restarted study
+    resumes from."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux
+        return
+    if os.getppid() != parent_pid:
+        os._exit(1)
 
 
 @dataclass(frozen=True)
@@ -74,6 +94,12 @@ def _ranges(n: int, k: int) -> list[tuple[int, int, int]]:
     return [(i, bounds[i], bounds[i + 1]) for i in range(k) if bounds[i + 1] > bounds[i]]
 
 
+def _start(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
+    """A part's process (collection, evaluation), ended with the study."""
+    parent = os.getpid()
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, preexec_fn=lambda: die_with_parent(parent))
+
+
 def _collect(out: Path, cfg: StudyConfig, log_fn) -> list[Path]:
     """The demonstrations' files; each part is collected by `policy collect` in a process of its own."""
     parts, procs = [], []
@@ -89,7 +115,7 @@ def _collect(out: Path, cfg: StudyConfig, log_fn) -> list[Path]:
                str(lo), "--task", cfg.task, "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}"]
         log_fn(f"collect: seeds {lo}..{hi - 1} -> {part}")
         env = os.environ | {"OMP_NUM_THREADS": "1"}
-        procs.append((subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL), part))
+        procs.append((_start(cmd, env), part))
     for p, part in procs:
         if p.wait() != 0:
             raise RuntimeError(f"collecting {part} failed (exit {p.returncode}); run the study again to retry")
@@ -136,10 +162,12 @@ def _name_log_lines(job: str) -> None:
     handler.setFormatter(logging.Formatter(f"%(levelname)s [{job}] %(name)s: %(message)s"))
 
 
-def _worker_threads(threads: int) -> None:
-    """A training process's torch threads (parallel trainings share the cores: one each unless asked)."""
+def _worker_init(threads: int, parent_pid: int) -> None:
+    """A training process: ended with the study; its torch threads (parallel trainings share the cores: one each
+    unless asked)."""
     import torch
 
+    die_with_parent(parent_pid)
     torch.set_num_threads(threads)
 
 
@@ -168,7 +196,7 @@ def _train_all(files: list[Path], out: Path, cfg: StudyConfig, log_fn, cost: dic
 
     log_fn(f"train: {len(jobs)} trainings, {cfg.train_workers} at a time")
     with ProcessPoolExecutor(cfg.train_workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_worker_threads, initargs=(cfg.threads or 1,)) as pool:
+                             initializer=_worker_init, initargs=(cfg.threads or 1, os.getpid())) as pool:
         futures = [pool.submit(_timed_train, files, out, cfg, model, seed) for model, seed in jobs]
         results = [f.result() for f in futures]  # a failed training raises here; run the study again to resume
     for (model, seed), (_, seconds) in zip(jobs, results):
@@ -192,7 +220,7 @@ def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyCo
             cmd += ["--temporal-ensemble", repr(cfg.temporal_ensemble)]
         log_fn(f"evaluate: seeds {cfg.eval_seed + lo}..{cfg.eval_seed + hi - 1} -> {part}")
         env = os.environ | {"OMP_NUM_THREADS": str(cfg.threads or 1)}
-        procs.append((subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL), part))
+        procs.append((_start(cmd, env), part))
     for p, part in procs:
         if p.wait() != 0:
             raise RuntimeError(f"evaluating {part} failed (exit {p.returncode}); run the study again to retry")

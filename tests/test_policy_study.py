@@ -4,7 +4,14 @@ evaluation pooled per model, and a second run that resumes from everything on di
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
+
+import pytest
 
 from policy.study import BUDGETS, StudyConfig, study
 
@@ -83,3 +90,49 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path, capfd):
     bf16 = got[2][0]
     assert bf16["config"]["train"]["amp"] == "bf16" and got[1][0]["config"]["train"]["amp"] == "off"
     assert any(not torch.allclose(bf16["state_dict"][k].float(), seq[0][k].float()) for k in seq[0])
+
+
+CHILDREN = """
+import os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+import multiprocessing
+from policy.study import _start, _worker_init
+
+part = _start([sys.executable, "-c", "import time; time.sleep(120)"], dict(os.environ))
+pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                           initargs=(1, os.getpid()))
+training = pool.submit(os.getpid).result()
+pool.submit(time.sleep, 120)
+print(part.pid, training, flush=True)
+time.sleep(120)
+"""
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an orphan is reparented to a PID 1 that may not reap it at once)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_killed_study_takes_its_trainings_and_parts_with_it():
+    """SIGKILL of the study (no signal reaches its children) ends its part processes and its pool's trainings:
+    a restarted study never resumes a checkpoint that an orphan is still writing."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux's")
+    study_proc = subprocess.Popen([sys.executable, "-c", CHILDREN], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(p) for p in study_proc.stdout.readline().split()]
+        assert len(pids) == 2 and all(_running(p) for p in pids)
+    finally:
+        study_proc.kill()
+        study_proc.wait()
+    deadline = time.monotonic() + 60  # a condition, not a timing: they go within milliseconds of the kill
+    while any(_running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = [p for p in pids if _running(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"processes {left} outlived the killed study"
