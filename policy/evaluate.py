@@ -201,8 +201,13 @@ def live_group(path: Path, cfg: EvalConfig) -> tuple[GroupResult, str]:
         forces = [np.array(r["forces_n"], dtype=float).reshape(-1, len(FINGERS)) for r in results]
         g = _group(data["name"], forces, 1.0 / rate, cfg.contact_threshold_n, sum(bool(r["success"]) for r in results),
                    [r["seed"] for r in results],
-                   [{k: r["events"].get(k) for k in ("grasp", "lift", "release", "drop")} for r in results],
+                   [{k: r["events"].get(k) for k in ("grasp", "lift", "release", "drop", "broke")} for r in results],
                    [r["result"] for r in results], source=f"live through the server: {path}")
+        # the variant, its drawn threshold and the peak force, as the lockstep rows have them (older files: none)
+        forces_n = [dict(r.get("task_forces_n") or {}) for r in results]
+        g.tasks = [{"variant": r.get("task", "pick_place"), "seed": r["seed"],
+                    **{k: v for k, v in f.items() if k != "peak_force_n"}} for r, f in zip(results, forces_n)]
+        g.peak_forces_n = [f.get("peak_force_n") for f in forces_n]
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: not a `policy live-eval` results.json ({e})") from e
     return g, str(data.get("command", ""))

@@ -116,3 +116,24 @@ def test_scene_reset_switches_the_variant_and_reports_the_threshold():
                        events={"broke": 12})
     back = SceneReply.decode(reply.encode())
     assert back.task == "fragile" and back.forces_n == {"break_force_n": 2.1} and back.events == {"broke": 12}
+
+
+def test_a_live_run_reports_its_broken_blocks_and_peak_forces_as_lockstep_rollouts_do(tmp_path):
+    """`policy eval --live`: a fragile live run's broken blocks, drawn thresholds and peak forces reach the group
+    (its outcome table counted none before), as write_report writes them."""
+    from policy.evaluate import EvalConfig, live_group
+    from policy.live_eval import LiveEpisode, LiveEvalConfig, LiveEvalResult, write_report
+
+    forces = [[0.0] * 5] * 10 + [[1.0, 0.8, 0.6, 0.0, 0.0]] * 20
+    eps = [LiveEpisode(1000, False, "the block broke at step 157", {"grasp": 150, "broke": 157}, [0.4, 0.0, 0.0, 0.02],
+                       8.5, "policy", "fragile", {"break_force_n": 2.59, "peak_force_n": 3.3}, forces),
+           LiveEpisode(1001, True, "block in the basket", {"grasp": 150, "lift": 170, "release": 300},
+                       [0.4, 0.0, 0.0, 0.02], 8.5, "policy", "fragile", {"break_force_n": 2.1, "peak_force_n": 1.2},
+                       forces)]
+    write_report(LiveEvalResult(LiveEvalConfig(name="act-live", seeds=(1000, 1001), task="fragile"), eps),
+                 tmp_path, ["policy", "live-eval"])
+    g, _ = live_group(tmp_path / "results.json", EvalConfig(episodes=2))
+    assert (g.successes, g.broke) == (1, 1)
+    assert g.peak_forces_n == [3.3, 1.2]
+    assert g.tasks == [{"variant": "fragile", "seed": 1000, "break_force_n": 2.59},
+                       {"variant": "fragile", "seed": 1001, "break_force_n": 2.1}]
