@@ -52,5 +52,7 @@ OMP_NUM_THREADS=1 "$PY" -m policy.cli eval "$CK" --names latency-aware "${common
     --query-hz 30 --camera-age-ms "$camera_ms" --live "$OUT/live/results.json" --out "$OUT/latency" \
     > "$OUT/latency.log" 2>&1
 wait $plain
-tail -n 1 "$OUT/live.log" "$OUT/lockstep.log" "$OUT/latency.log"
+for report in "$OUT/lockstep/report.md" "$OUT/latency/report.md"; do  # the success rows (the live group in the second)
+    sed -n '/^| group | success/,/^$/p' "$report" | tail -n +3
+done
 echo "reports: $OUT/lockstep/report.md $OUT/latency/report.md (with the live group)"
