@@ -8,6 +8,7 @@ operator and skill group), and the operator grasps by feel with feedback on and 
     .venv/bin/python benchmarks/simulated_study.py --episodes 6 -o study_out
     .venv/bin/python benchmarks/simulated_study.py --episodes 2 --skills expert --no-place   # a quick look
     .venv/bin/python benchmarks/simulated_study.py --task fragile --care 0.5 --episodes 4 -o study_fragile
+    .venv/bin/python benchmarks/simulated_study.py --task fragile --grasp servo --care 0.75 -o study_servo
 
 `--task fragile|heavy` runs the force-critical variants (teleserver.sim.task; the threshold drawn from the scene
 seed): the block breaks above its force limit, or slips out below its slip force, and the episode's label is the
@@ -53,9 +54,9 @@ def _free_port() -> int:
 
 def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, operator_seed: int,
                 place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None,
-                task: str = "pick_place", care: float = 1.0) -> EpisodeResult:
+                task: str = "pick_place", care: float = 1.0, feel: str = "feel") -> EpisodeResult:
     """One recorded episode: a fresh server on its own loopback port, one simulated operator, on task variant
-    `task`."""
+    `task`; with feedback on it grasps by `feel` (feel: stop at a duty; servo: regulate on it)."""
     from clients.sources.operators import OperatorConfig, OperatorSource
     from clients.client import ClientConfig, TeleClient
     from teleserver.control.arbitration import ArbiterConfig
@@ -77,7 +78,7 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
                                            task=TaskConfig(variant=check_variant(task))),
                        recorder=RecorderConfig(directory=out_dir))
     server = TeleServer(cfg, SimDriver(cfg.sim))
-    grasp = "feel" if feedback == "on" else "sight"
+    grasp = feel if feedback == "on" else "sight"
     source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place, care=care))
     who = operator_id or f"sim-{skill}"
     with ServerThread(server):
@@ -122,8 +123,8 @@ def _label(source, place: bool, result) -> tuple[str, str]:
 
 
 def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), episodes: int = 3,
-              place: bool = True, seed: int = 0, log=print, task: str = "pick_place", care: float = 1.0
-              ) -> list[EpisodeResult]:
+              place: bool = True, seed: int = 0, log=print, task: str = "pick_place", care: float = 1.0,
+              feel: str = "feel") -> list[EpisodeResult]:
     """`episodes` per skill and condition, conditions alternated (off, on, off, ...) like a counterbalanced study."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
@@ -132,7 +133,7 @@ def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), e
             for feedback in (("off", "on") if k % 2 == 0 else ("on", "off")):
                 scene = SCENE_SEEDS[k % len(SCENE_SEEDS)]
                 r = run_episode(out_dir, skill, feedback, scene, operator_seed=seed * 1000 + k, place=place,
-                                task=task, care=care)
+                                task=task, care=care, feel=feel)
                 log(f"study: {skill:12s} feedback {feedback:3s} scene {scene}: {r.label:7s} ({r.reason}) "
                     f"closure {r.stopped_closure or 0:.2f} max duty {r.max_duty:.2f} ({r.wall_s:.1f} s) {r.path}")
                 results.append(r)
@@ -150,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="task variant (the force-critical ones: fragile, heavy)")
     p.add_argument("--care", type=float, default=1.0,
                    help="the operators' duty threshold x this when grasping by feel (< 1: gentler; 1: as always)")
+    p.add_argument("--grasp", default="feel", choices=("feel", "servo"),
+                   help="how the operators grasp with feedback on: feel (stop at a duty) or servo (regulate the "
+                        "closure on the felt duty, clients/sources/operators.py); by sight with it off")
     args = p.parse_args(argv)
     import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
     from teleserver.analysis.study import AnalysisConfig, analyze_main
@@ -157,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     rec_dir = args.output / "recordings"
     results = run_study(rec_dir, tuple(args.skills), args.episodes, not args.no_place, args.seed, task=args.task,
-                        care=args.care)
+                        care=args.care, feel=args.grasp)
     walls = [r.wall_s for r in results]
     print(f"study: {len(results)} episodes of {args.task} in {time.monotonic() - t0:.0f} s (median "
           f"{np.median(walls):.1f} s each), {sum(r.label == 'success' for r in results)} successes")

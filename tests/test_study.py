@@ -74,3 +74,47 @@ def test_care_scales_the_feel_threshold_only():
     for bad in (0.0, 1.5, float("nan")):
         with pytest.raises(ValueError, match="care"):
             OperatorConfig(care=bad)
+
+
+def test_a_servo_grasp_regulates_on_the_weaker_side_of_the_pinch_as_felt_late():
+    """grasp="servo" on injected glove duties (no simulation): fast to the preshape, slow after; the thumb alone is
+    no grip, so it keeps closing; with both sides felt above its threshold it opens, below it closes, each only
+    after its reaction time; and it lifts once a firm grip has been felt for hold_s."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from clients.sources.operators import PRESHAPE, SQUEEZE_RATIO, OperatorConfig, OperatorSource
+
+    op = OperatorSource(OperatorConfig(skill="expert", grasp="servo", seed=3, hold_s=0.4))
+    sk, dt = op.skill, 0.01
+    duty = lambda *d: op.on_haptics(SimpleNamespace(duty=np.array([*d, 0.0, 0.0])))  # noqa: E731
+    t = 0.0
+
+    def run(seconds):
+        nonlocal t
+        done = False
+        for _ in range(int(round(seconds / dt))):
+            t += dt
+            done = op._close(t, dt)
+        return done
+
+    approach_s = PRESHAPE * op.sight_closure / sk.close_rate
+    run(approach_s / 2)  # the visually guided approach, at the full rate
+    assert abs(op._closure - sk.close_rate * t) < 1e-9
+    run(approach_s / 2 + 0.05)
+    c = op._closure
+    run(0.2)  # past the preshape: the slow squeeze
+    assert abs(op._closure - c - 0.2 * SQUEEZE_RATIO * sk.close_rate) < 1e-9
+    duty(0.9, 0.0, 0.0)  # the thumb pushes the block alone: no grip felt, it goes on closing
+    c = op._closure
+    assert not run(0.5) and op._closure > c and not op._contact
+    duty(0.9, 0.9, 0.2)  # both sides, above its threshold: felt only after its reaction time, then it opens
+    c = op._closure
+    run(sk.reaction_s - 2 * dt)
+    assert op._closure > c and not op._contact
+    c = op._closure
+    run(0.2)
+    assert op._contact and op._closure < c
+    duty(op.threshold, op.threshold, 0.0)  # a firm grip at its threshold: it lifts after hold_s (+ the reaction)
+    assert not run(sk.reaction_s + 0.2) and run(0.3)

@@ -9,10 +9,14 @@ simulated robot through the server, like a person watching the scene:
 - its skill (`SkillModel`) adds physiological tremor (a sum of sines near 9 Hz on position and flexion), path noise
   (random offsets of the waypoints, the grasp point included), timing (segment durations scaled and jittered), a
   closing rate and a reaction time;
-- it grasps either by **feel**: closes until the newest glove duty it received (HapticCommand.duty, max over the
+- it grasps by **feel**: closes until the newest glove duty it received (HapticCommand.duty, max over the
   fingers) reaches its threshold, then stops closing after its reaction time (only possible with feedback on:
-  with zero duty it closes all the way), or by **sight**: closes to a flexion it judges enough by eye (its own,
-  noisy, fixed level).
+  with zero duty it closes all the way); by **servo**, as a person handling a fragile object does: closes fast to
+  `PRESHAPE` of the closure it would judge enough by eye, then slowly until it feels contact on both sides of the
+  pinch (thumb, and index or middle), then regulates the closure so that the duty it feels there (`reaction_s`
+  late, the weaker side's) settles at its threshold, and holds it regulated while carrying (with zero duty it never
+  feels contact and closes all the way, slowly); or by **sight**: closes to a
+  flexion it judges enough by eye (its own, noisy, fixed level).
 
 Geometry (robot base frame, metres): the clutch maps hand motion 1:1 (`scale`), so a flange goal p becomes the
 OpenXR hand position START + R^T (p - p_flange0) / scale with R = R_XR_TO_ROBOT, and a goal orientation R_g the
@@ -25,6 +29,7 @@ value (atomic attribute writes); `sample()` runs on the client's loop thread.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -45,7 +50,12 @@ BASKET_XY = (0.42, 0.26)  # m, teleserver.sim.scene.SceneConfig.basket_center
 BASKET_RELEASE_Z = 0.11  # m, block centre height when releasing over the basket (rim at 0.07)
 LIFT_M = 0.10  # m above the grasp
 
-Grasp = Literal["feel", "sight"]
+Grasp = Literal["feel", "servo", "sight"]
+# servo: the visually guided approach ends at this fraction of the sight closure; then it closes at SQUEEZE_RATIO
+# of its closing rate, and the felt duty above CONTACT_DUTY is contact (a light touch on the glove's vibration).
+# It lifts once the felt duty has stayed within SETTLE_BAND of its threshold for hold_s (a firm grip by feel), or
+# SETTLE_GIVE_UP_S after contact whatever it feels.
+PRESHAPE, SQUEEZE_RATIO, CONTACT_DUTY, SETTLE_BAND, SETTLE_GIVE_UP_S = 0.75, 0.25, 0.1, 0.15, 3.0
 _RELEASE = 3  # index of the release segment in _Plan.after (0 lift, 1 carry, 2 lower, 3 release, 4 retreat)
 
 
@@ -122,14 +132,14 @@ class OperatorConfig:
     scale: float = 1.0  # the server's clutch scale (robot m per hand m)
     hold_s: float = 0.4  # keep the closure this long before lifting
     place: bool = True  # carry the block to the basket and release it; False: lift it and hold (short episodes)
-    # feel: the duty it means to stop at, x this (< 1: a gentler touch, as for a block it knows to be fragile). By
-    # sight it cannot see force, so its closure is what it judges enough to hold the block, care or not.
+    # feel / servo: the duty it means to stop at, x this (< 1: a gentler touch, as for a block it knows to be
+    # fragile). By sight it cannot see force, so its closure is what it judges enough to hold the block, care or not.
     care: float = 1.0
 
     def __post_init__(self) -> None:
         get_skill(self.skill)
-        if self.grasp not in ("feel", "sight"):
-            raise ValueError(f"grasp must be 'feel' or 'sight', got {self.grasp!r}")
+        if self.grasp not in ("feel", "servo", "sight"):
+            raise ValueError(f"grasp must be 'feel', 'servo' or 'sight', got {self.grasp!r}")
         if not 0 < self.scale <= 10:
             raise ValueError(f"scale must be in (0, 10], got {self.scale}")
         if self.settle_s < 0 or self.hold_s < 0:
@@ -208,6 +218,9 @@ class OperatorSource:
                                        0.05, 0.95))
         self.sight_closure = float(np.clip(rng.normal(sk.sight_closure, sk.sight_closure_sd), 0.5, 1.0))
         self._duty: np.ndarray | None = None
+        self._felt: deque[tuple[float, float]] = deque()  # servo: (source time, max duty) it received, to feel late
+        self._contact = False  # servo: it has felt the block
+        self._settled_since: float | None = None  # servo: since when the felt duty is near its threshold
         self._flange: tuple[np.ndarray, np.ndarray] | None = None  # (position (3,), quaternion wxyz)
         self._block: np.ndarray | None = None  # (7,)
         self._plan: _Plan | None = None
@@ -321,12 +334,51 @@ class OperatorSource:
             prev = goal
         return prev, len(segs)
 
+    def _felt_duty(self, t: float) -> float:
+        """servo: the grip it feels now: the duty received reaction_s ago (0 before any) on the weaker side of the
+        pinch, the thumb or the stronger of the index and middle fingers (a thumb pushing the block alone is no
+        grip)."""
+        duty = self._duty
+        grip = 0.0 if duty is None else float(min(duty[0], max(duty[1], duty[2])))
+        self._felt.append((t, grip))
+        while len(self._felt) > 1 and self._felt[1][0] <= t - self.skill.reaction_s:
+            self._felt.popleft()
+        when, felt = self._felt[0]
+        return felt if when <= t - self.skill.reaction_s else 0.0
+
+    def _servo(self, t: float, dt: float, holding: bool) -> float:
+        """servo: one step of the closure (see the module docstring); `holding`: carrying, regulation only.
+        Returns the duty it feels now."""
+        sk = self.skill
+        felt = self._felt_duty(t)
+        if felt >= CONTACT_DUTY and not self._contact:
+            self._contact = True
+            self.log.felt_at_s = t
+        if self._contact:  # proportional to the felt error, at most the squeeze rate either way
+            rate = SQUEEZE_RATIO * sk.close_rate * float(np.clip((self.threshold - felt) / self.threshold, -1, 1))
+        elif holding:
+            rate = 0.0
+        else:
+            rate = sk.close_rate if self._closure < PRESHAPE * self.sight_closure else SQUEEZE_RATIO * sk.close_rate
+        self._closure = float(np.clip(self._closure + rate * dt, 0.0, 1.0))
+        return felt
+
     def _close(self, t: float, dt: float) -> bool:
         """Advance the closure by dt; True when the grasp is complete (closed and held hold_s)."""
         sk, log = self.skill, self.log
         duty = self._duty
         if duty is not None:
             log.max_duty = max(log.max_duty, float(np.max(duty)))
+        if self.config.grasp == "servo":  # complete: a firm grip felt for hold_s, else fully closed, else give up
+            felt = self._servo(t, dt, holding=False)
+            near = self._contact and abs(felt - self.threshold) <= SETTLE_BAND * self.threshold
+            self._settled_since = (self._settled_since or t) if near else None
+            done = ((self._settled_since is not None and t - self._settled_since >= self.config.hold_s)
+                    or self._closure >= 1.0 or (self._contact and t - log.felt_at_s >= SETTLE_GIVE_UP_S))
+            if done and self._close_done is None:
+                self._close_done = t
+                log.stopped_closure = self._closure
+            return done
         stopping = False
         if self.config.grasp == "feel":
             if log.felt_at_s is None and duty is not None and float(np.max(duty)) >= self.threshold:
@@ -373,8 +425,10 @@ class OperatorSource:
         if i >= len(plan.after):
             self.phase, self.done = "done", True
             return self._to_hand(p, 0.0 if self.config.place else self._closure, t)
-        # Closure: held while carrying, opened smoothly over the release segment.
+        # Closure: held while carrying (servo: still regulated on the felt duty), opened smoothly over the release.
         if plan.after[i][2] > 0:
+            if self.config.grasp == "servo":
+                self._servo(t, dt, holding=True)
             c = self._closure
         else:
             u = tau - sum(d for _, d, _ in plan.after[:i])
