@@ -259,7 +259,22 @@ def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, c
     (out / "cost.json").write_text(json.dumps({k: round(v, 1) for k, v in cost.items()}, indent=1))
     log_fn(f"study: report {report['markdown_path']}; this run's cost [s]: "
            + ", ".join(f"{k} {v:.0f}" for k, v in cost.items()))
+    if line := headline(report):
+        log_fn(f"study: {line}")
     return report
 
 
-__all__ = ["BUDGETS", "MODELS", "StudyConfig", "study"]
+def headline(report: dict) -> str:
+    """The study's answer in one line: Haptic-ACT's success rate against ACT's (pooled over the training seeds),
+    the difference, Fisher's p and whether the Wilson intervals overlap; "" without both models."""
+    from teleserver.analysis.stats import Rate
+
+    c = report["data"]["success_comparisons"].get("act vs haptic-act")
+    if c is None:
+        return ""
+    act, haptic = Rate(**c["rate_a"]), Rate(**c["rate_b"])
+    return (f"haptic-act {haptic.text()} vs act {act.text()}: {100 * c['diff']:+.1f} points, Fisher p "
+            f"{c['p_fisher']:.2g}, intervals {'overlap' if c['intervals_overlap'] else 'do not overlap'}")
+
+
+__all__ = ["BUDGETS", "MODELS", "StudyConfig", "headline", "study"]

@@ -13,13 +13,17 @@ from dataclasses import replace
 
 import pytest
 
-from policy.study import BUDGETS, StudyConfig, study
+from policy.study import BUDGETS, StudyConfig, headline, study
 
 
 def test_tiny_study_runs_end_to_end_pools_seeds_and_resumes(tmp_path):
     cfg = StudyConfig(**(BUDGETS["tiny"] | {"task": "fragile", "train_seeds": (0, 1), "eval_episodes": 1}))
-    study(tmp_path, cfg, log_fn=lambda s: None, command=["policy", "study", "--budget", "tiny"])
+    lines: list[str] = []
+    report = study(tmp_path, cfg, log_fn=lines.append, command=["policy", "study", "--budget", "tiny"])
     data = json.loads((tmp_path / "report" / "report.json").read_text())["data"]
+    c = data["success_comparisons"]["act vs haptic-act"]  # the last line: the answer, from the report's numbers
+    assert lines[-1] == f"study: {headline(report)}" and lines[-1].startswith("study: haptic-act ")
+    assert f"{100 * c['diff']:+.1f} points" in lines[-1] and "intervals overlap" in lines[-1]
     groups = {g["name"]: g for g in data["groups"]}
     assert set(groups) == {"act#1", "act#2", "act", "haptic-act#1", "haptic-act#2", "haptic-act", "scripted"}
     assert groups["act"]["members"] == ["act#1", "act#2"] and groups["act"]["episodes"] == 2
