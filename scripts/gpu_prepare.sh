@@ -4,7 +4,7 @@
 # into .whl/, and the EGL loader packages MuJoCo's offscreen rendering needs there into .gl/ (both git-ignored
 # through .git/info/exclude; ~30 MB, inside the device tool's 64 MiB). Then, on the lent machine:
 #
-#   device run: command "bash scripts/gpu_study.sh", carry [".whl", ".gl", ".weights"], timeout 600
+#   device run: command "bash scripts/gpu_study.sh", carry [".whl", ".gl"], timeout 600
 #
 # scripts/gpu_study.sh installs them there itself (nothing can be fetched on that machine).
 set -euo pipefail
@@ -23,14 +23,4 @@ o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp
 mkdir -p /tmp/amd64/partial
 apt-get $o update -qq
 (cd .gl && apt-get $o download -qq libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2)
-# The paper's ImageNet ResNet18 (45 MB), when this machine has it in torch's hub cache (torchvision fetched it on a
-# machine with the internet): carried as .weights/ (add ".weights" to the carry list), else the backbone starts
-# from random initialisation there, as here (nothing can download it on either machine).
-hub=${TORCH_HOME:-$HOME/.cache/torch}/hub/checkpoints/resnet18-f37072fd.pth
-if [[ -f $hub ]]; then
-    grep -qx /.weights/ .git/info/exclude || echo /.weights/ >> .git/info/exclude
-    mkdir -p .weights && cp "$hub" .weights/ && du -sh .weights
-else
-    echo "no $hub: the GPU run's backbone starts from random initialisation (the log says so)"
-fi
 du -sh .whl .gl

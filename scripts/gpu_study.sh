@@ -7,7 +7,7 @@
 #   scripts/gpu_study.sh                 # on the GPU machine (16 cores: 14 collection, 12 evaluation processes)
 #   scripts/gpu_study.sh --dry-run       # anywhere: the same steps on the CPU with the tiny budget (~5 min here)
 #
-# On the lent machine (device tool): command "bash scripts/gpu_study.sh", carry [".whl", ".gl", ".weights"], timeout 600;
+# On the lent machine (device tool): command "bash scripts/gpu_study.sh", carry [".whl", ".gl"], timeout 600;
 # with no .venv there it uses the image's python3 (3.12, torch) and installs .whl/ into /tmp/site, unpacks .gl/
 # (NVIDIA's EGL through libglvnd), and leaves a tarball of the results and the log in $OUT for the tool to return.
 # Environment overrides: BENCH_S (90: the policy benchmark's bound, 0 skips it), COMPILE (unset), TASK (fragile), EPOCHS (400), SEEDS (0), EPISODES (25), DEMOS (50), WORKERS (14),
@@ -36,10 +36,6 @@ else
     export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 fi
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
-if compgen -G ".weights/*.pth" > /dev/null; then  # the ImageNet backbone, carried (gpu_prepare.sh)
-    hub=${TORCH_HOME:-$HOME/.cache/torch}/hub/checkpoints
-    mkdir -p "$hub" && cp -n .weights/*.pth "$hub"/
-fi
 RESULTS=docs/results/gpu-paper-$TASK
 start=$(date +%s)
 # Issue 20 on the GPU first, bounded (BENCH_S seconds, 0 skips it): our inference and training step of the paper
