@@ -227,10 +227,14 @@ def paper_model(haptic: bool) -> ModelConfig:
     return ModelConfig(haptic=haptic, image_size=(240, 320), pretrained=False)
 
 
-def compare(a, device) -> list[dict]:
+def compare(a, device, emit: Callable[[list[dict]], None] = lambda rows: None) -> list[dict]:
+    """The issue-20 table; `emit` gets each model's rows as soon as they are measured (a run stopped by a time
+    limit keeps what it measured)."""
     have_lerobot = lerobot_available()
     if not have_lerobot and not a.json:
         print("lerobot is not importable here: ours alone (see this script's docstring to install it beside)")
+    if not a.json:
+        print_compare_header()
     rows = []
     for haptic in (True, False):
         cfg = paper_model(haptic)
@@ -250,14 +254,20 @@ def compare(a, device) -> list[dict]:
         if have_lerobot:
             params["lerobot"] = count_parameters(lerobot_policy(cfg, device))
         impls = list(infer) + [k for k in train if k not in infer]
-        rows += [_row(k, cfg, infer.get(k), train.get(k), params[k.split("-")[0]]) for k in impls]
+        model_rows = [_row(k, cfg, infer.get(k), train.get(k), params[k.split("-")[0]]) for k in impls]
+        emit(model_rows)
+        rows += model_rows
     return rows
 
 
-def print_compare(rows: list[dict]) -> None:
+def print_compare_header() -> None:
     print("| model | impl | params | inference batch 1 [ms] | x ours-eager | x lerobot | train step batch 8 [s] | "
           "x ours-eager | x lerobot |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|", flush=True)
+
+
+def print_compare(rows: list[dict]) -> None:
+    """Table rows; the ratios are to the same model's ours-eager and lerobot rows among `rows`."""
     for r in rows:
         base = {x["impl"]: x for x in rows if x["model"] == r["model"]}
 
@@ -269,7 +279,7 @@ def print_compare(rows: list[dict]) -> None:
         i = "-" if r["infer_ms"] is None else f"{r['infer_ms']:.1f}"
         print(f"| {r['model']} | {r['impl']} | {r['params'] / 1e6:.2f} M | {i} | {ratio('infer_ms', 'ours-eager')} | "
               f"{ratio('infer_ms', 'lerobot')} | {t} | {ratio('train_step_s', 'ours-eager')} | "
-              f"{ratio('train_step_s', 'lerobot')} |")
+              f"{ratio('train_step_s', 'lerobot')} |", flush=True)
 
 
 def default_tables(a, device) -> list[dict]:
@@ -326,15 +336,24 @@ def main() -> None:
     if not a.json:
         print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads, median of "
               f"{a.repeats} (training: {max(2, a.repeats // 3)}), paths alternated")
-    rows = compare(a, device) if a.compare_lerobot else default_tables(a, device)
-    lines = [json.dumps(r | {"device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__})
-             for r in rows]
     if a.json_out is not None:
-        a.json_out.write_text("".join(f"{line}\n" for line in lines))
-    if a.json:
-        print("\n".join(lines))
-    elif a.compare_lerobot:
-        print_compare(rows)
+        a.json_out.write_text("")
+
+    def emit(rows: list[dict]) -> None:  # as they are measured: a run cut short keeps its finished rows
+        lines = [json.dumps(r | {"device": str(device), "threads": torch.get_num_threads(),
+                                 "torch": torch.__version__}) for r in rows]
+        if a.json_out is not None:
+            with a.json_out.open("a") as f:
+                f.write("".join(f"{line}\n" for line in lines))
+        if a.json:
+            print("\n".join(lines), flush=True)
+        elif a.compare_lerobot:
+            print_compare(rows)
+
+    if a.compare_lerobot:
+        compare(a, device, emit)
+    else:
+        emit(default_tables(a, device))
 
 
 if __name__ == "__main__":

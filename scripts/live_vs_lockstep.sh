@@ -20,13 +20,17 @@ server=$!
 "$PY" -m policy.cli serve --checkpoint "$CK" --answers-out "$OUT/answers.jsonl" > "$OUT/worker.log" 2>&1 &
 worker=$!
 trap 'kill -TERM $worker $server 2>/dev/null || true' EXIT
-for _ in $(seq 120); do "$PY" -m teleserver control status > /dev/null 2>&1 && break; sleep 1; done
-for _ in $(seq 120); do grep -Eq "chunks [1-9]" "$OUT/worker.log" 2>/dev/null && break; sleep 1; done  # answering
+up() {  # wait until "$@" succeeds, at most 120 s
+    for _ in $(seq 120); do "$@" > /dev/null 2>&1 && return 0; sleep 1; done
+    echo "$0: not ready in 120 s: $*" >&2
+    exit 1
+}
+up "$PY" -m teleserver control status
+up grep -Eq "chunks [1-9]" "$OUT/worker.log"  # the worker answers
 "$PY" -m policy.cli live-eval -n "$N" --seed "$SEED" --task "$TASK" --name live --out "$OUT/live" \
     > "$OUT/live.log" 2>&1
-kill -TERM $worker; wait $worker || true  # SIGTERM: a background job of a script ignores SIGINT
-kill -TERM $server; wait $server || true
-trap - EXIT
+kill -TERM $worker 2>/dev/null || true; wait $worker || true  # SIGTERM: a script's background job ignores SIGINT
+kill -TERM $server 2>/dev/null || true; wait $server || true
 # The live timing from the worker's answers: state -> chunk published, and how much older its frames were.
 read -r delay_ms camera_ms < <("$PY" - "$OUT/answers.jsonl" <<'PY'
 import json, sys
@@ -48,10 +52,12 @@ common=(-n "$N" --seed "$SEED" --task "$TASK" --temporal-ensemble 0.01 --threads
 OMP_NUM_THREADS=1 "$PY" -m policy.cli eval "$CK" --names lockstep "${common[@]}" --out "$OUT/lockstep" \
     > "$OUT/lockstep.log" 2>&1 &
 plain=$!
+trap 'kill -TERM $plain 2>/dev/null || true' EXIT  # a failed latency-aware group stops the plain one too
 OMP_NUM_THREADS=1 "$PY" -m policy.cli eval "$CK" --names latency-aware "${common[@]}" --obs-delay-ms "$delay_ms" \
     --query-hz 30 --camera-age-ms "$camera_ms" --live "$OUT/live/results.json" --out "$OUT/latency" \
     > "$OUT/latency.log" 2>&1
 wait $plain
+trap - EXIT
 for report in "$OUT/lockstep/report.md" "$OUT/latency/report.md"; do  # the success rows (the live group in the second)
     sed -n '/^| group | success/,/^$/p' "$report" | tail -n +3
 done

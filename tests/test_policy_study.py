@@ -126,8 +126,11 @@ def test_a_killed_study_takes_its_trainings_and_parts_with_it():
     a restarted study never resumes a checkpoint that an orphan is still writing."""
     if not sys.platform.startswith("linux"):
         pytest.skip("PR_SET_PDEATHSIG is Linux's")
+    import select
+
     study_proc = subprocess.Popen([sys.executable, "-c", CHILDREN], stdout=subprocess.PIPE, text=True)
     try:
+        assert select.select([study_proc.stdout], [], [], 120)[0], "the study-like process printed no pids"
         pids = [int(p) for p in study_proc.stdout.readline().split()]
         assert len(pids) == 2 and all(_running(p) for p in pids)
     finally:
@@ -140,3 +143,17 @@ def test_a_killed_study_takes_its_trainings_and_parts_with_it():
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left, f"processes {left} outlived the killed study"
+
+
+def test_the_headline_says_whether_the_intervals_overlap():
+    from teleserver.analysis.stats import compare_rates
+
+    def report(a, b):
+        c = compare_rates("act", a, 50, "haptic-act", b, 50).to_dict()
+        return {"data": {"success_comparisons": {"act vs haptic-act": c}}}
+
+    far, near = headline(report(10, 35)), headline(report(20, 24))
+    assert far.startswith("haptic-act 35/50 (70 %") and "vs act 10/50 (20 %" in far
+    assert "+50.0 points" in far and far.endswith("intervals do not overlap")
+    assert "+8.0 points" in near and near.endswith("intervals overlap")
+    assert headline({"data": {"success_comparisons": {}}}) == ""

@@ -372,7 +372,7 @@ class OperatorSource:
         if self.config.grasp == "servo":  # complete: a firm grip felt for hold_s, else fully closed, else give up
             felt = self._servo(t, dt, holding=False)
             near = self._contact and abs(felt - self.threshold) <= SETTLE_BAND * self.threshold
-            self._settled_since = (self._settled_since or t) if near else None
+            self._settled_since = None if not near else t if self._settled_since is None else self._settled_since
             done = ((self._settled_since is not None and t - self._settled_since >= self.config.hold_s)
                     or self._closure >= 1.0 or (self._contact and t - log.felt_at_s >= SETTLE_GIVE_UP_S))
             if done and self._close_done is None:
