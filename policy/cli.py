@@ -297,8 +297,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     a = build_parser().parse_args(argv)
     a.argv = ["policy", *argv]  # the command as a user would type it, for reports and checkpoints
+    from policy.lifetime import die_with_parent_from_env
     from teleserver.realtime import drop_inherited_realtime
 
+    die_with_parent_from_env()  # a part of `policy study`: ends with it
     drop_inherited_realtime("policy")
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL (via mujoco) logs its optional module at INFO

@@ -8,7 +8,7 @@ OUT/demos/part-K (collection; `collect_workers` processes, each a contiguous ran
 rollouts kept in OUT/report/rollouts/ as they finish). Run it again after an interruption and it goes on where it
 stopped: a part whose summary.json is written is done, a training resumes
 from its last.pt (a finished one is skipped), an evaluation reuses the rollouts already on disk. Every process it
-starts ends with it (`die_with_parent`), however it ends: a study killed and started again never has two
+starts ends with it (policy.lifetime), however it ends: a study killed and started again never has two
 trainings of one checkpoint running at once.
 """
 
@@ -25,29 +25,12 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
+from policy.lifetime import child_env, die_with_parent
 from teleserver.sim.task import check_variant
 
 log = logging.getLogger(__name__)
 
 MODELS = ("act", "haptic-act")
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """In a child process: be sent SIGTERM when the process that started it ends (Linux's PR_SET_PDEATHSIG; a
-    no-op elsewhere), and end now if it has already gone. Without it, a study killed by a signal its children do
-    not get (`kill PID`, an OOM kill) leaves its trainings running, writing the checkpoints a restarted study
-    resumes from."""
-    import ctypes
-    import signal
-
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux
-        return
-    if os.getppid() != parent_pid:
-        os._exit(1)
 
 
 @dataclass(frozen=True)
@@ -95,9 +78,8 @@ def _ranges(n: int, k: int) -> list[tuple[int, int, int]]:
 
 
 def _start(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
-    """A part's process (collection, evaluation), ended with the study."""
-    parent = os.getpid()
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, preexec_fn=lambda: die_with_parent(parent))
+    """A part's process (`policy collect` / `policy eval`), ended with the study (policy.lifetime)."""
+    return subprocess.Popen(cmd, env=child_env(env), stdout=subprocess.DEVNULL)
 
 
 def _collect(out: Path, cfg: StudyConfig, log_fn) -> list[Path]:

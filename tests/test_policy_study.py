@@ -102,7 +102,9 @@ from concurrent.futures import ProcessPoolExecutor
 import multiprocessing
 from policy.study import _start, _worker_init
 
-part = _start([sys.executable, "-c", "import time; time.sleep(120)"], dict(os.environ))
+# a part, as `policy collect` / `policy eval` start (policy.cli calls die_with_parent_from_env first)
+part = _start([sys.executable, "-c", "from policy.lifetime import die_with_parent_from_env; "
+               "die_with_parent_from_env(); import time; time.sleep(120)"], dict(os.environ))
 pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                            initargs=(1, os.getpid()))
 training = pool.submit(os.getpid).result()
