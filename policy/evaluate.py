@@ -54,7 +54,7 @@ class EvalConfig:
     # query_hz (live: the 30 Hz robot state). 0 / None: a fresh query every step.
     obs_delay_s: float = 0.0
     query_hz: float | None = None
-    camera_age_s: float = 0.0  # the camera frames are this much older again than the state (live: 26-46 ms p50)
+    camera_age_s: float = 0.0  # the frames are this much older again than the state [s] (live: 26-53 ms p50 measured)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
