@@ -5,10 +5,12 @@ at or before each grid time): robot state by `state_t_ns`, cameras by their capt
 action target) by its creation time. The grid starts once every stream has produced a sample and ends at the last
 robot state, so no array entry is extrapolated.
 
-Rollouts as data (DAgger): every step also keeps who drove the set-point (`sources`: operator, policy, hold). With
-`DatasetConfig.corrections`, a recorded policy rollout in which an operator took over is kept whatever its label,
-and only the operator's steps are marked expert (`EpisodeData.expert`): training imitates the corrections, never
-the policy's own actions (HG-DAgger, Kelly et al. 2019).
+Rollouts as data (DAgger): every step also keeps who held the drive (`sources`: operator, policy, hold) and what
+moved the set-point (`drivers`: operator, policy, handover, still; recorded by servers since TwinSetpoint.driver).
+With `DatasetConfig.corrections`, a recorded policy rollout in which an operator took over is kept whatever its
+label, and only the steps the operator's hand moved are marked expert (`EpisodeData.expert`): training imitates the
+corrections, never the policy's own actions, the handover blend or the ticks the operator held still (HG-DAgger,
+Kelly et al. 2019). A recording without drivers falls back to the source (every tick the operator held is expert).
 """
 
 from __future__ import annotations
@@ -57,7 +59,9 @@ class EpisodeData:
     actions: np.ndarray  # (N, 13) rad, the twin's set-point: what the robot was told to do
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (N, H, W, 3) uint8
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    sources: np.ndarray | None = None  # (N,) str: who drove the set-point at each step (operator, policy, hold)
+    sources: np.ndarray | None = None  # (N,) str: who held the drive at each step (operator, policy, hold)
+    # (N,) str: what moved the set-point at each step (teleproto.DRIVERS); None: not recorded (older recordings)
+    drivers: np.ndarray | None = None
     # (N,) bool: the steps whose set-point is an expert's, from which training draws its chunks (the rest of a
     # chunk is masked); None: every step (demonstrations)
     expert: np.ndarray | None = None
@@ -135,6 +139,8 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
     forces = np.array([states[i].data["fingertip_forces"] for i in si])
     actions = np.array([setpoints[i].data["q"] for i in ai])
     sources = np.array([setpoints[i].data.get("source", "operator") for i in ai])
+    recorded = [setpoints[i].data.get("driver") for i in ai]
+    drivers = np.array(recorded) if all(d is not None for d in recorded) else None
     images = {}
     for c, (tc, frames) in cams.items():
         idx = _hold(tc, grid)
@@ -144,6 +150,7 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
         episode_id=ep.get("episode_id", path.stem), path=path, label=episode_label(meta, rec.topic(T.EPISODE.name)),
         task=ep.get("task", ""), operator_id=ep.get("operator_id", ""), t=(grid - grid[0]) / 1e9, q=q,
         forces=forces, actions=actions, images=images, metadata=meta, sources=sources,
+        drivers=drivers,
     )
 
 
@@ -153,8 +160,9 @@ def is_rollout(ep: EpisodeData) -> bool:
 
 
 def corrections_of(ep: EpisodeData) -> EpisodeData | None:
-    """A rollout with its operator's steps marked expert, or None when no operator drove any step of it."""
-    operator = ep.sources == "operator"
+    """A rollout with its operator's steps marked expert (those the operator's hand moved; without recorded
+    drivers, those the operator held the drive), or None when there is none."""
+    operator = ep.drivers == "operator" if ep.drivers is not None else ep.sources == "operator"
     return replace(ep, expert=operator) if operator.any() else None
 
 

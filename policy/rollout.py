@@ -210,8 +210,9 @@ def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpeg
     r.record(T.HAPTICS, HapticCommand(forces=state.fingertip_forces, duty=force_to_duty(state.fingertip_forces),
                                       state_t_ns=t_ns, t_ns=t_ns, seq=seq["haptics"].next()), t_ns)
     flange = link_poses(ROBOT, full_joint_positions(q_cmd))[FLANGE]
-    r.record(T.SETPOINT, TwinSetpoint(q=q_cmd, source="policy" if source != "scripted" else "operator", tick=tick,
-                                      flange_position=flange[:3, 3], flange_quaternion=matrix_to_quat(flange[:3, :3]),
+    driver = "policy" if source != "scripted" else "operator"
+    r.record(T.SETPOINT, TwinSetpoint(q=q_cmd, source=driver, tick=tick, flange_position=flange[:3, 3],
+                                      flange_quaternion=matrix_to_quat(flange[:3, :3]), driver=driver,
                                       t_ns=t_ns, seq=seq["setpoint"].next()), t_ns)
     for c, data in jpegs.items():
         h, w = frames[c].rgb.shape[:2]

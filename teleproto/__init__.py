@@ -9,6 +9,7 @@ from teleproto.keys import (
 from teleproto.messages import (
     ACTIONS,
     CAMERA_MAX_BYTES,
+    DRIVERS,
     FRAMES,
     MAX_ACTION_CHUNK,
     MAX_BYTES,
@@ -49,7 +50,7 @@ from teleproto.messages import (
 
 __all__ = [
     "DEFAULT_ROBOT", "PER_CLIENT", "PREFIX", "KeyInfo", "Keys", "is_valid_name", "parse_key", "sender", "validate_name",
-    "ACTIONS", "CAMERA_MAX_BYTES", "FRAMES", "MAX_ACTION_CHUNK", "MAX_BYTES", "MAX_POSITION_M", "MESSAGE_TYPES",
+    "ACTIONS", "CAMERA_MAX_BYTES", "DRIVERS", "FRAMES", "MAX_ACTION_CHUNK", "MAX_BYTES", "MAX_POSITION_M", "MESSAGE_TYPES",
     "ROLES", "SCHEMA_VERSION", "SOURCES",
     "ProtocolError", "MalformedMessage", "VersionMismatch", "WrongType", "OversizedMessage", "NonFiniteValue",
     "OutOfRange",

@@ -39,6 +39,9 @@ INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 FRAMES = ("openxr", "robot")
 ROLES = ("operator", "policy", "viewer", "recorder", "other")
 SOURCES = ("operator", "policy", "hold")
+# What moved a tick's set-point (TwinSetpoint.driver): the operator's hand, the policy's chunk, a handover blend
+# between the two, or nothing (held still: clutch released, a stale hand, a hold, a policy fault).
+DRIVERS = ("operator", "policy", "handover", "still")
 ACTIONS = ("engage", "disengage", "set_source", "hold", "release_hold")
 RECORD_ACTIONS = ("start", "stop", "label", "status")
 LABELS = ("success", "failure", "unknown")
@@ -561,6 +564,9 @@ class TwinSetpoint(Message, tag="twin_setpoint"):
     q (13,) rad in JOINT_NAMES order (joint1..joint7, thumb yaw, thumb pitch, index, middle, ring, pinky).
     source: who drives the twin ("operator", "policy", "hold"). tick: the twin's control tick, >= 0.
     flange_position (3,) m and flange_quaternion (4,) in (w, x, y, z) order (MuJoCo's), robot base frame.
+    driver: what moved this tick's set-point (one of DRIVERS); the source says who holds the drive, the driver
+    whether they moved it (an operator holding control with the clutch released is source "operator", driver
+    "still"). None: a sender that does not report it (before this field).
     """
 
     q: np.ndarray = _f(_JOINTS)
@@ -568,6 +574,7 @@ class TwinSetpoint(Message, tag="twin_setpoint"):
     tick: int = _f(_Int(0, UINT64_MAX))
     flange_position: np.ndarray = _f(_Array((3,), **_POS))
     flange_quaternion: np.ndarray = _f(_Quaternion())
+    driver: str | None = _f(_choice(DRIVERS, optional=True), default=None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -861,7 +868,7 @@ def _sat(n: int) -> int:
     return n if n <= UINT64_MAX else UINT64_MAX
 
 __all__ = [
-    "ACTIONS", "CAMERA_MAX_BYTES", "FRAMES", "MAX_ACTION_CHUNK", "MAX_BYTES", "MAX_POSITION_M", "MESSAGE_TYPES",
+    "ACTIONS", "CAMERA_MAX_BYTES", "DRIVERS", "FRAMES", "MAX_ACTION_CHUNK", "MAX_BYTES", "MAX_POSITION_M", "MESSAGE_TYPES",
     "ROLES", "SCHEMA_VERSION", "SOURCES",
     "ProtocolError", "MalformedMessage", "VersionMismatch", "WrongType", "OversizedMessage", "NonFiniteValue",
     "OutOfRange",

@@ -3,6 +3,8 @@ follow, hold on silence, take-over, handover, reset and the network faults are e
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from core_rig import KEYS, MS, Operator, Rig, chunk, flange
@@ -11,7 +13,7 @@ from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.core import CoreConfig
 from teleserver.control.peers import ClockOffset, PeerTableConfig
 from teleserver.control.policy_source import PolicySourceConfig
-from teleproto.messages import UINT64_MAX
+from teleproto.messages import UINT64_MAX, TwinSetpoint
 from teleserver.robot.robot import HOME
 
 SKEWS_NS = (0, 3_000 * MS, -5_000 * MS)  # operator clocks ahead / behind the server's
@@ -165,6 +167,51 @@ def test_handover_to_the_policy_blends_from_the_current_set_point_and_back():
     assert r.request("op-1", "set_source", "operator").ok
     r.drive(op, 0.1)
     assert np.abs(flange(r.q) - f_policy).max() < 1e-3  # and back: from where the policy left it
+
+
+def test_every_set_point_says_what_moved_it():
+    """TwinSetpoint.driver: the operator's hand, the policy, the handover blend between them (blend_s either way),
+    or nothing (the clutch released while the operator holds the drive): what DAgger's expert mask is made of."""
+    cfg = CoreConfig(policy=PolicySourceConfig(blend_s=0.1))
+    r, op = Rig(cfg), Operator("op-1")
+    assert r.request("op-1", "engage").ok
+    r.drive(op, 0.2, velocity=[0.05, 0, 0])
+    target = HOME.copy()
+    target[0] += 0.05
+    r.core.receive("policy_action", KEYS.policy_action("pol"), chunk("pol", target, r.now_ns, 0, n=200), r.now_ns)
+    r.core.receive("heartbeat", KEYS.heartbeat("pol"), _hb("pol", r.now_ns), r.now_ns)
+    marks = [len(r.outputs)]
+    assert r.request("op-1", "set_source", "policy").ok
+    for _ in range(36):  # 0.3 s
+        r.heartbeat(op)
+        r.tick()
+    marks.append(len(r.outputs))
+    assert r.request("op-1", "set_source", "operator").ok
+    r.drive(op, 0.3, velocity=[0.05, 0, 0])
+    marks.append(len(r.outputs))
+    op.engaged = False  # the clutch released: the operator holds the drive, nothing moves the set-point
+    r.drive(op, 0.2)
+    drivers = [o.setpoint.driver for o in r.outputs]
+    sources = [o.setpoint.source for o in r.outputs]
+
+    def runs(seq):  # run-length encoding: [(value, count), ...]
+        out = []
+        for v in seq:
+            out = out[:-1] + [(v, out[-1][1] + 1)] if out and out[-1][0] == v else out + [(v, 1)]
+        return out
+
+    # Before the first hand and after the policy phase (no hand for 0.3 s: a gap), the set-point holds still
+    # until a fresh hand arrives; the blend toward the operator starts at that hand. The release reaches the
+    # core with the next hand, one tick after `engaged` is cleared.
+    blend = -(-round(0.1 * 1e9) // r.period_ns)  # ticks until the blend's weight reaches 1
+    assert runs(drivers) == [("still", 2), ("operator", marks[0] - 2), ("handover", blend),
+                             ("policy", 36 - blend), ("still", 2), ("handover", blend),
+                             ("operator", marks[2] - marks[1] - 1 - blend), ("still", len(drivers) - marks[2] - 1)]
+    assert set(sources[marks[0]:marks[1]]) == {"policy"} and set(sources[marks[1]:]) == {"operator"}
+    # On the wire too: the field survives encoding, and a message without it (an older server) decodes as None.
+    sp = r.outputs[-1].setpoint
+    assert TwinSetpoint.decode(sp.encode()).driver == "still"
+    assert TwinSetpoint.decode(replace(sp, driver=None).encode()).driver is None
 
 
 def test_a_reset_drops_every_hand_and_chunk_from_before():

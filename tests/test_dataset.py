@@ -24,9 +24,11 @@ def jpeg_of(value: int) -> bytes:
     return buf.getvalue()
 
 
-def record_known(tmp_path, label="success", task="pick_place", seconds=2.0, source=lambda t_s: "operator"):
-    """State at 30 Hz with q[0] = its own time [s]; set-points at 120 Hz with q[1] = time, driven by
-    `source(time)`; camera at 30 Hz whose red channel encodes the frame index (offset 5 ms)."""
+def record_known(tmp_path, label="success", task="pick_place", seconds=2.0, source=lambda t_s: "operator",
+                 driver=None):
+    """State at 30 Hz with q[0] = its own time [s]; set-points at 120 Hz with q[1] = time, held by `source(time)`
+    and moved by `driver(time)` (None: not recorded, as before TwinSetpoint.driver); camera at 30 Hz whose red
+    channel encodes the frame index (offset 5 ms)."""
     r = Recorder(RecorderConfig(directory=tmp_path), lambda: {}, to_urdf(ROBOT))
     assert r.start(task=task).ok
     n_state, n_sp = int(30 * seconds), int(120 * seconds)
@@ -36,7 +38,8 @@ def record_known(tmp_path, label="success", task="pick_place", seconds=2.0, sour
         q = HOME.copy()
         q[1] = k / 120
         events.append((t, T.SETPOINT, TwinSetpoint(q=q, source=source(k / 120), tick=k, flange_position=[0.4, 0, 0.4],
-                                                   flange_quaternion=[1, 0, 0, 0], t_ns=t)))
+                                                   flange_quaternion=[1, 0, 0, 0], t_ns=t,
+                                                   driver=driver(k / 120) if driver else None)))
     for k in range(n_state):
         t = T0 + int(k * 1e9 / 30)
         q = HOME.copy()
@@ -94,7 +97,7 @@ def test_label_and_task_filters(tmp_path):
 
 def test_corrected_rollouts_keep_the_operator_steps_whatever_their_label(tmp_path):
     """DAgger: with `corrections`, a policy rollout an operator took over at 0.5 s is kept although it failed, and
-    only its steps after the take-over are expert; a rollout nobody corrected is dropped, successful or not;
+    (no drivers recorded: an older recording) its steps after the take-over are expert; a rollout nobody corrected is dropped, successful or not;
     demonstrations pass the label filter as before. Without it, nothing changes."""
     took_over = lambda t: "policy" if t < 0.5 else "operator"  # noqa: E731
     record_known(tmp_path, "success", seconds=1.0)  # a demonstration
@@ -112,7 +115,24 @@ def test_corrected_rollouts_keep_the_operator_steps_whatever_their_label(tmp_pat
     assert fixed.label == "failure" and fixed.expert.dtype == bool
     # The grid's set-point at each step is the newest at or before it: expert from the first one at >= 0.5 s.
     np.testing.assert_array_equal(fixed.expert, fixed.actions[:, 1] >= 0.5 - 1e-9)
-    assert 0 < fixed.expert.sum() < len(fixed)
+    assert 0 < fixed.expert.sum() < len(fixed) and fixed.drivers is None
+
+
+def test_corrections_are_the_steps_the_operators_hand_moved(tmp_path):
+    """With recorded drivers, the expert steps of a corrected rollout are those the operator's hand moved: not the
+    handover blend after the take-over (0.5-0.6 s), nor the ticks the operator held control with the clutch
+    released (0.8-0.9 s), although the operator held the drive in both."""
+    def moved(t):
+        return "policy" if t < 0.5 else "handover" if t < 0.6 else "still" if 0.8 <= t < 0.9 else "operator"
+
+    record_known(tmp_path, "failure", task="rollout_corrected", seconds=1.2,
+                 source=lambda t: "policy" if t < 0.5 else "operator", driver=moved)
+    [ep] = load_episodes(tmp_path, DatasetConfig(corrections=True))
+    t_sp = ep.actions[:, 1]  # the held set-point's own time [s]
+    assert set(ep.drivers) == {"policy", "handover", "still", "operator"}
+    np.testing.assert_array_equal(ep.expert, np.array([moved(t + 1e-9) == "operator" for t in t_sp]))
+    assert ep.expert.sum() < (ep.sources == "operator").sum()  # fewer than the source alone would give
+    assert not ep.expert[(t_sp < 0.6) | ((t_sp >= 0.8) & (t_sp < 0.9))].any() and ep.expert[t_sp >= 0.9].all()
 
 
 def test_episode_paths_take_folders_and_files_together(tmp_path):

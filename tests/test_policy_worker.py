@@ -276,10 +276,13 @@ def test_policy_drives_the_robot_and_the_operator_takes_back_control_without_a_j
     assert len(rec.topic(topics.POLICY_ACTION.name)) > 20
     assert {m.data["source"] for m in rec.topic(topics.SETPOINT.name)} >= {"operator", "policy"}
     # DAgger: the file as `policy train --corrections` reads it (labels=(): kept only as a corrected rollout): the
-    # operator's steps after the take-over are expert, the policy's are not.
+    # steps the operator's hand moved are expert; the policy's are not, nor the handover blend after the take-over.
     (ep,) = load_episodes([stop.path], DatasetConfig(cameras=(), labels=(), corrections=True))
+    assert ep.drivers is not None and (ep.drivers == "handover").any()
     assert (ep.sources == "policy").any() and not ep.expert[ep.sources == "policy"].any()
-    assert ep.expert[-1] and ep.expert.sum() == (ep.sources == "operator").sum()
+    np.testing.assert_array_equal(ep.expert, ep.drivers == "operator")
+    assert ep.expert[-1] and not ep.expert[ep.drivers == "handover"].any()
+    assert ep.expert.sum() < (ep.sources == "operator").sum()  # the blend's steps are the operator's source
 
 
 def test_a_killed_worker_leads_to_hold_within_the_timeout(checkpoint, tmp_path):

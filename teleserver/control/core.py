@@ -478,8 +478,11 @@ class ControlCore:
             self.twin.sync(safe.q)
         self._cmd = safe.q
         T = self.twin.flange_pose()
+        # Who moved this set-point, for the recording (DAgger trains on the operator's own ticks only).
+        driver = "handover" if self._blend is not None else drive.drove or "still"
         msg = TwinSetpoint(q=safe.q, source=drive.source, tick=self.tick, flange_position=T[:3, 3],
-                           flange_quaternion=matrix_to_quat(T[:3, :3]), seq=self._setpoint_seq.next(), t_ns=now_ns)
+                           flange_quaternion=matrix_to_quat(T[:3, :3]), driver=driver,
+                           seq=self._setpoint_seq.next(), t_ns=now_ns)
         self.tick += 1
         return TickOutput(safe.q.copy(), msg, drive.source, drive.drove, applied, drive.first_obs_t_ns)
 
