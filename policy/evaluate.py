@@ -96,6 +96,22 @@ class GroupResult:
     peak_forces_n: list[float] = field(default_factory=list)  # per episode: the robot's peak force on the block
     members: list[str] = field(default_factory=list)  # a pooled group: its per-seed groups
     pooled_in: str = ""  # a training seed's group: the pooled group it is part of (compared only there)
+    outcomes: list[bool] = field(default_factory=list)  # per episode, with `seeds`: did it succeed
+
+    def strata_with(self, other: GroupResult) -> list[tuple[int, int, int, int]]:
+        """Per evaluation seed both groups ran (the same block pose and limit): (successes, episodes) of this
+        group, then of `other`; [] when a group has no per-episode outcomes."""
+        def by_seed(g: GroupResult) -> dict:
+            out: dict = {}
+            if len(g.outcomes) != len(g.seeds):
+                return out
+            for seed, ok in zip(g.seeds, g.outcomes):
+                s, n = out.get(seed, (0, 0))
+                out[seed] = (s + bool(ok), n + 1)
+            return out
+
+        a, b = by_seed(self), by_seed(other)
+        return [(*a[s], *b[s]) for s in sorted(a.keys() & b.keys(), key=str)]
 
     @property
     def rate(self) -> Rate:
@@ -166,6 +182,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
                cfg.contact_threshold_n, sum(bool(r["success"]) for r in rows), [r["seed"] for r in rows],
                [r["events"] for r in rows], [r["reason"] for r in rows], act_ms)
     g.tasks, g.peak_forces_n = [r["task"] for r in rows], [r["peak_force_n"] for r in rows]
+    g.outcomes = [bool(r["success"]) for r in rows]
     return g
 
 
@@ -180,6 +197,8 @@ def pooled(name: str, members: list[GroupResult]) -> GroupResult:
                     f"pooled over {len(members)} training seeds: " + ", ".join(m.name for m in members),
                     [t for m in members for t in m.tasks], [p for m in members for p in m.peak_forces_n])
     g.members = [m.name for m in members]
+    g.outcomes = [o for m in members for o in m.outcomes] if all(len(m.outcomes) == m.episodes for m in members) \
+        else []
     return g
 
 
@@ -188,9 +207,11 @@ def demos_group(folder: Path, cfg: EvalConfig, rate_hz: float) -> GroupResult:
 
     eps = load_episodes(folder, DatasetConfig(rate_hz=rate_hz, cameras=(), labels=None))
     ok = sum(e.label == "success" for e in eps)
-    return _group("demos", [e.forces for e in eps], 1.0 / rate_hz, cfg.contact_threshold_n, ok,
-                  [e.metadata.get("sim", {}).get("seed", e.episode_id) for e in eps], [], [e.label for e in eps],
-                  source=str(folder))
+    g = _group("demos", [e.forces for e in eps], 1.0 / rate_hz, cfg.contact_threshold_n, ok,
+               [e.metadata.get("sim", {}).get("seed", e.episode_id) for e in eps], [], [e.label for e in eps],
+               source=str(folder))
+    g.outcomes = [e.label == "success" for e in eps]
+    return g
 
 
 def live_group(path: Path, cfg: EvalConfig) -> tuple[GroupResult, str]:
@@ -208,9 +229,21 @@ def live_group(path: Path, cfg: EvalConfig) -> tuple[GroupResult, str]:
         g.tasks = [{"variant": r.get("task", "pick_place"), "seed": r["seed"],
                     **{k: v for k, v in f.items() if k != "peak_force_n"}} for r, f in zip(results, forces_n)]
         g.peak_forces_n = [f.get("peak_force_n") for f in forces_n]
+        g.outcomes = [bool(r["success"]) for r in results]
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: not a `policy live-eval` results.json ({e})") from e
     return g, str(data.get("command", ""))
+
+
+STRATIFIED_NOTE = (
+    "p (Fisher): the pooled episodes as independent. p (stratified by seed): the exact conditional test stratified "
+    "by evaluation seed (exact Cochran-Mantel-Haenszel, R's `mantelhaen.test(exact = TRUE)`) over the seeds both "
+    "groups ran: each seed is one block pose, size and limit, so a seed every checkpoint of both models passes, or "
+    "fails, carries no evidence; with one checkpoint per model it is the exact McNemar test.\n\n")
+SEED_SPREAD_NOTE = (
+    "The same tests between the checkpoints of one model trained from different seeds (the same demonstrations): "
+    "a spread of the size of the models' difference means the comparison cannot tell a model from a training "
+    "seed.\n\n")
 
 
 def _fmt_p(p: float) -> str:
@@ -367,15 +400,30 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         sections.append(("Outcomes per group", markdown_table(
             ["group", "successes", "broke", "dropped", "never lifted", "median peak force [N]", "max peak force [N]"],
             outcomes)))
-    rate_cmp = {(a, b): compare_rates(a, ga.successes, ga.episodes, b, gb.successes, gb.episodes)
-                for (a, b) in comparisons
-                for ga, gb in [(next(g for g in groups if g.name == a), next(g for g in groups if g.name == b))]}
+    by_name = {g.name: g for g in groups}
+
+    def rates(a: str, b: str):
+        ga, gb = by_name[a], by_name[b]
+        return compare_rates(a, ga.successes, ga.episodes, b, gb.successes, gb.episodes, ga.strata_with(gb))
+
+    def rate_rows(cmps):
+        return [[a, b, c.rate_a.text(), c.rate_b.text(), f"{100 * c.diff:+.1f}", _fmt_p(c.p_fisher),
+                 significance_marks(c.p_fisher), "" if c.p_stratified is None else _fmt_p(c.p_stratified),
+                 "yes" if c.intervals_overlap else "no"] for (a, b), c in cmps.items()]
+
+    rate_header = ["a", "b", "a", "b", "b - a [points]", "p (Fisher)", "marks", "p (stratified by seed)",
+                   "intervals overlap"]
+    rate_cmp = {(a, b): rates(a, b) for (a, b) in comparisons}
     if rate_cmp:
-        sections.append(("Success rates: Fisher's exact test (two-sided) and Wilson intervals", markdown_table(
-            ["a", "b", "a", "b", "b - a [points]", "p (Fisher)", "marks", "intervals overlap"],
-            [[a, b, c.rate_a.text(), c.rate_b.text(), f"{100 * c.diff:+.1f}", _fmt_p(c.p_fisher),
-              significance_marks(c.p_fisher), "yes" if c.intervals_overlap else "no"]
-             for (a, b), c in rate_cmp.items()])))
+        sections.append(("Success rates: Fisher's exact test (two-sided) and Wilson intervals", STRATIFIED_NOTE
+                         + markdown_table(rate_header, rate_rows(rate_cmp))))
+    # Training seeds of one model against each other: a spread as large as the models' difference means the
+    # comparison cannot tell a model from a training seed.
+    seed_cmp = {(m[i], m[j]): rates(m[i], m[j]) for g in groups if len(m := g.members) > 1
+                for i in range(len(m)) for j in range(i + 1, len(m))}
+    if seed_cmp:
+        sections.append(("Training seeds of each model against each other", SEED_SPREAD_NOTE
+                         + markdown_table(rate_header, rate_rows(seed_cmp))))
     for (a, b), c in comparisons.items():
         rws = []
         for i, f in enumerate(FINGERS):
@@ -392,11 +440,12 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
     data = {"config": asdict(cfg), "seconds": seconds,
             "task": asdict(task),
             "success_comparisons": {f"{a} vs {b}": c.to_dict() for (a, b), c in rate_cmp.items()},
+            "training_seed_comparisons": {f"{a} vs {b}": c.to_dict() for (a, b), c in seed_cmp.items()},
             "groups": [{"name": g.name, "source": g.source, "successes": g.successes, "episodes": g.episodes,
                         "success_rate": g.success_rate, "wilson_95": [g.rate.low, g.rate.high],
                         "members": g.members, "pooled_in": g.pooled_in, "tasks": g.tasks,
                         "peak_force_n": g.peak_forces_n,
-                        "seeds": g.seeds, "events": g.events, "reasons": g.reasons,
+                        "seeds": g.seeds, "outcomes": g.outcomes, "events": g.events, "reasons": g.reasons,
                         "act_ms_median": g.act_ms_median,
                         "episode_mean_force_n": g.episode_means.tolist(),
                         "per_finger_episode_summary": [summarize(g.episode_means[:, i]).to_dict()

@@ -255,8 +255,9 @@ def headline(report: dict) -> str:
     if c is None:
         return ""
     act, haptic = Rate(**c["rate_a"]), Rate(**c["rate_b"])
+    strat = "" if c.get("p_stratified") is None else f" (stratified by evaluation seed {c['p_stratified']:.2g})"
     return (f"haptic-act {haptic.text()} vs act {act.text()}: {100 * c['diff']:+.1f} points, Fisher p "
-            f"{c['p_fisher']:.2g}, intervals {'overlap' if c['intervals_overlap'] else 'do not overlap'}")
+            f"{c['p_fisher']:.2g}{strat}, intervals {'overlap' if c['intervals_overlap'] else 'do not overlap'}")
 
 
 __all__ = ["BUDGETS", "MODELS", "StudyConfig", "headline", "study"]

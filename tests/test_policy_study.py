@@ -35,6 +35,11 @@ def test_tiny_study_runs_end_to_end_pools_seeds_and_resumes(tmp_path):
     assert (tmp_path / "ckpt" / "haptic-act-s1" / "last.pt").exists()
     md = (tmp_path / "report" / "report.md").read_text()
     assert "Fisher" in md and "Wilson" in md and "fragile" in md
+    # every model's training seeds against each other, and the stratified test on the shared evaluation seed
+    assert set(data["training_seed_comparisons"]) == {"act#1 vs act#2", "haptic-act#1 vs haptic-act#2"}
+    assert "Training seeds of each model against each other" in md and "stratified by seed" in md
+    assert 0 < c["p_stratified"] <= 1 and groups["act"]["outcomes"] == groups["act#1"]["outcomes"] + \
+        groups["act#2"]["outcomes"] and len(groups["act"]["outcomes"]) == 2
     # Again: the demonstrations, the checkpoints and the rollouts on disk are reused, the report is the same.
     rollouts = {p.name: p.read_text() for p in (tmp_path / "report" / "rollouts").glob("*.jsonl")}
     mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.pt")} | {
@@ -147,6 +152,34 @@ def test_a_killed_study_takes_its_trainings_and_parts_with_it():
     assert not left, f"processes {left} outlived the killed study"
 
 
+def test_the_stratified_test_pairs_the_models_on_their_evaluation_seeds():
+    """Pooled training seeds: per evaluation seed, each model's successes of its checkpoints; a group without
+    per-episode outcomes (an older live results.json) gives no strata, and the report leaves the column empty."""
+    import numpy as np
+
+    from policy.evaluate import GroupResult, pooled
+    from teleserver.analysis.stats import fisher_exact, stratified_exact
+
+    def group(name, outcomes, seeds=range(1000, 1006)):
+        g = GroupResult(name, sum(outcomes), len(outcomes), list(seeds), [], [], np.zeros((0, 5)), np.zeros((0, 5)),
+                        [])
+        g.outcomes = [bool(o) for o in outcomes]
+        return g
+
+    act = pooled("act", [group("act#1", [1, 0, 0, 0, 0, 0]), group("act#2", [1, 1, 0, 0, 0, 0])])
+    hap = pooled("haptic-act", [group("haptic-act#1", [1, 1, 1, 1, 0, 1]), group("haptic-act#2", [1, 1, 1, 0, 1, 1])])
+    strata = act.strata_with(hap)
+    assert strata == [(2, 2, 2, 2), (1, 2, 2, 2), (0, 2, 2, 2), (0, 2, 1, 2), (0, 2, 1, 2), (0, 2, 2, 2)]
+    # seed 1000, which every checkpoint passes, carries no evidence: the paired test is sharper than pooled Fisher
+    p = stratified_exact(strata)
+    assert p == pytest.approx(1 / 144, rel=1e-9) and p < fisher_exact(3, 12, 10, 12)
+    assert group("live", [1, 0], seeds=[1000, 1001]).strata_with(act) == [(1, 1, 2, 2), (0, 1, 1, 2)]
+    older = group("old", [1, 0], seeds=[1000, 1001])
+    older.outcomes = []
+    assert older.strata_with(act) == [] and act.strata_with(older) == []
+    assert pooled("x", [older, group("y", [1])]).outcomes == []
+
+
 def test_the_headline_says_whether_the_intervals_overlap():
     from teleserver.analysis.stats import compare_rates
 
@@ -159,3 +192,7 @@ def test_the_headline_says_whether_the_intervals_overlap():
     assert "+50.0 points" in far and far.endswith("intervals do not overlap")
     assert "+8.0 points" in near and near.endswith("intervals overlap")
     assert headline({"data": {"success_comparisons": {}}}) == ""
+    paired = compare_rates("act", 10, 50, "haptic-act", 35, 50, strata=[(0, 1, 1, 1)] * 25 + [(1, 1, 1, 1)] * 10
+                           + [(0, 1, 0, 1)] * 15).to_dict()
+    assert "Fisher p 8.4e-07 (stratified by evaluation seed 6e-08), intervals do not overlap" in headline(
+        {"data": {"success_comparisons": {"act vs haptic-act": paired}}})

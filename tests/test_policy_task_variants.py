@@ -133,7 +133,7 @@ def test_a_live_run_reports_its_broken_blocks_and_peak_forces_as_lockstep_rollou
     write_report(LiveEvalResult(LiveEvalConfig(name="act-live", seeds=(1000, 1001), task="fragile"), eps),
                  tmp_path, ["policy", "live-eval"])
     g, _ = live_group(tmp_path / "results.json", EvalConfig(episodes=2))
-    assert (g.successes, g.broke) == (1, 1)
+    assert (g.successes, g.broke) == (1, 1) and g.outcomes == [False, True]
     assert g.peak_forces_n == [3.3, 1.2]
     assert g.tasks == [{"variant": "fragile", "seed": 1000, "break_force_n": 2.59},
                        {"variant": "fragile", "seed": 1001, "break_force_n": 2.1}]

@@ -1,13 +1,15 @@
-"""Success-rate statistics: Wilson intervals and Fisher's exact test against published values and scipy."""
+"""Success-rate statistics: Wilson intervals, Fisher's exact test and its stratified form (the exact
+Cochran-Mantel-Haenszel test) against published values and scipy."""
 
 from __future__ import annotations
 
 import random
 
 import pytest
+from scipy.stats import binomtest
 from scipy.stats import fisher_exact as scipy_fisher
 
-from teleserver.analysis.stats import compare_rates, fisher_exact, wilson
+from teleserver.analysis.stats import compare_rates, fisher_exact, stratified_exact, wilson
 
 
 def test_wilson_matches_published_intervals():
@@ -40,3 +42,27 @@ def test_compare_rates_says_when_the_goal_of_20_points_is_met():
     assert c.diff == pytest.approx(0.3) and c.p_fisher < 0.01 and not c.intervals_overlap
     near = compare_rates("act", 21, 25, "haptic-act", 21, 25)
     assert near.p_fisher == pytest.approx(1.0) and near.intervals_overlap
+
+
+def test_stratified_exact_matches_r_and_reduces_to_fisher_and_mcnemar():
+    # R's ?mantelhaen.test, Agresti (1990) penicillin and rabbits: 5 strata (penicillin level) of immediate vs
+    # delayed injection, cured of n; `mantelhaen.test(Rabbits, exact = TRUE)` gives p = 0.040 (S = 16).
+    rabbits = [(0, 6, 0, 5), (3, 6, 0, 6), (6, 6, 2, 6), (5, 6, 6, 6), (2, 2, 5, 5)]
+    assert 0.0395 <= stratified_exact(rabbits) < 0.0405
+    rng = random.Random(23)
+    for _ in range(200):  # one stratum: Fisher's exact test
+        an, bn = rng.randint(1, 60), rng.randint(1, 60)
+        a, b = rng.randint(0, an), rng.randint(0, bn)
+        assert stratified_exact([(a, an, b, bn)]) == pytest.approx(fisher_exact(a, an, b, bn), rel=1e-9, abs=1e-300)
+    for _ in range(200):  # matched pairs (one episode each per seed): the exact McNemar test, a binomial test
+        pairs = [(rng.random() < 0.6, rng.random() < 0.3) for _ in range(rng.randint(1, 60))]
+        a_only = sum(x and not y for x, y in pairs)
+        discordant = sum(x != y for x, y in pairs)
+        want = binomtest(a_only, discordant, 0.5).pvalue if discordant else 1.0
+        assert stratified_exact([(int(x), 1, int(y), 1) for x, y in pairs]) == pytest.approx(want, rel=1e-9)
+    # Seeds both groups always pass or always fail carry no evidence; order does not matter.
+    padded = [(0, 2, 0, 2), *rabbits, (2, 2, 2, 2), (0, 0, 1, 3)]
+    assert stratified_exact(padded) == pytest.approx(stratified_exact(rabbits[::-1]), rel=1e-12)
+    assert stratified_exact([]) == 1.0 and stratified_exact([(1, 1, 0, 1)]) == 1.0
+    with pytest.raises(ValueError, match="successes <= n"):
+        stratified_exact([(3, 2, 0, 2)])

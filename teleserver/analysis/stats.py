@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -168,6 +169,13 @@ def wilson(successes: int, n: int, z: float = Z_95) -> Rate:
     return Rate(successes, n, p, low, high)
 
 
+def _log_hypergeom(x: int, a_n: int, b_n: int, k: int) -> float:
+    """log P(x of a's a_n among the k successes of a_n + b_n) under no association."""
+    return (math.lgamma(a_n + 1) - math.lgamma(x + 1) - math.lgamma(a_n - x + 1)
+            + math.lgamma(b_n + 1) - math.lgamma(k - x + 1) - math.lgamma(b_n - k + x + 1)
+            - math.lgamma(a_n + b_n + 1) + math.lgamma(k + 1) + math.lgamma(a_n + b_n - k + 1))
+
+
 def fisher_exact(a_successes: int, a_n: int, b_successes: int, b_n: int) -> float:
     """Two-sided p of Fisher's exact test on the 2x2 table [[a_s, a_n - a_s], [b_s, b_n - b_s]]: the summed
     hypergeometric probability of every table with the same margins no more likely than the observed one (the
@@ -179,16 +187,33 @@ def fisher_exact(a_successes: int, a_n: int, b_successes: int, b_n: int) -> floa
     if a_n == 0 or b_n == 0 or k == 0 or k == a_n + b_n:
         return 1.0
     lo, hi = max(0, k - b_n), min(k, a_n)
-
-    def log_p(x: int) -> float:  # hypergeometric: x successes of a's a_n among k of a_n + b_n
-        return (math.lgamma(a_n + 1) - math.lgamma(x + 1) - math.lgamma(a_n - x + 1)
-                + math.lgamma(b_n + 1) - math.lgamma(k - x + 1) - math.lgamma(b_n - k + x + 1)
-                - math.lgamma(a_n + b_n + 1) + math.lgamma(k + 1) + math.lgamma(a_n + b_n - k + 1))
-
-    observed = log_p(a_successes)
+    observed = _log_hypergeom(a_successes, a_n, b_n, k)
     # "no more likely": with a relative tolerance, as R and scipy, so that ties are not lost to rounding
-    total = sum(math.exp(lp) for x in range(lo, hi + 1) if (lp := log_p(x)) <= observed + 1e-7)
+    total = sum(math.exp(lp) for x in range(lo, hi + 1) if (lp := _log_hypergeom(x, a_n, b_n, k)) <= observed + 1e-7)
     return min(1.0, total)
+
+
+def stratified_exact(strata: Sequence[tuple[int, int, int, int]]) -> float:
+    """Two-sided p of the exact conditional test of no association in K 2x2 tables, one per stratum
+    (a_successes, a_n, b_successes, b_n): the exact Cochran-Mantel-Haenszel test, R's `mantelhaen.test(exact =
+    TRUE)`. The statistic is a's successes summed over the strata; given every stratum's margins its null
+    distribution is the convolution of the strata's hypergeometrics, and p sums the totals no more likely than the
+    observed one (the convention of fisher_exact). Stratifying by evaluation seed compares two policies on the same
+    block poses and limits, so a seed both fail (or both pass) carries no evidence. One stratum: fisher_exact."""
+    dist, observed = np.ones(1), 0
+    for a_s, a_n, b_s, b_n in strata:
+        for s, n in ((a_s, a_n), (b_s, b_n)):
+            if not 0 <= s <= n:
+                raise ValueError(f"need 0 <= successes <= n, got {s}/{n}")
+        k = a_s + b_s
+        lo, hi = max(0, k - b_n), min(k, a_n)
+        pmf = np.exp([_log_hypergeom(x, a_n, b_n, k) for x in range(lo, hi + 1)])
+        dist = np.convolve(dist, pmf / pmf.sum())
+        observed += a_s - lo  # index of the observed total in dist
+    if len(dist) == 1:
+        return 1.0
+    total = dist[dist <= dist[observed] * (1 + 1e-7)].sum()  # the relative tolerance of R and scipy
+    return float(min(1.0, total))
 
 
 @dataclass(frozen=True)
@@ -202,6 +227,8 @@ class RateComparison:
     diff: float  # rate_b - rate_a
     p_fisher: float
     intervals_overlap: bool
+    # stratified_exact over the strata the two groups share (evaluation seeds); None: none given
+    p_stratified: float | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -209,9 +236,11 @@ class RateComparison:
         return d
 
 
-def compare_rates(a_name: str, a_successes: int, a_n: int, b_name: str, b_successes: int, b_n: int
-                  ) -> RateComparison:
+def compare_rates(a_name: str, a_successes: int, a_n: int, b_name: str, b_successes: int, b_n: int,
+                  strata: Sequence[tuple[int, int, int, int]] | None = None) -> RateComparison:
+    """b against a; with `strata` (per stratum: a's successes, a's n, b's successes, b's n) also the stratified
+    exact test over them."""
     ra, rb = wilson(a_successes, a_n), wilson(b_successes, b_n)
     overlap = not (ra.high < rb.low or rb.high < ra.low)
     return RateComparison(a_name, b_name, ra, rb, rb.rate - ra.rate, fisher_exact(a_successes, a_n, b_successes, b_n),
-                          overlap)
+                          overlap, stratified_exact(strata) if strata else None)
