@@ -10,7 +10,8 @@ moved the set-point (`drivers`: operator, policy, handover, still; recorded by s
 With `DatasetConfig.corrections`, a recorded policy rollout in which an operator took over is kept whatever its
 label, and only the steps the operator's hand moved are marked expert (`EpisodeData.expert`): training imitates the
 corrections, never the policy's own actions, the handover blend or the ticks the operator held still (HG-DAgger,
-Kelly et al. 2019). A recording without drivers falls back to the source (every tick the operator held is expert).
+Kelly et al. 2019). A set-point recorded without a driver (older servers) falls back to its source: there, every
+step the operator held the drive is expert.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ class EpisodeData:
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (N, H, W, 3) uint8
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     sources: np.ndarray | None = None  # (N,) str: who held the drive at each step (operator, policy, hold)
-    # (N,) str: what moved the set-point at each step (teleproto.DRIVERS); None: not recorded (older recordings)
+    # (N,) str: what moved the set-point at each step (teleproto.DRIVERS; "" where the set-point has no driver,
+    # from an older server); None: no set-point of the episode has one
     drivers: np.ndarray | None = None
     # (N,) bool: the steps whose set-point is an expert's, from which training draws its chunks (the rest of a
     # chunk is masked); None: every step (demonstrations)
@@ -139,8 +141,8 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
     forces = np.array([states[i].data["fingertip_forces"] for i in si])
     actions = np.array([setpoints[i].data["q"] for i in ai])
     sources = np.array([setpoints[i].data.get("source", "operator") for i in ai])
-    recorded = [setpoints[i].data.get("driver") for i in ai]
-    drivers = np.array(recorded) if all(d is not None for d in recorded) else None
+    recorded = [setpoints[i].data.get("driver") or "" for i in ai]
+    drivers = np.array(recorded) if any(recorded) else None
     images = {}
     for c, (tc, frames) in cams.items():
         idx = _hold(tc, grid)
@@ -160,9 +162,10 @@ def is_rollout(ep: EpisodeData) -> bool:
 
 
 def corrections_of(ep: EpisodeData) -> EpisodeData | None:
-    """A rollout with its operator's steps marked expert (those the operator's hand moved; without recorded
-    drivers, those the operator held the drive), or None when there is none."""
-    operator = ep.drivers == "operator" if ep.drivers is not None else ep.sources == "operator"
+    """A rollout with its operator's steps marked expert (those the operator's hand moved; where a step has no
+    recorded driver, those the operator held the drive), or None when there is none."""
+    by_source = ep.sources == "operator"
+    operator = by_source if ep.drivers is None else np.where(ep.drivers == "", by_source, ep.drivers == "operator")
     return replace(ep, expert=operator) if operator.any() else None
 
 

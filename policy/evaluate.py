@@ -202,13 +202,18 @@ def pooled(name: str, members: list[GroupResult]) -> GroupResult:
     return g
 
 
+def _seed(value: str) -> int | str:
+    """A recording's seed (MCAP metadata are strings) as the int rollouts use, so the groups' seeds compare."""
+    return int(value) if str(value).isdigit() else value
+
+
 def demos_group(folder: Path, cfg: EvalConfig, rate_hz: float) -> GroupResult:
     from policy.dataset import DatasetConfig, load_episodes
 
     eps = load_episodes(folder, DatasetConfig(rate_hz=rate_hz, cameras=(), labels=None))
     ok = sum(e.label == "success" for e in eps)
     g = _group("demos", [e.forces for e in eps], 1.0 / rate_hz, cfg.contact_threshold_n, ok,
-               [e.metadata.get("sim", {}).get("seed", e.episode_id) for e in eps], [], [e.label for e in eps],
+               [_seed(e.metadata.get("sim", {}).get("seed", e.episode_id)) for e in eps], [], [e.label for e in eps],
                source=str(folder))
     g.outcomes = [e.label == "success" for e in eps]
     return g
@@ -239,7 +244,8 @@ STRATIFIED_NOTE = (
     "p (Fisher): the pooled episodes as independent. p (stratified by seed): the exact conditional test stratified "
     "by evaluation seed (exact Cochran-Mantel-Haenszel, R's `mantelhaen.test(exact = TRUE)`) over the seeds both "
     "groups ran: each seed is one block pose, size and limit, so a seed every checkpoint of both models passes, or "
-    "fails, carries no evidence; with one checkpoint per model it is the exact McNemar test.\n\n")
+    "fails, carries no evidence; with one checkpoint per model it is the exact McNemar test. In brackets the seeds "
+    "it covers; \"no shared seed\": the groups ran different seeds (the demonstrations are seeds 0-49).\n\n")
 SEED_SPREAD_NOTE = (
     "The same tests between the checkpoints of one model trained from different seeds (the same demonstrations): "
     "a spread of the size of the models' difference means the comparison cannot tell a model from a training "
@@ -400,7 +406,9 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         sections.append(("Outcomes per group", markdown_table(
             ["group", "successes", "broke", "dropped", "never lifted", "median peak force [N]", "max peak force [N]"],
             outcomes)))
-    by_name = {g.name: g for g in groups}
+    by_name: dict[str, GroupResult] = {}
+    for g in groups:
+        by_name.setdefault(g.name, g)  # the first of a name, as the comparisons pair them
 
     def rates(a: str, b: str):
         ga, gb = by_name[a], by_name[b]
@@ -408,7 +416,8 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
 
     def rate_rows(cmps):
         return [[a, b, c.rate_a.text(), c.rate_b.text(), f"{100 * c.diff:+.1f}", _fmt_p(c.p_fisher),
-                 significance_marks(c.p_fisher), "" if c.p_stratified is None else _fmt_p(c.p_stratified),
+                 significance_marks(c.p_fisher),
+                 "no shared seed" if c.p_stratified is None else f"{_fmt_p(c.p_stratified)} ({c.n_strata} seeds)",
                  "yes" if c.intervals_overlap else "no"] for (a, b), c in cmps.items()]
 
     rate_header = ["a", "b", "a", "b", "b - a [points]", "p (Fisher)", "marks", "p (stratified by seed)",

@@ -13,6 +13,7 @@ from teleserver.control.arbitration import ArbiterConfig
 from teleserver.control.core import CoreConfig
 from teleserver.control.peers import ClockOffset, PeerTableConfig
 from teleserver.control.policy_source import PolicySourceConfig
+from teleserver.control.safety import SafetyConfig
 from teleproto.messages import UINT64_MAX, TwinSetpoint
 from teleserver.robot.robot import HOME
 
@@ -212,6 +213,37 @@ def test_every_set_point_says_what_moved_it():
     sp = r.outputs[-1].setpoint
     assert TwinSetpoint.decode(sp.encode()).driver == "still"
     assert TwinSetpoint.decode(replace(sp, driver=None).encode()).driver is None
+
+
+def test_a_rejected_command_a_hold_and_a_policy_fault_are_still():
+    """Nothing moved the set-point in each of these although someone holds the drive: the operator pushing the
+    flange into the workspace wall (the safety filter rejects it and holds q), an arbiter hold, and a policy whose
+    chunk ran past its horizon (the fault holds)."""
+    x0 = flange(HOME)[0]
+    r, op = Rig(CoreConfig(safety=SafetyConfig(workspace_upper=(x0 + 0.03, 0.6, 0.9)))), Operator("op-1")
+    assert r.request("op-1", "engage").ok
+    r.drive(op, 1.0, velocity=[0.1, 0, 0])  # reaches the wall 3 cm away after ~0.3 s
+    pairs = list(zip(r.outputs, r.outputs[1:]))
+    held = [b.setpoint.driver for a, b in pairs if np.array_equal(a.q, b.q)]
+    moved = [b.setpoint.driver for a, b in pairs if not np.array_equal(a.q, b.q)]
+    assert r.core.safety.counters.rejected_workspace > 30
+    assert set(held) == {"still"} and set(moved) == {"operator"}
+    assert len(held) >= r.core.safety.counters.rejected_workspace
+    assert r.request("op-1", "hold").ok
+    r.drive(op, 0.1, velocity=[-0.1, 0, 0])
+    assert {o.setpoint.driver for o in r.outputs[-10:]} == {"still"} and r.outputs[-1].setpoint.source == "hold"
+
+    cfg = CoreConfig(policy=PolicySourceConfig(blend_s=0.0, horizon_slack_s=0.05))
+    r = Rig(cfg)
+    r.core.receive("heartbeat", KEYS.heartbeat("pol"), _hb("pol", r.now_ns), r.now_ns)
+    r.core.receive("policy_action", KEYS.policy_action("pol"), chunk("pol", HOME, r.now_ns, 0, n=10), r.now_ns)
+    assert r.request("tool", "set_source", "policy").ok
+    for _ in range(60):  # 0.5 s: the chunk covers 0.2 s, then its horizon and slack run out
+        r.core.receive("heartbeat", KEYS.heartbeat("pol"), _hb("pol", r.now_ns), r.now_ns)
+        r.tick()
+    drivers = [o.setpoint.driver for o in r.outputs]
+    assert drivers[0] == "policy" and drivers[-1] == "still" and r.core.counters.get("policy.horizon_exceeded") > 0
+    assert drivers == sorted(drivers, key=("policy", "still").index)  # policy, then still: no blend at 0 s
 
 
 def test_a_reset_drops_every_hand_and_chunk_from_before():

@@ -37,9 +37,9 @@ def record_known(tmp_path, label="success", task="pick_place", seconds=2.0, sour
         t = T0 + int(k * 1e9 / 120)
         q = HOME.copy()
         q[1] = k / 120
-        events.append((t, T.SETPOINT, TwinSetpoint(q=q, source=source(k / 120), tick=k, flange_position=[0.4, 0, 0.4],
-                                                   flange_quaternion=[1, 0, 0, 0], t_ns=t,
-                                                   driver=driver(k / 120) if driver else None)))
+        sp = TwinSetpoint(q=q, source=source(k / 120), tick=k, flange_position=[0.4, 0, 0.4],
+                          flange_quaternion=[1, 0, 0, 0], t_ns=t, driver=driver(k / 120) if driver else None)
+        events.append((t, T.SETPOINT, sp))
     for k in range(n_state):
         t = T0 + int(k * 1e9 / 30)
         q = HOME.copy()
@@ -97,8 +97,8 @@ def test_label_and_task_filters(tmp_path):
 
 def test_corrected_rollouts_keep_the_operator_steps_whatever_their_label(tmp_path):
     """DAgger: with `corrections`, a policy rollout an operator took over at 0.5 s is kept although it failed, and
-    (no drivers recorded: an older recording) its steps after the take-over are expert; a rollout nobody corrected is dropped, successful or not;
-    demonstrations pass the label filter as before. Without it, nothing changes."""
+    (no drivers recorded: an older recording) its steps after the take-over are expert; a rollout nobody corrected
+    is dropped, successful or not; demonstrations pass the label filter as before. Without it, nothing changes."""
     took_over = lambda t: "policy" if t < 0.5 else "operator"  # noqa: E731
     record_known(tmp_path, "success", seconds=1.0)  # a demonstration
     record_known(tmp_path, "failure", seconds=1.0)  # a failed demonstration: dropped as ever
@@ -133,6 +133,18 @@ def test_corrections_are_the_steps_the_operators_hand_moved(tmp_path):
     np.testing.assert_array_equal(ep.expert, np.array([moved(t + 1e-9) == "operator" for t in t_sp]))
     assert ep.expert.sum() < (ep.sources == "operator").sum()  # fewer than the source alone would give
     assert not ep.expert[(t_sp < 0.6) | ((t_sp >= 0.8) & (t_sp < 0.9))].any() and ep.expert[t_sp >= 0.9].all()
+
+
+def test_set_points_without_a_driver_fall_back_to_their_source_step_by_step(tmp_path):
+    """A recording spanning a server upgrade: the first 0.6 s without drivers (expert where the operator held the
+    drive), then with them (the still ticks at 0.8-0.9 s are not expert although the operator held the drive)."""
+    record_known(tmp_path, "failure", task="rollout_corrected", seconds=1.2,
+                 source=lambda t: "policy" if t < 0.3 else "operator",
+                 driver=lambda t: None if t < 0.6 else "still" if 0.8 <= t < 0.9 else "operator")
+    [ep] = load_episodes(tmp_path, DatasetConfig(corrections=True))
+    t_sp = ep.actions[:, 1]
+    np.testing.assert_array_equal(ep.drivers == "", t_sp < 0.6 - 1e-9)
+    np.testing.assert_array_equal(ep.expert, (t_sp >= 0.3 - 1e-9) & ~((t_sp >= 0.8 - 1e-9) & (t_sp < 0.9 - 1e-9)))
 
 
 def test_episode_paths_take_folders_and_files_together(tmp_path):

@@ -38,8 +38,11 @@ def test_tiny_study_runs_end_to_end_pools_seeds_and_resumes(tmp_path):
     # every model's training seeds against each other, and the stratified test on the shared evaluation seed
     assert set(data["training_seed_comparisons"]) == {"act#1 vs act#2", "haptic-act#1 vs haptic-act#2"}
     assert "Training seeds of each model against each other" in md and "stratified by seed" in md
-    assert 0 < c["p_stratified"] <= 1 and groups["act"]["outcomes"] == groups["act#1"]["outcomes"] + \
-        groups["act#2"]["outcomes"] and len(groups["act"]["outcomes"]) == 2
+    # one evaluation seed: one stratum, so the stratified test is Fisher's on the same table
+    assert c["n_strata"] == 1 and c["p_stratified"] == pytest.approx(c["p_fisher"], rel=1e-5)
+    assert "stratified by evaluation seed" in lines[-1]
+    assert groups["act"]["outcomes"] == groups["act#1"]["outcomes"] + groups["act#2"]["outcomes"]
+    assert len(groups["act"]["outcomes"]) == 2
     # Again: the demonstrations, the checkpoints and the rollouts on disk are reused, the report is the same.
     rollouts = {p.name: p.read_text() for p in (tmp_path / "report" / "rollouts").glob("*.jsonl")}
     mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.pt")} | {
@@ -153,8 +156,8 @@ def test_a_killed_study_takes_its_trainings_and_parts_with_it():
 
 
 def test_the_stratified_test_pairs_the_models_on_their_evaluation_seeds():
-    """Pooled training seeds: per evaluation seed, each model's successes of its checkpoints; a group without
-    per-episode outcomes (an older live results.json) gives no strata, and the report leaves the column empty."""
+    """Pooled training seeds: per evaluation seed, each model's successes of its checkpoints; a group whose
+    outcomes do not match its episodes (a pooled group with such a member) gives no strata."""
     import numpy as np
 
     from policy.evaluate import GroupResult, pooled
@@ -177,7 +180,7 @@ def test_the_stratified_test_pairs_the_models_on_their_evaluation_seeds():
     older = group("old", [1, 0], seeds=[1000, 1001])
     older.outcomes = []
     assert older.strata_with(act) == [] and act.strata_with(older) == []
-    assert pooled("x", [older, group("y", [1])]).outcomes == []
+    assert pooled("x", [older, group("y", [1], seeds=[1000])]).outcomes == []
 
 
 def test_the_headline_says_whether_the_intervals_overlap():

@@ -48,7 +48,7 @@ def test_stratified_exact_matches_r_and_reduces_to_fisher_and_mcnemar():
     # R's ?mantelhaen.test, Agresti (1990) penicillin and rabbits: 5 strata (penicillin level) of immediate vs
     # delayed injection, cured of n; `mantelhaen.test(Rabbits, exact = TRUE)` gives p = 0.040 (S = 16).
     rabbits = [(0, 6, 0, 5), (3, 6, 0, 6), (6, 6, 2, 6), (5, 6, 6, 6), (2, 2, 5, 5)]
-    assert 0.0395 <= stratified_exact(rabbits) < 0.0405
+    assert stratified_exact(rabbits) == pytest.approx(0.0399449036, rel=1e-8)  # R prints 0.03994
     rng = random.Random(23)
     for _ in range(200):  # one stratum: Fisher's exact test
         an, bn = rng.randint(1, 60), rng.randint(1, 60)
@@ -60,9 +60,38 @@ def test_stratified_exact_matches_r_and_reduces_to_fisher_and_mcnemar():
         discordant = sum(x != y for x, y in pairs)
         want = binomtest(a_only, discordant, 0.5).pvalue if discordant else 1.0
         assert stratified_exact([(int(x), 1, int(y), 1) for x, y in pairs]) == pytest.approx(want, rel=1e-9)
+    for _ in range(300):  # against enumerating every set of tables with the strata's margins, in exact fractions
+        strata = []
+        for _ in range(rng.randint(1, 4)):
+            an, bn = rng.randint(0, 4), rng.randint(0, 4)
+            strata.append((rng.randint(0, an), an, rng.randint(0, bn), bn))
+        assert stratified_exact(strata) == pytest.approx(_enumerated_p(strata), rel=1e-12, abs=1e-15)
     # Seeds both groups always pass or always fail carry no evidence; order does not matter.
     padded = [(0, 2, 0, 2), *rabbits, (2, 2, 2, 2), (0, 0, 1, 3)]
     assert stratified_exact(padded) == pytest.approx(stratified_exact(rabbits[::-1]), rel=1e-12)
     assert stratified_exact([]) == 1.0 and stratified_exact([(1, 1, 0, 1)]) == 1.0
     with pytest.raises(ValueError, match="successes <= n"):
         stratified_exact([(3, 2, 0, 2)])
+
+
+def _enumerated_p(strata):
+    """The exact stratified p by brute force: every combination of per-stratum tables with the same margins, its
+    probability a product of hypergeometrics (math.comb, exact fractions), the observed total's p summed."""
+    from fractions import Fraction
+    from itertools import product
+    from math import comb
+
+    options = []
+    for a_s, a_n, b_s, b_n in strata:
+        k = a_s + b_s
+        xs = range(max(0, k - b_n), min(k, a_n) + 1)
+        options.append([(x, Fraction(comb(a_n, x) * comb(b_n, k - x), comb(a_n + b_n, k))) for x in xs])
+    by_total: dict[int, Fraction] = {}
+    for combo in product(*options):
+        total = sum(x for x, _ in combo)
+        p = Fraction(1)
+        for _, q in combo:
+            p *= q
+        by_total[total] = by_total.get(total, Fraction(0)) + p
+    observed = by_total[sum(s[0] for s in strata)]
+    return float(sum(p for p in by_total.values() if p <= observed * (1 + Fraction(1, 10**7))))

@@ -4,7 +4,8 @@ An epoch draws one random step from every episode (as ACT's EpisodicDataset); th
 index), so a run is repeatable and a resumed run continues the same sequence. Chunks that run past the episode's
 end are padded with its last set-point and marked in `is_pad`, so the loss ignores them. An episode with an expert
 mask (a corrected rollout, policy.dataset) gives chunks that start at its expert steps only, and the non-expert
-steps inside a chunk (the policy driving again after the operator let go) are masked the same way.
+steps inside a chunk (the policy driving again after the operator let go, a handover blend, ticks the operator
+held still) are masked the same way.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ missing finger or episode never poisons a group; a group too small for a statist
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -218,7 +218,8 @@ def stratified_exact(strata: Sequence[tuple[int, int, int, int]]) -> float:
 
 @dataclass(frozen=True)
 class RateComparison:
-    """Group b's success rate against group a's: the difference, Fisher's exact p, whether the intervals overlap."""
+    """Group b's success rate against group a's: the difference, Fisher's exact p, whether the intervals overlap,
+    and the stratified exact p over the strata given (n_strata of them; None and 0 without)."""
 
     a: str
     b: str
@@ -229,10 +230,13 @@ class RateComparison:
     intervals_overlap: bool
     # stratified_exact over the strata the two groups share (evaluation seeds); None: none given
     p_stratified: float | None = None
+    n_strata: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["marks"] = significance_marks(self.p_fisher)
+        for k in ("p_fisher", "p_stratified"):  # files are the same on any CPU: no last bits of a float
+            d[k] = None if d[k] is None else float(f"{d[k]:.6g}")
         return d
 
 
@@ -243,4 +247,4 @@ def compare_rates(a_name: str, a_successes: int, a_n: int, b_name: str, b_succes
     ra, rb = wilson(a_successes, a_n), wilson(b_successes, b_n)
     overlap = not (ra.high < rb.low or rb.high < ra.low)
     return RateComparison(a_name, b_name, ra, rb, rb.rate - ra.rate, fisher_exact(a_successes, a_n, b_successes, b_n),
-                          overlap, stratified_exact(strata) if strata else None)
+                          overlap, stratified_exact(strata) if strata else None, len(strata or ()))

@@ -478,8 +478,9 @@ class ControlCore:
             self.twin.sync(safe.q)
         self._cmd = safe.q
         T = self.twin.flange_pose()
-        # Who moved this set-point, for the recording (DAgger trains on the operator's own ticks only).
-        driver = "handover" if self._blend is not None else drive.drove or "still"
+        # What moved this set-point, for the recording (DAgger trains on the operator's own ticks only); a command
+        # the safety filter rejected held the set-point: nothing moved it.
+        driver = "still" if safe.rejected else "handover" if self._blend is not None else drive.drove or "still"
         msg = TwinSetpoint(q=safe.q, source=drive.source, tick=self.tick, flange_position=T[:3, 3],
                            flange_quaternion=matrix_to_quat(T[:3, :3]), driver=driver,
                            seq=self._setpoint_seq.next(), t_ns=now_ns)
