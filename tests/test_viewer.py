@@ -140,6 +140,8 @@ def test_ghost_follows_setpoints_and_solid_robot_follows_states(live):
     sp = _step_until(viewer, lambda: not np.allclose((m := viewer.shown["setpoint"]).q, HOME, atol=1e-3) and m,
                      what="a moved set-point shown")  # it really moved
     np.testing.assert_allclose(viewer.scene.ghost.q, sp.q, atol=1e-9)
+    _step_until(viewer, lambda: "**moving** `operator`" in viewer.panels.header.content,
+                what="the header: the operator's hand moves the set-point")
     wait_for(lambda: any(m.seq == sp.seq and np.array_equal(m.q, sp.q) for _, m in list(rec.setpoints)),
              what="the shown set-point on the wire")  # what the wire carried
     # Hold freezes the set-point: every hold set-point is the same, and the ghost shows exactly that.
@@ -149,6 +151,9 @@ def test_ghost_follows_setpoints_and_solid_robot_follows_states(live):
     shown = _step_until(viewer, lambda: (m := viewer.shown["setpoint"]).source == "hold" and m,
                         what="a held set-point shown")
     np.testing.assert_array_equal(shown.q, held.q)
+    assert held.driver == "still"
+    _step_until(viewer, lambda: "**source** `hold`" in (h := viewer.panels.header.content) and "**moving** `still`" in h,
+                what="the header: held, nothing moves the set-point")
     np.testing.assert_allclose(viewer.scene.ghost.q, held.q, atol=1e-9)
     np.testing.assert_allclose(viewer.scene.ghost.cfg, held.q[viewer.scene.ghost.order], atol=1e-9)
     # The measured robot: the newest state, with the block and basket at the reported poses.

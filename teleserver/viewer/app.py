@@ -162,7 +162,8 @@ class Viewer:
             self._status = None if snap.status is None else snap.status.value
             if now >= self._text_next:
                 self._text_next = now + 1.0 / _TEXT_HZ
-                self.panels.show_header(self._status)
+                shown = self.shown.get("setpoint")
+                self.panels.show_header(self._status, getattr(shown, "driver", None))
                 self.panels.show_status(self._status, self.tracking, self.stats())
             if self.playback is not None:
                 self.panels.show_playback(self.playback)

@@ -142,11 +142,14 @@ def _realtime(c: Mapping[str, int]) -> str:
     return ", ".join(parts)
 
 
-def _header(status: ServerStatus | None, recording: bool | None) -> str:
+def _header(status: ServerStatus | None, recording: bool | None, driver: str | None = None) -> str:
+    """Who holds the drive, and what moves the set-point now (TwinSetpoint.driver: an operator holding control
+    with the clutch released shows `still`)."""
     if status is None:
         return "**source** - | **holder** - | *waiting for the server*"
     rec = "" if recording is None else (" | **REC**" if recording else "")
-    return (f"**source** `{status.source}` | **holder** `{status.holder or '-'}`{rec}  \n"
+    moving = "" if driver is None else f" | **moving** `{driver}`"
+    return (f"**source** `{status.source}` | **holder** `{status.holder or '-'}`{moving}{rec}  \n"
             f"{html.escape(status.message[:300])}")
 
 
@@ -292,9 +295,9 @@ class ViewerPanels:
         """(operator id, task, notes) as typed in the recording folder."""
         return self.operator_id.value.strip(), self.task.value.strip() or "pick_place", self.notes.value
 
-    def show_header(self, status: ServerStatus | None) -> None:
+    def show_header(self, status: ServerStatus | None, driver: str | None = None) -> None:
         recording = None if status is None else bool(status.counters.get("recorder.recording", 0))
-        self.header.content = _header(status, recording)
+        self.header.content = _header(status, recording, driver)
 
     def show_status(self, status: ServerStatus | None, tracking: Tracking | None,
                     viewer: Mapping[str, float]) -> None:
