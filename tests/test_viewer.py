@@ -152,8 +152,8 @@ def test_ghost_follows_setpoints_and_solid_robot_follows_states(live):
                         what="a held set-point shown")
     np.testing.assert_array_equal(shown.q, held.q)
     assert held.driver == "still"
-    _step_until(viewer, lambda: "**source** `hold`" in (h := viewer.panels.header.content) and "**moving** `still`" in h,
-                what="the header: held, nothing moves the set-point")
+    _step_until(viewer, lambda: "**source** `hold`" in (h := viewer.panels.header.content)
+                and "**moving** `still`" in h, what="the header: held, nothing moves the set-point")
     np.testing.assert_allclose(viewer.scene.ghost.q, held.q, atol=1e-9)
     np.testing.assert_allclose(viewer.scene.ghost.cfg, held.q[viewer.scene.ghost.order], atol=1e-9)
     # The measured robot: the newest state, with the block and basket at the reported poses.
