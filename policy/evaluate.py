@@ -389,7 +389,8 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                         "value is in report.json, groups[].tasks).")
     pooled_note = ("Groups named NAME#k are one training seed each; NAME pools their episodes (the comparisons use "
                    "the pooled groups; pooling treats every episode as independent, so a spread between training "
-                   "seeds, visible in their rows, is not in its interval). " if any(g.members for g in groups) else "")
+                   "seeds, visible in their rows, is not in its interval).\n\n" if any(g.members for g in groups)
+                   else "")
     sections = [("Setup", " ".join(setup)),
                 ("Success rate and mean fingertip force per finger (mean of per-episode grasp means)",
                  pooled_note + table)]

@@ -35,6 +35,7 @@ def test_tiny_study_runs_end_to_end_pools_seeds_and_resumes(tmp_path):
     assert (tmp_path / "ckpt" / "haptic-act-s1" / "last.pt").exists()
     md = (tmp_path / "report" / "report.md").read_text()
     assert "Fisher" in md and "Wilson" in md and "fragile" in md
+    assert "is not in its interval).\n\n| group |" in md  # the note is a paragraph of its own, the table renders
     # every model's training seeds against each other, and the stratified test on the shared evaluation seed
     assert set(data["training_seed_comparisons"]) == {"act#1 vs act#2", "haptic-act#1 vs haptic-act#2"}
     assert "Training seeds of each model against each other" in md and "stratified by seed" in md
