@@ -67,7 +67,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
     cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
                      camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
                      live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume,
-                     obs_delay_s=a.obs_delay_ms / 1e3, query_hz=a.query_hz, camera_age_s=a.camera_age_ms / 1e3)
+                     obs_delay_s=a.obs_delay_ms / 1e3, query_hz=a.query_hz, camera_age_s=a.camera_age_ms / 1e3,
+                     force_input=a.force_input)
     report = evaluate(a.checkpoints, a.names, a.out, cfg, command=a.argv)
     print(report["markdown_path"])
     return 0
@@ -215,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--camera-age-ms", type=float, default=0.0, metavar="MS",
                    help="latency-aware rollouts: the camera frames a chunk sees are MS older again than its state "
                         "and forces (live: the frames of the state's cycle, rendered before it; default 0)")
+    e.add_argument("--force-input", choices=("measured", "zero"), default="measured",
+                   help="what the policies are told the fingertip forces are: the sensors' (default), or 0 N "
+                        "throughout (an ablation of Haptic-ACT's force input; ACT ignores it)")
     e.add_argument("--device", default="auto")
     e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
     e.add_argument("--resume", action="store_true",

@@ -55,6 +55,7 @@ class EvalConfig:
     obs_delay_s: float = 0.0
     query_hz: float | None = None
     camera_age_s: float = 0.0  # the frames are this much older again than the state [s] (live: 26-53 ms p50 measured)
+    force_input: str = "measured"  # InferenceConfig.force_input: "zero" tells the policies 0 N throughout (ablation)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -283,7 +284,7 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     task = TaskConfig(variant=variant or "pick_place")
     for i, ck in enumerate(checkpoints):
         runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads,
-                                                  optimised=not cfg.eager))
+                                                  optimised=not cfg.eager, force_input=cfg.force_input))
         if cfg.obs_delay_s or cfg.query_hz or cfg.camera_age_s:
             runner.use_live_timing(cfg.obs_delay_s, cfg.query_hz, cfg.camera_age_s)
         name = names[i] if names else runner.name
@@ -304,6 +305,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
                     "query_period_steps": runner.config.query_period_steps}
             if runner.config.camera_delay_steps:  # (likewise: the caches of delays without it still match)
                 key["camera_delay_steps"] = runner.config.camera_delay_steps
+        if cfg.force_input != "measured":  # (likewise)
+            key["force_input"] = cfg.force_input
         g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
         g.source = f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed})"
         g.pooled_in = name if n_same > 1 else ""
@@ -371,8 +374,12 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
     if rollouts:
         setup.append(f"Rollouts: {cfg.episodes} per group, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} (block pose "
                      f"and size per seed), {TaskConfig().steps} steps at {TaskConfig().fps:g} FPS; chunk execution"
-                     + ("" if cfg.ensemble_m is None else f" with temporal ensembling m={cfg.ensemble_m}")
-                     + _live_timing_text(cfg) + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}.")
+                     + ((f" (a query every {cfg.query_every} steps)" if cfg.query_every else " (a query per chunk)")
+                        if cfg.ensemble_m is None
+                        else f" with temporal ensembling m={cfg.ensemble_m}")
+                     + _live_timing_text(cfg) + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}"
+                     + ("; the policies are told the fingertip forces are 0 N throughout (--force-input zero)"
+                        if cfg.force_input == "zero" else "") + ".")
     if cfg.live:
         setup.append("Live groups (`policy live-eval`): through `teleserver serve` on the realtime simulation, per "
                      "episode a scene reset, a settling pause, the handover to the running policy worker, driving for "

@@ -117,3 +117,17 @@ def test_camera_frames_older_than_the_state(checkpoint, episode):
         np.testing.assert_allclose(actions[k], chunk[d], rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="camera_delay_steps"):
         InferenceConfig(camera_delay_steps=-1)
+
+
+def test_force_input_zero_tells_the_policy_0_n_and_changes_only_the_forces(checkpoint, episode):
+    """The ablation of Haptic-ACT's force input (`policy eval --force-input zero`): the runner answers exactly as
+    if the sensors read 0 N, which differs from what it answers to the measured forces."""
+    assert PolicyRunner(checkpoint).cfg.model.haptic
+    zero, _ = roll(PolicyRunner(checkpoint, InferenceConfig(ensemble_m=0.01, force_input="zero")), episode)
+    measured = PolicyRunner(checkpoint, InferenceConfig(ensemble_m=0.01))
+    fed_zeros, _ = roll(measured, dataclasses.replace(episode, forces=np.zeros_like(episode.forces)))
+    np.testing.assert_array_equal(zero, fed_zeros)
+    as_measured, _ = roll(measured, episode)
+    assert np.abs(as_measured - zero).max() > 1e-4
+    with pytest.raises(ValueError, match="force_input"):
+        InferenceConfig(force_input="noise")

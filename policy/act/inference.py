@@ -20,6 +20,9 @@ from policy.act.train import load_checkpoint
 from teleserver.sim.scene import BlockSpec
 
 
+FORCE_INPUTS = ("measured", "zero")
+
+
 @dataclass(frozen=True)
 class InferenceConfig:
     ensemble_m: float | None = None  # temporal ensembling weight; None: chunk execution
@@ -37,8 +40,13 @@ class InferenceConfig:
     obs_delay_steps: int = 0
     query_period_steps: float = 1.0
     camera_delay_steps: int = 0
+    # What the policy is told the fingertip forces are: "measured" (the sensors), or "zero" (0 N throughout, as
+    # before any contact: an ablation that shows what Haptic-ACT's force input does in closed loop; ACT ignores it)
+    force_input: str = "measured"
 
     def __post_init__(self) -> None:
+        if self.force_input not in FORCE_INPUTS:
+            raise ValueError(f"force_input must be one of {FORCE_INPUTS}, got {self.force_input!r}")
         if self.ensemble_m is not None and self.ensemble_m < 0:
             raise ValueError("ensemble_m must be >= 0")
         if self.query_every is not None and self.query_every < 1:
@@ -113,6 +121,7 @@ class PolicyRunner:
         """One forward pass: the (chunk, 13) set-points [rad] for this step and the next chunk - 1."""
         t0 = time.perf_counter()
         state = torch.as_tensor(np.asarray(q, dtype=np.float32))[None].to(self.device)
+        forces_n = np.zeros(np.shape(forces_n)) if self.config.force_input == "zero" else forces_n
         forces = torch.as_tensor(np.asarray(forces_n, dtype=np.float32))[None].to(self.device)
         chunk = self._predict(state, self._images(images), forces)[0].cpu().numpy().astype(np.float64)
         self.query_s.append(time.perf_counter() - t0)
