@@ -278,7 +278,10 @@ def test_page_shows_camera_status_forces_and_vibrates_the_controller(tmp_path):
                          timeout_s=WAIT_S, what="status on the page")
             page.wait_js("window.webxrApp.renderer.stats.cameraUploads > 0", timeout_s=WAIT_S,
                          what="camera on the panel")
-            assert page.evaluate("document.getElementById('camera').naturalWidth") == 320
+            # Each frame gives the <img> a new blob URL, and its naturalWidth is 0 until that one has decoded: wait
+            # for a decoded frame rather than read it at an instant that may fall between two.
+            page.wait_js("document.getElementById('camera').naturalWidth === 320", timeout_s=WAIT_S,
+                         what="a decoded camera frame of the right size")
             assert page.evaluate("window.webxrApp.state.forces") == forces
             pulses = page.wait_js("window.webxrSim.sources['right-controller'].pulses", timeout_s=WAIT_S,
                                   what="vibration")
