@@ -163,7 +163,7 @@ class Viewer:
             if now >= self._text_next:
                 self._text_next = now + 1.0 / _TEXT_HZ
                 shown = self.shown.get("setpoint")
-                self.panels.show_header(self._status, getattr(shown, "driver", None))
+                self.panels.show_header(self._status, None if shown is None else shown.driver)
                 self.panels.show_status(self._status, self.tracking, self.stats())
             if self.playback is not None:
                 self.panels.show_playback(self.playback)
