@@ -129,7 +129,8 @@ def cmd_study(a: argparse.Namespace) -> int:
                               "eval_seed": a.seed, "preset": a.preset, "epochs": a.epochs, "device": a.device,
                               "threads": a.threads, "collect_workers": a.collect_workers,
                               "eval_workers": a.eval_workers, "train_workers": a.train_workers, "amp": a.amp,
-                              "camera_size": a.camera_size, "image_size": a.image_size}.items() if v is not None}
+                              "camera_size": a.camera_size, "image_size": a.image_size,
+                              "force_dropout": a.force_dropout}.items() if v is not None}
     if a.chunk_execution:
         over["temporal_ensemble"] = None
     cfg = StudyConfig(**({"task": a.task} | BUDGETS[a.budget] | over))
@@ -250,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="training precision (policy train --amp; default off: float32)")
     st.add_argument("--train-workers", type=int,
                     help="trainings at a time, each a process with --threads threads (default 1)")
+    st.add_argument("--force-dropout", type=float, metavar="P",
+                    help="Haptic-ACT's training: the share of samples whose forces read 0 N (policy train "
+                         "--force-dropout; default 0)")
     st.add_argument("--chunk-execution", action="store_true", help="evaluate without temporal ensembling")
     st.set_defaults(func=cmd_study)
 

@@ -56,6 +56,8 @@ TRAIN_FLAGS: list[Flag] = [
     flag("--amp", "train.amp", "mixed precision: bf16 (CPU with AVX512-BF16 / AMX, or GPU), fp16 (CUDA, scaled)"),
     flag("--corrections", "train.corrections", "DAgger: also the rollouts an operator took over (live-eval "
          "recordings), trained on the operator's steps only, whatever their label", const=True),
+    flag("--force-dropout", "train.force_dropout", "Haptic-ACT: the share of training samples whose forces read 0 N "
+         "(modality dropout; default 0)", metavar="P"),
     flag("--pretrained", "model.pretrained", "ImageNet weights for ResNet18", const=True),
     flag("--no-pretrained", "model.pretrained", "random ResNet18 weights", const=False),
 ]

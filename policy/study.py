@@ -52,6 +52,7 @@ class StudyConfig:
     eval_workers: int = 1  # parallel evaluation processes (each a contiguous range of the held-out seeds)
     train_workers: int = 1  # trainings at a time (model x seed), each a spawned process with `threads` threads
     amp: Literal["off", "bf16", "fp16"] = "off"  # training precision (TrainConfig.amp); fp16: CUDA only
+    force_dropout: float = 0.0  # Haptic-ACT's training (TrainConfig.force_dropout); ACT ignores the forces
 
     def __post_init__(self) -> None:
         check_variant(self.task)
@@ -59,6 +60,8 @@ class StudyConfig:
                 or self.eval_workers < 1 or self.train_workers < 1):
             raise ValueError("demos, eval_episodes, collect_workers, eval_workers, train_workers >= 1 and at least "
                              "one training seed needed")
+        if not 0 <= self.force_dropout <= 1:
+            raise ValueError(f"force_dropout must be in [0, 1], got {self.force_dropout}")
         if len(set(self.train_seeds)) != len(self.train_seeds):
             raise ValueError(f"training seeds repeat: {self.train_seeds}")
 
@@ -114,7 +117,8 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
         torch.set_num_threads(cfg.threads)
     pcfg = preset(cfg.preset, haptic=model == "haptic-act", epochs=cfg.epochs, image_size=cfg.image_size,
                   batch_size=cfg.batch_size, seed=seed, device=cfg.device)
-    pcfg = replace(pcfg, task=cfg.task, train=replace(pcfg.train, amp=cfg.amp))
+    dropout = cfg.force_dropout if model == "haptic-act" else 0.0
+    pcfg = replace(pcfg, task=cfg.task, train=replace(pcfg.train, amp=cfg.amp, force_dropout=dropout))
     folder = out / "ckpt" / f"{model}-s{seed}"
     last = folder / "last.pt"
     if last.exists() and torch.load(last, map_location="cpu", weights_only=False)["epoch"] + 1 >= pcfg.train.epochs:
@@ -124,6 +128,8 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     # the equivalent `policy train` command, for the report
     command = ["policy", "train", str(out / "demos"), "--out", str(folder), "--model", model, "--task", cfg.task,
                "--preset", cfg.preset, "--seed", str(seed), "--epochs", str(pcfg.train.epochs), "--amp", cfg.amp]
+    if dropout:
+        command += ["--force-dropout", repr(dropout)]
     r = train(files, folder, pcfg, resume=True, progress=False, command=command)
     log_fn(f"train {model} seed {seed}: {r.epochs} epochs in {r.seconds:.0f} s, best validation {r.best_val:.4f}")
     return last

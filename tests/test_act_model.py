@@ -146,6 +146,50 @@ def test_corrected_rollouts_train_on_the_operators_steps_only(tmp_path):
     assert meta["meta"]["corrected_rollouts"] == ["rollout-1"] and meta["train"]["corrections"] is True
 
 
+def test_force_dropout_zeroes_the_forces_of_a_seeded_share_of_training_samples_only(tmp_path):
+    """Modality dropout against the copycat failure: a drawn share of the training samples reads 0 N, the same
+    draws in a new dataset (a resumed run), nothing else of a sample changes, validation never drops, and a
+    training does not resume with another share."""
+    ep = synthetic_episode(n=40)
+    eps = [dataclasses.replace(ep, episode_id=f"e{i}") for i in range(4)]
+    ds = ChunkDataset(eps, ("front",), TINY.chunk, seed=3, force_dropout=0.25)
+    plain = ChunkDataset(eps, ("front",), TINY.chunk, seed=3)
+    again = ChunkDataset(eps, ("front",), TINY.chunk, seed=3, force_dropout=0.25)
+    dropped = kept = changed = 0
+    for epoch in range(100):
+        for d in (ds, plain, again):
+            d.set_epoch(epoch)
+        for i in range(len(eps)):
+            a, b, c = ds[i], plain[i], again[i]
+            for k in ("state", "images", "actions", "is_pad"):
+                assert torch.equal(a[k], b[k]), k
+            assert torch.equal(a["forces"], c["forces"])  # the same draw
+            if ds.dropped(i):
+                assert torch.equal(a["forces"], torch.zeros(5))
+                dropped += 1
+                changed += int(b["forces"].abs().sum() > 0)  # (the synthetic forces are 0 N at the ends)
+            else:
+                assert torch.equal(a["forces"], b["forces"])
+                kept += 1
+    # 400 draws of p = 0.25: the binomial's 99.99 % range is 72..130 (a fixed draw: the seed decides it)
+    assert 72 <= dropped <= 130 and dropped + kept == 400 and changed > 0.8 * dropped, (dropped, changed)
+    with pytest.raises(ValueError, match="validation"):
+        ChunkDataset(eps, ("front",), TINY.chunk, fixed_steps=4, force_dropout=0.25)
+    with pytest.raises(ValueError, match="force_dropout"):
+        TrainConfig(force_dropout=1.5)
+    base = TrainConfig(epochs=1, batch_size=2, val_fraction=0.0, device="cpu", force_dropout=0.5)
+    with_dropout = train(None, tmp_path, PolicyConfig(TINY, base), progress=False, episodes=eps)
+    without = train(None, tmp_path / "plain", PolicyConfig(TINY, dataclasses.replace(base, force_dropout=0.0)),
+                    progress=False, episodes=eps)
+    assert with_dropout.history[0]["recon"] != pytest.approx(without.history[0]["recon"], rel=1e-4)  # it reached
+    import json
+
+    assert json.loads((tmp_path / "config.json").read_text())["train"]["force_dropout"] == 0.5
+    with pytest.raises(ValueError, match="force_dropout 0.5"):
+        train(None, tmp_path, PolicyConfig(TINY, dataclasses.replace(base, epochs=2, force_dropout=0.0)),
+              resume=True, progress=False, episodes=eps)
+
+
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     torch.manual_seed(0)
     ep = synthetic_episode()

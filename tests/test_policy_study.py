@@ -81,9 +81,10 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path, capfd):
     cfg = StudyConfig(**(BUDGETS["tiny"] | {"task": "fragile", "train_seeds": (0, 1)}))
     files = _collect(tmp_path / "shared", cfg, lambda s: None)
     got = {}
-    for workers, amp in ((1, "off"), (3, "off"), (2, "bf16")):
+    for workers, amp, dropout in ((1, "off", 0.0), (3, "off", 0.0), (2, "bf16", 0.5)):
         cost: dict[str, float] = {}
-        ckpts, names = _train_all(files, tmp_path / f"w{workers}", replace(cfg, train_workers=workers, amp=amp),
+        ckpts, names = _train_all(files, tmp_path / f"w{workers}",
+                                  replace(cfg, train_workers=workers, amp=amp, force_dropout=dropout),
                                   lambda s: None, cost)
         assert names == ["act", "act", "haptic-act", "haptic-act"]
         assert [p.parent.name for p in ckpts] == ["act-s0", "act-s1", "haptic-act-s0", "haptic-act-s1"]
@@ -103,6 +104,9 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path, capfd):
     bf16 = got[2][0]
     assert bf16["config"]["train"]["amp"] == "bf16" and got[1][0]["config"]["train"]["amp"] == "off"
     assert any(not torch.allclose(bf16["state_dict"][k].float(), seq[0][k].float()) for k in seq[0])
+    # --force-dropout reaches Haptic-ACT's trainings only (ACT ignores the forces), and their commands
+    assert [c["config"]["train"]["force_dropout"] for c in got[2]] == [0.0, 0.0, 0.5, 0.5]
+    assert "--force-dropout 0.5" in " ".join(got[2][2]["command"]) and "--force-dropout" not in got[2][0]["command"]
 
 
 CHILDREN = """

@@ -67,6 +67,10 @@ class TrainConfig:
     # DAgger: also train on recorded policy rollouts an operator corrected, on the operator's steps only
     # (policy.dataset.DatasetConfig.corrections); demonstrations are used as without it
     corrections: bool = False
+    # Haptic-ACT: the share of training samples whose fingertip forces read 0 N (modality dropout, drawn per
+    # sample from the seed; validation never). Against the copycat failure: a model that leans on the force to
+    # tell how far the hand has closed learns the images' cues less well (docs/policy.md, fragile).
+    force_dropout: float = 0.0
     device: str = "auto"  # auto: cuda when available, else cpu
 
     def __post_init__(self) -> None:
@@ -82,6 +86,8 @@ class TrainConfig:
             raise ValueError("kl_weight must be >= 0")
         if self.amp not in ("off", "bf16", "fp16"):
             raise ValueError(f"amp must be 'off', 'bf16' or 'fp16', got {self.amp!r}")
+        if not 0 <= self.force_dropout <= 1:
+            raise ValueError(f"force_dropout must be in [0, 1], got {self.force_dropout}")
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,9 @@ end are padded with its last set-point and marked in `is_pad`, so the loss ignor
 mask (a corrected rollout, policy.dataset) gives chunks that start at its expert steps only, and the non-expert
 steps inside a chunk (the policy driving again after the operator let go, a handover blend, ticks the operator
 held still) are masked the same way.
+
+`force_dropout` p (training only): each sample's fingertip forces read 0 N with probability p, drawn from (seed,
+epoch, index) as the step is, so a resumed run drops the same samples.
 """
 
 from __future__ import annotations
@@ -39,9 +42,14 @@ def _starts(e: EpisodeData) -> np.ndarray:
 
 class ChunkDataset(Dataset):
     def __init__(self, episodes: list[EpisodeData], cameras: tuple[str, ...], chunk: int, seed: int = 0,
-                 fixed_steps: int | None = None) -> None:
+                 fixed_steps: int | None = None, force_dropout: float = 0.0) -> None:
         """`fixed_steps`: instead of one random step per episode, `fixed_steps` evenly spaced steps of each
-        (validation: the same samples every time)."""
+        (validation: the same samples every time). `force_dropout`: the probability that a sample's forces read
+        0 N (not with `fixed_steps`: validation sees what the sensors said)."""
+        if not 0 <= force_dropout <= 1:
+            raise ValueError(f"force_dropout must be in [0, 1], got {force_dropout}")
+        if force_dropout and fixed_steps:
+            raise ValueError("force_dropout is for training samples, not fixed (validation) ones")
         if not episodes:
             raise ValueError("ChunkDataset needs at least one episode")
         for e in episodes:
@@ -51,7 +59,7 @@ class ChunkDataset(Dataset):
             if not len(_starts(e)):
                 raise ValueError(f"episode {e.episode_id} has no expert step to train on")
         self.episodes, self.cameras, self.chunk, self.seed = episodes, cameras, chunk, seed
-        self.fixed_steps = fixed_steps
+        self.fixed_steps, self.force_dropout = fixed_steps, force_dropout
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -69,6 +77,10 @@ class ChunkDataset(Dataset):
         starts = _starts(e)
         return e, int(starts[np.random.default_rng((self.seed, self.epoch, i)).integers(len(starts))])
 
+    def dropped(self, i: int) -> bool:
+        """Whether sample i of this epoch has its forces dropped (read 0 N)."""
+        return bool(np.random.default_rng((self.seed, self.epoch, i, 1)).random() < self.force_dropout)
+
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         e, t = self.index(i)
         n = len(e)
@@ -76,9 +88,12 @@ class ChunkDataset(Dataset):
         idx = np.minimum(steps, n - 1)
         pad = steps >= n if e.expert is None else (steps >= n) | ~e.expert[idx]
         images = np.stack([e.images[c][t] for c in self.cameras])  # (C, H, W, 3) uint8
+        forces = torch.as_tensor(e.forces[t], dtype=torch.float32)
+        if self.force_dropout and self.dropped(i):
+            forces = torch.zeros_like(forces)
         return {
             "state": torch.as_tensor(e.q[t], dtype=torch.float32),
-            "forces": torch.as_tensor(e.forces[t], dtype=torch.float32),
+            "forces": forces,
             "images": torch.from_numpy(images).permute(0, 3, 1, 2),  # uint8: the model scales it on the device
             "actions": torch.as_tensor(e.actions[idx], dtype=torch.float32),
             "is_pad": torch.as_tensor(pad),

@@ -153,6 +153,9 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
         if ckpt["config"]["model"] != cfg.to_dict()["model"]:
             raise ValueError(f"{last}: the checkpoint's model configuration differs from the requested one")
+        if ckpt["config"]["train"].get("force_dropout", 0.0) != tc.force_dropout:
+            raise ValueError(f"{last}: trained with force_dropout {ckpt['config']['train'].get('force_dropout', 0.0)}"
+                             f", not the requested {tc.force_dropout}")
         policy.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
         amp.load_state_dict(ckpt.get("grad_scaler"))
@@ -162,7 +165,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         log.info("resumed from %s at epoch %d", last, start_epoch)
     elif resume:
         log.warning("--resume: no %s yet; starting from scratch", last)
-    ds = ChunkDataset(train_eps, cfg.model.cameras, cfg.model.chunk, tc.seed)
+    ds = ChunkDataset(train_eps, cfg.model.cameras, cfg.model.chunk, tc.seed, force_dropout=tc.force_dropout)
     gen = torch.Generator().manual_seed(tc.seed)
     if ctx is None:
         loader = DataLoader(ds, batch_size=tc.batch_size, shuffle=True, num_workers=tc.workers, drop_last=False,
