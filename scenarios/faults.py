@@ -78,12 +78,16 @@ def _counter(r: Rig, name: str) -> int:
 
 # ------------------------------------------------------------------------------------------ operator links
 def run_operator_link(name: str, link: str, via: str = "shaper",
-                      silence_timeout_s: float = STALL_TOLERANT_S, gaps_may_reanchor: bool = False) -> Metrics:
+                      silence_timeout_s: float = STALL_TOLERANT_S, gaps_may_reanchor: bool = True) -> Metrics:
     """Delay / jitter / loss on the operator's link: via="shaper" shapes what the server receives of the
     client's hands and heartbeats (its link carries both: the server learns the link's delay from them together);
     via="udp" puts the UDP proxy process between the client and the server, both directions shaped (faults
     switched on once the session is up: a lost Zenoh declaration over UDP is never sent again). The silence
-    timeout is 1 s unless given (this is about delay and loss, not about a stall of this machine)."""
+    timeout is 1 s unless given (this is about delay and loss, not about a stall of this machine). Through the
+    shaper the hands' arrivals are logged and judged by the control core's rule (follow_move's
+    gaps_may_reanchor): a re-anchor must be explained by a gap at the server longer than the window, which a
+    clean link gets too when this VM stalls every process for over 1 s (seen once: 1021 ms, under a training and
+    two CPU burners); a re-anchor without such a gap fails as before."""
     m = Metrics(name, notes=f"{via}: {link or 'clean'}")
     src = MovableSource()
     if via == "shaper":

@@ -35,6 +35,12 @@ from test_teleop_e2e import WAIT_S, MovableSource, client, teleop, wait_followin
 
 pytestmark = pytest.mark.realtime
 
+# How long past the worker's newest chunk the server keeps its last action before it holds (the deployment: 0.1 s).
+# These tests are about the deployed path, not about a worker that hangs (tests/test_policy_source.py): this shared
+# VM stalls whole processes at times, once for ~1.1 s (a nice-19 training and two CPU burners beside the suite),
+# which held the arm mid-episode with the scripted worker's 1 s chunks.
+STALL_TOLERANT_SLACK_S = 1.0
+
 
 @contextmanager
 def scripted_worker(port: int, client_id: str = "demo-pol"):
@@ -56,7 +62,7 @@ def test_scene_reset_holds_puts_robot_and_block_back_and_the_twin_does_not_jump(
     block = BlockSpec.sample(seed, SceneConfig().block)
     with teleop() as (server, session, rec, port):
         src = MovableSource()
-        with client(port, src) as c:
+        with client(port, src):
             wait_for(lambda: server.arbiter.state[1] == "operator-1", what="operator-1 engaged")
             wait_following(server)
             src.position = src.position + np.array([0.0, 0.06, -0.05])  # the operator moves the arm away
@@ -105,7 +111,8 @@ def test_scene_requests_refused_clearly(tmp_path):
         from teleproto.messages import SceneRequest
         from teleproto.query import first_reply
 
-        bad = first_reply(session, server.keys.scene_reset("x"), Heartbeat(client_id="x", role="other"), SceneReply, WAIT_S)
+        bad = first_reply(session, server.keys.scene_reset("x"), Heartbeat(client_id="x", role="other"), SceneReply,
+                          WAIT_S)
         assert bad is not None and not bad.ok and "invalid request" in bad.reason
         assert server.counters.snapshot()["rejected.scene.WrongType"] == 1
         # A reset on the status key (the one every role may query) is refused: resets are for operators.
@@ -145,7 +152,10 @@ def test_live_eval_of_the_scripted_demonstrator_through_the_server(tmp_path):
     from policy.dataset import DatasetConfig, load_episodes
     from teleserver.recording.recorder import RecorderConfig
 
-    with teleop(recorder=RecorderConfig(directory=tmp_path / "rollouts")) as (server, session, rec, port):
+    from teleserver.control.policy_source import PolicySourceConfig
+
+    with teleop(recorder=RecorderConfig(directory=tmp_path / "rollouts"),
+                policy=PolicySourceConfig(horizon_slack_s=STALL_TOLERANT_SLACK_S)) as (server, session, rec, port):
         lines: list[str] = []
         with scripted_worker(port) as worker:
             # The policy is driving an episode when live-eval resets the scene for the next one: nothing of the
