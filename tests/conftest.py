@@ -31,3 +31,87 @@ def _leaves_the_test_thread_scheduling_as_found():
         os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
         pytest.fail(f"the test left pytest's thread at scheduling policy {after[0]} priority {after[1]} (found "
                     f"{before[0]} / {before[1]}): wrap what changes it in teleserver.realtime.keep_thread_scheduling")
+
+
+# ---------------------------------------------------------------------------------------- scheduling stalls
+# A sleeper process beside the suite measures how late the machine wakes it (10 ms sleeps): whole-process stalls of a
+# loaded or shared machine (a VM descheduled, CPU burners beside the suite), which the end-to-end tests' tolerances
+# must cover (STALL_TOLERANT_S and the like). The summary names the longest and the tests they fell in; a failed
+# test's report lists the stalls during it, so a failure can be told from a stall. A process, not a thread: a
+# thread of pytest would also count the GIL held by a test. CLOCK_MONOTONIC is the same in both processes.
+_STALL_MS = 50.0
+_SAMPLER = f"""
+import os, sys, time
+parent, out = os.getppid(), open(sys.argv[1], "w", buffering=1)
+while os.getppid() == parent:
+    t = time.monotonic()
+    time.sleep(0.01)
+    late_ms = (time.monotonic() - t - 0.01) * 1e3
+    if late_ms > {_STALL_MS}:
+        out.write(f"{{t:.3f}} {{late_ms:.0f}}\\n")
+"""
+_stalls: dict = {"proc": None, "path": None, "tests": []}
+
+
+def _read_stalls() -> list[tuple[float, float]]:
+    try:
+        with open(_stalls["path"]) as f:
+            return [(float(a), float(b)) for a, b in (line.split() for line in f if line.count(" ") == 1)]
+    except (OSError, TypeError, ValueError):
+        return []
+
+
+def pytest_configure(config):
+    import subprocess
+    import sys
+    import tempfile
+
+    path = tempfile.NamedTemporaryFile(prefix="stalls-", suffix=".txt", delete=False).name
+    _stalls["path"] = path
+    _stalls["proc"] = subprocess.Popen([sys.executable, "-c", _SAMPLER, path])
+
+
+def pytest_unconfigure(config):
+    import os
+
+    if _stalls["proc"] is not None:
+        _stalls["proc"].kill()
+        _stalls["proc"].wait()
+        os.unlink(_stalls["path"])
+        _stalls["proc"] = None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if call.when == "call":
+        _stalls["tests"].append((item.nodeid, call.start, call.stop))
+    if report.failed:
+        import time
+
+        # call.start/stop are time.time(); the sampler's are monotonic: shift by the clocks' difference now
+        shift = time.monotonic() - time.time()
+        during = [(t, ms) for t, ms in _read_stalls() if call.start + shift - 0.1 <= t <= call.stop + shift]
+        text = (", ".join(f"{ms:.0f} ms at +{t - call.start - shift:.1f} s" for t, ms in during)
+                or f"none over {_STALL_MS:.0f} ms")
+        report.sections.append(("scheduling stalls of this machine during the test", text))
+
+
+def pytest_terminal_summary(terminalreporter):
+    import time
+
+    stalls = _read_stalls()
+    if _stalls["proc"] is None and not stalls:
+        return
+    shift = time.monotonic() - time.time()
+
+    def test_at(t: float) -> str:
+        return next((n for n, a, b in _stalls["tests"] if a + shift - 0.1 <= t <= b + shift), "between tests")
+
+    over = lambda ms: sum(1 for _, d in stalls if d > ms)  # noqa: E731
+    line = (f"scheduling stalls (a sleeper process woken late): {len(stalls)} over {_STALL_MS:.0f} ms, "
+            f"{over(250)} over 250 ms, {over(1000)} over 1 s")
+    terminalreporter.write_sep("-", line)
+    for t, ms in sorted(stalls, key=lambda s: -s[1])[:5]:
+        terminalreporter.write_line(f"  {ms:.0f} ms during {test_at(t)}")
