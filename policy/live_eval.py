@@ -193,7 +193,9 @@ def live_evaluate(session: zenoh.Session, cfg: LiveEvalConfig, log: Callable[[st
 def write_report(result: LiveEvalResult, out_dir: Path, command: list[str]) -> Path:
     """results.json and report.md in `out_dir`; returns the Markdown path."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    data = result.to_dict() | {"command": " ".join(command)}
+    from teleserver.analysis.report import rounded_floats
+
+    data = rounded_floats(result.to_dict() | {"command": " ".join(command)})
     (out_dir / "results.json").write_text(json.dumps(data, separators=(",", ":")) + "\n")  # forces: compact
     lines = ["# Live evaluation through the teleoperation server", "", f"Command: `{' '.join(command)}`", "",
              f"**{result.summary()}**, {result.config.duration_s:g} s each.", "",

@@ -110,7 +110,8 @@ def test_grasp_no_contact_and_bad_input():
 
 
 def test_markdown_table_and_report(tmp_path):
-    table = markdown_table(["group", "n", "mean [N]", "p"], [["on|off", 3, 1.23456, 1.2e-5], ["x", 0, float("nan"), 0.5]])
+    table = markdown_table(["group", "n", "mean [N]", "p"],
+                           [["on|off", 3, 1.23456, 1.2e-5], ["x", 0, float("nan"), 0.5]])
     lines = table.strip().splitlines()
     assert lines[0] == "| group | n | mean [N] | p |" and lines[1] == "|---|---|---|---|"
     assert lines[2] == "| on\\|off | 3 | 1.235 | 1.20e-05 |" and "nan" in lines[3]
@@ -118,15 +119,18 @@ def test_markdown_table_and_report(tmp_path):
         markdown_table(["a", "b"], [[1]])
     c = compare("off", A, "on", B)
     md, js = write_report(tmp_path / "r", "Study", [("Forces", table + "\n![box](box.png)\n")],
-                          {"comparison": c, "array": np.array([1.0, np.nan]), "n": np.int64(3)},
+                          {"comparison": c, "array": np.array([1.0, np.nan]), "n": np.int64(3),
+                           "floats": [2 / 3, 1e-7 / 3, 4.621251693999511, np.float32(0.1)]},
                           ["teleserver analyze x.mcap -o r"])
     text = md.read_text()
     assert text.startswith("# Study") and "teleserver analyze x.mcap -o r" in text and "## Forces" in text
     assert "![box](box.png)" in text
     data = json.loads(js.read_text())
     assert data["commands"] == ["teleserver analyze x.mcap -o r"]
-    assert data["data"]["comparison"]["p_student"] == pytest.approx(c.p_student)
+    assert data["data"]["comparison"]["p_student"] == pytest.approx(c.p_student, rel=1e-5)
     assert data["data"]["array"] == [1.0, None] and data["data"]["n"] == 3
+    # every float to 6 significant digits (the last bits differ between CPUs), however small or from float32
+    assert data["data"]["floats"] == [0.666667, 3.33333e-08, 4.62125, 0.1]
 
 
 def test_plots_write_pngs(tmp_path):

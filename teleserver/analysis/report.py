@@ -59,10 +59,25 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+SIGNIFICANT_DIGITS = 6  # of every float in report.json: the last bits of a float differ between CPUs
+
+
+def rounded_floats(v: Any) -> Any:
+    """A JSON value with every float rounded to SIGNIFICANT_DIGITS significant digits."""
+    if isinstance(v, dict):
+        return {k: rounded_floats(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [rounded_floats(x) for x in v]
+    if isinstance(v, float):
+        return float(f"{v:.{SIGNIFICANT_DIGITS}g}")
+    return v
+
+
 def write_report(out_dir, title: str, sections: list[tuple[str, str]], data: dict,
                  commands: list[str]) -> tuple[Path, Path]:
     """Write out_dir/report.md (title, the producing commands, each (heading, markdown) section) and
-    out_dir/report.json ({"title", "commands", "data"}); returns (md_path, json_path).
+    out_dir/report.json ({"title", "commands", "data"}, floats to SIGNIFICANT_DIGITS significant digits); returns
+    (md_path, json_path).
 
     Sections embed figures with relative links, e.g. `![forces](box_forces.png)` for a PNG written in out_dir.
     """
@@ -74,8 +89,9 @@ def write_report(out_dir, title: str, sections: list[tuple[str, str]], data: dic
     md_path = out / "report.md"
     md_path.write_text("\n".join(md))
     json_path = out / "report.json"
-    json_path.write_text(json.dumps({"title": title, "commands": list(commands), "data": _jsonable(data)},
-                                    indent=1, allow_nan=False))
+    data = rounded_floats(_jsonable(data))
+    json_path.write_text(json.dumps({"title": title, "commands": list(commands), "data": data}, indent=1,
+                                    allow_nan=False))
     return md_path, json_path
 
 
