@@ -9,6 +9,7 @@ operator and skill group), and the operator grasps by feel with feedback on and 
     .venv/bin/python benchmarks/simulated_study.py --episodes 2 --skills expert --no-place   # a quick look
     .venv/bin/python benchmarks/simulated_study.py --task fragile --care 0.5 --episodes 4 -o study_fragile
     .venv/bin/python benchmarks/simulated_study.py --task fragile --grasp servo --care 0.75 -o study_servo
+    .venv/bin/python benchmarks/simulated_study.py --task fragile --grasp fingers --grip-fraction 0.6 -o study_fingers
 
 `--task fragile|heavy` runs the force-critical variants (teleserver.sim.task; the threshold drawn from the scene
 seed): the block breaks above its force limit, or slips out below its slip force, and the episode's label is the
@@ -54,9 +55,12 @@ def _free_port() -> int:
 
 def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, operator_seed: int,
                 place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None,
-                task: str = "pick_place", care: float = 1.0, feel: str = "feel") -> EpisodeResult:
+                task: str = "pick_place", care: float = 1.0, feel: str = "feel",
+                grip_fraction: float | None = None) -> EpisodeResult:
     """One recorded episode: a fresh server on its own loopback port, one simulated operator, on task variant
-    `task`; with feedback on it grasps by `feel` (feel: stop at a duty; servo: regulate on it)."""
+    `task`; with feedback on it grasps by `feel` (feel: stop at a duty; servo: regulate on it; fingers: regulate
+    each finger on its own). `grip_fraction` (fragile, feedback on): the operator means to press this fraction of
+    the block's limit in all, as it judges the limit from the block's colour (OperatorConfig.grip_n)."""
     from clients.sources.operators import OperatorConfig, OperatorSource
     from clients.client import ClientConfig, TeleClient
     from teleserver.control.arbitration import ArbiterConfig
@@ -79,7 +83,14 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
                        recorder=RecorderConfig(directory=out_dir))
     server = TeleServer(cfg, SimDriver(cfg.sim))
     grasp = feel if feedback == "on" else "sight"
-    source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place, care=care))
+    grip_n = None
+    if grip_fraction is not None and feedback == "on":
+        limit = cfg.sim.task.episode(scene_seed).break_force_n
+        if limit is None:
+            raise ValueError(f"grip_fraction needs the fragile task (its limit), not {task}")
+        grip_n = grip_fraction * limit
+    source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place, care=care,
+                                           grip_n=grip_n))
     who = operator_id or f"sim-{skill}"
     with ServerThread(server):
         session = open_session(client_default(port))
@@ -124,7 +135,7 @@ def _label(source, place: bool, result) -> tuple[str, str]:
 
 def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), episodes: int = 3,
               place: bool = True, seed: int = 0, log=print, task: str = "pick_place", care: float = 1.0,
-              feel: str = "feel") -> list[EpisodeResult]:
+              feel: str = "feel", grip_fraction: float | None = None) -> list[EpisodeResult]:
     """`episodes` per skill and condition, conditions alternated (off, on, off, ...) like a counterbalanced study."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
@@ -133,7 +144,7 @@ def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), e
             for feedback in (("off", "on") if k % 2 == 0 else ("on", "off")):
                 scene = SCENE_SEEDS[k % len(SCENE_SEEDS)]
                 r = run_episode(out_dir, skill, feedback, scene, operator_seed=seed * 1000 + k, place=place,
-                                task=task, care=care, feel=feel)
+                                task=task, care=care, feel=feel, grip_fraction=grip_fraction)
                 log(f"study: {skill:12s} feedback {feedback:3s} scene {scene}: {r.label:7s} ({r.reason}) "
                     f"closure {r.stopped_closure or 0:.2f} max duty {r.max_duty:.2f} ({r.wall_s:.1f} s) {r.path}")
                 results.append(r)
@@ -151,9 +162,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="task variant (the force-critical ones: fragile, heavy)")
     p.add_argument("--care", type=float, default=1.0,
                    help="the operators' duty threshold x this when grasping by feel (< 1: gentler; 1: as always)")
-    p.add_argument("--grasp", default="feel", choices=("feel", "servo"),
-                   help="how the operators grasp with feedback on: feel (stop at a duty) or servo (regulate the "
-                        "closure on the felt duty, clients/sources/operators.py); by sight with it off")
+    p.add_argument("--grasp", default="feel", choices=("feel", "servo", "fingers"),
+                   help="how the operators grasp with feedback on: feel (stop at a duty), servo (regulate the "
+                        "closure on the felt duty) or fingers (each finger regulated on its own felt duty; "
+                        "clients/sources/operators.py); by sight with it off")
+    p.add_argument("--grip-fraction", type=float, default=None, metavar="F",
+                   help="fragile, feedback on: the operators mean to press F x the block's limit in all, judged from "
+                        "its colour (with --grasp fingers; default: their duty threshold x --care)")
     args = p.parse_args(argv)
     import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
     from teleserver.analysis.study import AnalysisConfig, analyze_main
@@ -161,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     rec_dir = args.output / "recordings"
     results = run_study(rec_dir, tuple(args.skills), args.episodes, not args.no_place, args.seed, task=args.task,
-                        care=args.care, feel=args.grasp)
+                        care=args.care, feel=args.grasp, grip_fraction=args.grip_fraction)
     walls = [r.wall_s for r in results]
     print(f"study: {len(results)} episodes of {args.task} in {time.monotonic() - t0:.0f} s (median "
           f"{np.median(walls):.1f} s each), {sum(r.label == 'success' for r in results)} successes")

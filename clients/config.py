@@ -81,7 +81,10 @@ FLAGS: list[Flag] = [
     flag("--operator-model", "source.operator.skill", "operator source: skill (expert | intermediate | beginner: "
          "tremor, path noise, timing, how hard it grasps)", type=_skill),
     flag("--grasp", "source.operator.grasp", "operator source: close until the glove duty reaches a threshold "
-         "(feel), regulate the closure on the felt duty (servo), or close to a fixed flexion (sight)"),
+         "(feel), regulate the closure on the felt duty (servo), regulate each finger on its own (fingers), or "
+         "close to a fixed flexion (sight)"),
+    flag("--grip", "source.operator.grip_n", "operator source, --grasp fingers: the summed grip it means to press "
+         "[N] (default: its skill's duty threshold)", metavar="N"),
     flag("--file", "source.replay.file", "replay source: the recording (.mcap) whose operator to replay"),
     flag("--speed", "source.replay.playback.speed", "replay source: speed factor"),
     flag("--loop", "source.replay.playback.loop", "replay source: start over at the end", const=True),

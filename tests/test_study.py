@@ -118,3 +118,89 @@ def test_a_servo_grasp_regulates_on_the_weaker_side_of_the_pinch_as_felt_late():
     assert op._contact and op._closure < c
     duty(op.threshold, op.threshold, 0.0)  # a firm grip at its threshold: it lifts after hold_s (+ the reaction)
     assert not run(sk.reaction_s + 0.2) and run(0.3)
+
+
+def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
+    """grasp="fingers" on injected glove duties (no simulation): each of the thumb, index and middle finger closes
+    fast to the preshape, slowly after; a finger that touches squeezes on below its threshold (the thumb's
+    sqrt(2) x the others': it presses against two fingers), holds within the band above it, opens beyond the
+    band, each on what it felt a reaction time ago, independently of the others; the ring and pinky follow the
+    middle; and the grasp is complete once every finger has been firm for hold_s. `grip_n` sets the threshold."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    import pytest
+
+    from clients.sources.operators import (FINGER_SHARE, FINGERS_PRESHAPE, SETTLE_BAND, SQUEEZE_RATIO,
+                                           THUMB_DUTY_SHARE, OperatorConfig, OperatorSource)
+    from teleserver.haptics.glove import force_to_duty
+
+    op = OperatorSource(OperatorConfig(skill="expert", grasp="fingers", seed=3, hold_s=0.4))
+    sk, dt = op.skill, 0.01
+    squeeze = SQUEEZE_RATIO * sk.close_rate
+    thr = op.threshold * THUMB_DUTY_SHARE
+    duty = lambda *d: op.on_haptics(SimpleNamespace(duty=np.array([*d, 0.0, 0.0])))  # noqa: E731
+    t = 0.0
+
+    def run(seconds):
+        nonlocal t
+        done = False
+        for _ in range(int(round(seconds / dt))):
+            t += dt
+            done = op._close(t, dt)
+        return done
+
+    approach_s = FINGERS_PRESHAPE * op.sight_closure / sk.close_rate
+    run(approach_s / 2)
+    np.testing.assert_allclose(op.closure, np.full(3, sk.close_rate * t), atol=1e-9)  # all three, fast
+    run(approach_s / 2 + 0.05)
+    c = op.closure
+    run(0.2)  # past the preshape: the slow squeeze
+    np.testing.assert_allclose(op.closure - c, np.full(3, 0.2 * squeeze), atol=1e-9)
+    # The thumb touches, below its threshold: felt after the reaction time, it squeezes on (as do the others).
+    duty(0.5 * thr[0], 0.0, 0.0)
+    run(sk.reaction_s + 0.05)
+    assert op._touching.tolist() == [True, False, False]
+    # Thumb within its band, index beyond its band, middle below: hold, open, squeeze -- each on its own.
+    duty(thr[0] * (1 + SETTLE_BAND / 2), thr[1] * 1.5, 0.5 * thr[2])
+    run(sk.reaction_s + 0.02)
+    c = op.closure
+    assert not run(0.2)
+    step = op.closure - c
+    assert step[0] == 0.0 and step[1] == pytest.approx(-0.2 * squeeze * 0.5, abs=1e-9)
+    assert step[2] == pytest.approx(0.2 * squeeze, abs=1e-9)
+    # Every finger firm: complete after hold_s (+ the reaction time to feel it).
+    duty(*thr)
+    assert not run(sk.reaction_s + 0.2) and run(0.3)
+    # The flexion sent: thumb, index, middle each from its own closure, ring and pinky follow the middle.
+    op._plan, op._anchor = SimpleNamespace(R_goal=np.eye(3)), (np.zeros(3), np.eye(3))
+    op.skill = dataclasses.replace(sk, tremor_flexion=0.0, tremor_m=0.0)
+    flex = op._to_hand(np.zeros(3), np.array([0.2, 0.4, 0.6]), t).flexion
+    np.testing.assert_allclose(flex, [0.2, FINGER_SHARE * 0.4, FINGER_SHARE * 0.6, FINGER_SHARE * 0.6,
+                                      FINGER_SHARE * 0.6])
+    # grip_n: the threshold a finger needs for grip_n / 4 (the thumb twice that), the skill's noise kept relative.
+    plain = OperatorSource(OperatorConfig(skill="expert", grasp="fingers", seed=3))
+    gentle = OperatorSource(OperatorConfig(skill="expert", grasp="fingers", seed=3, grip_n=1.2))
+    assert gentle.threshold == pytest.approx(force_to_duty(np.array([0.3]))[0] * plain.threshold
+                                             / sk.duty_threshold, rel=1e-9)
+    with pytest.raises(ValueError, match="grip_n"):
+        OperatorConfig(grip_n=0.0)
+
+
+def test_with_feedback_a_fingers_grasp_lifts_the_fragile_block_without_breaking_it(tmp_path):
+    """The glove's point on the fragile task, through the real server: the expert regulating each finger on the
+    duty it feels, meaning to press 0.6 x the limit it judges from the block's colour, lifts the block (limit
+    2.46 N on scene seed 101) and holds it, the summed force below the limit throughout; by sight the same
+    operator breaks it (test_a_grasp_by_sight_breaks_the_fragile_block_and_the_server_says_so). Measured with two
+    CPU burners beside it: 6 of 6 lifted (seeds 100 and 101, three times each)."""
+    from benchmarks.simulated_study import run_episode
+    from teleserver.sim.task import TaskConfig
+
+    limit = TaskConfig(variant="fragile").episode(101).break_force_n
+    r = run_episode(tmp_path, "expert", "on", 101, operator_seed=101, place=False, task="fragile", feel="fingers",
+                    grip_fraction=0.6)
+    assert r.label == "success", r
+    rec = read_recording(r.path)
+    forces = np.array([m.data["fingertip_forces"] for m in rec.topic("/robot/state")])
+    assert 0.5 < forces.sum(1).max() < limit  # it gripped, and never pressed the limit
+    assert rec.metadata["episode"]["haptic_feedback"] == "on" and "fingers" in rec.metadata["episode"]["notes"]

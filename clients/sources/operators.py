@@ -15,8 +15,11 @@ simulated robot through the server, like a person watching the scene:
   `PRESHAPE` of the closure it would judge enough by eye, then slowly until it feels contact on both sides of the
   pinch (thumb, and index or middle), then regulates the closure so that the duty it feels there (`reaction_s`
   late, the weaker side's) settles at its threshold, and holds it regulated while carrying (with zero duty it never
-  feels contact and closes all the way, slowly); or by **sight**: closes to a
-  flexion it judges enough by eye (its own, noisy, fixed level).
+  feels contact and closes all the way, slowly); by **fingers**, the servo finger by finger, as a force-feedback
+  glove lets a person feel each finger's resistance: the thumb, the index and the middle finger (the ring and the
+  pinky follow the middle) each close to the preshape, then slowly until that finger feels contact, then regulate
+  on that finger's felt duty, so no finger goes on pushing because another has not touched yet; or by **sight**:
+  closes to a flexion it judges enough by eye (its own, noisy, fixed level).
 
 Geometry (robot base frame, metres): the clutch maps hand motion 1:1 (`scale`), so a flange goal p becomes the
 OpenXR hand position START + R^T (p - p_flange0) / scale with R = R_XR_TO_ROBOT, and a goal orientation R_g the
@@ -45,17 +48,31 @@ PINCH_BASE = np.column_stack([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]
 PINCH_PITCH_RAD = 0.05  # fingers tilted down: keeps the wrist (link5) off the table
 # The pinch point in the hand frame (link_eef): between the opposed thumb and the index / middle pads [m].
 PINCH_POINT_HAND = np.array([-0.01, 0.08, 0.115])
+# fingers: a precision pinch, the block nearer the fingertips and lower in the hand (the scripted demonstrator's
+# grasp point, policy.scripted.ScriptedConfig.grasp_point). With PINCH_POINT_HAND the middle finger met the
+# block's top edge and pressed 2.2 N at the lift's onset (a 0.43 N grip before it); with this one it did not.
+PRECISION_PINCH_POINT_HAND = np.array([-0.025, 0.075, 0.13])
 FINGER_SHARE = 0.82  # finger flexion per unit of grasp closure (the thumb gets 1): 1.2 rad of 1.47 when fully closed
 BASKET_XY = (0.42, 0.26)  # m, teleserver.sim.scene.SceneConfig.basket_center
 BASKET_RELEASE_Z = 0.11  # m, block centre height when releasing over the basket (rim at 0.07)
 LIFT_M = 0.10  # m above the grasp
 
-Grasp = Literal["feel", "servo", "sight"]
+Grasp = Literal["feel", "servo", "fingers", "sight"]
+GRASPS = ("feel", "servo", "fingers", "sight")
 # servo: the visually guided approach ends at this fraction of the sight closure; then it closes at SQUEEZE_RATIO
 # of its closing rate, and the felt duty above CONTACT_DUTY is contact (a light touch on the glove's vibration).
 # It lifts once the felt duty has stayed within SETTLE_BAND of its threshold for hold_s (a firm grip by feel), or
 # SETTLE_GIVE_UP_S after contact whatever it feels.
 PRESHAPE, SQUEEZE_RATIO, CONTACT_DUTY, SETTLE_BAND, SETTLE_GIVE_UP_S = 0.75, 0.25, 0.1, 0.15, 3.0
+# fingers: the thumb opposes the index and the middle finger together, so in a balanced pinch it presses their sum:
+# twice one finger's force, sqrt(2) x its duty (duty = sqrt(force / n), teleserver.haptics.glove). Each finger's
+# threshold is the operator's x this (thumb, index, middle).
+THUMB_DUTY_SHARE = np.array([math.sqrt(2.0), 1.0, 1.0])
+# fingers: the fast, visually guided approach ends here (x the sight closure), well before contact: the fingers
+# touch at ~0.6-0.7 of the closure, and at the full closing rate PRESHAPE's 0.75 x ~0.85 met the block too fast
+# (2.2 N at the impact, over a 2.1 N limit). The scripted demonstrator's preshape is 0.5 too.
+FINGERS_PRESHAPE = 0.5
+MAX_CLOSURE_DT_S = 0.05
 _RELEASE = 3  # index of the release segment in _Plan.after (0 lift, 1 carry, 2 lower, 3 release, 4 retreat)
 
 
@@ -132,20 +149,27 @@ class OperatorConfig:
     scale: float = 1.0  # the server's clutch scale (robot m per hand m)
     hold_s: float = 0.4  # keep the closure this long before lifting
     place: bool = True  # carry the block to the basket and release it; False: lift it and hold (short episodes)
-    # feel / servo: the duty it means to stop at, x this (< 1: a gentler touch, as for a block it knows to be
+    # feel / servo / fingers: the duty it means to stop at, x this (< 1: a gentler touch, as for a block it knows to be
     # fragile). By sight it cannot see force, so its closure is what it judges enough to hold the block, care or not.
     care: float = 1.0
+    # fingers: the summed grip [N] it means to press, judged from how fragile the block looks (the fragile block's
+    # colour shows its limit); its per-finger duty threshold follows (the thumb twice a finger's force, each
+    # finger's duty = teleserver.haptics.glove.force_to_duty of its force, with the skill's relative noise).
+    # None: the skill's duty threshold x care.
+    grip_n: float | None = None
 
     def __post_init__(self) -> None:
         get_skill(self.skill)
-        if self.grasp not in ("feel", "servo", "sight"):
-            raise ValueError(f"grasp must be 'feel', 'servo' or 'sight', got {self.grasp!r}")
+        if self.grasp not in GRASPS:
+            raise ValueError(f"grasp must be one of {', '.join(GRASPS)}, got {self.grasp!r}")
         if not 0 < self.scale <= 10:
             raise ValueError(f"scale must be in (0, 10], got {self.scale}")
         if self.settle_s < 0 or self.hold_s < 0:
             raise ValueError("settle_s and hold_s must be >= 0")
         if not 0 < self.care <= 1:
             raise ValueError(f"care must be in (0, 1], got {self.care}")
+        if self.grip_n is not None and not (math.isfinite(self.grip_n) and 0 < self.grip_n <= 20):
+            raise ValueError(f"grip_n must be in (0, 20] N, got {self.grip_n}")
 
 
 def _rz(a: float) -> np.ndarray:
@@ -216,11 +240,21 @@ class OperatorSource:
         self._tremor_f = sk.tremor_hz * np.array([1.0, 1.37])
         self.threshold = float(np.clip(rng.normal(sk.duty_threshold * self.config.care, sk.duty_threshold_sd),
                                        0.05, 0.95))
+        if self.config.grip_n is not None:  # the same draw of its noise, relative
+            from teleserver.haptics.glove import force_to_duty
+
+            finger_duty = float(force_to_duty(np.array([self.config.grip_n / 4]))[0])
+            self.threshold = float(np.clip(finger_duty * self.threshold / (sk.duty_threshold * self.config.care),
+                                           0.05, 0.95))
         self.sight_closure = float(np.clip(rng.normal(sk.sight_closure, sk.sight_closure_sd), 0.5, 1.0))
         self._duty: np.ndarray | None = None
         self._felt: deque[tuple[float, float]] = deque()  # servo: (source time, max duty) it received, to feel late
         self._contact = False  # servo: it has felt the block
         self._settled_since: float | None = None  # servo: since when the felt duty is near its threshold
+        # fingers: the closure of the thumb, index and middle finger, what each felt, since when each touches
+        self._closures = np.zeros(3)
+        self._felt_fingers: deque[tuple[float, np.ndarray]] = deque()
+        self._touching = np.zeros(3, dtype=bool)
         self._flange: tuple[np.ndarray, np.ndarray] | None = None  # (position (3,), quaternion wxyz)
         self._block: np.ndarray | None = None  # (7,)
         self._plan: _Plan | None = None
@@ -289,9 +323,10 @@ class OperatorSource:
         # Grasp point error: in depth (along the fingers) and height, never sideways into the fingers.
         err = R_g @ np.array([self._rng.normal(0, self.skill.grasp_noise_m), 0.0,
                               self._rng.normal(0, self.skill.grasp_noise_m)])
-        grasp = blk[:3] + err - R_g @ PINCH_POINT_HAND
+        pinch = PRECISION_PINCH_POINT_HAND if self.config.grasp == "fingers" else PINCH_POINT_HAND
+        grasp = blk[:3] + err - R_g @ pinch
         above = grasp + np.array([0.0, 0.0, LIFT_M])
-        basket = np.array([BASKET_XY[0], BASKET_XY[1], BASKET_RELEASE_Z]) - R_g @ PINCH_POINT_HAND
+        basket = np.array([BASKET_XY[0], BASKET_XY[1], BASKET_RELEASE_Z]) - R_g @ pinch
         plan = _Plan(t0=t, R_goal=R_g)
         plan.segments = [(self._noisy(above), self._dur(1.6)), (grasp, self._dur(1.3))]
         plan.after = [(above, self._dur(1.1), 1.0)]
@@ -308,15 +343,18 @@ class OperatorSource:
         w = s.sum(axis=0) / 2
         return self.skill.tremor_m * w[:3], self.skill.tremor_flexion * float(w[3])
 
-    def _to_hand(self, p_goal: np.ndarray, closure: float, t: float) -> HandSample:
+    def _to_hand(self, p_goal: np.ndarray, closure: float | np.ndarray, t: float) -> HandSample:
+        """`closure`: the grasp's (scalar), or the thumb's, index's and middle's (3,) (ring and pinky follow the
+        middle)."""
         assert self._anchor is not None and self._plan is not None
         p_f0, R_f0 = self._anchor
         R = R_XR_TO_ROBOT
         tremor_p, tremor_f = self._tremor(t)
         pos = START_XR + R.T @ (p_goal - p_f0) / self.config.scale + tremor_p
         R_xr = R.T @ (self._plan.R_goal @ R_f0.T) @ R
-        c = float(np.clip(closure + (tremor_f if closure > 0 else 0.0), 0.0, 1.0))
-        flexion = np.array([c, FINGER_SHARE * c, FINGER_SHARE * c, FINGER_SHARE * c, FINGER_SHARE * c])
+        c = np.broadcast_to(np.asarray(closure, dtype=float), (3,))
+        c = np.clip(c + np.where(c > 0, tremor_f, 0.0), 0.0, 1.0)
+        flexion = np.array([c[0], FINGER_SHARE * c[1], FINGER_SHARE * c[2], FINGER_SHARE * c[2], FINGER_SHARE * c[2]])
         return HandSample(pos, _matrix_to_quat_xyzw(R_xr), flexion, thumb_abduction=1.0, engaged=True)
 
     def _rest(self) -> HandSample:
@@ -363,12 +401,56 @@ class OperatorSource:
         self._closure = float(np.clip(self._closure + rate * dt, 0.0, 1.0))
         return felt
 
+    def _felt_by_finger(self, t: float) -> np.ndarray:
+        """fingers: the duties of the thumb, index and middle finger as received reaction_s ago (0 before any)."""
+        duty = self._duty
+        now = np.zeros(3) if duty is None else np.asarray(duty[:3], dtype=float).copy()
+        self._felt_fingers.append((t, now))
+        while len(self._felt_fingers) > 1 and self._felt_fingers[1][0] <= t - self.skill.reaction_s:
+            self._felt_fingers.popleft()
+        when, felt = self._felt_fingers[0]
+        return felt if when <= t - self.skill.reaction_s else np.zeros(3)
+
+    def _servo_fingers(self, t: float, dt: float, holding: bool) -> np.ndarray:
+        """fingers: one step of each finger's closure (the servo's rule, finger by finger). Returns what each
+        feels now."""
+        sk = self.skill
+        felt = self._felt_by_finger(t)
+        newly = (felt >= CONTACT_DUTY) & ~self._touching
+        if newly.any() and self.log.felt_at_s is None:
+            self.log.felt_at_s = t
+        self._touching |= newly
+        squeeze = SQUEEZE_RATIO * sk.close_rate
+        thr = self.threshold * THUMB_DUTY_SHARE
+        err = (thr - felt) / thr
+        # Below its threshold a touching finger squeezes on; above it by more than the settle band it opens in
+        # proportion; in between it holds still ("firm enough"). Correcting both ways on a duty felt a reaction
+        # time late made a limit cycle (the grip swinging 0.8-1.5 N until the give-up lifted it).
+        regulate = np.where(err > 0, squeeze, np.where(err < -SETTLE_BAND, squeeze * np.clip(err, -1, 0), 0.0))
+        approach = np.where(self._closures < FINGERS_PRESHAPE * self.sight_closure, sk.close_rate, squeeze)
+        rate = np.where(self._touching, regulate, 0.0 if holding else approach)
+        self._closures = np.clip(self._closures + rate * dt, 0.0, 1.0)
+        return felt
+
     def _close(self, t: float, dt: float) -> bool:
         """Advance the closure by dt; True when the grasp is complete (closed and held hold_s)."""
         sk, log = self.skill, self.log
         duty = self._duty
         if duty is not None:
             log.max_duty = max(log.max_duty, float(np.max(duty)))
+        if self.config.grasp == "fingers":  # complete: every finger firm for hold_s, else closed, else give up
+            felt = self._servo_fingers(t, dt, holding=False)
+            thr = self.threshold * THUMB_DUTY_SHARE
+            near = bool(self._touching.all() and (felt >= (1 - SETTLE_BAND) * thr).all()
+                        and (felt <= (1 + SETTLE_BAND) * thr).all())
+            self._settled_since = None if not near else t if self._settled_since is None else self._settled_since
+            done = ((self._settled_since is not None and t - self._settled_since >= self.config.hold_s)
+                    or bool((self._closures >= 1.0).all())
+                    or (log.felt_at_s is not None and t - log.felt_at_s >= SETTLE_GIVE_UP_S))
+            if done and self._close_done is None:
+                self._close_done = t
+                log.stopped_closure = float(self._closures.mean())
+            return done
         if self.config.grasp == "servo":  # complete: a firm grip felt for hold_s, else fully closed, else give up
             felt = self._servo(t, dt, holding=False)
             near = self._contact and abs(felt - self.threshold) <= SETTLE_BAND * self.threshold
@@ -394,8 +476,15 @@ class OperatorSource:
             log.stopped_closure = self._closure
         return self._close_done is not None and t - self._close_done >= self.config.hold_s
 
+    @property
+    def closure(self) -> float | np.ndarray:
+        """The grasp's closure in [0, 1]: one value, or (fingers) the thumb's, index's and middle's."""
+        return self._closures.copy() if self.config.grasp == "fingers" else self._closure
+
     def sample(self, t: float) -> HandSample:
-        dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
+        # The closure integrates at most MAX_CLOSURE_DT_S per sample: after a stall of this process (the
+        # simulation stalls with it) the fingers go on from where they were instead of jumping a second's worth.
+        dt = 0.0 if self._last_t is None else min(MAX_CLOSURE_DT_S, max(0.0, t - self._last_t))
         self._last_t = t
         if self._first_t is None:
             self._first_t = t
@@ -416,7 +505,7 @@ class OperatorSource:
         if self.phase in ("reach", "close"):
             self.phase = "close"
             if not self._close(t, dt):
-                return self._to_hand(grasp_p, self._closure, t)
+                return self._to_hand(grasp_p, self.closure, t)
             self.phase = "transport"
             self._close_started = t  # the transport's start
         assert self._close_started is not None
@@ -424,15 +513,18 @@ class OperatorSource:
         p, i = self._along(plan.after, tau, grasp_p)
         if i >= len(plan.after):
             self.phase, self.done = "done", True
-            return self._to_hand(p, 0.0 if self.config.place else self._closure, t)
-        # Closure: held while carrying (servo: still regulated on the felt duty), opened smoothly over the release.
+            return self._to_hand(p, 0.0 if self.config.place else self.closure, t)
+        # Closure: held while carrying (servo, fingers: still regulated on the felt duty), opened smoothly over the
+        # release.
         if plan.after[i][2] > 0:
             if self.config.grasp == "servo":
                 self._servo(t, dt, holding=True)
-            c = self._closure
+            elif self.config.grasp == "fingers":
+                self._servo_fingers(t, dt, holding=True)
+            c = self.closure
         else:
             u = tau - sum(d for _, d, _ in plan.after[:i])
-            c = self._closure * (1 - min_jerk(u / plan.after[i][1])) if i == _RELEASE else 0.0
+            c = self.closure * (1 - min_jerk(u / plan.after[i][1])) if i == _RELEASE else 0.0
         if i >= _RELEASE:
             self.phase = "release"
         return self._to_hand(p, c, t)
