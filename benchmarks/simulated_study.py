@@ -59,8 +59,9 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
                 grip_fraction: float | None = None) -> EpisodeResult:
     """One recorded episode: a fresh server on its own loopback port, one simulated operator, on task variant
     `task`; with feedback on it grasps by `feel` (feel: stop at a duty; servo: regulate on it; fingers: regulate
-    each finger on its own). `grip_fraction` (fragile, feedback on): the operator means to press this fraction of
-    the block's limit in all, as it judges the limit from the block's colour (OperatorConfig.grip_n)."""
+    each finger on its own). `grip_fraction` (fragile / heavy, feedback on): the operator means to press this
+    multiple of the drawn threshold (break / slip force) in all, as it judges it from the block's colour
+    (OperatorConfig.grip_n)."""
     from clients.sources.operators import OperatorConfig, OperatorSource
     from clients.client import ClientConfig, TeleClient
     from teleserver.control.arbitration import ArbiterConfig
@@ -85,12 +86,16 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
     grasp = feel if feedback == "on" else "sight"
     grip_n = None
     if grip_fraction is not None and feedback == "on":
-        limit = cfg.sim.task.episode(scene_seed).break_force_n
-        if limit is None:
-            raise ValueError(f"grip_fraction needs the fragile task (its limit), not {task}")
-        grip_n = grip_fraction * limit
+        drawn = cfg.sim.task.episode(scene_seed)
+        threshold = drawn.break_force_n if drawn.break_force_n is not None else drawn.slip_force_n
+        if threshold is None:
+            raise ValueError(f"grip_fraction needs a force-critical task (fragile, heavy), not {task}")
+        grip_n = grip_fraction * threshold
+    # the fingers grasp pinches nearer the fingertips; by sight the same operator pinches there too, so that the
+    # conditions differ in the feedback only
+    pinch = "precision" if feel == "fingers" else None
     source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place, care=care,
-                                           grip_n=grip_n))
+                                           grip_n=grip_n, pinch=pinch))
     who = operator_id or f"sim-{skill}"
     with ServerThread(server):
         session = open_session(client_default(port))
@@ -167,8 +172,9 @@ def main(argv: list[str] | None = None) -> int:
                         "closure on the felt duty) or fingers (each finger regulated on its own felt duty; "
                         "clients/sources/operators.py); by sight with it off")
     p.add_argument("--grip-fraction", type=float, default=None, metavar="F",
-                   help="fragile, feedback on: the operators mean to press F x the block's limit in all, judged from "
-                        "its colour (with --grasp fingers; default: their duty threshold x --care)")
+                   help="fragile / heavy, feedback on: the operators mean to press F x the drawn threshold (break / "
+                        "slip force) in all, judged from the block's colour (with --grasp fingers; default: their "
+                        "duty threshold x --care)")
     args = p.parse_args(argv)
     import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
     from teleserver.analysis.study import AnalysisConfig, analyze_main

@@ -185,6 +185,24 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
                                              / sk.duty_threshold, rel=1e-9)
     with pytest.raises(ValueError, match="grip_n"):
         OperatorConfig(grip_n=0.0)
+    # The pinch: precision (nearer the fingertips) for the fingers grasp, palm for the others unless told; the
+    # study's sight grasp is told precision, so only the feedback differs between its conditions.
+    from clients.sources.operators import PINCH_POINT_HAND, PRECISION_PINCH_POINT_HAND
+
+    def grasp_goal(**kw):
+        o = OperatorSource(OperatorConfig(skill=dataclasses.replace(sk, grasp_noise_m=0.0), seed=3, **kw))
+        o._flange, o._block = (np.array([0.3, 0.0, 0.3]), np.array([1.0, 0, 0, 0])), np.array([0.45, -0.1, 0.02,
+                                                                                              1.0, 0, 0, 0])
+        plan = o._make_plan(0.0)
+        return plan.segments[-1][0], plan.R_goal
+
+    for kw, point in (({"grasp": "fingers"}, PRECISION_PINCH_POINT_HAND), ({"grasp": "sight"}, PINCH_POINT_HAND),
+                      ({"grasp": "sight", "pinch": "precision"}, PRECISION_PINCH_POINT_HAND),
+                      ({"grasp": "fingers", "pinch": "palm"}, PINCH_POINT_HAND)):
+        goal, R = grasp_goal(**kw)
+        np.testing.assert_allclose(goal, np.array([0.45, -0.1, 0.02]) - R @ point, atol=1e-12, err_msg=str(kw))
+    with pytest.raises(ValueError, match="pinch"):
+        OperatorConfig(pinch="fist")
 
 
 def test_with_feedback_a_fingers_grasp_lifts_the_fragile_block_without_breaking_it(tmp_path):

@@ -157,6 +157,10 @@ class OperatorConfig:
     # finger's duty = teleserver.haptics.glove.force_to_duty of its force, with the skill's relative noise).
     # None: the skill's duty threshold x care.
     grip_n: float | None = None
+    # Where the block sits in the hand: "precision" (nearer the fingertips, PRECISION_PINCH_POINT_HAND) or "palm"
+    # (PINCH_POINT_HAND); None: precision for the fingers grasp, palm for the others. A study comparing a
+    # fingers grasp with one by sight gives both the same pinch, so that only the feedback differs.
+    pinch: Literal["precision", "palm"] | None = None
 
     def __post_init__(self) -> None:
         get_skill(self.skill)
@@ -168,6 +172,8 @@ class OperatorConfig:
             raise ValueError("settle_s and hold_s must be >= 0")
         if not 0 < self.care <= 1:
             raise ValueError(f"care must be in (0, 1], got {self.care}")
+        if self.pinch not in (None, "precision", "palm"):
+            raise ValueError(f"pinch must be 'precision', 'palm' or None, got {self.pinch!r}")
         if self.grip_n is not None and not (math.isfinite(self.grip_n) and 0 < self.grip_n <= 20):
             raise ValueError(f"grip_n must be in (0, 20] N, got {self.grip_n}")
 
@@ -323,7 +329,8 @@ class OperatorSource:
         # Grasp point error: in depth (along the fingers) and height, never sideways into the fingers.
         err = R_g @ np.array([self._rng.normal(0, self.skill.grasp_noise_m), 0.0,
                               self._rng.normal(0, self.skill.grasp_noise_m)])
-        pinch = PRECISION_PINCH_POINT_HAND if self.config.grasp == "fingers" else PINCH_POINT_HAND
+        precision = self.config.pinch == "precision" or (self.config.pinch is None and self.config.grasp == "fingers")
+        pinch = PRECISION_PINCH_POINT_HAND if precision else PINCH_POINT_HAND
         grasp = blk[:3] + err - R_g @ pinch
         above = grasp + np.array([0.0, 0.0, LIFT_M])
         basket = np.array([BASKET_XY[0], BASKET_XY[1], BASKET_RELEASE_Z]) - R_g @ pinch
