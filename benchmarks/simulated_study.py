@@ -56,12 +56,15 @@ def _free_port() -> int:
 def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, operator_seed: int,
                 place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None,
                 task: str = "pick_place", care: float = 1.0, feel: str = "feel",
-                grip_fraction: float | None = None) -> EpisodeResult:
+                grip_fraction: float | None = None, cameras: tuple[str, ...] = (),
+                camera_size: tuple[int, int] = (240, 320)) -> EpisodeResult:
     """One recorded episode: a fresh server on its own loopback port, one simulated operator, on task variant
     `task`; with feedback on it grasps by `feel` (feel: stop at a duty; servo: regulate on it; fingers: regulate
     each finger on its own). `grip_fraction` (fragile / heavy, feedback on): the operator means to press this
     multiple of the drawn threshold (break / slip force) in all, as it judges it from the block's colour
-    (OperatorConfig.grip_n)."""
+    (OperatorConfig.grip_n). `cameras` (e.g. ("front",)) are rendered at `camera_size` (HxW) and recorded, so that
+    the episodes train a policy (`policy train` on the recordings folder; the scripted demonstrations render
+    240x320 too)."""
     from clients.sources.operators import OperatorConfig, OperatorSource
     from clients.client import ClientConfig, TeleClient
     from teleserver.control.arbitration import ArbiterConfig
@@ -71,15 +74,18 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
     from teleserver.server.app import TeleServer
     from teleserver.server.config import ServerConfig
     from teleserver.server.runner import ServerThread
+    from teleserver.sim.scene import SceneConfig
     from teleserver.sim.task import TaskConfig, check_variant
     from teleproto.session import client_default, open_session, server_default
 
     t0 = time.monotonic()
     port = _free_port()
     # A 1 s silence timeout: this shared VM stalls processes for ~300 ms at times (not a study condition).
-    cfg = ServerConfig(transport=server_default(port), publish_cameras=False,
+    cfg = ServerConfig(transport=server_default(port), publish_cameras=bool(cameras),
                        arbiter=ArbiterConfig(silence_timeout_s=1.0),
-                       sim=SimDriverConfig(mode="realtime", seed=scene_seed, cameras=(),
+                       sim=SimDriverConfig(mode="realtime", seed=scene_seed, cameras=tuple(cameras),
+                                           scene=SceneConfig(camera_height=camera_size[0],
+                                                             camera_width=camera_size[1]),
                                            task=TaskConfig(variant=check_variant(task))),
                        recorder=RecorderConfig(directory=out_dir))
     server = TeleServer(cfg, SimDriver(cfg.sim))
@@ -140,7 +146,8 @@ def _label(source, place: bool, result) -> tuple[str, str]:
 
 def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), episodes: int = 3,
               place: bool = True, seed: int = 0, log=print, task: str = "pick_place", care: float = 1.0,
-              feel: str = "feel", grip_fraction: float | None = None) -> list[EpisodeResult]:
+              feel: str = "feel", grip_fraction: float | None = None, cameras: tuple[str, ...] = ()
+              ) -> list[EpisodeResult]:
     """`episodes` per skill and condition, conditions alternated (off, on, off, ...) like a counterbalanced study."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
@@ -149,7 +156,7 @@ def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), e
             for feedback in (("off", "on") if k % 2 == 0 else ("on", "off")):
                 scene = SCENE_SEEDS[k % len(SCENE_SEEDS)]
                 r = run_episode(out_dir, skill, feedback, scene, operator_seed=seed * 1000 + k, place=place,
-                                task=task, care=care, feel=feel, grip_fraction=grip_fraction)
+                                task=task, care=care, feel=feel, grip_fraction=grip_fraction, cameras=cameras)
                 log(f"study: {skill:12s} feedback {feedback:3s} scene {scene}: {r.label:7s} ({r.reason}) "
                     f"closure {r.stopped_closure or 0:.2f} max duty {r.max_duty:.2f} ({r.wall_s:.1f} s) {r.path}")
                 results.append(r)
@@ -175,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="fragile / heavy, feedback on: the operators mean to press F x the drawn threshold (break / "
                         "slip force) in all, judged from the block's colour (with --grasp fingers; default: their "
                         "duty threshold x --care)")
+    p.add_argument("--cameras", type=lambda s: tuple(c for c in s.split(",") if c), default=(),
+                   help="cameras to render (240x320) and record, e.g. front: episodes a policy can train on")
     args = p.parse_args(argv)
     import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
     from teleserver.analysis.study import AnalysisConfig, analyze_main
@@ -182,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     rec_dir = args.output / "recordings"
     results = run_study(rec_dir, tuple(args.skills), args.episodes, not args.no_place, args.seed, task=args.task,
-                        care=args.care, feel=args.grasp, grip_fraction=args.grip_fraction)
+                        care=args.care, feel=args.grasp, grip_fraction=args.grip_fraction, cameras=args.cameras)
     walls = [r.wall_s for r in results]
     print(f"study: {len(results)} episodes of {args.task} in {time.monotonic() - t0:.0f} s (median "
           f"{np.median(walls):.1f} s each), {sum(r.label == 'success' for r in results)} successes")

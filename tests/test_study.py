@@ -50,14 +50,21 @@ def test_simulated_study_shows_lower_force_with_feedback(tmp_path):
 def test_a_grasp_by_sight_breaks_the_fragile_block_and_the_server_says_so(tmp_path):
     """--task fragile: the block's limit (1.5-3 N, drawn from the scene seed) is below what a grasp by sight
     presses (~3.5-6 N); the episode's label comes from the server's task check (broken), and the recording names
-    its variant, so that `policy train --task` can check it."""
+    its variant, so that `policy train --task` can check it; with a camera, the episode is training data."""
     from benchmarks.simulated_study import run_episode
 
-    r = run_episode(tmp_path, "expert", "off", 101, operator_seed=0, place=False, task="fragile")
+    r = run_episode(tmp_path, "expert", "off", 101, operator_seed=0, place=False, task="fragile", cameras=("front",))
     assert (r.label, r.reason) == ("failure", "the block broke"), r
     rec = read_recording(r.path)
     assert rec.metadata["episode"]["task"] == "fragile"
     assert rec.metadata["episode_end"]["label"] == "failure" and "broke" in rec.metadata["episode_end"]["notes"]
+    # With a camera the episode is training data: its frames at 240x320 (as the scripted demonstrations'), the
+    # drawn task, the steps at the policy's 50 Hz.
+    from policy.dataset import DatasetConfig, load_episodes
+
+    (ep,) = load_episodes(tmp_path, DatasetConfig(cameras=("front",), labels=None))
+    assert ep.task == "fragile" and ep.label == "failure" and ep.images["front"].shape[1:] == (240, 320, 3)
+    assert len(ep) == len(ep.images["front"]) > 50 and ep.forces.sum(1).max() > 0.5
 
 
 def test_care_scales_the_feel_threshold_only():
