@@ -85,7 +85,7 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
                        arbiter=ArbiterConfig(silence_timeout_s=1.0),
                        sim=SimDriverConfig(mode="realtime", seed=scene_seed, cameras=tuple(cameras),
                                            scene=SceneConfig(camera_height=camera_size[0],
-                                                             camera_width=camera_size[1]),
+                                                             camera_width=camera_size[1]) if cameras else SceneConfig(),
                                            task=TaskConfig(variant=check_variant(task))),
                        recorder=RecorderConfig(directory=out_dir))
     server = TeleServer(cfg, SimDriver(cfg.sim))

@@ -121,9 +121,15 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     pcfg = replace(pcfg, task=cfg.task, train=replace(pcfg.train, amp=cfg.amp, force_dropout=dropout))
     folder = out / "ckpt" / f"{model}-s{seed}"
     last = folder / "last.pt"
-    if last.exists() and torch.load(last, map_location="cpu", weights_only=False)["epoch"] + 1 >= pcfg.train.epochs:
-        log_fn(f"train {model} seed {seed}: done ({last})")
-        return last
+    if last.exists():
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        trained_p = ckpt["config"]["train"].get("force_dropout", 0.0)
+        if trained_p != dropout:  # (the training's resume refuses it too; a finished one is never resumed)
+            raise ValueError(f"{last} was trained with force_dropout {trained_p}, not the study's {dropout}: give "
+                             "the study another folder")
+        if ckpt["epoch"] + 1 >= pcfg.train.epochs:
+            log_fn(f"train {model} seed {seed}: done ({last})")
+            return last
     log_fn(f"train {model} seed {seed}: {pcfg.train.epochs} epochs -> {folder}")
     # the equivalent `policy train` command, for the report
     command = ["policy", "train", str(out / "demos"), "--out", str(folder), "--model", model, "--task", cfg.task,

@@ -78,24 +78,24 @@ def _counter(r: Rig, name: str) -> int:
 
 # ------------------------------------------------------------------------------------------ operator links
 def run_operator_link(name: str, link: str, via: str = "shaper",
-                      silence_timeout_s: float = STALL_TOLERANT_S, gaps_may_reanchor: bool = True) -> Metrics:
+                      silence_timeout_s: float = STALL_TOLERANT_S, gaps_may_reanchor: bool = False) -> Metrics:
     """Delay / jitter / loss on the operator's link: via="shaper" shapes what the server receives of the
     client's hands and heartbeats (its link carries both: the server learns the link's delay from them together);
     via="udp" puts the UDP proxy process between the client and the server, both directions shaped (faults
     switched on once the session is up: a lost Zenoh declaration over UDP is never sent again). The silence
     timeout is 1 s unless given (this is about delay and loss, not about a stall of this machine). Through the
-    shaper the hands' arrivals are logged and judged by the control core's rule (follow_move's
-    gaps_may_reanchor): a re-anchor must be explained by a gap at the server longer than the window, which a
-    clean link gets too when this VM stalls every process for over 1 s (seen once: 1021 ms, under a training and
-    two CPU burners); a re-anchor without such a gap fails as before."""
+    shaper the hands' arrivals and the process's stalls are logged: a re-anchor is explained by a gap at the server
+    longer than the window that a stall of the whole process covers (follow_move's stalls_may_reanchor; this VM
+    stalled every process for 1021 ms once, under a training and two CPU burners), or with gaps_may_reanchor (loss
+    bursts) by any such gap; any other re-anchor fails."""
     m = Metrics(name, notes=f"{via}: {link or 'clean'}")
     src = MovableSource()
     if via == "shaper":
         inject = {"operator": parse_link(link, "operator", seed=1),
                   "heartbeat": parse_link(link, "heartbeat", seed=2)} if link else None
-        with rig(inject, silence_timeout_s=silence_timeout_s, log_hands=gaps_may_reanchor) as r, \
+        with rig(inject, silence_timeout_s=silence_timeout_s, log_hands=True) as r, \
                 operator(client_default(r.port), src):
-            follow_move(r, src, m, gaps_may_reanchor=gaps_may_reanchor)
+            follow_move(r, src, m, gaps_may_reanchor=gaps_may_reanchor, stalls_may_reanchor=True)
         return m
     with rig(None, silence_timeout_s=silence_timeout_s, udp=True) as r:
         assert r.udp_port is not None

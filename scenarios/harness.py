@@ -259,6 +259,9 @@ class Rig:
     shaped: ShapedSession | None
     errors: ErrorLog
     hand_arrivals: list[tuple[float, int]]  # (monotonic, seq) of every hand reaching the server (log_hands=True)
+    # (monotonic start, end) of every stall of this whole process (server, client and scenario alike) of at least
+    # PROCESS_STALL_S, seen by a sleeper thread woken late (log_hands=True): the machine's, not the link's
+    stalls: list[tuple[float, float]] = field(default_factory=list)
 
     @property
     def following(self) -> bool:
@@ -289,6 +292,18 @@ class Rig:
         return None if peer is None else peer.seq.last_seq
 
 
+PROCESS_STALL_S = 0.2
+
+
+def _watch_stalls(stalls: list[tuple[float, float]], stop: threading.Event) -> None:
+    """Append (start, end) of every wake-up of this thread later than PROCESS_STALL_S (10 ms sleeps)."""
+    while not stop.is_set():
+        t = time.monotonic()
+        time.sleep(0.01)
+        if (end := time.monotonic()) - t - 0.01 >= PROCESS_STALL_S:
+            stalls.append((t + 0.01, end))
+
+
 @contextmanager
 def rig(inject: dict[str, ShaperConfig] | None = None, silence_timeout_s: float = 0.25, udp: bool = False,
         cameras: tuple[str, ...] = (), recorder: RecorderConfig | None = None, port: int | None = None,
@@ -297,7 +312,8 @@ def rig(inject: dict[str, ShaperConfig] | None = None, silence_timeout_s: float 
         transport: TransportConfig | None = None, uport: int | None = None) -> Iterator[Rig]:
     """A server on a free loopback port (plus `udp/127.0.0.1:U` with udp=True), its inbound streams shaped by
     `inject` (server side, as --inject does), a driver spy, and a scenario session recording the wire.
-    log_hands: log (arrival, seq) of every hand reaching the server's callback; hand_hook(callback) -> callback:
+    log_hands: log (arrival, seq) of every hand reaching the server's callback, and this process's stalls
+    (Rig.stalls); hand_hook(callback) -> callback:
     put in front of the server's hand callback (after the shaper). transport: the server's own (e.g. a
     `--zenoh-config` file listening on tcp/127.0.0.1:`port` and udp/127.0.0.1:`uport`) instead of the default."""
     port = port or free_port()
@@ -332,6 +348,10 @@ def rig(inject: dict[str, ShaperConfig] | None = None, silence_timeout_s: float 
     if log_hands or hand_hook is not None:
         session = SessionTap(session, {keys.served(keys.operator_hand_any): hand_tap})
     errors = ErrorLog()
+    stalls: list[tuple[float, float]] = []
+    stop_watch = threading.Event()
+    if log_hands:
+        threading.Thread(target=_watch_stalls, args=(stalls, stop_watch), daemon=True, name="stall-watch").start()
     zlog = logging.getLogger("zenoh")
     zlog.addHandler(errors)
     try:
@@ -340,11 +360,12 @@ def rig(inject: dict[str, ShaperConfig] | None = None, silence_timeout_s: float 
             own = open_session(client_default(port))
             rec = WireRecorder(own, server.keys)
             try:
-                yield Rig(server, own, rec, port, uport, spy, shaped, errors, arrivals)
+                yield Rig(server, own, rec, port, uport, spy, shaped, errors, arrivals, stalls)
             finally:
                 rec.close()
                 own.close()
     finally:
+        stop_watch.set()
         zlog.removeHandler(errors)
         (shaped or raw).close()
 
@@ -519,7 +540,8 @@ def measure_window(r: Rig, m: Metrics, t0: float, tick0: int) -> None:
 
 
 def follow_move(r: Rig, src: MovableSource, m: Metrics, delta_xr: np.ndarray = DELTA_XR, move_s: float = 0.8,
-                settle_timeout_s: float = 8.0, drive_timeout_s: float = 20.0, gaps_may_reanchor: bool = False) -> None:
+                settle_timeout_s: float = 8.0, drive_timeout_s: float = 20.0, gaps_may_reanchor: bool = False,
+                stalls_may_reanchor: bool = False) -> None:
     """The operator moves by delta_xr (and closes the fingers to 0.6) in move_s; the twin must reach the mapped
     target within TWIN_TOL_M and the measured robot within MEASURED_TOL_M, with no re-anchoring of the clutch.
 
@@ -527,7 +549,12 @@ def follow_move(r: Rig, src: MovableSource, m: Metrics, delta_xr: np.ndarray = D
     reaching the server shorter than the freshness window (the silence timeout) must leave no slip; a longer one
     releases the clutch, which re-anchors on the next hand without moving (documented: resuming never moves
     toward where the hand went meanwhile). Then each re-anchor must be explained by such a gap, and the end point
-    is not judged (the operator's hand moved while nothing arrived)."""
+    is not judged (the operator's hand moved while nothing arrived).
+
+    stalls_may_reanchor (needs log_hands): the same rule, but only a gap that a stall of this whole process
+    (Rig.stalls) covers for at least half its length explains a re-anchor: a machine that stalls every process
+    for longer than the window (this VM: once 1.02 s under load) is not the link's fault, while a gap the link or
+    the server made with the process running still fails."""
     if not wait_driving(r, m, drive_timeout_s):
         return
     anchor = wait_static(r)
@@ -554,16 +581,22 @@ def follow_move(r: Rig, src: MovableSource, m: Metrics, delta_xr: np.ndarray = D
     m.twin_err_mm = twin_err() * 1e3
     m.measured_err_mm = meas_err() * 1e3
     m.reanchors = r.anchors - anchors0
-    if gaps_may_reanchor:
+    if gaps_may_reanchor or stalls_may_reanchor:
         arrivals = [t for t, _ in r.hand_arrivals[n_arrivals0:]]
         gaps_ms = np.diff(arrivals) * 1e3 if len(arrivals) > 1 else np.zeros(0)
         window_ms = r.server.config.arbiter.silence_timeout_s * 1e3
-        long_gaps = int((gaps_ms >= window_ms - 5.0).sum())  # 5 ms: the server's tick sees a gap a tick late
-        m.note(f"hand gaps at the server: longest {gaps_ms.max() if len(gaps_ms) else 0:.0f} ms, {long_gaps} >= "
-               f"the {window_ms:.0f} ms window; {m.reanchors} re-anchor(s)")
+        long = [(a, b) for a, b, g in zip(arrivals, arrivals[1:], gaps_ms) if g >= window_ms - 5.0]  # 5 ms: the
+        # server's tick sees a gap a tick late
+        what = "gaps longer than the window"
+        if not gaps_may_reanchor:  # only those a stall of the process explains
+            long = [(a, b) for a, b in long if any(min(b, s1) - max(a, s0) >= 0.5 * (b - a) for s0, s1 in r.stalls)]
+            what = "gaps longer than the window in a stall of this process"
+        long_gaps = len(long)
+        m.note(f"hand gaps at the server: longest {gaps_ms.max() if len(gaps_ms) else 0:.0f} ms, {long_gaps} "
+               f"{what}; {len(r.stalls)} process stall(s); {m.reanchors} re-anchor(s)")
         if m.reanchors:
-            m.expect(m.reanchors <= long_gaps, f"{m.reanchors} re-anchors but only {long_gaps} gaps longer than the "
-                                               f"window: a shorter burst slipped the clutch")
+            m.expect(m.reanchors <= long_gaps, f"{m.reanchors} re-anchors but only {long_gaps} {what}: a shorter "
+                                               f"burst (or a gap not of the machine's making) slipped the clutch")
             measure_window(r, m, t0, tick0)
             return
     m.expect(m.twin_err_mm < TWIN_TOL_M * 1e3, f"twin {m.twin_err_mm:.2f} mm from the operator's target")

@@ -38,17 +38,21 @@ def _leaves_the_test_thread_scheduling_as_found():
 # loaded or shared machine (a VM descheduled, CPU burners beside the suite), which the end-to-end tests' tolerances
 # must cover (STALL_TOLERANT_S and the like). The summary names the longest and the tests they fell in; a failed
 # test's report lists the stalls during it, so a failure can be told from a stall. A process, not a thread: a
-# thread of pytest would also count the GIL held by a test. CLOCK_MONOTONIC is the same in both processes.
+# thread of pytest would also count the GIL held by a test. Times are CLOCK_MONOTONIC, the same in both processes.
+# Its own session (Ctrl-C is pytest's to handle); it ends, and removes its file, when pytest is gone.
 _STALL_MS = 50.0
 _SAMPLER = f"""
 import os, sys, time
-parent, out = os.getppid(), open(sys.argv[1], "w", buffering=1)
+parent, path = os.getppid(), sys.argv[1]
+out = open(path, "w", buffering=1)
 while os.getppid() == parent:
     t = time.monotonic()
     time.sleep(0.01)
     late_ms = (time.monotonic() - t - 0.01) * 1e3
     if late_ms > {_STALL_MS}:
         out.write(f"{{t:.3f}} {{late_ms:.0f}}\\n")
+out.close()
+os.unlink(path)
 """
 _stalls: dict = {"proc": None, "path": None, "tests": []}
 
@@ -66,9 +70,13 @@ def pytest_configure(config):
     import sys
     import tempfile
 
+    _stalls["tests"] = []
+    if config.option.collectonly or _stalls["proc"] is not None:
+        return
     path = tempfile.NamedTemporaryFile(prefix="stalls-", suffix=".txt", delete=False).name
     _stalls["path"] = path
-    _stalls["proc"] = subprocess.Popen([sys.executable, "-c", _SAMPLER, path])
+    _stalls["proc"] = subprocess.Popen([sys.executable, "-c", _SAMPLER, path], stdin=subprocess.DEVNULL,
+                                       start_new_session=True)
 
 
 def pytest_unconfigure(config):
@@ -77,37 +85,45 @@ def pytest_unconfigure(config):
     if _stalls["proc"] is not None:
         _stalls["proc"].kill()
         _stalls["proc"].wait()
-        os.unlink(_stalls["path"])
+        try:
+            os.unlink(_stalls["path"])
+        except OSError:
+            pass
         _stalls["proc"] = None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    import time
+
+    t0 = time.monotonic()
+    try:
+        yield
+    finally:
+        item._stall_window = (t0, time.monotonic())
+        _stalls["tests"].append((item.nodeid, *item._stall_window))
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
     report = outcome.get_result()
-    if call.when == "call":
-        _stalls["tests"].append((item.nodeid, call.start, call.stop))
-    if report.failed:
-        import time
-
-        # call.start/stop are time.time(); the sampler's are monotonic: shift by the clocks' difference now
-        shift = time.monotonic() - time.time()
-        during = [(t, ms) for t, ms in _read_stalls() if call.start + shift - 0.1 <= t <= call.stop + shift]
-        text = (", ".join(f"{ms:.0f} ms at +{t - call.start - shift:.1f} s" for t, ms in during)
+    window = getattr(item, "_stall_window", None)
+    if report.failed and call.when == "call" and window is not None and _stalls["proc"] is not None:
+        t0, t1 = window
+        during = [(t, ms) for t, ms in _read_stalls() if t0 - 0.1 <= t <= t1]
+        text = (", ".join(f"{ms:.0f} ms at +{t - t0:.1f} s" for t, ms in during)
                 or f"none over {_STALL_MS:.0f} ms")
         report.sections.append(("scheduling stalls of this machine during the test", text))
 
 
 def pytest_terminal_summary(terminalreporter):
-    import time
-
-    stalls = _read_stalls()
-    if _stalls["proc"] is None and not stalls:
+    if _stalls["proc"] is None:
         return
-    shift = time.monotonic() - time.time()
+    stalls = _read_stalls()
 
     def test_at(t: float) -> str:
-        return next((n for n, a, b in _stalls["tests"] if a + shift - 0.1 <= t <= b + shift), "between tests")
+        return next((n for n, a, b in _stalls["tests"] if a - 0.1 <= t <= b), "between tests")
 
     over = lambda ms: sum(1 for _, d in stalls if d > ms)  # noqa: E731
     line = (f"scheduling stalls (a sleeper process woken late): {len(stalls)} over {_STALL_MS:.0f} ms, "

@@ -177,6 +177,8 @@ def test_force_dropout_zeroes_the_forces_of_a_seeded_share_of_training_samples_o
         ChunkDataset(eps, ("front",), TINY.chunk, fixed_steps=4, force_dropout=0.25)
     with pytest.raises(ValueError, match="force_dropout"):
         TrainConfig(force_dropout=1.5)
+    with pytest.raises(ValueError, match="Haptic-ACT"):  # ACT ignores the forces: a P there is a mistake
+        PolicyConfig(dataclasses.replace(TINY, haptic=False), TrainConfig(force_dropout=0.5))
     base = TrainConfig(epochs=1, batch_size=2, val_fraction=0.0, device="cpu", force_dropout=0.5)
     with_dropout = train(None, tmp_path, PolicyConfig(TINY, base), progress=False, episodes=eps)
     without = train(None, tmp_path / "plain", PolicyConfig(TINY, dataclasses.replace(base, force_dropout=0.0)),
@@ -217,9 +219,11 @@ def test_overfits_one_short_episode(tmp_path):
     assert (tmp_path / "last.pt").exists() and (tmp_path / "history.json").exists()
 
 
-def test_resume_is_exact(tmp_path):
+@pytest.mark.parametrize("force_dropout", [0.0, 0.5])
+def test_resume_is_exact(tmp_path, force_dropout):
     ep = synthetic_episode(n=30)
-    base = TrainConfig(lr=1e-3, batch_size=4, epochs=2, val_fraction=0.0, checkpoint_every=1, device="cpu")
+    base = TrainConfig(lr=1e-3, batch_size=4, epochs=2, val_fraction=0.0, checkpoint_every=1, device="cpu",
+                       force_dropout=force_dropout)
     train(None, tmp_path, PolicyConfig(TINY, base), progress=False, episodes=[ep] * 4)
     r = train(None, tmp_path, PolicyConfig(TINY, dataclasses.replace(base, epochs=4)), resume=True, progress=False,
               episodes=[ep] * 4)

@@ -107,6 +107,9 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path, capfd):
     # --force-dropout reaches Haptic-ACT's trainings only (ACT ignores the forces), and their commands
     assert [c["config"]["train"]["force_dropout"] for c in got[2]] == [0.0, 0.0, 0.5, 0.5]
     assert "--force-dropout 0.5" in " ".join(got[2][2]["command"]) and "--force-dropout" not in got[2][0]["command"]
+    # a finished study's Haptic-ACT is not reused under another P (it would be reported as trained with it)
+    with pytest.raises(ValueError, match="force_dropout 0.5"):
+        _train_all(files, tmp_path / "w2", replace(cfg, amp="bf16"), lambda s: None, {})
 
 
 CHILDREN = """

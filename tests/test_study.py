@@ -138,14 +138,14 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
 
     import pytest
 
-    from clients.sources.operators import (FINGER_SHARE, FINGERS_PRESHAPE, SETTLE_BAND, SQUEEZE_RATIO,
-                                           THUMB_DUTY_SHARE, OperatorConfig, OperatorSource)
+    from clients.sources.operators import (FINGER_SHARE, FINGERS_PRESHAPE, MAX_FINGER_DUTY, SETTLE_BAND,
+                                           SQUEEZE_RATIO, THUMB_DUTY_SHARE, OperatorConfig, OperatorSource)
     from teleserver.haptics.glove import force_to_duty
 
     op = OperatorSource(OperatorConfig(skill="expert", grasp="fingers", seed=3, hold_s=0.4))
     sk, dt = op.skill, 0.01
     squeeze = SQUEEZE_RATIO * sk.close_rate
-    thr = op.threshold * THUMB_DUTY_SHARE
+    thr = op.finger_thresholds  # (the expert's thumb target, 0.96, is capped at MAX_FINGER_DUTY)
     duty = lambda *d: op.on_haptics(SimpleNamespace(duty=np.array([*d, 0.0, 0.0])))  # noqa: E731
     t = 0.0
 
@@ -191,7 +191,16 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
     assert gentle.threshold == pytest.approx(force_to_duty(np.array([0.3]))[0] * plain.threshold
                                              / sk.duty_threshold, rel=1e-9)
     with pytest.raises(ValueError, match="grip_n"):
-        OperatorConfig(grip_n=0.0)
+        OperatorConfig(grasp="fingers", grip_n=0.0)
+    with pytest.raises(ValueError, match="grip_n"):
+        OperatorConfig(grasp="feel", grip_n=1.2)  # the feel grasp stops at its duty threshold x care
+    # A grip beyond what the glove can signal (duty saturates at 1): every target scaled below MAX_FINGER_DUTY,
+    # the thumb's share kept, so no finger squeezes on for good.
+    for o in (OperatorSource(OperatorConfig(skill="expert", grasp="fingers", seed=3, grip_n=8.0)), op):
+        assert o.finger_thresholds.max() == pytest.approx(MAX_FINGER_DUTY)
+        np.testing.assert_allclose(o.finger_thresholds / o.finger_thresholds[1], THUMB_DUTY_SHARE)
+    low = OperatorSource(OperatorConfig(skill="expert", grasp="fingers", seed=3, grip_n=1.2))
+    np.testing.assert_allclose(low.finger_thresholds, low.threshold * THUMB_DUTY_SHARE)  # below the cap: as is
     # The pinch: precision (nearer the fingertips) for the fingers grasp, palm for the others unless told; the
     # study's sight grasp is told precision, so only the feedback differs between its conditions.
     from clients.sources.operators import PINCH_POINT_HAND, PRECISION_PINCH_POINT_HAND
@@ -208,6 +217,10 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
                       ({"grasp": "fingers", "pinch": "palm"}, PINCH_POINT_HAND)):
         goal, R = grasp_goal(**kw)
         np.testing.assert_allclose(goal, np.array([0.45, -0.1, 0.02]) - R @ point, atol=1e-12, err_msg=str(kw))
+        # the fingers' heading: the precision pinch yaws like the demonstrator (the block's quarter turn nearest
+        # 70 deg: 90 for a block at yaw 0), the palm pinch along the block's own yaw
+        heading = math.degrees(math.atan2(R[1, 2], R[0, 2]))
+        assert heading == pytest.approx(90.0 if point is PRECISION_PINCH_POINT_HAND else 0.0, abs=1e-9), kw
     with pytest.raises(ValueError, match="pinch"):
         OperatorConfig(pinch="fist")
 
@@ -215,7 +228,7 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
 def test_with_feedback_a_fingers_grasp_lifts_the_fragile_block_without_breaking_it(tmp_path):
     """The glove's point on the fragile task, through the real server: the expert regulating each finger on the
     duty it feels, meaning to press 0.6 x the limit it judges from the block's colour, lifts the block (limit
-    2.46 N on scene seed 101) and holds it, the summed force below the limit throughout; by sight the same
+    2.46 N on scene seed 101) and holds it, its grip near the one it meant while up; by sight the same
     operator breaks it (test_a_grasp_by_sight_breaks_the_fragile_block_and_the_server_says_so). Measured with two
     CPU burners beside it: 6 of 6 lifted (seeds 100 and 101, three times each)."""
     from benchmarks.simulated_study import run_episode
@@ -224,8 +237,12 @@ def test_with_feedback_a_fingers_grasp_lifts_the_fragile_block_without_breaking_
     limit = TaskConfig(variant="fragile").episode(101).break_force_n
     r = run_episode(tmp_path, "expert", "on", 101, operator_seed=101, place=False, task="fragile", feel="fingers",
                     grip_fraction=0.6)
-    assert r.label == "success", r
+    assert r.label == "success", r  # lifted, held, and the server's check says never broken
     rec = read_recording(r.path)
-    forces = np.array([m.data["fingertip_forces"] for m in rec.topic("/robot/state")])
-    assert 0.5 < forces.sum(1).max() < limit  # it gripped, and never pressed the limit
+    states = list(rec.topic("/robot/state"))
+    forces = np.array([m.data["fingertip_forces"] for m in states]).sum(1)
+    z = np.array([m.data["objects"]["block"][2] for m in states])
+    held = forces[z > z[0] + 0.02]  # while the block is up
+    grip = 0.6 * limit
+    assert len(held) > 10 and 0.5 * grip < np.median(held) < 1.5 * grip, (np.median(held), grip)
     assert rec.metadata["episode"]["haptic_feedback"] == "on" and "fingers" in rec.metadata["episode"]["notes"]

@@ -52,6 +52,11 @@ PINCH_POINT_HAND = np.array([-0.01, 0.08, 0.115])
 # grasp point, policy.scripted.ScriptedConfig.grasp_point). With PINCH_POINT_HAND the middle finger met the
 # block's top edge and pressed 2.2 N at the lift's onset (a 0.43 N grip before it); with this one it did not.
 PRECISION_PINCH_POINT_HAND = np.array([-0.025, 0.075, 0.13])
+# ... and the hand yawed like the demonstrator's (ScriptedConfig.preferred_yaw): of the block's four pinch
+# directions (a cube repeats every quarter turn), the one nearest 70 deg, where the arm reaches without a wrist
+# limit. With the fingers along the block's own yaw (near 0: straight ahead) blocks beyond x ~0.46 m were out of
+# reach (seeds 105, 107: never touched); with this yaw they were lifted.
+PRECISION_YAW_RAD = math.radians(70.0)
 FINGER_SHARE = 0.82  # finger flexion per unit of grasp closure (the thumb gets 1): 1.2 rad of 1.47 when fully closed
 BASKET_XY = (0.42, 0.26)  # m, teleserver.sim.scene.SceneConfig.basket_center
 BASKET_RELEASE_Z = 0.11  # m, block centre height when releasing over the basket (rim at 0.07)
@@ -72,7 +77,8 @@ THUMB_DUTY_SHARE = np.array([math.sqrt(2.0), 1.0, 1.0])
 # touch at ~0.6-0.7 of the closure, and at the full closing rate PRESHAPE's 0.75 x ~0.85 met the block too fast
 # (2.2 N at the impact, over a 2.1 N limit). The scripted demonstrator's preshape is 0.5 too.
 FINGERS_PRESHAPE = 0.5
-MAX_CLOSURE_DT_S = 0.05
+MAX_FINGER_DUTY = 0.9  # fingers: no finger's threshold above this (duty saturates at 1)
+MAX_CLOSURE_DT_S = 0.05  # fingers: the closure integrates at most this much time per sample
 _RELEASE = 3  # index of the release segment in _Plan.after (0 lift, 1 carry, 2 lower, 3 release, 4 retreat)
 
 
@@ -176,6 +182,9 @@ class OperatorConfig:
             raise ValueError(f"pinch must be 'precision', 'palm' or None, got {self.pinch!r}")
         if self.grip_n is not None and not (math.isfinite(self.grip_n) and 0 < self.grip_n <= 20):
             raise ValueError(f"grip_n must be in (0, 20] N, got {self.grip_n}")
+        if self.grip_n is not None and self.grasp != "fingers":
+            raise ValueError(f"grip_n is the fingers grasp's summed grip; grasp {self.grasp!r} stops at its duty "
+                             "threshold x care")
 
 
 def _rz(a: float) -> np.ndarray:
@@ -325,11 +334,14 @@ class OperatorSource:
         p_f0, q_f0 = self._flange
         self._anchor = (p_f0.copy(), _quat_wxyz_to_matrix(q_f0))
         blk = self._block
-        R_g = _rz(block_yaw(blk[3:])) @ _ry(PINCH_PITCH_RAD) @ PINCH_BASE
+        precision = self.config.pinch == "precision" or (self.config.pinch is None and self.config.grasp == "fingers")
+        yaw = block_yaw(blk[3:])
+        if precision:
+            yaw = min((yaw + k * math.pi / 2 for k in range(-4, 5)), key=lambda y: abs(y - PRECISION_YAW_RAD))
+        R_g = _rz(yaw) @ _ry(PINCH_PITCH_RAD) @ PINCH_BASE
         # Grasp point error: in depth (along the fingers) and height, never sideways into the fingers.
         err = R_g @ np.array([self._rng.normal(0, self.skill.grasp_noise_m), 0.0,
                               self._rng.normal(0, self.skill.grasp_noise_m)])
-        precision = self.config.pinch == "precision" or (self.config.pinch is None and self.config.grasp == "fingers")
         pinch = PRECISION_PINCH_POINT_HAND if precision else PINCH_POINT_HAND
         grasp = blk[:3] + err - R_g @ pinch
         above = grasp + np.array([0.0, 0.0, LIFT_M])
@@ -428,7 +440,7 @@ class OperatorSource:
             self.log.felt_at_s = t
         self._touching |= newly
         squeeze = SQUEEZE_RATIO * sk.close_rate
-        thr = self.threshold * THUMB_DUTY_SHARE
+        thr = self.finger_thresholds
         err = (thr - felt) / thr
         # Below its threshold a touching finger squeezes on; above it by more than the settle band it opens in
         # proportion; in between it holds still ("firm enough"). Correcting both ways on a duty felt a reaction
@@ -447,7 +459,7 @@ class OperatorSource:
             log.max_duty = max(log.max_duty, float(np.max(duty)))
         if self.config.grasp == "fingers":  # complete: every finger firm for hold_s, else closed, else give up
             felt = self._servo_fingers(t, dt, holding=False)
-            thr = self.threshold * THUMB_DUTY_SHARE
+            thr = self.finger_thresholds
             near = bool(self._touching.all() and (felt >= (1 - SETTLE_BAND) * thr).all()
                         and (felt <= (1 + SETTLE_BAND) * thr).all())
             self._settled_since = None if not near else t if self._settled_since is None else self._settled_since
@@ -484,14 +496,24 @@ class OperatorSource:
         return self._close_done is not None and t - self._close_done >= self.config.hold_s
 
     @property
+    def finger_thresholds(self) -> np.ndarray:
+        """fingers: the duty each of the thumb, index and middle finger regulates to: the threshold x
+        THUMB_DUTY_SHARE, all scaled down so that none exceeds MAX_FINGER_DUTY (the glove's duty saturates at 1,
+        so a higher target is never felt reached and that finger would squeeze on for good)."""
+        thr = self.threshold * THUMB_DUTY_SHARE
+        return thr * min(1.0, MAX_FINGER_DUTY / float(thr.max()))
+
+    @property
     def closure(self) -> float | np.ndarray:
         """The grasp's closure in [0, 1]: one value, or (fingers) the thumb's, index's and middle's."""
         return self._closures.copy() if self.config.grasp == "fingers" else self._closure
 
     def sample(self, t: float) -> HandSample:
-        # The closure integrates at most MAX_CLOSURE_DT_S per sample: after a stall of this process (the
-        # simulation stalls with it) the fingers go on from where they were instead of jumping a second's worth.
-        dt = 0.0 if self._last_t is None else min(MAX_CLOSURE_DT_S, max(0.0, t - self._last_t))
+        dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
+        if self.config.grasp == "fingers":
+            # at most MAX_CLOSURE_DT_S per sample: after a stall of this process (the simulation stalls with it)
+            # the fingers go on from where they were instead of jumping a second's worth
+            dt = min(dt, MAX_CLOSURE_DT_S)
         self._last_t = t
         if self._first_t is None:
             self._first_t = t

@@ -101,6 +101,8 @@ class PolicyConfig:
         from teleserver.sim.task import check_variant
 
         check_variant(self.task)
+        if self.train.force_dropout and not self.model.haptic:
+            raise ValueError("force_dropout is for Haptic-ACT (--model haptic-act): ACT does not see the forces")
 
     def to_dict(self) -> dict:
         return asdict(self)
