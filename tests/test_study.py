@@ -217,10 +217,7 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
                       ({"grasp": "fingers", "pinch": "palm"}, PINCH_POINT_HAND)):
         goal, R = grasp_goal(**kw)
         np.testing.assert_allclose(goal, np.array([0.45, -0.1, 0.02]) - R @ point, atol=1e-12, err_msg=str(kw))
-        # the fingers' heading: the precision pinch yaws like the demonstrator (the block's quarter turn nearest
-        # 70 deg: 90 for a block at yaw 0), the palm pinch along the block's own yaw
-        heading = math.degrees(math.atan2(R[1, 2], R[0, 2]))
-        assert heading == pytest.approx(90.0 if point is PRECISION_PINCH_POINT_HAND else 0.0, abs=1e-9), kw
+        assert math.degrees(math.atan2(R[1, 2], R[0, 2])) == pytest.approx(0.0, abs=1e-9)  # fingers along the block
     with pytest.raises(ValueError, match="pinch"):
         OperatorConfig(pinch="fist")
 

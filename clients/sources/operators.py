@@ -52,11 +52,8 @@ PINCH_POINT_HAND = np.array([-0.01, 0.08, 0.115])
 # grasp point, policy.scripted.ScriptedConfig.grasp_point). With PINCH_POINT_HAND the middle finger met the
 # block's top edge and pressed 2.2 N at the lift's onset (a 0.43 N grip before it); with this one it did not.
 PRECISION_PINCH_POINT_HAND = np.array([-0.025, 0.075, 0.13])
-# ... and the hand yawed like the demonstrator's (ScriptedConfig.preferred_yaw): of the block's four pinch
-# directions (a cube repeats every quarter turn), the one nearest 70 deg, where the arm reaches without a wrist
-# limit. With the fingers along the block's own yaw (near 0: straight ahead) blocks beyond x ~0.46 m were out of
-# reach (seeds 105, 107: never touched); with this yaw they were lifted.
-PRECISION_YAW_RAD = math.radians(70.0)
+# (Yawing the hand like the demonstrator, 70 deg, reached the far blocks (x > 0.46 m: seeds 105, 107, never
+# touched with the fingers ahead) but missed the basket: heavy 4/8 with feedback instead of 7/8. Not kept.)
 FINGER_SHARE = 0.82  # finger flexion per unit of grasp closure (the thumb gets 1): 1.2 rad of 1.47 when fully closed
 BASKET_XY = (0.42, 0.26)  # m, teleserver.sim.scene.SceneConfig.basket_center
 BASKET_RELEASE_Z = 0.11  # m, block centre height when releasing over the basket (rim at 0.07)
@@ -335,10 +332,7 @@ class OperatorSource:
         self._anchor = (p_f0.copy(), _quat_wxyz_to_matrix(q_f0))
         blk = self._block
         precision = self.config.pinch == "precision" or (self.config.pinch is None and self.config.grasp == "fingers")
-        yaw = block_yaw(blk[3:])
-        if precision:
-            yaw = min((yaw + k * math.pi / 2 for k in range(-4, 5)), key=lambda y: abs(y - PRECISION_YAW_RAD))
-        R_g = _rz(yaw) @ _ry(PINCH_PITCH_RAD) @ PINCH_BASE
+        R_g = _rz(block_yaw(blk[3:])) @ _ry(PINCH_PITCH_RAD) @ PINCH_BASE
         # Grasp point error: in depth (along the fingers) and height, never sideways into the fingers.
         err = R_g @ np.array([self._rng.normal(0, self.skill.grasp_noise_m), 0.0,
                               self._rng.normal(0, self.skill.grasp_noise_m)])
