@@ -8,6 +8,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from benchmarks.simulated_study import run_study
 from teleserver.analysis.study import ALL, AnalysisConfig, analyze, load_all, write_study_report
@@ -39,7 +40,7 @@ def test_simulated_study_shows_lower_force_with_feedback(tmp_path):
     assert math.isfinite(c.p_student) and 0 <= c.p_student <= 1 and math.isfinite(c.p_welch)
     md, js = write_study_report(result, tmp_path / "report", AnalysisConfig(), ["pytest"])
     data = json.loads(js.read_text())["data"]["comparisons"]["condition"][ALL]
-    assert data["mean_b"] < data["mean_a"] and data["p_student"] == c.p_student
+    assert data["mean_b"] < data["mean_a"] and data["p_student"] == pytest.approx(c.p_student, rel=1e-5)  # (6 digits)
     assert "feedback on" in md.read_text()
     # Index and thumb carry the pinch: their forces drop with feedback too.
     for finger in ("thumb", "index"):
