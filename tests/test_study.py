@@ -88,28 +88,18 @@ def test_a_servo_grasp_regulates_on_the_weaker_side_of_the_pinch_as_felt_late():
     """grasp="servo" on injected glove duties (no simulation): fast to the preshape, slow after; the thumb alone is
     no grip, so it keeps closing; with both sides felt above its threshold it opens, below it closes, each only
     after its reaction time; and it lifts once a firm grip has been felt for hold_s."""
-    from types import SimpleNamespace
 
-    import numpy as np
 
     from clients.sources.operators import PRESHAPE, SQUEEZE_RATIO, OperatorConfig, OperatorSource
 
     op = OperatorSource(OperatorConfig(skill="expert", grasp="servo", seed=3, hold_s=0.4))
     sk, dt = op.skill, 0.01
-    duty = lambda *d: op.on_haptics(SimpleNamespace(duty=np.array([*d, 0.0, 0.0])))  # noqa: E731
-    t = 0.0
-
-    def run(seconds):
-        nonlocal t
-        done = False
-        for _ in range(int(round(seconds / dt))):
-            t += dt
-            done = op._close(t, dt)
-        return done
+    glove = _Glove(op, dt)
+    duty, run = glove.duty, glove.run
 
     approach_s = PRESHAPE * op.sight_closure / sk.close_rate
     run(approach_s / 2)  # the visually guided approach, at the full rate
-    assert abs(op._closure - sk.close_rate * t) < 1e-9
+    assert abs(op._closure - sk.close_rate * glove.t) < 1e-9
     run(approach_s / 2 + 0.05)
     c = op._closure
     run(0.2)  # past the preshape: the slow squeeze
@@ -147,20 +137,12 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
     sk, dt = op.skill, 0.01
     squeeze = SQUEEZE_RATIO * sk.close_rate
     thr = op.finger_thresholds  # (the expert's thumb target, 0.96, is capped at MAX_FINGER_DUTY)
-    duty = lambda *d: op.on_haptics(SimpleNamespace(duty=np.array([*d, 0.0, 0.0])))  # noqa: E731
-    t = 0.0
-
-    def run(seconds):
-        nonlocal t
-        done = False
-        for _ in range(int(round(seconds / dt))):
-            t += dt
-            done = op._close(t, dt)
-        return done
+    glove = _Glove(op, dt)
+    duty, run = glove.duty, glove.run
 
     approach_s = FINGERS_PRESHAPE * op.sight_closure / sk.close_rate
     run(approach_s / 2)
-    np.testing.assert_allclose(op.closure, np.full(3, sk.close_rate * t), atol=1e-9)  # all three, fast
+    np.testing.assert_allclose(op.closure, np.full(3, sk.close_rate * glove.t), atol=1e-9)  # all three, fast
     run(approach_s / 2 + 0.05)
     c = op.closure
     run(0.2)  # past the preshape: the slow squeeze
@@ -183,7 +165,7 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
     # The flexion sent: thumb, index, middle each from its own closure, ring and pinky follow the middle.
     op._plan, op._anchor = SimpleNamespace(R_goal=np.eye(3)), (np.zeros(3), np.eye(3))
     op.skill = dataclasses.replace(sk, tremor_flexion=0.0, tremor_m=0.0)
-    flex = op._to_hand(np.zeros(3), np.array([0.2, 0.4, 0.6]), t).flexion
+    flex = op._to_hand(np.zeros(3), np.array([0.2, 0.4, 0.6]), glove.t).flexion
     np.testing.assert_allclose(flex, [0.2, FINGER_SHARE * 0.4, FINGER_SHARE * 0.6, FINGER_SHARE * 0.6,
                                       FINGER_SHARE * 0.6])
     # grip_n: the threshold a finger needs for grip_n / 4 (the thumb twice that), the skill's noise kept relative.
@@ -244,3 +226,23 @@ def test_with_feedback_a_fingers_grasp_lifts_the_fragile_block_without_breaking_
     grip = 0.6 * limit
     assert len(held) > 10 and 0.5 * grip < np.median(held) < 1.5 * grip, (np.median(held), grip)
     assert rec.metadata["episode"]["haptic_feedback"] == "on" and "fingers" in rec.metadata["episode"]["notes"]
+
+
+class _Glove:
+    """Drives an operator's grasp on injected glove duties (thumb, index, middle; no simulation) in steps of dt."""
+
+    def __init__(self, op, dt: float) -> None:
+        self.op, self.dt, self.t = op, dt, 0.0
+
+    def duty(self, *d: float) -> None:
+        from types import SimpleNamespace
+
+        self.op.on_haptics(SimpleNamespace(duty=np.array([*d, 0.0, 0.0])))
+
+    def run(self, seconds: float) -> bool:
+        """Close for `seconds`; whether the grasp is complete."""
+        done = False
+        for _ in range(int(round(seconds / self.dt))):
+            self.t += self.dt
+            done = self.op._close(self.t, self.dt)
+        return done
