@@ -164,6 +164,8 @@ def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), e
 
 
 def main(argv: list[str] | None = None) -> int:
+    from clients.sources.operators import GRASPS
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("-o", "--output", type=Path, default=Path("study_out"))
     p.add_argument("--episodes", type=int, default=4, help="per skill and condition")
@@ -174,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="task variant (the force-critical ones: fragile, heavy)")
     p.add_argument("--care", type=float, default=1.0,
                    help="the operators' duty threshold x this when grasping by feel (< 1: gentler; 1: as always)")
-    p.add_argument("--grasp", default="feel", choices=("feel", "servo", "fingers"),
+    p.add_argument("--grasp", default="feel", choices=[g for g in GRASPS if g != "sight"],
                    help="how the operators grasp with feedback on: feel (stop at a duty), servo (regulate the "
                         "closure on the felt duty) or fingers (each finger regulated on its own felt duty; "
                         "clients/sources/operators.py); by sight with it off")

@@ -34,11 +34,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
 from clients.sources import HandSample
+from teleserver.haptics.glove import force_to_duty
 
 R_XR_TO_ROBOT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # teleserver.twin.mapping
 START_XR = np.array([0.0, 1.10, -0.35])  # m, OpenXR: the hand's rest pose in front of the chest (the anchor)
@@ -60,7 +61,8 @@ BASKET_RELEASE_Z = 0.11  # m, block centre height when releasing over the basket
 LIFT_M = 0.10  # m above the grasp
 
 Grasp = Literal["feel", "servo", "fingers", "sight"]
-GRASPS = ("feel", "servo", "fingers", "sight")
+GRASPS: tuple[str, ...] = get_args(Grasp)
+Pinch = Literal["precision", "palm"]
 # servo: the visually guided approach ends at this fraction of the sight closure; then it closes at SQUEEZE_RATIO
 # of its closing rate, and the felt duty above CONTACT_DUTY is contact (a light touch on the glove's vibration).
 # It lifts once the felt duty has stayed within SETTLE_BAND of its threshold for hold_s (a firm grip by feel), or
@@ -163,7 +165,7 @@ class OperatorConfig:
     # Where the block sits in the hand: "precision" (nearer the fingertips, PRECISION_PINCH_POINT_HAND) or "palm"
     # (PINCH_POINT_HAND); None: precision for the fingers grasp, palm for the others. A study comparing a
     # fingers grasp with one by sight gives both the same pinch, so that only the feedback differs.
-    pinch: Literal["precision", "palm"] | None = None
+    pinch: Pinch | None = None
 
     def __post_init__(self) -> None:
         get_skill(self.skill)
@@ -175,8 +177,8 @@ class OperatorConfig:
             raise ValueError("settle_s and hold_s must be >= 0")
         if not 0 < self.care <= 1:
             raise ValueError(f"care must be in (0, 1], got {self.care}")
-        if self.pinch not in (None, "precision", "palm"):
-            raise ValueError(f"pinch must be 'precision', 'palm' or None, got {self.pinch!r}")
+        if self.pinch is not None and self.pinch not in get_args(Pinch):
+            raise ValueError(f"pinch must be one of {', '.join(get_args(Pinch))} or None, got {self.pinch!r}")
         if self.grip_n is not None and not (math.isfinite(self.grip_n) and 0 < self.grip_n <= 20):
             raise ValueError(f"grip_n must be in (0, 20] N, got {self.grip_n}")
         if self.grip_n is not None and self.grasp != "fingers":
@@ -253,8 +255,6 @@ class OperatorSource:
         self.threshold = float(np.clip(rng.normal(sk.duty_threshold * self.config.care, sk.duty_threshold_sd),
                                        0.05, 0.95))
         if self.config.grip_n is not None:  # the same draw of its noise, relative
-            from teleserver.haptics.glove import force_to_duty
-
             finger_duty = float(force_to_duty(np.array([self.config.grip_n / 4]))[0])
             self.threshold = float(np.clip(finger_duty * self.threshold / (sk.duty_threshold * self.config.care),
                                            0.05, 0.95))
