@@ -28,7 +28,7 @@ def cmd_collect(a: argparse.Namespace) -> int:
 
     cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(TaskConfig(variant=a.task), cameras=a.cameras,
                                                           camera_size=a.camera_size),
-                        ScriptedConfig(grasp_force_n=a.grasp_force))
+                        ScriptedConfig(grasp_force_n=a.grasp_force, closure_noise=a.closure_noise))
     collect(a.out, cfg, command=a.argv)
     return 0
 
@@ -130,7 +130,8 @@ def cmd_study(a: argparse.Namespace) -> int:
                               "threads": a.threads, "collect_workers": a.collect_workers,
                               "eval_workers": a.eval_workers, "train_workers": a.train_workers, "amp": a.amp,
                               "camera_size": a.camera_size, "image_size": a.image_size,
-                              "force_dropout": a.force_dropout}.items() if v is not None}
+                              "force_dropout": a.force_dropout, "closure_noise": a.closure_noise}.items()
+            if v is not None}
     if a.chunk_execution:
         over["temporal_ensemble"] = None
     cfg = StudyConfig(**({"task": a.task} | BUDGETS[a.budget] | over))
@@ -178,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--camera-size", type=image_size, default=(240, 320), help="rendered HxW (default 240x320)")
     c.add_argument("--grasp-force", type=float, default=1.0, help="the demonstrator's grasp force target [N]")
     c.add_argument("--task", choices=TASK_VARIANTS, default="pick_place", help=TASK_HELP)
+    c.add_argument("--closure-noise", type=float, default=0.0, metavar="SD",
+                   help="noise injection (DART): the sd of a slowly varying offset added to the hand's closure "
+                        "while it closes, a fraction of the full stroke (e.g. 0.02); the demonstrator regulates on "
+                        "the force it makes, and its intended set-point is recorded as the label (default 0)")
     c.set_defaults(func=cmd_collect)
 
     from policy.commands import add_serve_config_args, add_train_config_args
@@ -254,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--force-dropout", type=float, metavar="P",
                     help="Haptic-ACT's training: the share of samples whose forces read 0 N (policy train "
                          "--force-dropout; default 0)")
+    st.add_argument("--closure-noise", type=float, metavar="SD",
+                    help="the demonstrations with noise injection (policy collect --closure-noise; default 0)")
     st.add_argument("--chunk-execution", action="store_true", help="evaluate without temporal ensembling")
     st.set_defaults(func=cmd_study)
 

@@ -115,7 +115,8 @@ def episode_label(metadata: dict[str, dict[str, str]], events: list[RecordedMess
 
 def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> EpisodeData:
     path = Path(path)
-    wanted = {T.ROBOT_STATE.name, T.SETPOINT.name, T.EPISODE.name, *(T.camera_topic(c).name for c in config.cameras)}
+    wanted = {T.ROBOT_STATE.name, T.SETPOINT.name, T.EXPERT_ACTION.name, T.EPISODE.name,
+              *(T.camera_topic(c).name for c in config.cameras)}
     rec = read_recording(path, topics=wanted)
     meta = rec.metadata
     ep = meta.get("episode", {})
@@ -140,6 +141,13 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
     q = np.array([states[i].data["q"] for i in si])
     forces = np.array([states[i].data["fingertip_forces"] for i in si])
     actions = np.array([setpoints[i].data["q"] for i in ai])
+    labels = rec.topic(T.EXPERT_ACTION.name)
+    if labels:  # a noise-injected demonstration: the label is what the demonstrator meant, not what was sent
+        tl, labels = _stamped(labels, lambda m: m.data["t_ns"])
+        if not np.array_equal(tl, ta):  # recorded with each set-point (policy.rollout)
+            raise EpisodeError(f"{path}: the expert actions ({len(labels)}) are not stamped as the set-points "
+                               f"({len(setpoints)})")
+        actions = np.array([labels[i].data["q"] for i in ai])
     sources = np.array([setpoints[i].data.get("source", "operator") for i in ai])
     recorded = [setpoints[i].data.get("driver") or "" for i in ai]
     drivers = np.array(recorded) if any(recorded) else None

@@ -129,7 +129,7 @@ class EpisodeRecorder:
         # Large queue: the lockstep loop produces faster than real time, and nothing may be dropped.
         self.recorder = Recorder(RecorderConfig(directory=Path(directory), queue_size=65536),
                                  recorder_metadata(config, episode_meta), to_urdf(ROBOT))
-        self.seq = {k: Sequencer() for k in ("state", "setpoint", "camera", "haptics")}
+        self.seq = {k: Sequencer() for k in ("state", "setpoint", "expert", "camera", "haptics")}
 
     def start(self, seed: int, block: BlockSpec, t_ns: int) -> None:
         """`t_ns`: the episode's simulated time at its start [ns] (every record of the file is on that clock)."""
@@ -190,7 +190,8 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
             forces[k], qs[k], actions[k] = state.fingertip_forces, state.q, applied.q
             if record:
                 t_ns = base_ns + k * step_ns
-                _record_step(recorder, t_ns, state, applied.q, jpegs, frames, controller.name, k)
+                _record_step(recorder, t_ns, state, applied.q, jpegs, frames, controller.name, k,
+                             getattr(controller, "label", None))
             drv.step(steps=sim_steps)
         result = drv.scene_status().result
     if record:
@@ -200,7 +201,8 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
 
 
 def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpegs: dict[str, bytes],
-                 frames: dict, source: str, tick: int) -> None:
+                 frames: dict, source: str, tick: int, label: np.ndarray | None = None) -> None:
+    """One step's records; `label`: a noise-injected demonstrator's intended set-point (T.EXPERT_ACTION)."""
     r, seq = rec.recorder, rec.seq
     msg = RobotStateMsg(q=state.q, dq=state.dq, motor_values=state.motor_values,
                         fingertip_forces=state.fingertip_forces, contact_forces=state.contact_forces,
@@ -214,6 +216,12 @@ def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpeg
     r.record(T.SETPOINT, TwinSetpoint(q=q_cmd, source=driver, tick=tick, flange_position=flange[:3, 3],
                                       flange_quaternion=matrix_to_quat(flange[:3, :3]), driver=driver,
                                       t_ns=t_ns, seq=seq["setpoint"].next()), t_ns)
+    if label is not None:
+        # the same arm as the set-point sent (the noise is in the hand only), so the same flange
+        r.record(T.EXPERT_ACTION, TwinSetpoint(q=np.asarray(label, dtype=float), source=driver, tick=tick,
+                                               flange_position=flange[:3, 3],
+                                               flange_quaternion=matrix_to_quat(flange[:3, :3]), driver=driver,
+                                               t_ns=t_ns, seq=seq["expert"].next()), t_ns)
     for c, data in jpegs.items():
         h, w = frames[c].rgb.shape[:2]
         r.record(T.camera_topic(c), CameraFrameMsg(camera=c, width=w, height=h, jpeg=data, capture_t_ns=t_ns,
@@ -236,6 +244,12 @@ class ScriptedController:
 
     def act(self, obs: Observation) -> np.ndarray:
         return self.demo.act(obs.step, obs.q, obs.forces_n)
+
+    @property
+    def label(self) -> np.ndarray | None:
+        """With noise injection, the last step's intended set-point (recorded as the training label); else None
+        (the set-point sent is the label)."""
+        return self.demo.intended if self.demo.config.closure_noise > 0 else None
 
 
 __all__ = ["Controller", "EpisodeRecorder", "EpisodeRollout", "Observation", "RolloutConfig", "ScriptedController",

@@ -9,6 +9,12 @@ every quarter turn), choosing the quarter that keeps the arm's wrist comfortable
 
 The demonstrator uses privileged state (the block's pose from the simulator), like the paper's scripted data. It
 drives the same twin IK (placo) as teleoperation, at the task's control rate.
+
+Noise injection (DART, Laskey et al. 2017; `ScriptedConfig.closure_noise`): the hand's closure as sent is the
+demonstrator's own plus a slowly varying offset (an Ornstein-Uhlenbeck process, a fraction of the full stroke), while
+the fingers hold the block. The demonstrator regulates on the force this produces (it opens a finger pressing over
+`backoff_ratio` x its target), and its intended set-point (`intended`, without the offset) is the training label:
+so the demonstrations show what to do after a closure error, which noise-free ones never do.
 """
 
 from __future__ import annotations
@@ -60,8 +66,19 @@ class ScriptedConfig:
     # this fraction of the way to closed during the reach, then close at fragile_close_speed
     fragile_preshape: float = 0.5
     fragile_close_speed: float = 0.3
+    # DART: the sd of the closure offset added while the fingers hold the block, as a fraction of each finger's
+    # full stroke (0: none, the demonstrator as always), and its correlation time [s]. With noise the demonstrator
+    # also opens a finger that presses over backoff_ratio x its target (noise-free it only ever closes).
+    closure_noise: float = 0.0
+    closure_noise_tau_s: float = 0.3
+    backoff_ratio: float = 1.3
 
     def __post_init__(self) -> None:
+        if not 0 <= self.closure_noise <= 0.3 or not 0.02 <= self.closure_noise_tau_s <= 10:
+            raise ValueError(f"need closure_noise in [0, 0.3] and closure_noise_tau_s in [0.02, 10] s, got "
+                             f"{self.closure_noise}, {self.closure_noise_tau_s}")
+        if not 1 < self.backoff_ratio <= 3:
+            raise ValueError(f"backoff_ratio must be in (1, 3], got {self.backoff_ratio}")
         if not 0.05 <= self.fragile_fraction < 1 or not 1 <= self.heavy_margin <= 5:
             raise ValueError(f"need fragile_fraction in [0.05, 1), heavy_margin in [1, 5], got "
                              f"{self.fragile_fraction}, {self.heavy_margin}")
@@ -129,6 +146,10 @@ class ScriptedPickPlace:
         self._hand = q0[_N_ARM:].copy()
         self._closing = np.zeros(6, dtype=bool)
         self.phase = "approach"
+        # DART: the closure offset's process, seeded by the episode (the same seed, the same noise)
+        self._rng = np.random.default_rng([task.seed if task is not None else 0, 19])
+        self._offset = 0.0
+        self.intended: np.ndarray | None = None  # the last set-point without the offset: the label
 
     def _phase_at(self, t: float) -> tuple[int, float]:
         i = int(np.searchsorted(self._bounds, t, side="right") - 1)
@@ -150,6 +171,7 @@ class ScriptedPickPlace:
     def act(self, step: int, q: np.ndarray, forces_n: np.ndarray) -> np.ndarray:
         """The 13-joint set-point [rad] for control step `step`, from the measured joints and fingertip forces."""
         t = (step + 1) * self.task.dt  # the set-point is where the robot should be at the next step
+        c = self.config
         i, _ = self._phase_at(t)
         self.phase = PHASES[i][0]
         if self.phase == "reach" and self._preshape > 0:
@@ -160,14 +182,34 @@ class ScriptedPickPlace:
             self._hand = _OPEN.copy()
         elif self.phase in ("close", "lift", "carry", "lower"):
             self._hand[0] = _OPEN[0]
+            backoff = c.closure_noise > 0
             for dof in range(1, 6):
                 f = forces_n[_FORCE_OF_DOF[dof]]
+                step = self._close_step[dof] * self._speed
                 # Close until the target force; squeeze a little more if the contact slackens (the block slips).
                 if f < (self._finger_target_n if self.phase == "close" else 0.5 * self._finger_target_n):
-                    self._hand[dof] = min(self._hand[dof] + self._close_step[dof] * self._speed, _CLOSED[dof])
+                    self._hand[dof] = min(self._hand[dof] + step, _CLOSED[dof])
+                elif backoff and f > c.backoff_ratio * self._finger_target_n:  # pressing too hard: ease off
+                    self._hand[dof] = max(self._hand[dof] - step, _OPEN[dof])
         else:  # release, retreat
             self._hand = _OPEN.copy()
-        return self._ik.step(self.target_pose(t), self._hand)
+        pose = self.target_pose(t)
+        if c.closure_noise == 0:
+            self.intended = self._ik.step(pose, self._hand)
+            return self.intended
+        holding = self.phase in ("close", "lift", "carry", "lower")
+        a = math.exp(-self.task.dt / c.closure_noise_tau_s)
+        # Noise while closing (where a policy's closure errors break the block); after it the offset decays at
+        # the process's own rate, so the lift starts from a settled grip and the sent closure never jumps.
+        kick = c.closure_noise * math.sqrt(1 - a * a) * self._rng.standard_normal() if self.phase == "close" else 0.0
+        self._offset = a * self._offset + kick if holding else 0.0
+        sent = self._hand.copy()
+        sent[1:] = np.clip(sent[1:] + self._offset * (_CLOSED[1:] - _OPEN[1:]), _OPEN[1:], _CLOSED[1:])
+        q = self._ik.step(pose, sent)
+        self.intended = q.copy()
+        if holding:  # the same arm; the hand as the demonstrator means it (its steps are under the IK's rate limit)
+            self.intended[_N_ARM:] = self._hand
+        return q
 
 
 __all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk"]

@@ -53,6 +53,7 @@ class StudyConfig:
     train_workers: int = 1  # trainings at a time (model x seed), each a spawned process with `threads` threads
     amp: Literal["off", "bf16", "fp16"] = "off"  # training precision (TrainConfig.amp); fp16: CUDA only
     force_dropout: float = 0.0  # Haptic-ACT's training (TrainConfig.force_dropout); ACT ignores the forces
+    closure_noise: float = 0.0  # the demonstrations' noise injection (ScriptedConfig.closure_noise, DART)
 
     def __post_init__(self) -> None:
         check_variant(self.task)
@@ -62,6 +63,8 @@ class StudyConfig:
                              "one training seed needed")
         if not 0 <= self.force_dropout <= 1:
             raise ValueError(f"force_dropout must be in [0, 1], got {self.force_dropout}")
+        if not 0 <= self.closure_noise <= 0.3:
+            raise ValueError(f"closure_noise must be in [0, 0.3], got {self.closure_noise}")
         if len(set(self.train_seeds)) != len(self.train_seeds):
             raise ValueError(f"training seeds repeat: {self.train_seeds}")
 
@@ -92,12 +95,21 @@ def _collect(out: Path, cfg: StudyConfig, log_fn) -> list[Path]:
         part = out / "demos" / f"part-{i}"
         parts.append(part)
         summary = part / "summary.json"
-        if summary.exists() and json.loads(summary.read_text()).get("task", "pick_place") == cfg.task:
-            continue
+        if summary.exists():
+            done = json.loads(summary.read_text())
+            noise = done.get("config", {}).get("scripted", {}).get("closure_noise", 0.0)
+            if done.get("task", "pick_place") == cfg.task and noise == cfg.closure_noise:
+                continue
+            if any((out / "ckpt").glob("*/last.pt")):  # trained on these demonstrations: never swap them
+                raise ValueError(f"{part} holds {done.get('task')} demonstrations with closure noise {noise}, and "
+                                 f"checkpoints were trained on them; this study asks for {cfg.task} with "
+                                 f"{cfg.closure_noise}: give the study another folder")
         for stale in part.glob("*.mcap"):  # an interrupted part starts again
             stale.unlink()
         cmd = [sys.executable, "-m", "policy.cli", "collect", "--out", str(part), "-n", str(hi - lo), "--seed",
                str(lo), "--task", cfg.task, "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}"]
+        if cfg.closure_noise:
+            cmd += ["--closure-noise", repr(cfg.closure_noise)]
         log_fn(f"collect: seeds {lo}..{hi - 1} -> {part}")
         env = os.environ | {"OMP_NUM_THREADS": "1"}
         procs.append((_start(cmd, env), part))
