@@ -130,7 +130,8 @@ def cmd_study(a: argparse.Namespace) -> int:
                               "threads": a.threads, "collect_workers": a.collect_workers,
                               "eval_workers": a.eval_workers, "train_workers": a.train_workers, "amp": a.amp,
                               "camera_size": a.camera_size, "image_size": a.image_size,
-                              "force_dropout": a.force_dropout, "closure_noise": a.closure_noise}.items()
+                              "force_dropout": a.force_dropout, "closure_noise": a.closure_noise,
+                              "models": a.models}.items()
             if v is not None}
     if a.chunk_execution:
         over["temporal_ensemble"] = None
@@ -261,6 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "--force-dropout; default 0)")
     st.add_argument("--closure-noise", type=float, metavar="SD",
                     help="the demonstrations with noise injection (policy collect --closure-noise; default 0)")
+    st.add_argument("--models", type=lambda s: tuple(x for x in s.split(",") if x),
+                    help="comma-separated, of act,haptic-act (default both); a study run again with both trains "
+                         "the missing one and reports them together")
     st.add_argument("--chunk-execution", action="store_true", help="evaluate without temporal ensembling")
     st.set_defaults(func=cmd_study)
 

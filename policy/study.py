@@ -54,6 +54,7 @@ class StudyConfig:
     amp: Literal["off", "bf16", "fp16"] = "off"  # training precision (TrainConfig.amp); fp16: CUDA only
     force_dropout: float = 0.0  # Haptic-ACT's training (TrainConfig.force_dropout); ACT ignores the forces
     closure_noise: float = 0.0  # the demonstrations' noise injection (ScriptedConfig.closure_noise, DART)
+    models: tuple[str, ...] = MODELS  # which to train and evaluate (a screening run: one; run again with both)
 
     def __post_init__(self) -> None:
         check_variant(self.task)
@@ -65,6 +66,8 @@ class StudyConfig:
             raise ValueError(f"force_dropout must be in [0, 1], got {self.force_dropout}")
         if not 0 <= self.closure_noise <= 0.3:
             raise ValueError(f"closure_noise must be in [0, 0.3], got {self.closure_noise}")
+        if not self.models or len(set(self.models)) != len(self.models) or set(self.models) - set(MODELS):
+            raise ValueError(f"models must be distinct names from {MODELS}, got {self.models}")
         if len(set(self.train_seeds)) != len(self.train_seeds):
             raise ValueError(f"training seeds repeat: {self.train_seeds}")
 
@@ -189,7 +192,7 @@ def _timed_train(files: list[Path], out: Path, cfg: StudyConfig, model: str, see
 def _train_all(files: list[Path], out: Path, cfg: StudyConfig, log_fn, cost: dict[str, float]
                ) -> tuple[list[Path], list[str]]:
     """Every model x training seed, in MODELS x train_seeds order; up to `train_workers` at a time."""
-    jobs = [(model, seed) for model in MODELS for seed in cfg.train_seeds]
+    jobs = [(model, seed) for model in MODELS if model in cfg.models for seed in cfg.train_seeds]
     names = [m for m, _ in jobs]
     if cfg.train_workers == 1 or len(jobs) == 1:
         ckpts = []

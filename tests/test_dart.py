@@ -5,6 +5,7 @@ set-point is recorded as the label (/demo/expert_action) and is what training re
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -131,3 +132,22 @@ def test_the_study_collects_with_the_noise_and_never_swaps_the_demonstrations_of
         _collect(tmp_path, StudyConfig(**(BUDGETS["tiny"] | {"task": "fragile", "demos": 1})), lambda s: None)
     with pytest.raises(ValueError, match="closure_noise"):
         ScriptedConfig(closure_noise=0.5)
+
+
+def test_a_study_of_one_model_then_of_both_trains_only_the_missing_one(tmp_path):
+    """--models: a screening run trains one model; the same study run again with both adds the other."""
+    from policy.study import _train_all
+
+    cfg = StudyConfig(**(BUDGETS["tiny"] | {"task": "fragile", "models": ("haptic-act",)}))
+    files = _collect(tmp_path, cfg, lambda s: None)
+    ckpts, names = _train_all(files, tmp_path, cfg, lambda s: None, {})
+    assert names == ["haptic-act"] and [p.parent.name for p in ckpts] == ["haptic-act-s0"]
+    assert not (tmp_path / "ckpt" / "act-s0").exists()
+    stamp = ckpts[0].stat().st_mtime_ns
+    ckpts, names = _train_all(files, tmp_path, replace(cfg, models=("act", "haptic-act")), lambda s: None, {})
+    assert names == ["act", "haptic-act"] and (tmp_path / "ckpt" / "act-s0" / "last.pt").exists()
+    assert ckpts[1].stat().st_mtime_ns == stamp  # finished: skipped, not trained again
+    with pytest.raises(ValueError, match="models must be"):
+        replace(cfg, models=("act", "act"))
+    with pytest.raises(ValueError, match="models must be"):
+        replace(cfg, models=("diffusion",))
