@@ -66,15 +66,16 @@ def test_the_noise_moves_the_closure_sent_not_the_label_seeded_by_the_episode():
     again, _ = _trace(3, 0.02)
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(ctl.rows, again.rows))
     other, _ = _trace(4, 0.02)
-    assert not np.allclose(np.array(offsets["close"])[:20],
-                           [(s[N_ARM + 1:] - lab[N_ARM + 1:]) / STROKE for p, s, lab in other.rows if p == "close"][:20])
+    theirs = [(s[N_ARM + 1:] - lab[N_ARM + 1:]) / STROKE for p, s, lab in other.rows if p == "close"]
+    assert not np.allclose(np.array(offsets["close"])[:20], theirs[:20])
 
 
 def test_without_noise_the_label_is_what_is_sent_and_nothing_extra_is_recorded(tmp_path):
     ctl, ep = _trace(3, 0.0)
     assert ep.result.success
     assert all(np.array_equal(s, lab) for _, s, lab in ctl.rows) and ctl.label is None
-    summary = collect(tmp_path, CollectConfig(1, 3, RolloutConfig(task=FRAGILE, camera_size=(48, 64))), log=lambda s: None)
+    cfg = CollectConfig(1, 3, RolloutConfig(task=FRAGILE, camera_size=(48, 64)))
+    summary = collect(tmp_path, cfg, log=lambda s: None)
     rec = read_recording(tmp_path / summary["rows"][0]["file"])
     assert not rec.topic(T.EXPERT_ACTION.name) and rec.topic(T.SETPOINT.name)
 
