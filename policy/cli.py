@@ -28,7 +28,8 @@ def cmd_collect(a: argparse.Namespace) -> int:
 
     cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(TaskConfig(variant=a.task), cameras=a.cameras,
                                                           camera_size=a.camera_size),
-                        ScriptedConfig(grasp_force_n=a.grasp_force, closure_noise=a.closure_noise))
+                        ScriptedConfig(grasp_force_n=a.grasp_force, closure_noise=a.closure_noise,
+                                       backoff_ratio=1.3 if a.closure_noise > 0 else None))
     collect(a.out, cfg, command=a.argv)
     return 0
 
@@ -183,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--closure-noise", type=float, default=0.0, metavar="SD",
                    help="noise injection (DART): the sd of a slowly varying offset added to the hand's closure "
                         "while it closes, a fraction of the full stroke (e.g. 0.02); the demonstrator regulates on "
-                        "the force it makes, and its intended set-point is recorded as the label (default 0)")
+                        "the force it makes (and opens a finger over 1.3 x its target), and its intended set-point "
+                        "is recorded as what training learns (default 0)")
     c.set_defaults(func=cmd_collect)
 
     from policy.commands import add_serve_config_args, add_train_config_args

@@ -57,7 +57,9 @@ class EpisodeData:
     t: np.ndarray  # (N,) s since the first grid time
     q: np.ndarray  # (N, 13) rad, measured joint positions
     forces: np.ndarray  # (N, 5) N, fingertip forces (FINGERS order)
-    actions: np.ndarray  # (N, 13) rad, the twin's set-point: what the robot was told to do
+    # (N, 13) rad, the twin's set-point: what the robot was told to do; in a noise-injected demonstration what the
+    # demonstrator meant (/demo/expert_action), without the noise it was sent with
+    actions: np.ndarray
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (N, H, W, 3) uint8
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     sources: np.ndarray | None = None  # (N,) str: who held the drive at each step (operator, policy, hold)
@@ -126,6 +128,15 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
         raise EpisodeError(f"{path}: no robot state or set-point messages")
     ts, states = _stamped(states, lambda m: m.data["state_t_ns"])
     ta, setpoints = _stamped(setpoints, lambda m: m.data["t_ns"])
+    experts, end = rec.topic(T.EXPERT_ACTION.name), ts[-1]
+    if experts:  # a noise-injected demonstration: one per set-point, on its stamp (policy.rollout)
+        te, experts = _stamped(experts, lambda m: m.data["t_ns"])
+        if not (len(te) <= len(ta) and np.array_equal(te, ta[:len(te)]) and len(ta) - len(te) <= 1):
+            raise EpisodeError(f"{path}: the expert actions ({len(te)}) are not stamped as the set-points "
+                               f"({len(ta)})")
+        # a file cut short (a killed recorder, then `teleserver record recover`) may lack the last one: the
+        # episode ends at the last step that has one
+        ta, setpoints, end = te, setpoints[:len(te)], min(end, te[-1])
     cams = {}
     for c in config.cameras:
         frames = rec.topic(T.camera_topic(c).name)
@@ -134,20 +145,14 @@ def load_episode(path: str | Path, config: DatasetConfig = DatasetConfig()) -> E
         cams[c] = _stamped(frames, lambda m: m.publish_time_ns)
     start = max([ts[0], ta[0], *(t[0] for t, _ in cams.values())])
     step = int(round(1e9 / config.rate_hz))
-    grid = np.arange(start, ts[-1] + 1, step, dtype=np.int64)
+    grid = np.arange(start, end + 1, step, dtype=np.int64)
     if len(grid) == 0:
         raise EpisodeError(f"{path}: streams do not overlap in time")
     si, ai = _hold(ts, grid), _hold(ta, grid)
     q = np.array([states[i].data["q"] for i in si])
     forces = np.array([states[i].data["fingertip_forces"] for i in si])
-    actions = np.array([setpoints[i].data["q"] for i in ai])
-    labels = rec.topic(T.EXPERT_ACTION.name)
-    if labels:  # a noise-injected demonstration: the label is what the demonstrator meant, not what was sent
-        tl, labels = _stamped(labels, lambda m: m.data["t_ns"])
-        if not np.array_equal(tl, ta):  # recorded with each set-point (policy.rollout)
-            raise EpisodeError(f"{path}: the expert actions ({len(labels)}) are not stamped as the set-points "
-                               f"({len(setpoints)})")
-        actions = np.array([labels[i].data["q"] for i in ai])
+    # what training learns: a noise-injected demonstrator's intended set-point, else the set-point sent
+    actions = np.array([(experts or setpoints)[i].data["q"] for i in ai])
     sources = np.array([setpoints[i].data.get("source", "operator") for i in ai])
     recorded = [setpoints[i].data.get("driver") or "" for i in ai]
     drivers = np.array(recorded) if any(recorded) else None

@@ -191,7 +191,7 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
             if record:
                 t_ns = base_ns + k * step_ns
                 _record_step(recorder, t_ns, state, applied.q, jpegs, frames, controller.name, k,
-                             getattr(controller, "label", None))
+                             getattr(controller, "expert_action", None))
             drv.step(steps=sim_steps)
         result = drv.scene_status().result
     if record:
@@ -201,8 +201,8 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
 
 
 def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpegs: dict[str, bytes],
-                 frames: dict, source: str, tick: int, label: np.ndarray | None = None) -> None:
-    """One step's records; `label`: a noise-injected demonstrator's intended set-point (T.EXPERT_ACTION)."""
+                 frames: dict, source: str, tick: int, expert_action: np.ndarray | None = None) -> None:
+    """One step's records; `expert_action`: a noise-injected demonstrator's intended set-point (T.EXPERT_ACTION)."""
     r, seq = rec.recorder, rec.seq
     msg = RobotStateMsg(q=state.q, dq=state.dq, motor_values=state.motor_values,
                         fingertip_forces=state.fingertip_forces, contact_forces=state.contact_forces,
@@ -216,9 +216,9 @@ def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpeg
     r.record(T.SETPOINT, TwinSetpoint(q=q_cmd, source=driver, tick=tick, flange_position=flange[:3, 3],
                                       flange_quaternion=matrix_to_quat(flange[:3, :3]), driver=driver,
                                       t_ns=t_ns, seq=seq["setpoint"].next()), t_ns)
-    if label is not None:
+    if expert_action is not None:
         # the same arm as the set-point sent (the noise is in the hand only), so the same flange
-        r.record(T.EXPERT_ACTION, TwinSetpoint(q=np.asarray(label, dtype=float), source=driver, tick=tick,
+        r.record(T.EXPERT_ACTION, TwinSetpoint(q=np.asarray(expert_action, dtype=float), source=driver, tick=tick,
                                                flange_position=flange[:3, 3],
                                                flange_quaternion=matrix_to_quat(flange[:3, :3]), driver=driver,
                                                t_ns=t_ns, seq=seq["expert"].next()), t_ns)
@@ -246,10 +246,10 @@ class ScriptedController:
         return self.demo.act(obs.step, obs.q, obs.forces_n)
 
     @property
-    def label(self) -> np.ndarray | None:
-        """With noise injection, the last step's intended set-point (recorded as the training label); else None
-        (the set-point sent is the label)."""
-        return self.demo.intended if self.demo.config.closure_noise > 0 else None
+    def expert_action(self) -> np.ndarray | None:
+        """With noise injection, the last step's intended set-point (recorded on T.EXPERT_ACTION, what training
+        learns); else None (the set-point sent is what it learns)."""
+        return self.demo.expert_action if self.demo.config.closure_noise > 0 else None
 
 
 __all__ = ["Controller", "EpisodeRecorder", "EpisodeRollout", "Observation", "RolloutConfig", "ScriptedController",

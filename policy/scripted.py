@@ -10,11 +10,12 @@ every quarter turn), choosing the quarter that keeps the arm's wrist comfortable
 The demonstrator uses privileged state (the block's pose from the simulator), like the paper's scripted data. It
 drives the same twin IK (placo) as teleoperation, at the task's control rate.
 
-Noise injection (DART, Laskey et al. 2017; `ScriptedConfig.closure_noise`): the hand's closure as sent is the
-demonstrator's own plus a slowly varying offset (an Ornstein-Uhlenbeck process, a fraction of the full stroke), while
-the fingers hold the block. The demonstrator regulates on the force this produces (it opens a finger pressing over
-`backoff_ratio` x its target), and its intended set-point (`intended`, without the offset) is the training label:
-so the demonstrations show what to do after a closure error, which noise-free ones never do.
+Noise injection (DART, Laskey et al. 2017; `ScriptedConfig.closure_noise`): while the hand closes, the closure as
+sent is the demonstrator's own plus a slowly varying offset (an Ornstein-Uhlenbeck process, a fraction of the full
+stroke), faded out before the lift. The demonstrator regulates on the force this produces (with `backoff_ratio` set
+it also opens a finger pressing over that multiple of its target), and its intended set-point (`expert_action`,
+without the offset) is what training learns: so the demonstrations show what to do after a closure error, which
+noise-free ones never do.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ _CLOSED = np.array([inspire_hand.THUMB_YAW_RANGE[1], inspire_hand.THUMB_PITCH_RA
                     *([inspire_hand.FINGER_PROXIMAL_RANGE[1]] * 4)])
 # Which fingertip force (FINGERS order) stops each hand DoF closing; ring and pinky follow the middle finger.
 _FORCE_OF_DOF = (None, 0, 1, 2, 2, 2)
+MAX_CLOSURE_NOISE = 0.3  # of the full stroke
+_CLOSURE_NOISE_STREAM = 23  # the noise's random stream: (episode seed, this), apart from the task's draws
 
 # (phase, duration [s]); 8.0 s in all = the paper's 400 steps at 50 FPS.
 PHASES = (("approach", 2.0), ("reach", 1.0), ("close", 1.0), ("lift", 0.8), ("carry", 1.5), ("lower", 0.5),
@@ -66,19 +69,27 @@ class ScriptedConfig:
     # this fraction of the way to closed during the reach, then close at fragile_close_speed
     fragile_preshape: float = 0.5
     fragile_close_speed: float = 0.3
-    # DART: the sd of the closure offset added while the fingers hold the block, as a fraction of each finger's
-    # full stroke (0: none, the demonstrator as always), and its correlation time [s]. With noise the demonstrator
-    # also opens a finger that presses over backoff_ratio x its target (noise-free it only ever closes).
+    # DART: the sd of the closure offset added while the hand closes, as a fraction of each finger's full stroke
+    # (0: none, the demonstrator as always), and its correlation time [s]. It is drawn over the first
+    # closure_noise_until of the close and faded to 0 over the rest (smoothly), so that the demonstrator has
+    # regulated the grip without it before the lift.
     closure_noise: float = 0.0
     closure_noise_tau_s: float = 0.3
-    backoff_ratio: float = 1.3
+    closure_noise_until: float = 0.6
+    # With a ratio set, a finger that presses over backoff_ratio x its target while the hand closes opens (None:
+    # the demonstrator only ever closes, as noise-free demonstrations always did). Not once the block is lifted:
+    # its weight and the lift's pull raise the fingertip forces over 1.3 x the target without any over-closure.
+    # `policy collect --closure-noise` sets 1.3.
+    backoff_ratio: float | None = None
 
     def __post_init__(self) -> None:
-        if not 0 <= self.closure_noise <= 0.3 or not 0.02 <= self.closure_noise_tau_s <= 10:
-            raise ValueError(f"need closure_noise in [0, 0.3] and closure_noise_tau_s in [0.02, 10] s, got "
-                             f"{self.closure_noise}, {self.closure_noise_tau_s}")
-        if not 1 < self.backoff_ratio <= 3:
-            raise ValueError(f"backoff_ratio must be in (1, 3], got {self.backoff_ratio}")
+        if not 0 <= self.closure_noise <= MAX_CLOSURE_NOISE or not 0.02 <= self.closure_noise_tau_s <= 10:
+            raise ValueError(f"need closure_noise in [0, {MAX_CLOSURE_NOISE}] and closure_noise_tau_s in "
+                             f"[0.02, 10] s, got {self.closure_noise}, {self.closure_noise_tau_s}")
+        if not 0 < self.closure_noise_until < 1:
+            raise ValueError(f"closure_noise_until must be in (0, 1), got {self.closure_noise_until}")
+        if self.backoff_ratio is not None and not 1 < self.backoff_ratio <= 3:
+            raise ValueError(f"backoff_ratio must be None or in (1, 3], got {self.backoff_ratio}")
         if not 0.05 <= self.fragile_fraction < 1 or not 1 <= self.heavy_margin <= 5:
             raise ValueError(f"need fragile_fraction in [0.05, 1), heavy_margin in [1, 5], got "
                              f"{self.fragile_fraction}, {self.heavy_margin}")
@@ -147,9 +158,11 @@ class ScriptedPickPlace:
         self._closing = np.zeros(6, dtype=bool)
         self.phase = "approach"
         # DART: the closure offset's process, seeded by the episode (the same seed, the same noise)
-        self._rng = np.random.default_rng([task.seed if task is not None else 0, 19])
-        self._offset = 0.0
-        self.intended: np.ndarray | None = None  # the last set-point without the offset: the label
+        self._rng = np.random.default_rng((task.seed if task is not None else 0, _CLOSURE_NOISE_STREAM))
+        self._offset = 0.0  # the process
+        self.offset = 0.0  # the offset sent this step (the process, faded out at the close's end) [of the stroke]
+        self._expert_hand = self._hand.copy()
+        self.expert_action: np.ndarray | None = None  # the last set-point without the offset (what training learns)
 
     def _phase_at(self, t: float) -> tuple[int, float]:
         i = int(np.searchsorted(self._bounds, t, side="right") - 1)
@@ -172,43 +185,49 @@ class ScriptedPickPlace:
         """The 13-joint set-point [rad] for control step `step`, from the measured joints and fingertip forces."""
         t = (step + 1) * self.task.dt  # the set-point is where the robot should be at the next step
         c = self.config
-        i, _ = self._phase_at(t)
+        i, u = self._phase_at(t)
         self.phase = PHASES[i][0]
         if self.phase == "reach" and self._preshape > 0:
-            _, u = self._phase_at(t)
             self._hand = _OPEN + min_jerk(u) * self._preshape * (_CLOSED - _OPEN)
             self._hand[0] = _OPEN[0]
         elif self.phase in ("approach", "reach"):
             self._hand = _OPEN.copy()
         elif self.phase in ("close", "lift", "carry", "lower"):
             self._hand[0] = _OPEN[0]
-            backoff = c.closure_noise > 0
             for dof in range(1, 6):
                 f = forces_n[_FORCE_OF_DOF[dof]]
-                step = self._close_step[dof] * self._speed
+                dq = self._close_step[dof] * self._speed
                 # Close until the target force; squeeze a little more if the contact slackens (the block slips).
                 if f < (self._finger_target_n if self.phase == "close" else 0.5 * self._finger_target_n):
-                    self._hand[dof] = min(self._hand[dof] + step, _CLOSED[dof])
-                elif backoff and f > c.backoff_ratio * self._finger_target_n:  # pressing too hard: ease off
-                    self._hand[dof] = max(self._hand[dof] - step, _OPEN[dof])
+                    self._hand[dof] = min(self._hand[dof] + dq, _CLOSED[dof])
+                elif (c.backoff_ratio is not None and self.phase == "close"
+                      and f > c.backoff_ratio * self._finger_target_n):  # pressing too hard while closing: ease off
+                    self._hand[dof] = max(self._hand[dof] - dq, _OPEN[dof])
         else:  # release, retreat
             self._hand = _OPEN.copy()
         pose = self.target_pose(t)
         if c.closure_noise == 0:
-            self.intended = self._ik.step(pose, self._hand)
-            return self.intended
-        holding = self.phase in ("close", "lift", "carry", "lower")
+            self.expert_action = self._ik.step(pose, self._hand)
+            return self.expert_action
+        # Noise while closing, where a policy's closure errors break the block: drawn over the close's first part,
+        # faded out smoothly over the rest, so the sent closure never jumps and the lift starts without it.
         a = math.exp(-self.task.dt / c.closure_noise_tau_s)
-        # Noise while closing (where a policy's closure errors break the block); after it the offset decays at
-        # the process's own rate, so the lift starts from a settled grip and the sent closure never jumps.
-        kick = c.closure_noise * math.sqrt(1 - a * a) * self._rng.standard_normal() if self.phase == "close" else 0.0
-        self._offset = a * self._offset + kick if holding else 0.0
+        closing = self.phase == "close"
+        kick = c.closure_noise * math.sqrt(1 - a * a) * self._rng.standard_normal() if closing else 0.0
+        self._offset = a * self._offset + kick if closing else 0.0
+        fade = 1.0 - min_jerk((u - c.closure_noise_until) / (1.0 - c.closure_noise_until))
+        self.offset = self._offset * fade if closing else 0.0
         sent = self._hand.copy()
-        sent[1:] = np.clip(sent[1:] + self._offset * (_CLOSED[1:] - _OPEN[1:]), _OPEN[1:], _CLOSED[1:])
+        sent[1:] = np.clip(sent[1:] + self.offset * (_CLOSED[1:] - _OPEN[1:]), _OPEN[1:], _CLOSED[1:])
         q = self._ik.step(pose, sent)
-        self.intended = q.copy()
-        if holding:  # the same arm; the hand as the demonstrator means it (its steps are under the IK's rate limit)
-            self.intended[_N_ARM:] = self._hand
+        self.expert_action = q.copy()
+        if self.phase in ("close", "lift", "carry", "lower"):
+            # the same arm; the hand as the demonstrator means it, through the IK's rate limit as a noise-free
+            # set-point goes (from the last expert action: they part only while the hand holds)
+            lim = self._ik.max_hand_step
+            self._expert_hand = self._expert_hand + np.clip(self._hand - self._expert_hand, -lim, lim)
+            self.expert_action[_N_ARM:] = self._expert_hand
+        self._expert_hand = self.expert_action[_N_ARM:].copy()
         return q
 
 

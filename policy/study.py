@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Literal
 
 from policy.lifetime import child_env, die_with_parent
+from policy.scripted import MAX_CLOSURE_NOISE
 from teleserver.sim.task import check_variant
 
 log = logging.getLogger(__name__)
@@ -64,8 +65,8 @@ class StudyConfig:
                              "one training seed needed")
         if not 0 <= self.force_dropout <= 1:
             raise ValueError(f"force_dropout must be in [0, 1], got {self.force_dropout}")
-        if not 0 <= self.closure_noise <= 0.3:
-            raise ValueError(f"closure_noise must be in [0, 0.3], got {self.closure_noise}")
+        if not 0 <= self.closure_noise <= MAX_CLOSURE_NOISE:
+            raise ValueError(f"closure_noise must be in [0, {MAX_CLOSURE_NOISE}], got {self.closure_noise}")
         if not self.models or len(set(self.models)) != len(self.models) or set(self.models) - set(MODELS):
             raise ValueError(f"models must be distinct names from {MODELS}, got {self.models}")
         if len(set(self.train_seeds)) != len(self.train_seeds):
@@ -91,35 +92,53 @@ def _start(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
     return subprocess.Popen(cmd, env=child_env(env), stdout=subprocess.DEVNULL)
 
 
-def _collect(out: Path, cfg: StudyConfig, log_fn) -> list[Path]:
-    """The demonstrations' files; each part is collected by `policy collect` in a process of its own."""
-    parts, procs = [], []
+def _collection_plan(out: Path, cfg: StudyConfig) -> list[tuple[Path, list[str] | None]]:
+    """Each demonstration part and the `policy collect` command still to run for it (None: done). Raises, before
+    anything is written, where a part holds demonstrations of another task or noise and checkpoints were trained on
+    them (a study never swaps its demonstrations)."""
+    plan: list[tuple[Path, list[str] | None]] = []
+    trained = any((out / "ckpt").glob("*/last.pt"))
     for i, lo, hi in _ranges(cfg.demos, cfg.collect_workers):
         part = out / "demos" / f"part-{i}"
-        parts.append(part)
         summary = part / "summary.json"
         if summary.exists():
             done = json.loads(summary.read_text())
+            task = done.get("task", "pick_place")
             noise = done.get("config", {}).get("scripted", {}).get("closure_noise", 0.0)
-            if done.get("task", "pick_place") == cfg.task and noise == cfg.closure_noise:
+            if task == cfg.task and noise == cfg.closure_noise:
+                plan.append((part, None))
                 continue
-            if any((out / "ckpt").glob("*/last.pt")):  # trained on these demonstrations: never swap them
-                raise ValueError(f"{part} holds {done.get('task')} demonstrations with closure noise {noise}, and "
-                                 f"checkpoints were trained on them; this study asks for {cfg.task} with "
-                                 f"{cfg.closure_noise}: give the study another folder")
-        for stale in part.glob("*.mcap"):  # an interrupted part starts again
-            stale.unlink()
+            if trained:
+                raise ValueError(f"{part} holds {task} demonstrations with closure noise {noise}, and checkpoints "
+                                 f"were trained on them; this study asks for {cfg.task} with {cfg.closure_noise}: "
+                                 "give the study another folder")
         cmd = [sys.executable, "-m", "policy.cli", "collect", "--out", str(part), "-n", str(hi - lo), "--seed",
                str(lo), "--task", cfg.task, "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}"]
         if cfg.closure_noise:
             cmd += ["--closure-noise", repr(cfg.closure_noise)]
-        log_fn(f"collect: seeds {lo}..{hi - 1} -> {part}")
+        plan.append((part, cmd))
+    return plan
+
+
+def _collect(out: Path, cfg: StudyConfig, log_fn, plan: list[tuple[Path, list[str] | None]] | None = None
+             ) -> list[Path]:
+    """The demonstrations' files; each part still to do is collected by `policy collect` in a process of its own."""
+    plan = _collection_plan(out, cfg) if plan is None else plan
+    procs = []
+    for part, cmd in plan:
+        if cmd is None:
+            continue
+        for stale in part.glob("*.mcap"):  # an interrupted part starts again
+            stale.unlink()
+        (part / "summary.json").unlink(missing_ok=True)
+        lo, n = int(cmd[cmd.index("--seed") + 1]), int(cmd[cmd.index("-n") + 1])
+        log_fn(f"collect: seeds {lo}..{lo + n - 1} -> {part}")
         env = os.environ | {"OMP_NUM_THREADS": "1"}
         procs.append((_start(cmd, env), part))
     for p, part in procs:
         if p.wait() != 0:
             raise RuntimeError(f"collecting {part} failed (exit {p.returncode}); run the study again to retry")
-    return sorted(f for part in parts for f in part.glob("*.mcap"))
+    return sorted(f for part, _ in plan for f in part.glob("*.mcap"))
 
 
 def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int, log_fn) -> Path:
@@ -247,11 +266,12 @@ def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, c
     from policy.evaluate import EvalConfig, evaluate
 
     out = Path(out_dir)
+    plan = _collection_plan(out, cfg)  # refuses a mismatched folder before anything is written
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.json").write_text(json.dumps({"config": asdict(cfg), "command": command or sys.argv}, indent=1))
     cost: dict[str, float] = {}
     t = time.perf_counter()
-    files = _collect(out, cfg, log_fn)
+    files = _collect(out, cfg, log_fn, plan)
     if not files:
         raise RuntimeError("no demonstrations were collected")
     cost["collect_s"] = time.perf_counter() - t

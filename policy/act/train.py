@@ -55,6 +55,22 @@ def check_task(episodes: list[EpisodeData], task: str) -> None:
                          f"({names}); train with --task {kinds[0]} or on demonstrations of {task}")
 
 
+def check_demonstrators(episodes: list[EpisodeData]) -> None:
+    """Refuse scripted demonstrations of differently behaving demonstrators (ScriptedConfig.backoff_ratio, which
+    noise injection sets): where one opens a finger pressing too hard the other holds, and a model trained on both
+    learns from labels that contradict each other. Episodes that record no scripted demonstrator pass."""
+    import json
+
+    kinds: dict[object, list[EpisodeData]] = {}
+    for e in episodes:
+        if "scripted" in e.metadata:
+            kinds.setdefault(json.loads(e.metadata["scripted"].get("json", "{}")).get("backoff_ratio"), []).append(e)
+    if len(kinds) > 1:
+        seen = "; ".join(f"backoff_ratio {k}: {len(v)} ({v[0].path.name} ...)" for k, v in kinds.items())
+        raise ValueError(f"the scripted demonstrations come from demonstrators that regulate differently ({seen}); "
+                         "train on one kind (noise-injected demonstrations apart from noise-free ones)")
+
+
 def split(episodes: list[EpisodeData], val_fraction: float, seed: int) -> tuple[list[EpisodeData], list[EpisodeData]]:
     n = len(episodes)
     n_val = 0 if n < 2 or val_fraction == 0 else max(1, int(round(n * val_fraction)))
@@ -141,6 +157,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
     if not episodes:
         raise ValueError(f"no successful episodes{' or corrected rollouts' if tc.corrections else ''} in {sources}")
     check_task(episodes, cfg.task)
+    check_demonstrators(episodes)
     train_eps, val_eps = split(episodes, tc.val_fraction, tc.seed)
     stats = normalization_stats(train_eps)
     policy = prepare_for_training(ACTPolicy(cfg.model, stats).to(device), tc)
@@ -271,5 +288,5 @@ def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, k
     return total / max(n, 1)
 
 
-__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_task", "load_checkpoint", "load_training_episodes", "make_optimizer",
+__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_demonstrators", "check_task", "load_checkpoint", "load_training_episodes", "make_optimizer",
            "pick_device", "prepare_for_training", "save_checkpoint", "split", "train"]

@@ -166,6 +166,11 @@ class TwinIK:
         """Number of step() calls since construction or the last reset()."""
         return self._step_count
 
+    @property
+    def max_hand_step(self) -> np.ndarray:
+        """(6,) the most each actuated hand DoF moves in one step [rad] (velocity_scale x the safe velocity x dt)."""
+        return self._max_hand_step.copy()
+
     def flange_pose(self) -> np.ndarray:
         """Pose of `link_eef` at the current set-point (4x4, robot base frame, metres)."""
         return np.array(self._robot.get_T_world_frame(FLANGE))
