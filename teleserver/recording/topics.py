@@ -18,9 +18,9 @@ ROBOT_STATE = Topic("/robot/state", "teleop.RobotState", "robot feedback: q, dq,
 HAPTICS = Topic("/glove/haptics", "teleop.HapticCommand", "fingertip forces and glove duty sent (30 Hz)")
 TF = Topic("/tf", "foxglove.FrameTransforms", "the measured robot's link poses (30 Hz), for the 3D panel")
 # Noise-injected demonstrations (DART; policy.scripted): what the demonstrator meant, without the noise that
-# /twin/setpoint (what was sent) carries. The training label where present (policy.dataset).
+# /twin/setpoint (what was sent) carries. What training learns where present (policy.dataset).
 EXPERT_ACTION = Topic("/demo/expert_action", "teleop.TwinSetpoint",
-                      "noise-injected demonstrations: the demonstrator's intended set-point, the training label")
+                      "noise-injected demonstrations: the demonstrator's intended set-point, what training learns")
 POLICY_ACTION = Topic("/policy/action", "teleop.PolicyAction", "the policy's action chunks as accepted")
 CONTROL = Topic("/control/events", "teleop.ControlEvent", "changes of control source and holder (interventions)")
 STATUS = Topic("/server/status", "teleop.ServerStatus", "rates, latencies and counters (1 Hz)")
