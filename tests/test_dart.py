@@ -189,3 +189,43 @@ def test_a_study_of_one_model_then_of_both_trains_only_the_missing_one(tmp_path)
         replace(cfg, models=("act", "act"))
     with pytest.raises(ValueError, match="models must be"):
         replace(cfg, models=("diffusion",))
+
+
+class _Skips(ScriptedController):
+    """A noise-injected demonstrator whose expert action is missing at the given steps (a file cut short after
+    its last set-point, or a broken one)."""
+
+    def __init__(self, missing: set[int]) -> None:
+        super().__init__(_noisy(), FRAGILE)
+        self.missing, self._k = missing, -1
+
+    def act(self, obs):
+        self._k = obs.step
+        return super().act(obs)
+
+    @property
+    def expert_action(self):
+        return None if self._k in self.missing else super().expert_action
+
+
+@pytest.mark.parametrize("where", ["last", "middle"])
+def test_a_file_missing_an_expert_action_ends_before_it_or_is_refused(tmp_path, where):
+    from policy.dataset import EpisodeError
+    from policy.rollout import EpisodeRecorder
+
+    rollout = RolloutConfig(task=FRAGILE, camera_size=(48, 64))
+    steps = FRAGILE.steps
+    rec = EpisodeRecorder(tmp_path, rollout, operator_id="scripted")
+    try:
+        ep = run_episode(SUCCEEDS, _Skips({steps - 1} if where == "last" else {100}), rollout, rec)
+    finally:
+        rec.close()
+    dcfg = DatasetConfig(cameras=("front",), image_size=(48, 64))
+    if where == "middle":
+        with pytest.raises(EpisodeError, match="not stamped as the set-points"):
+            load_episode(ep.path, dcfg)
+        return
+    data = load_episode(ep.path, dcfg)
+    experts = np.array([m.data["q"] for m in read_recording(ep.path).topic(T.EXPERT_ACTION.name)])
+    assert len(experts) == steps - 1 and len(data.actions) == steps - 1  # the step without one is left out
+    assert np.allclose(data.actions, experts)
