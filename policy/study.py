@@ -295,12 +295,14 @@ def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, c
 
 def headline(report: dict) -> str:
     """The study's answer in one line: Haptic-ACT's success rate against ACT's (pooled over the training seeds),
-    the difference, Fisher's p and whether the Wilson intervals overlap; "" without both models."""
-    from teleserver.analysis.stats import Rate
+    the difference, Fisher's p and whether the Wilson intervals overlap; with one model (`--models`), each group's
+    rate (pooled over the training seeds; the scripted demonstrator's); "" without any."""
+    from teleserver.analysis.stats import Rate, wilson
 
     c = report["data"]["success_comparisons"].get("act vs haptic-act")
     if c is None:
-        return ""
+        return "; ".join(f"{g['name']} {wilson(g['successes'], g['episodes']).text()}"
+                         for g in report["data"].get("groups", []) if not g.get("pooled_in"))
     act, haptic = Rate(**c["rate_a"]), Rate(**c["rate_b"])
     strat = "" if c.get("p_stratified") is None else f" (stratified by evaluation seed {c['p_stratified']:.2g})"
     return (f"haptic-act {haptic.text()} vs act {act.text()}: {100 * c['diff']:+.1f} points, Fisher p "
