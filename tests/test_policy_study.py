@@ -207,8 +207,10 @@ def test_the_headline_says_whether_the_intervals_overlap():
     one = {"success_comparisons": {}, "groups": [
         {"name": "haptic-act#1", "successes": 20, "episodes": 50, "pooled_in": "haptic-act"},
         {"name": "haptic-act#2", "successes": 10, "episodes": 50, "pooled_in": "haptic-act"},
-        {"name": "haptic-act", "successes": 30, "episodes": 100}, {"name": "scripted", "successes": 48, "episodes": 50}]}
-    assert headline({"data": one}) == "haptic-act 30/100 (30 %, 95 % CI 22-40 %); scripted 48/50 (96 %, 95 % CI 87-99 %)"
+        {"name": "haptic-act", "successes": 30, "episodes": 100},
+        {"name": "scripted", "successes": 48, "episodes": 50}]}
+    assert headline({"data": one}) == ("haptic-act 30/100 (30 %, 95 % CI 22-40 %); "
+                                       "scripted 48/50 (96 %, 95 % CI 87-99 %)")
     paired = compare_rates("act", 10, 50, "haptic-act", 35, 50, strata=[(0, 1, 1, 1)] * 25 + [(1, 1, 1, 1)] * 10
                            + [(0, 1, 0, 1)] * 15).to_dict()
     assert "Fisher p 8.4e-07 (stratified by evaluation seed 6e-08), intervals do not overlap" in headline(
