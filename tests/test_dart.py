@@ -4,8 +4,10 @@ set-point is recorded as the label (/demo/expert_action) and is what training re
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +24,7 @@ from teleserver.sim.scene import BlockSpec, SceneConfig
 from teleserver.sim.task import TaskConfig
 
 FRAGILE = TaskConfig(variant="fragile")
+ROOT = Path(__file__).resolve().parents[1]
 SUCCEEDS = 5  # a fragile seed whose noise-injected demonstration (0.02) succeeds
 N_ARM = 7
 STROKE = np.array([inspire_hand.THUMB_PITCH_RANGE[1], *([inspire_hand.FINGER_PROXIMAL_RANGE[1]] * 4)])
@@ -139,6 +142,13 @@ def test_a_noisy_demonstration_trains_on_its_expert_actions_and_never_beside_noi
     assert np.allclose(ep.actions, experts[:n]) and not np.allclose(ep.actions, sent[:n])
     assert np.array_equal(ep.actions, load_episode(path, dcfg).actions)
     collect(tmp_path / "plain", CollectConfig(1, SUCCEEDS, rollout), log=lambda s: None)
+    # scripts/demo_recoveries.py (the figures in docs/policy.md): recoveries in the noisy one only
+    spec = importlib.util.spec_from_file_location("demo_recoveries", ROOT / "scripts" / "demo_recoveries.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    noisy, plain = script.recoveries(tmp_path / "noisy"), script.recoveries(tmp_path / "plain")
+    assert noisy["episodes"] == plain["episodes"] == 1 and noisy["close_steps"] == 50
+    assert noisy["with_opening"] == 1 and noisy["opening_median"] >= 1 and plain["with_opening"] == 0
     both = load_episodes([tmp_path / "noisy", tmp_path / "plain"], dcfg)
     check_demonstrators(both[:1])
     with pytest.raises(ValueError, match="regulate differently.*backoff_ratio 1.3: 1.*backoff_ratio None: 1"):
