@@ -1,7 +1,7 @@
 """How much recovery a folder of scripted fragile demonstrations shows (docs/policy.md, "Noise-injected
 demonstrations"): per successful episode, in the close phase, the steps where the index finger's trained action
-opens, and the steps where that finger presses over 1.3 x its force target; and the summed peak force over the
-block's limit. Noise-free demonstrations only ever close, so they show none.
+opens, the steps where that finger presses over 1.3 x its force target, and the peak summed fingertip force
+over the block's limit. Noise-free demonstrations only ever close, so they show none.
 
     .venv/bin/python scripts/demo_recoveries.py study-fragile/demos study-fragile-dart/demos
 """
@@ -40,7 +40,7 @@ def recoveries(folder: Path) -> dict:
         a = ep.actions[close, INDEX_JOINT]
         opening.append(int((np.diff(a) < -1e-6).sum()))
         over.append(int((ep.forces[close, INDEX_FORCE] > 1.3 * target).sum()))
-        peak.append(float(ep.forces.sum(axis=1).max()) / limit)
+        peak.append(float(ep.forces[close].sum(axis=1).max()) / limit)
     return {"episodes": len(eps), "with_opening": int(np.count_nonzero(opening)),
             "opening_median": float(np.median(opening)), "over_median": float(np.median(over)),
             "peak_over_limit_median": round(float(np.median(peak)), 2), "close_steps": close.stop - close.start}
@@ -53,7 +53,7 @@ def main() -> None:
         r = recoveries(f)
         print(f"{f}: {r['episodes']} successful episodes; in the close ({r['close_steps']} steps) the index finger's "
               f"action opens in {r['with_opening']} (median {r['opening_median']:g} steps), presses over 1.3 x its "
-              f"target for a median {r['over_median']:g} steps; peak summed force / limit, median "
+              f"target for a median {r['over_median']:g} steps; peak summed force in the close / limit, median "
               f"{r['peak_over_limit_median']:g}")
 
 
