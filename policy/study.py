@@ -93,9 +93,9 @@ def _start(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
 
 
 def _collection_plan(out: Path, cfg: StudyConfig) -> list[tuple[Path, list[str] | None]]:
-    """Each demonstration part and the `policy collect` command still to run for it (None: done). Raises, before
-    anything is written, where a part holds demonstrations of another task or noise and checkpoints were trained on
-    them (a study never swaps its demonstrations)."""
+    """Each demonstration part and the `policy collect` command still to run for it (None: done: its summary has the
+    study's task, noise and seeds). Raises, before anything is written, where a part holds other demonstrations and
+    checkpoints were trained on them (a study never swaps its demonstrations)."""
     plan: list[tuple[Path, list[str] | None]] = []
     trained = any((out / "ckpt").glob("*/last.pt"))
     for i, lo, hi in _ranges(cfg.demos, cfg.collect_workers):
@@ -105,13 +105,15 @@ def _collection_plan(out: Path, cfg: StudyConfig) -> list[tuple[Path, list[str] 
             done = json.loads(summary.read_text())
             task = done.get("task", "pick_place")
             noise = done.get("config", {}).get("scripted", {}).get("closure_noise", 0.0)
-            if task == cfg.task and noise == cfg.closure_noise:
+            seeds = [r["seed"] for r in done.get("rows", [])]
+            if task == cfg.task and noise == cfg.closure_noise and seeds == list(range(lo, hi)):
                 plan.append((part, None))
                 continue
             if trained:
-                raise ValueError(f"{part} holds {task} demonstrations with closure noise {noise}, and checkpoints "
-                                 f"were trained on them; this study asks for {cfg.task} with {cfg.closure_noise}: "
-                                 "give the study another folder")
+                held = f"seeds {seeds[0]}..{seeds[-1]}" if seeds else "no seeds"
+                raise ValueError(f"{part} holds {task} demonstrations with closure noise {noise} ({held}), and "
+                                 f"checkpoints were trained on them; this study asks for {cfg.task} with "
+                                 f"{cfg.closure_noise} (seeds {lo}..{hi - 1}): give the study another folder")
         cmd = [sys.executable, "-m", "policy.cli", "collect", "--out", str(part), "-n", str(hi - lo), "--seed",
                str(lo), "--task", cfg.task, "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}"]
         if cfg.closure_noise:

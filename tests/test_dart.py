@@ -171,11 +171,18 @@ def test_the_study_collects_with_the_noise_and_never_swaps_the_demonstrations_of
     files = _collect(tmp_path, other, lambda s: None)
     assert json.loads((tmp_path / "demos" / "part-0" / "summary.json").read_text())["config"]["scripted"][
         "closure_noise"] == 0.01 and len(files) == 1
+    # another number of demonstrations: the part holds other seeds, collected again
+    more = StudyConfig(**(tiny | {"closure_noise": 0.01, "demos": 2}))
+    files = _collect(tmp_path, more, lambda s: None)
+    assert [r["seed"] for r in json.loads((tmp_path / "demos" / "part-0" / "summary.json").read_text())["rows"]] == [
+        0, 1] and len(files) == 2
     (tmp_path / "ckpt" / "act-s0").mkdir(parents=True)
     (tmp_path / "ckpt" / "act-s0" / "last.pt").write_bytes(b"")
     (tmp_path / "study.json").write_text("the record")
-    for refused in (StudyConfig(**tiny), StudyConfig(**(tiny | {"task": "heavy", "closure_noise": 0.01}))):
-        with pytest.raises(ValueError, match="closure noise 0.01.*another folder"):
+    for refused in (StudyConfig(**(tiny | {"demos": 2})), StudyConfig(**(tiny | {"task": "heavy", "closure_noise": 0.01,
+                                                                              "demos": 2})),
+                    StudyConfig(**(tiny | {"closure_noise": 0.01}))):  # the same but 1 demonstration
+        with pytest.raises(ValueError, match=r"closure noise 0.01 \(seeds 0..1\).*another folder"):
             study(tmp_path, refused, log_fn=lambda s: None)
     assert (tmp_path / "study.json").read_text() == "the record"  # refused before anything was written
     with pytest.raises(ValueError, match="closure_noise"):
