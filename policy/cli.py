@@ -28,8 +28,7 @@ def cmd_collect(a: argparse.Namespace) -> int:
 
     cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(TaskConfig(variant=a.task), cameras=a.cameras,
                                                           camera_size=a.camera_size),
-                        ScriptedConfig(grasp_force_n=a.grasp_force, closure_noise=a.closure_noise,
-                                       backoff_ratio=1.3 if a.closure_noise > 0 else None))
+                        ScriptedConfig.noise_injected(a.closure_noise, grasp_force_n=a.grasp_force))
     collect(a.out, cfg, command=a.argv)
     return 0
 

@@ -82,6 +82,11 @@ class ScriptedConfig:
     # `policy collect --closure-noise` sets 1.3.
     backoff_ratio: float | None = None
 
+    @classmethod
+    def noise_injected(cls, closure_noise: float, **kw) -> "ScriptedConfig":
+        """The demonstrator of `policy collect --closure-noise SD`: that noise, and with it the back-off (1.3)."""
+        return cls(closure_noise=closure_noise, backoff_ratio=1.3 if closure_noise > 0 else None, **kw)
+
     def __post_init__(self) -> None:
         if not 0 <= self.closure_noise <= MAX_CLOSURE_NOISE or not 0.02 <= self.closure_noise_tau_s <= 10:
             raise ValueError(f"need closure_noise in [0, {MAX_CLOSURE_NOISE}] and closure_noise_tau_s in "

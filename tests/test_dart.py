@@ -31,7 +31,7 @@ STROKE = np.array([inspire_hand.THUMB_PITCH_RANGE[1], *([inspire_hand.FINGER_PRO
 
 
 def _noisy(noise: float = 0.02) -> ScriptedConfig:
-    return ScriptedConfig(closure_noise=noise, backoff_ratio=1.3 if noise else None)
+    return ScriptedConfig.noise_injected(noise)
 
 
 class _Trace(ScriptedController):

@@ -59,8 +59,6 @@ def check_demonstrators(episodes: list[EpisodeData]) -> None:
     """Refuse scripted demonstrations of differently behaving demonstrators (ScriptedConfig.backoff_ratio, which
     noise injection sets): where one opens a finger pressing too hard the other holds, and a model trained on both
     learns from labels that contradict each other. Episodes that record no scripted demonstrator pass."""
-    import json
-
     kinds: dict[object, list[EpisodeData]] = {}
     for e in episodes:
         if "scripted" in e.metadata:
