@@ -17,6 +17,7 @@ import numpy as np
 
 from policy.rollout import EpisodeRecorder, RolloutConfig, ScriptedController, run_episode
 from policy.scripted import ScriptedConfig
+from teleserver.provenance import provenance
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,7 @@ def collect(out_dir: str | Path, config: CollectConfig = CollectConfig(), log=pr
     ok = sum(r["success"] for r in rows)
     summary = {"task": task.variant, "episodes": len(rows), "successes": ok, "success_rate": ok / len(rows),
                "seconds": time.perf_counter() - t0, "config": json.loads(json.dumps(asdict(config), default=str)),
-               "command": list(sys.argv if command is None else command), "rows": rows}
+               "command": list(sys.argv if command is None else command), "provenance": provenance(), "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     log(f"collected {len(rows)} episodes into {out}: scripted success rate {ok}/{len(rows)} "
         f"({100 * ok / len(rows):.1f} %)")

@@ -308,7 +308,9 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         if cfg.force_input != "measured":  # (likewise)
             key["force_input"] = cfg.force_input
         g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
-        g.source = f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed})"
+        trained_at = runner.training_provenance.get("git_commit")
+        g.source = (f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed}"
+                    + (f", trained at commit {trained_at[:12]})" if trained_at else ")"))
         g.pooled_in = name if n_same > 1 else ""
         groups.append(g)
     for name in dict.fromkeys(g.pooled_in for g in groups if g.pooled_in):  # names in order, once

@@ -194,10 +194,12 @@ def write_report(result: LiveEvalResult, out_dir: Path, command: list[str]) -> P
     """results.json and report.md in `out_dir`; returns the Markdown path."""
     out_dir.mkdir(parents=True, exist_ok=True)
     from teleserver.analysis.report import rounded_floats
+    from teleserver.provenance import describe, provenance
 
-    data = rounded_floats(result.to_dict() | {"command": " ".join(command)})
+    data = rounded_floats(result.to_dict() | {"command": " ".join(command), "provenance": provenance()})
     (out_dir / "results.json").write_text(json.dumps(data, separators=(",", ":")) + "\n")  # forces: compact
     lines = ["# Live evaluation through the teleoperation server", "", f"Command: `{' '.join(command)}`", "",
+             f"Code: {describe(provenance())}.", "",
              f"**{result.summary()}**, {result.config.duration_s:g} s each.", "",
              "| seed | success | result | grasp | lift | release | drop |", "|---|---|---|---|---|---|---|"]
     for e in result.episodes:

@@ -25,6 +25,7 @@ from teleserver.haptics.glove import force_to_duty
 from teleproto.messages import CameraFrameMsg, HapticCommand, RobotStateMsg, Sequencer, TwinSetpoint
 from teleserver.recording import topics as T
 from teleserver.recording.recorder import Recorder, RecorderConfig, config_metadata, robot_metadata
+from teleserver.provenance import provenance
 from teleserver.robot.kinematics import link_poses
 from teleserver.robot.robot import FINGERS, FLANGE, JOINT_NAMES, ROBOT, full_joint_positions
 from teleserver.robot.transforms import matrix_to_quat
@@ -104,7 +105,8 @@ def recorder_metadata(config: RolloutConfig, extra: Callable[[], dict[str, dict[
     profile = load_profile(SimDriverConfig().calibration)
 
     def meta() -> dict[str, dict[str, str]]:
-        out = {"robot": robot_metadata("xarm7", "sim-lockstep", profile), "rollout": config_metadata(config)}
+        out = {"robot": robot_metadata("xarm7", "sim-lockstep", profile), "rollout": config_metadata(config),
+               "software": provenance()}
         return out | (extra() if extra else {})
 
     return meta

@@ -28,6 +28,7 @@ from typing import Literal
 from policy.lifetime import child_env, die_with_parent
 from policy.scripted import MAX_CLOSURE_NOISE
 from teleserver.sim.task import check_variant
+from teleserver.provenance import provenance
 
 log = logging.getLogger(__name__)
 
@@ -270,7 +271,8 @@ def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, c
     out = Path(out_dir)
     plan = _collection_plan(out, cfg)  # refuses a mismatched folder before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    (out / "study.json").write_text(json.dumps({"config": asdict(cfg), "command": command or sys.argv}, indent=1))
+    (out / "study.json").write_text(json.dumps({"config": asdict(cfg), "command": command or sys.argv,
+                                                "provenance": provenance()}, indent=1))
     cost: dict[str, float] = {}
     t = time.perf_counter()
     files = _collect(out, cfg, log_fn, plan)

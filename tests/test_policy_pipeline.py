@@ -14,6 +14,7 @@ import pytest
 pytest.importorskip("torch")
 
 from policy.dataset import DatasetConfig, load_episodes  # noqa: E402
+from teleserver.provenance import git_commit  # noqa: E402
 
 POLICY = [sys.executable, "-m", "policy.cli"]
 
@@ -39,12 +40,18 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     assert [len(e) for e in eps] == [400, 400]
     assert eps[0].images["front"].shape == (400, 64, 80, 3) and eps[0].forces[:, :3].max() > 0.3
     assert eps[0].metadata["sim"]["seed"] == "3" and eps[0].operator_id == "scripted"
+    # Each product names the code that made it: this checkout's commit (none where the tests run from no checkout).
+    commit, _ = git_commit(Path(__file__).parent)
+    assert eps[0].metadata["software"].get("git_commit") == commit == summary["provenance"].get("git_commit")
+    assert eps[0].metadata["software"]["mujoco"] == summary["provenance"]["mujoco"]
 
     run("train", str(demos), "--out", str(ckpt), "--model", "haptic-act", "--preset", "cpu-small", "--epochs", "2",
         "--image-size", "64x64", "--checkpoint-every", "1", "--no-progress")
     assert (ckpt / "last.pt").exists() and (ckpt / "best.pt").exists()
     history = json.loads((ckpt / "history.json").read_text())
     assert [h["epoch"] for h in history] == [0, 1] and all("val_recon" in h for h in history)
+    trained = json.loads((ckpt / "config.json").read_text())["meta"]["provenance"]
+    assert trained.get("git_commit") == commit and trained["torch"].startswith("2.")
     # The live path's frozen model (policy.act.fast) answers recorded observations as the eager model does.
     from policy.act.inference import InferenceConfig, PolicyRunner
 
@@ -67,6 +74,10 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     assert "haptic-act vs scripted" in data["data"]["comparisons"]
     assert "policy eval" in md and "policy train" in md and "policy collect" in md  # the producing commands
     assert "p Welch" in md and "scripted" in md
+    assert data["provenance"].get("git_commit") == commit and data["provenance"]["placo"]
+    if commit is not None:  # the report names the evaluating code and each checkpoint's training code
+        assert f"Code: commit {commit[:12]}" in md
+        assert f"trained at commit {commit[:12]}" in data["data"]["groups"][0]["source"]
 
 
 def test_bad_arguments_are_one_clear_line(tmp_path: Path):

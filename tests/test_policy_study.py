@@ -14,6 +14,7 @@ from dataclasses import replace
 import pytest
 
 from policy.study import BUDGETS, StudyConfig, headline, study
+from teleserver.provenance import provenance
 
 
 def test_tiny_study_runs_end_to_end_pools_seeds_and_resumes(tmp_path):
@@ -33,6 +34,7 @@ def test_tiny_study_runs_end_to_end_pools_seeds_and_resumes(tmp_path):
     assert groups["scripted"]["tasks"][0]["variant"] == "fragile" and "break_force_n" in groups["scripted"]["tasks"][0]
     assert data["task"]["variant"] == "fragile"
     assert (tmp_path / "ckpt" / "haptic-act-s1" / "last.pt").exists()
+    assert json.loads((tmp_path / "study.json").read_text())["provenance"] == provenance()  # the code it ran
     md = (tmp_path / "report" / "report.md").read_text()
     assert "Fisher" in md and "Wilson" in md and "fragile" in md
     assert "is not in its interval).\n\n| group |" in md  # the note is a paragraph of its own, the table renders

@@ -3,6 +3,8 @@ or slipped block cannot pass, the scripted demonstrator succeeding at both, and 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -134,6 +136,9 @@ def test_a_live_run_reports_its_broken_blocks_and_peak_forces_as_lockstep_rollou
                  tmp_path, ["policy", "live-eval"])
     g, _ = live_group(tmp_path / "results.json", EvalConfig(episodes=2))
     assert (g.successes, g.broke) == (1, 1) and g.outcomes == [False, True]
+    from teleserver.provenance import provenance
+
+    assert json.loads((tmp_path / "results.json").read_text())["provenance"] == provenance()  # the code behind it
     assert g.peak_forces_n == [3.3, 1.2]
     assert g.tasks == [{"variant": "fragile", "seed": 1000, "break_force_n": 2.59},
                        {"variant": "fragile", "seed": 1001, "break_force_n": 2.1}]

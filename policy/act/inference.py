@@ -74,6 +74,7 @@ class PolicyRunner:
         self.checkpoint = Path(checkpoint)
         self.epoch = ckpt.get("epoch")
         self.training_command: list[str] = list(ckpt.get("command") or [])
+        self.training_provenance: dict[str, str] = dict(ckpt.get("provenance") or {})  # absent: trained before it
         m = self.cfg.model
         self.chunk = m.chunk
         self.query_every = min(config.query_every or m.chunk, m.chunk)

@@ -27,6 +27,7 @@ from policy.act.data import ChunkDataset, normalization_stats
 from policy.act.model import ACTPolicy, count_parameters, masked_error
 from policy.act.precision import MixedPrecision
 from policy.dataset import DatasetConfig, EpisodeData, load_episodes
+from teleserver.provenance import provenance
 
 log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = "haptic-act-checkpoint/1"
@@ -200,6 +201,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
             "stats": {k: v.tolist() for k, v in stats.items()}, "weights_source": policy.model.weights_source,
             "parameters": count_parameters(policy), "device": str(device), "command": list(sys.argv if command is None else command)}
     meta["world_size"] = 1 if ctx is None else ctx.world
+    meta["provenance"] = provenance()  # the code that trained it (a resumed training: the last run's)
     meta["corrected_rollouts"] = [e.episode_id for e in episodes if e.expert is not None]
     if main:
         (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"meta": meta}, indent=2, default=str))

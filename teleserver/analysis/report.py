@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from teleserver.provenance import describe, provenance
+
 
 def _fmt(v: Any) -> str:
     if isinstance(v, (bool, np.bool_)):
@@ -75,23 +77,25 @@ def rounded_floats(v: Any) -> Any:
 
 def write_report(out_dir, title: str, sections: list[tuple[str, str]], data: dict,
                  commands: list[str]) -> tuple[Path, Path]:
-    """Write out_dir/report.md (title, the producing commands, each (heading, markdown) section) and
-    out_dir/report.json ({"title", "commands", "data"}, floats to SIGNIFICANT_DIGITS significant digits); returns
+    """Write out_dir/report.md (title, the producing commands and code, each (heading, markdown) section) and
+    out_dir/report.json ({"title", "commands", "provenance", "data"}, floats to SIGNIFICANT_DIGITS significant
+    digits; provenance: teleserver.provenance, the code and library versions that wrote it); returns
     (md_path, json_path).
 
     Sections embed figures with relative links, e.g. `![forces](box_forces.png)` for a PNG written in out_dir.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    md = [f"# {title}", "", "Produced by:", "", "```"] + list(commands) + ["```", ""]
+    code = provenance()
+    md = [f"# {title}", "", "Produced by:", "", "```"] + list(commands) + ["```", "", f"Code: {describe(code)}.", ""]
     for heading, body in sections:
         md += [f"## {heading}", "", body.rstrip(), ""]
     md_path = out / "report.md"
     md_path.write_text("\n".join(md))
     json_path = out / "report.json"
     data = rounded_floats(_jsonable(data))
-    json_path.write_text(json.dumps({"title": title, "commands": list(commands), "data": data}, indent=1,
-                                    allow_nan=False))
+    json_path.write_text(json.dumps({"title": title, "commands": list(commands), "provenance": code, "data": data},
+                                    indent=1, allow_nan=False))
     return md_path, json_path
 
 

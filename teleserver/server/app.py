@@ -60,6 +60,7 @@ from teleserver.realtime import (
     ZENOH_THREADS, GcScheduler, RealtimeReport, apply_process_realtime, make_thread_realtime, raise_threads,
     restore_process, thread_policy,
 )
+from teleserver.provenance import provenance
 from teleserver.recording import topics
 from teleserver.recording.recorder import Recorder, config_metadata, robot_metadata
 from teleserver.robot.robot import HOME, ROBOT
@@ -382,21 +383,8 @@ class TeleServer:
             self.recorder.record(topic, item, log_time_ns)  # type: ignore[arg-type]
 
     def _static_metadata(self) -> dict[str, dict[str, str]]:
-        import importlib.metadata as md
-        import platform
-
-        from teleserver import __version__
-
         profile = self.driver.profile
-        versions = {"teleserver": __version__, "python": platform.python_version()}
-        for pkg in ("mujoco", "placo", "eclipse-zenoh", "mcap", "numpy"):
-            try:
-                versions[pkg] = md.version(pkg)
-            except md.PackageNotFoundError:
-                pass
-        from teleproto.messages import SCHEMA_VERSION
-
-        versions["protocol_schema_version"] = str(SCHEMA_VERSION)
+        versions = provenance() | {"protocol_schema_version": str(SCHEMA_VERSION)}
         return {
             "robot": robot_metadata(self.config.robot, self.driver.name, profile),
             "config": config_metadata(self.config),
@@ -716,6 +704,8 @@ class TeleServer:
         if self.config.realtime.mode != "off":  # memory locking, the GIL interval: process-wide, before threads
             self.realtime = apply_process_realtime(self.config.realtime)
         await asyncio.to_thread(self.driver.connect)
+        # the recordings' provenance runs git once per process: here, off the loop, not at a recording's start
+        await asyncio.to_thread(provenance)
         self.recorder = Recorder(self.config.recorder, self._static_metadata, to_urdf(ROBOT))
         try:
             if self._session is None:
