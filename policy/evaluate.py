@@ -123,6 +123,14 @@ class GroupResult:
         return sum(e.get("broke") is not None for e in self.events)
 
     @property
+    def struck(self) -> int | None:
+        """Episodes where the robot struck the table or the basket (event `struck`); None where an episode does not
+        say (rollouts cached before the event existed, live runs: it is not on the wire)."""
+        if any("struck" not in e for e in self.events):
+            return None
+        return sum(e["struck"] is not None for e in self.events)
+
+    @property
     def success_rate(self) -> float:
         return self.successes / self.episodes if self.episodes else float("nan")
 
@@ -410,12 +418,15 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         drops = sum(e.get("drop") is not None for e in g.events)
         never = sum(e.get("lift") is None for e in g.events)
         peaks = [p for p in g.peak_forces_n if p is not None]
-        outcomes.append([g.name, g.successes, g.broke, drops, never,
+        outcomes.append([g.name, g.successes, g.broke, drops, never, "n/a" if g.struck is None else g.struck,
                          f"{np.median(peaks):.2f}" if peaks else "", f"{max(peaks):.2f}" if peaks else ""])
     if outcomes:
         sections.append(("Outcomes per group", markdown_table(
-            ["group", "successes", "broke", "dropped", "never lifted", "median peak force [N]", "max peak force [N]"],
-            outcomes)))
+            ["group", "successes", "broke", "dropped", "never lifted", "struck table or basket",
+             "median peak force [N]", "max peak force [N]"], outcomes)
+            + f"\nStruck: a robot part pressed on the table or the basket over {task.strike_force_n:g} N (the arm "
+              "driven into the table, the fingers onto the basket's wall; it does not decide success); n/a: not "
+              "recorded (live runs, rollouts cached before the event).\n"))
     by_name: dict[str, GroupResult] = {}
     for g in groups:
         by_name.setdefault(g.name, g)  # the first of a name, as the comparisons pair them

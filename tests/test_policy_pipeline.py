@@ -71,6 +71,7 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     assert names == ["haptic-act", "scripted", "demos"]
     scripted = data["data"]["groups"][1]
     assert scripted["successes"] == 1 and scripted["seeds"] == [1000]
+    assert scripted["events"][0]["struck"] is None and "| struck table or basket |" in md
     assert "haptic-act vs scripted" in data["data"]["comparisons"]
     assert "policy eval" in md and "policy train" in md and "policy collect" in md  # the producing commands
     assert "p Welch" in md and "scripted" in md

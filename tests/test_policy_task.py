@@ -7,11 +7,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from policy.rollout import RolloutConfig, ScriptedController, run_episode
+from policy.rollout import Observation, RolloutConfig, ScriptedController, run_episode
 from policy.scripted import PHASES, ScriptedConfig
 from teleserver.sim.task import TaskConfig, TaskMonitor, set_block_pose
 from teleserver.sim.physics import MujocoSim
 from teleserver.sim.scene import SceneConfig
+from teleserver.drivers.sim import SimDriver, SimDriverConfig
+from teleserver.server.app import TeleServer
+from teleproto.messages import SceneReply
 
 NO_CAMERAS = RolloutConfig(cameras=())
 
@@ -24,6 +27,7 @@ def test_scripted_demonstrator_picks_and_places(seed):
     ev = r.events
     assert ev.grasp is not None and ev.lift is not None and ev.release is not None and ev.drop is None
     assert ev.grasp <= ev.lift < ev.release
+    assert ev.struck is None  # (seed 0's palm brushes the table, 3.7 N: under the strike force)
     assert r.steps == TaskConfig().steps == len(ep.forces_n)
     # Forces recorded at every step, and the grasp is gentle: the closing fingers stop near the 1 N target.
     grasp = ep.forces_n[ev.lift:ev.release]
@@ -82,6 +86,29 @@ def test_success_check_rejects_a_block_that_was_never_lifted():
     r = mon.result()
     assert mon.inside_basket(np.array(r.block_position))
     assert not r.success and r.reason == "the block was never lifted"
+
+
+def test_the_arm_driven_into_the_table_is_a_strike_and_stays_off_the_wire():
+    """Seed 13: the demonstrator's side grasp drives the forearm (link4) into the table during the reach (~270 N),
+    so the hand never reaches the block. The monitor records the first step over the strike force."""
+    task = TaskConfig()
+    ctl = ScriptedController(task=task)
+    with SimDriver(SimDriverConfig(mode="lockstep", seed=13, cameras=(), task=task)) as drv:
+        sim = drv.sim
+        lenient = TaskMonitor(sim, TaskConfig(strike_force_n=1000.0))  # the same physics, a higher threshold
+        ctl.reset(sim.block, drv.scene_status().task)
+        for k in range(150):  # the approach and the reach
+            st = drv.read_state()
+            drv.send_target(ctl.act(Observation(k, k * task.dt, st.q, st.fingertip_forces, {}, sim.block)))
+            drv.step(steps=int(round(task.dt / sim.timestep)))
+            lenient.update()
+        status = drv.scene_status()
+    struck = status.result.events.struck
+    assert struck is not None and 100 <= struck < 150, struck  # in the reach (steps 100-149)
+    assert lenient.result().events.struck is None and 100 < lenient.strike_force_n() < 1000
+    # The SceneReply carries the protocol's events only: a client that knows no `struck` still reads the reply.
+    reply = TeleServer._scene_reply("status", status, "")
+    assert "struck" not in reply.events and SceneReply.decode(reply.encode()).events == reply.events
 
 
 def test_phases_fill_the_episode():

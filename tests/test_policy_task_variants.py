@@ -136,6 +136,7 @@ def test_a_live_run_reports_its_broken_blocks_and_peak_forces_as_lockstep_rollou
                  tmp_path, ["policy", "live-eval"])
     g, _ = live_group(tmp_path / "results.json", EvalConfig(episodes=2))
     assert (g.successes, g.broke) == (1, 1) and g.outcomes == [False, True]
+    assert g.struck is None  # not on the wire: the report says n/a, not 0
     from teleserver.provenance import provenance
 
     assert json.loads((tmp_path / "results.json").read_text())["provenance"] == provenance()  # the code behind it

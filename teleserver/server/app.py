@@ -53,6 +53,7 @@ from teleproto.messages import (
     SceneRequest,
     Sequencer,
     ServerStatus,
+    TASK_EVENTS,
     UINT64_MAX,
     peek_version,
 )
@@ -318,7 +319,8 @@ class TeleServer:
     @staticmethod
     def _scene_reply(action: str, st, why: str) -> SceneReply:
         b, r = st.block, st.result
-        events = {k: v for k, v in vars(r.events).items() if v is not None}
+        # the protocol's events (TASK_EVENTS); `struck` is not on the wire yet: its older clients refuse unknown ones
+        events = {k: v for k, v in vars(r.events).items() if v is not None and k in TASK_EVENTS}
         forces = {k: v for k in ("break_force_n", "slip_force_n") if (v := getattr(st.task, k)) is not None}
         return SceneReply(ok=True, action=action, reason=why, seed=st.seed, episode=st.episode,
                           block=np.array([b.x, b.y, b.yaw, b.half_size]), elapsed_s=max(0.0, st.elapsed_s),

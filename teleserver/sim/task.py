@@ -8,7 +8,10 @@ the block at the pose and size drawn from the episode's seed (teleserver.sim.sce
 - grasp: the block first touches both the thumb and another finger of the hand at once;
 - lift: the block, grasped, is first `lift_height_m` above its resting height;
 - release: the hand first lets go of a lifted block (no robot contact) while it is over the basket's opening;
-- drop: the hand lets go of a lifted block anywhere else (it falls beside the basket, or onto the table).
+- drop: the hand lets go of a lifted block anywhere else (it falls beside the basket, or onto the table);
+- struck: a part of the robot first presses on the table or the basket harder than `strike_force_n` (the arm's
+  forearm or wrist driven into the table, the fingers onto the basket's wall). It does not decide success (the
+  collision's effect does: a blocked reach is never lifted); it says what a real arm would have hit.
 
 Success cannot be fooled by a block still held over the basket, balanced on its rim, or dropped beside it: at the
 end the block must lie inside the basket (its centre within the inner walls, below the rim, above the floor), at
@@ -69,6 +72,9 @@ class TaskConfig:
     slip_force_n: tuple[float, float] = (2.0, 3.5)  # heavy: the per-episode slip force's range [N], uniform
     heavy_friction: float = 0.4  # heavy: the block's sliding friction (pick_place: 1.0, the fingertips 1.2)
     fragile_timeconst_s: float = 0.05  # fragile: a softer block (MuJoCo solref time constant; pick_place 0.02)
+    # a robot part pressing on the table or basket over this is a strike (event `struck`) [N]; a hand brushing
+    # them presses a few newtons, an arm driven into the table tens to hundreds
+    strike_force_n: float = 10.0
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -84,6 +90,8 @@ class TaskConfig:
                 raise ValueError(f"{name} must be a range 0 < lo <= hi <= 50 N, got {(lo, hi)}")
         if not 0.05 <= self.heavy_friction <= 2:
             raise ValueError(f"heavy_friction must be in [0.05, 2], got {self.heavy_friction}")
+        if not 0 < self.strike_force_n <= 1000:
+            raise ValueError(f"strike_force_n must be in (0, 1000] N, got {self.strike_force_n}")
 
     @property
     def dt(self) -> float:
@@ -155,6 +163,7 @@ class TaskEvents:
     release: int | None = None
     drop: int | None = None
     broke: int | None = None  # fragile: the robot pressed the block harder than its limit
+    struck: int | None = None  # a robot part pressed the table or the basket over TaskConfig.strike_force_n
 
 
 @dataclass
@@ -204,6 +213,14 @@ class TaskMonitor:
             if m.body_rootid[b] != robot_root:
                 continue
             self._robot_geom[g] = 1 if b in thumb_bodies else 2 if b in finger_bodies else 3
+        # the geoms a strike is on: the table and the basket's (a model without them: none)
+        self._scene_geom = np.zeros(m.ngeom, dtype=bool)
+        basket = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "basket")
+        if basket >= 0:
+            self._scene_geom[m.geom_bodyid == basket] = True
+        table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+        if table >= 0:
+            self._scene_geom[table] = True
         scene = sim.config
         self._basket_xy = np.array(scene.basket_center)
         self._inner_half = scene.basket_inner_half
@@ -251,9 +268,21 @@ class TaskMonitor:
     def over_basket(self, p: np.ndarray) -> bool:
         return bool(np.all(np.abs(p[:2] - self._basket_xy) <= self._inner_half))
 
+    def strike_force_n(self) -> float:
+        """The largest normal force of one robot contact on the table or the basket now [N] (0: none)."""
+        d, worst = self.sim.data, 0.0
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom1[i], d.contact.geom2[i]
+            if (self._robot_geom[g1] and self._scene_geom[g2]) or (self._robot_geom[g2] and self._scene_geom[g1]):
+                mujoco.mj_contactForce(self.sim.model, d, i, self._wrench)
+                worst = max(worst, abs(self._wrench[0]))
+        return worst
+
     # -- the episode -------------------------------------------------------------------------------------------
     def update(self) -> None:
         s, ev, k = self._s, self._s.events, self.step
+        if ev.struck is None and self.strike_force_n() > self.config.strike_force_n:
+            ev.struck = k
         touch = self.robot_contacts()
         p = self.block_position()
         grasping = 1 in touch and 2 in touch
