@@ -322,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
 
     die_with_parent_from_env()  # a part of `policy study`: ends with it
     drop_inherited_realtime("policy")
+    from teleserver.provenance import provenance
+
+    provenance()  # the code as it is now: what this run's products name, whatever the checkout becomes meanwhile
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL (via mujoco) logs its optional module at INFO
     try:

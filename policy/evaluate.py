@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, run_episode
+from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
 from teleserver.analysis.grasp import grasp_phase
@@ -125,8 +126,8 @@ class GroupResult:
     @property
     def struck(self) -> int | None:
         """Episodes where the robot struck the table or the basket (event `struck`); None where an episode does not
-        say (rollouts cached before the event existed, live runs: it is not on the wire)."""
-        if any("struck" not in e for e in self.events):
+        say (rollouts cached before the event existed, live runs: it is not on the wire), or no episode has events."""
+        if not self.events or any("struck" not in e for e in self.events):
             return None
         return sum(e["struck"] is not None for e in self.events)
 
@@ -316,9 +317,9 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         if cfg.force_input != "measured":  # (likewise)
             key["force_input"] = cfg.force_input
         g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
-        trained_at = runner.training_provenance.get("git_commit")
+        trained = runner.training_provenance
         g.source = (f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed}"
-                    + (f", trained at commit {trained_at[:12]})" if trained_at else ")"))
+                    + (f", trained at {describe(trained).split(';')[0]})" if trained.get("git_commit") else ")"))
         g.pooled_in = name if n_same > 1 else ""
         groups.append(g)
     for name in dict.fromkeys(g.pooled_in for g in groups if g.pooled_in):  # names in order, once
@@ -474,7 +475,7 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
             "groups": [{"name": g.name, "source": g.source, "successes": g.successes, "episodes": g.episodes,
                         "success_rate": g.success_rate, "wilson_95": [g.rate.low, g.rate.high],
                         "members": g.members, "pooled_in": g.pooled_in, "tasks": g.tasks,
-                        "peak_force_n": g.peak_forces_n,
+                        "peak_force_n": g.peak_forces_n, "broke": g.broke, "struck": g.struck,
                         "seeds": g.seeds, "outcomes": g.outcomes, "events": g.events, "reasons": g.reasons,
                         "act_ms_median": g.act_ms_median,
                         "episode_mean_force_n": g.episode_means.tolist(),

@@ -729,7 +729,8 @@ class SceneReply(Message, tag="scene_reply"):
     """The server's answer to a SceneRequest: ok and why; the episode's seed, its number (resets since the server
     started: tells two episodes of one seed apart) and block (x, y [m, robot base frame], yaw [rad], half edge [m]); elapsed_s of simulated time since the reset; the task check evaluated now
     (success, and result: why not, or "block in the basket, released, at rest"); events: task event -> the
-    50 Hz control step (since the reset) it first happened at (grasp, lift, release, drop; absent: not yet)."""
+    50 Hz control step (since the reset) it first happened at (TASK_EVENTS: grasp, lift, release, drop, broke;
+    absent: not yet)."""
 
     ok: bool = _f(_Bool())
     action: str = _f(_Str(max_len=MAX_NAME_LEN))

@@ -14,6 +14,9 @@ def main(argv: list[str] | None = None) -> int:
     from teleserver.realtime import drop_inherited_realtime
 
     drop_inherited_realtime("teleserver")
+    from teleserver.provenance import provenance
+
+    provenance()  # the code as it is now: what this run's recordings and reports name
     try:
         return int(args.func(args))
     except ExposureRefused as e:  # would listen on the network unsecured: one clear line

@@ -30,6 +30,8 @@ def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 
 def test_collect_train_eval_end_to_end(tmp_path: Path):
     demos, ckpt, report = tmp_path / "demos", tmp_path / "ckpt", tmp_path / "report"
+    # Each product names the code that made it: this checkout's commit (none where the tests run from no checkout).
+    commit, _ = git_commit()
     run("collect", "--out", str(demos), "-n", "2", "--seed", "3", "--camera-size", "64x80")
     summary = json.loads((demos / "summary.json").read_text())
     assert summary["episodes"] == 2 and summary["successes"] == 2
@@ -40,8 +42,6 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     assert [len(e) for e in eps] == [400, 400]
     assert eps[0].images["front"].shape == (400, 64, 80, 3) and eps[0].forces[:, :3].max() > 0.3
     assert eps[0].metadata["sim"]["seed"] == "3" and eps[0].operator_id == "scripted"
-    # Each product names the code that made it: this checkout's commit (none where the tests run from no checkout).
-    commit, _ = git_commit(Path(__file__).parent)
     assert eps[0].metadata["software"].get("git_commit") == commit == summary["provenance"].get("git_commit")
     assert eps[0].metadata["software"]["mujoco"] == summary["provenance"]["mujoco"]
 
@@ -71,7 +71,8 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     assert names == ["haptic-act", "scripted", "demos"]
     scripted = data["data"]["groups"][1]
     assert scripted["successes"] == 1 and scripted["seeds"] == [1000]
-    assert scripted["events"][0]["struck"] is None and "| struck table or basket |" in md
+    assert scripted["events"][0]["struck"] is None and scripted["struck"] == 0 and "| struck table or basket |" in md
+    assert "| scripted | 1 | 0 | 0 | 0 | 0 |" in md  # successes, broke, dropped, never lifted, struck
     assert "haptic-act vs scripted" in data["data"]["comparisons"]
     assert "policy eval" in md and "policy train" in md and "policy collect" in md  # the producing commands
     assert "p Welch" in md and "scripted" in md

@@ -217,3 +217,19 @@ def test_the_headline_says_whether_the_intervals_overlap():
                            + [(0, 1, 0, 1)] * 15).to_dict()
     assert "Fisher p 8.4e-07 (stratified by evaluation seed 6e-08), intervals do not overlap" in headline(
         {"data": {"success_comparisons": {"act vs haptic-act": paired}}})
+
+
+def test_a_groups_strikes_are_counted_only_where_every_episode_records_them():
+    import numpy as np
+
+    from policy.evaluate import GroupResult
+
+    def group(events):
+        return GroupResult("g", 0, len(events), list(range(len(events))), events, [""] * len(events),
+                           np.zeros((0, 5)), np.zeros((0, 5)), [])
+
+    new = {"grasp": 150, "lift": None, "release": None, "drop": None, "broke": None}
+    assert group([new | {"struck": 106}, new | {"struck": None}, new | {"struck": 90}]).struck == 2
+    assert group([new | {"struck": None}]).struck == 0
+    assert group([new | {"struck": 106}, new]).struck is None  # one episode cached before the event: unknown
+    assert group([]).struck is None

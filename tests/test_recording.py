@@ -24,7 +24,7 @@ from PIL import Image
 
 from teleproto.messages import (CameraFrameMsg, HapticCommand, OperatorHand, RobotStateMsg, ServerStatus,
                                           TwinSetpoint)
-from teleserver.provenance import git_commit
+from teleserver.provenance import provenance
 from teleserver.recording import topics as T
 from teleserver.recording.reader import read_recording, recover
 from teleserver.recording.recorder import Recorder, RecorderConfig
@@ -323,7 +323,7 @@ def test_server_records_a_teleoperated_episode(tmp_path):
     assert meta["robot"]["calibration_profile"] == "sim_inspire" and "joint1" in meta["robot"]["joint_names"]
     assert json.loads(meta["config"]["json"])["rate_hz"] == 120.0
     assert "mujoco" in meta["software"] and meta["software"]["protocol_schema_version"] == "2"
-    assert meta["software"].get("git_commit") == git_commit(Path(__file__).parent)[0]  # the code that recorded it
+    assert meta["software"].get("git_commit") == provenance().get("git_commit")  # the code that recorded it
     img = np.asarray(Image.open(io.BytesIO(base64.b64decode(rec.topic("/camera/front")[-1].data["data"]))))
     assert img.shape == (480, 640, 3)
 
