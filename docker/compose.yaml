@@ -5,7 +5,7 @@
 #   1. the deployment (CA, certificates, passwords, configs), once, from the repository root:
 #        .venv/bin/teleserver certs init deploy --router-host router --router-host localhost --mount-path /deploy
 #      (or without a local install: docker compose -f docker/compose.yaml --profile setup run --rm certs)
-#   2. docker compose -f docker/compose.yaml up --build
+#   2. GIT_COMMIT=$(git rev-parse HEAD) docker compose -f docker/compose.yaml up --build
 #   3. open http://127.0.0.1:8080 (the viewer; its identity only reads)
 #
 # Each service mounts only its own identity's folder, read-only. Nothing here runs in CI (no container engine);
@@ -28,7 +28,8 @@ services:
     restart: unless-stopped
 
   server:
-    build: {context: .., dockerfile: docker/Dockerfile, target: server}
+    # GIT_COMMIT (from the shell, e.g. GIT_COMMIT=$(git rev-parse HEAD)): the commit its recordings name
+    build: {context: .., dockerfile: docker/Dockerfile, target: server, args: {GIT_COMMIT: "${GIT_COMMIT:-}"}}
     command: ["teleserver", "serve", "--zenoh-config", "/deploy/server/server.json5",
               "--viewer-zenoh-config", "/deploy/viewer/viewer.json5", "--viewer-host", "0.0.0.0", "--viewer-expose",
               "--record-dir", "/data/recordings"]

@@ -5,7 +5,8 @@ so a figure can be traced to the code that made it and regenerated with that cod
 The commit is read with `git` from the checkout this package is imported from, once per process: the command-line
 entry points read it at their start, so a checkout edited or committed to while a long run goes on does not
 relabel it. A worktree gives its own commit; a copy git does not track (installed, or in an ignored folder), or a
-machine without git, gives none.
+machine without git, gives the commit in the environment variable TELESERVER_GIT_COMMIT (the container image's
+build argument: docker/Dockerfile), else none.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 # The libraries whose versions change a result's numbers (simulation, IK, learning, wire format).
 PACKAGES = ("numpy", "mujoco", "placo", "eclipse-zenoh", "mcap", "torch", "torchvision")
 GIT_TIMEOUT_S = 5.0
+COMMIT_ENV = "TELESERVER_GIT_COMMIT"  # the commit of a copy without a checkout (an image's build argument)
 # The caller's variables that would point git at another repository or index (a hook sets them).
 _GIT_LOCATION = ("GIT_DIR", "GIT_WORK_TREE", "GIT_INDEX_FILE", "GIT_OBJECT_DIRECTORY", "GIT_COMMON_DIR",
                  "GIT_ALTERNATE_OBJECT_DIRECTORIES", "GIT_NAMESPACE", "GIT_PREFIX")
@@ -62,6 +64,8 @@ def _read() -> tuple[tuple[str, str], ...]:
 
     out = {"teleserver": __version__}
     sha, dirty = git_commit()
+    if sha is None and os.environ.get(COMMIT_ENV, "").strip():
+        sha, dirty = os.environ[COMMIT_ENV].strip(), None  # what the image was built from; its changes unknown
     if sha is not None:
         out["git_commit"] = sha
         out["git_dirty"] = "unknown" if dirty is None else "true" if dirty else "false"
@@ -76,7 +80,8 @@ def _read() -> tuple[tuple[str, str], ...]:
 
 def provenance() -> dict[str, str]:
     """This process's code and library versions, as strings (an MCAP metadata record takes str -> str):
-    teleserver, git_commit and git_dirty ("true", "false" or "unknown"; both absent without a checkout), python,
+    teleserver, git_commit and git_dirty ("true", "false" or "unknown"; both absent without a checkout or
+    TELESERVER_GIT_COMMIT), python,
     and each of PACKAGES installed. Read once per process (the first call); a fresh dict each call."""
     return dict(_read())
 

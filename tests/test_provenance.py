@@ -82,3 +82,19 @@ def test_describe_marks_uncommitted_or_unknown_changes():
     assert describe(base | {"git_dirty": "unknown"}) == (
         "commit aaaaaaaaaaaa (uncommitted changes unknown); teleserver 0.1.0")
     assert describe({"teleserver": "0.1.0"}) == "commit unknown (no git checkout); teleserver 0.1.0"
+
+
+def test_a_copy_without_a_checkout_names_the_commit_it_was_built_from(tmp_path: Path, monkeypatch):
+    """The container image has no .git: its build argument, TELESERVER_GIT_COMMIT, is the commit."""
+    monkeypatch.setenv("PATH", str(tmp_path))  # no git: as in the image, git_commit() finds nothing
+    monkeypatch.setenv(prov.COMMIT_ENV, "b" * 40)
+    prov._read.cache_clear()
+    try:
+        p = provenance()
+        assert p["git_commit"] == "b" * 40 and p["git_dirty"] == "unknown"
+        monkeypatch.setenv(prov.COMMIT_ENV, "")
+        prov._read.cache_clear()
+        assert "git_commit" not in provenance() and "git_dirty" not in provenance()
+    finally:
+        monkeypatch.undo()
+        prov._read.cache_clear()  # the rest of the session reads the real checkout again

@@ -138,3 +138,20 @@ def test_example_configs_are_what_the_generator_writes_and_zenoh_loads_them():
         text = "".join(ln for ln in path.read_text().splitlines(True) if not ln.startswith("//"))
         assert json.loads(text) == conf, f"{path} is stale: run python examples/deployment/regenerate.py"
         zenoh.Config.from_file(str(path))
+
+
+def test_the_image_copies_every_package_the_project_installs():
+    """`pip install .` in the image builds from what was copied: a package left out (teleproto once was) would
+    make every image fail at its first import."""
+    import tomllib
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = {p.rstrip("*") for p in include}
+    copied = set()
+    for line in (DOCKER / "Dockerfile").read_text().splitlines():
+        if line.startswith("COPY "):
+            *sources, _ = line.split()[1:]
+            copied |= {s.rstrip("/") for s in sources if not s.startswith("--")}
+    assert packages and all((ROOT / p).is_dir() for p in packages)
+    assert packages <= copied, f"the Dockerfile does not COPY {sorted(packages - copied)}"
+    assert {"pyproject.toml", "README.md"} <= copied
