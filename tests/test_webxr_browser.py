@@ -107,13 +107,27 @@ def within(sps, where: np.ndarray, tol: float) -> bool:
     return bool(sps) and max(np.linalg.norm(m.flange_position - where) for m in sps) < tol
 
 
-def settled(rec) -> np.ndarray:
-    """The flange position once the twin has stopped moving (10 consecutive ticks within 1e-6 m): it converges on
-    its target over the last millimetres, which a 2 mm 'reached' check does not wait for."""
+def settled(rec, hands: HandLog) -> np.ndarray:
+    """The flange position once the twin has stopped moving while fresh, unchanged hands drive it: 30 consecutive
+    ticks driven by the operator within 1e-6 m, during which at least 5 engaged hands were sent, all within 1e-7
+    of the last one's pose. It converges on its target over the last millimetres, which a 2 mm 'reached' check
+    does not wait for; and stillness alone can be a pause (a browser or shim starved of CPU sends nothing for a
+    while, and the twin moves on when its hands resume)."""
     def still():
-        sps = rec.after_tick(rec.last_tick() - 10)
-        ok = len(sps) >= 10 and all(b.tick == a.tick + 1 for a, b in zip(sps, sps[1:]))
-        return ok and max(np.linalg.norm(m.flange_position - sps[-1].flange_position) for m in sps) < 1e-6 and sps[-1]
+        sps = rec.after_tick(rec.last_tick() - 30)
+        if len(sps) < 30 or any(b.tick != a.tick + 1 for a, b in zip(sps, sps[1:])):
+            return False
+        if any(sp.driver != "operator" for sp in sps):
+            return False
+        if max(np.linalg.norm(m.flange_position - sps[-1].flange_position) for m in sps) >= 1e-6:
+            return False
+        with hands._lock:
+            recent = [h for h in hands.msgs if h.t_ns >= sps[0].t_ns]
+        last = recent[-1] if recent else None
+        same = last is not None and all(
+            h.engaged and np.abs(h.wrist_position - last.wrist_position).max() < 1e-7
+            and np.abs(h.wrist_quaternion - last.wrist_quaternion).max() < 1e-7 for h in recent)
+        return len(recent) >= 5 and same and sps[-1]
     return wait_for(still, what="the twin settled").flange_position.copy()
 
 
@@ -187,7 +201,7 @@ def test_page_drives_the_robot_and_a_dropped_link_holds_then_reconnects_without_
                 wait_for(lambda: abs(rec.last_setpoint().q[9] - m.flexion[1] * 1.47) < 0.05,
                          what="the index finger joint [rad] on the flexion")
                 # Cut the link (both ends reset, reconnections refused); the hand keeps moving meanwhile.
-                frozen = settled(rec)
+                frozen = settled(rec, hands)
                 proxy.cut_all()
                 proxy.refuse(True)
                 page.play([{"t": 0, "right": right1, "left": open_l}, {"t": 1.0, "right": right2, "left": open_l}])
