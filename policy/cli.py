@@ -8,6 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
+from policy.act.config import PRESETS
 from teleproto.messages import TASK_VARIANTS
 from teleserver.settings.types import image_size
 
@@ -122,11 +123,13 @@ def cmd_live_eval(a: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_study(a: argparse.Namespace) -> int:
-    from policy.study import BUDGETS, StudyConfig, study
+def study_config(a: argparse.Namespace):
+    """`policy study`'s StudyConfig: the budget's values, each option given over them."""
+    from policy.study import BUDGETS, StudyConfig
 
     over = {k: v for k, v in {"demos": a.demos, "train_seeds": a.train_seeds, "eval_episodes": a.episodes,
-                              "eval_seed": a.seed, "preset": a.preset, "epochs": a.epochs, "device": a.device,
+                              "eval_seed": a.seed, "preset": a.preset, "epochs": a.epochs, "batch_size": a.batch_size,
+                              "device": a.device,
                               "threads": a.threads, "collect_workers": a.collect_workers,
                               "eval_workers": a.eval_workers, "train_workers": a.train_workers, "amp": a.amp,
                               "camera_size": a.camera_size, "image_size": a.image_size,
@@ -135,8 +138,13 @@ def cmd_study(a: argparse.Namespace) -> int:
             if v is not None}
     if a.chunk_execution:
         over["temporal_ensemble"] = None
-    cfg = StudyConfig(**({"task": a.task} | BUDGETS[a.budget] | over))
-    report = study(a.out, cfg, command=a.argv)
+    return StudyConfig(**({"task": a.task} | BUDGETS[a.budget] | over))
+
+
+def cmd_study(a: argparse.Namespace) -> int:
+    from policy.study import study
+
+    report = study(a.out, study_config(a), command=a.argv)
     print(report["markdown_path"])
     return 0
 
@@ -240,14 +248,15 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--task", choices=TASK_VARIANTS, default="fragile", help=TASK_HELP)
     st.add_argument("--out", type=Path, required=True, help="the study's folder (run again to resume)")
     st.add_argument("--budget", choices=("tiny", "cpu"), default="cpu",
-                    help="tiny: a few minutes, checks the pipeline; cpu: cpu-small, 50 demonstrations, seeds 0,1, "
-                         "50 held-out episodes (the options below override either)")
-    st.add_argument("--preset", choices=("paper", "cpu-small"))
+                    help="tiny: a few minutes, checks the pipeline (the tiny preset); cpu: cpu-small, 50 "
+                         "demonstrations, seeds 0,1, 50 held-out episodes (the options below override either)")
+    st.add_argument("--preset", choices=tuple(PRESETS))
     st.add_argument("--demos", type=int, help="scripted demonstrations (seeds 0..N-1)")
     st.add_argument("--train-seeds", type=lambda s: tuple(int(x) for x in s.split(",")), help="e.g. 0,1,2")
     st.add_argument("-n", "--episodes", type=int, help="held-out evaluation episodes per checkpoint")
     st.add_argument("--seed", type=int, help="the first held-out seed (default 1000)")
     st.add_argument("--epochs", type=int)
+    st.add_argument("--batch-size", type=int, help="training batch (default the preset's)")
     st.add_argument("--image-size", type=image_size, help="HxW the model sees (default the preset's)")
     st.add_argument("--camera-size", type=image_size, help="HxW rendered (default 240x320)")
     st.add_argument("--device", help="auto (default), cpu, cuda")

@@ -12,7 +12,7 @@ import argparse
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from policy.act.config import PolicyConfig, preset
+from policy.act.config import PRESETS, PolicyConfig, preset
 from policy.worker import WorkerConfig
 from teleserver.settings import Flag, add_flags, apply_flags, flag, load_config
 from teleserver.settings.transport import transport_flags
@@ -64,8 +64,9 @@ TRAIN_FLAGS: list[Flag] = [
 
 
 def add_train_config_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=("paper", "cpu-small"), default="paper",
-                        help="the base: paper (the published configuration) or cpu-small (fits a 2-core CPU); "
+    parser.add_argument("--preset", choices=tuple(PRESETS), default="paper",
+                        help="the base: paper (the published configuration), cpu-small (fits a 2-core CPU) or "
+                             "tiny (checks a pipeline in seconds, learns nothing useful); "
                              "configs/act/<preset>.toml is the same as a file")
     parser.add_argument("--config", type=Path, default=None, metavar="FILE.toml",
                         help="a PolicyConfig file (configs/act/*.toml, or `--show-config` output) over the preset")

@@ -76,8 +76,7 @@ class StudyConfig:
 
 # Budgets: `tiny` checks the pipeline end to end in a few minutes of a 2-core CPU (its numbers mean nothing).
 BUDGETS = {
-    "tiny": dict(demos=2, train_seeds=(0,), eval_episodes=2, epochs=2, image_size=(48, 64), batch_size=2,
-                 camera_size=(96, 128)),
+    "tiny": dict(demos=2, train_seeds=(0,), eval_episodes=2, preset="tiny", epochs=2, camera_size=(96, 128)),
     "cpu": dict(),  # the defaults: cpu-small, 50 demonstrations, 2 seeds, 50 held-out episodes
 }
 

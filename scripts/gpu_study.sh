@@ -53,7 +53,7 @@ fi
 if [[ "${1:-}" == "--dry-run" ]]; then
     WORK=${WORK:-$(mktemp -d)/gpu-study-dry-run}
     exec env OMP_NUM_THREADS=1 nice -n 19 "$PYTHON" -m policy.cli study --task "$TASK" --budget tiny \
-        --preset paper --image-size 48x64 --device cpu --collect-workers 2 --eval-workers 2 \
+        --preset paper --image-size 48x64 --batch-size 2 --device cpu --collect-workers 2 --eval-workers 2 \
         --train-workers "${TRAIN_WORKERS:-2}" --amp "${AMP:-bf16}" --out "$WORK"
 fi
 WORK=${WORK:-runs/gpu-paper-$TASK}

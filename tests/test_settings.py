@@ -234,7 +234,20 @@ def policy_args(argv: list[str]):
     return policy_parser().parse_args(argv)
 
 
-@pytest.mark.parametrize("name", ["paper", "cpu-small"])
+def test_policy_study_options_override_the_budget():
+    from policy.cli import study_config
+
+    tiny = study_config(policy_args(["study", "--budget", "tiny", "--out", "x"]))
+    assert (tiny.preset, tiny.epochs, tiny.demos, tiny.batch_size, tiny.image_size) == ("tiny", 2, 2, None, None)
+    # scripts/gpu_study.sh --dry-run: the paper's model on the tiny budget, at the batch and image size given
+    dry = study_config(policy_args(["study", "--budget", "tiny", "--preset", "paper", "--image-size", "48x64",
+                                    "--batch-size", "2", "--out", "x", "--task", "heavy"]))
+    assert (dry.preset, dry.batch_size, dry.image_size, dry.epochs, dry.task) == ("paper", 2, (48, 64), 2, "heavy")
+    cpu = study_config(policy_args(["study", "--out", "x"]))
+    assert (cpu.preset, cpu.batch_size, cpu.demos, cpu.train_seeds) == ("cpu-small", None, 50, (0, 1))
+
+
+@pytest.mark.parametrize("name", ["paper", "cpu-small", "tiny"])
 def test_the_act_presets_as_files_are_the_presets(name):
     from policy.act.config import PolicyConfig, preset
 

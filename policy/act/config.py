@@ -1,10 +1,11 @@
-"""Typed configurations of ACT / Haptic-ACT: the model, its training, and two named presets.
+"""Typed configurations of ACT / Haptic-ACT: the model, its training, and three named presets.
 
 `paper()` is the published setting (Zhao et al. 2023 ACT as configured by the Haptic-ACT paper: ResNet18 per
 camera, encoder 4 / decoder 7 layers, hidden 512, feed-forward 3200, 8 heads, latent 32, chunk 50, lr 1e-5,
 batch 8, 2000 epochs, 480x640 images). `cpu_small()` is what fits a 2-core CPU in a few hours: the same
 architecture family, with smaller images, a narrower transformer and fewer epochs; it is documented in
 docs/policy.md with the figures it reached (84 % success for both models at 1200 epochs, 4-12 % at 600).
+`tiny()` checks a pipeline (tests, `policy study --budget tiny`) and learns nothing useful.
 `haptic` is the one switch between ACT and Haptic-ACT.
 """
 
@@ -131,7 +132,19 @@ def cpu_small(haptic: bool = True) -> PolicyConfig:
     )
 
 
-PRESETS = {"paper": paper, "cpu-small": cpu_small}
+def tiny(haptic: bool = True) -> PolicyConfig:
+    """Checks a pipeline in seconds, learns nothing useful: cpu-small's 96x128 images halved to 48x64, hidden 64 /
+    FF 128, 4 heads, encoder 1 / decoder 2 layers, latent 8, chunk 50 (the real chunk, so ensembling and chunk
+    execution run as with the others), 20 epochs of batch 2. `policy study --budget tiny` and the tests use it (its
+    numbers mean nothing); a query costs ~11 ms on one core, mostly the ResNet18 (docs/policy.md)."""
+    return PolicyConfig(
+        ModelConfig(haptic=haptic, image_size=(48, 64), hidden=64, ff=128, heads=4, enc_layers=1, dec_layers=2,
+                    latent=8, pretrained=False),
+        TrainConfig(lr=1e-4, lr_backbone=1e-4, batch_size=2, epochs=20, checkpoint_every=10),
+    )
+
+
+PRESETS = {"paper": paper, "cpu-small": cpu_small, "tiny": tiny}
 
 
 def preset(name: str, haptic: bool, **overrides) -> PolicyConfig:
@@ -143,4 +156,4 @@ def preset(name: str, haptic: bool, **overrides) -> PolicyConfig:
     return replace(cfg, model=replace(cfg.model, **model), train=replace(cfg.train, **train))
 
 
-__all__ = ["ModelConfig", "PRESETS", "PolicyConfig", "TrainConfig", "cpu_small", "paper", "preset"]
+__all__ = ["ModelConfig", "PRESETS", "PolicyConfig", "TrainConfig", "cpu_small", "paper", "preset", "tiny"]
