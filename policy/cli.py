@@ -175,6 +175,25 @@ def cmd_export_lerobot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(a: argparse.Namespace) -> int:
+    import json
+
+    from policy.compare import load_group, report
+    from teleserver.provenance import provenance
+
+    names = a.names.split(",") if a.names else [None] * len(a.groups)
+    if len(names) != len(a.groups):
+        raise ValueError(f"--names gives {len(names)} names for {len(a.groups)} groups")
+    md, data = report([load_group(s, n) for s, n in zip(a.groups, names)], against_first=a.against_first)
+    print(md, end="")
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "compare.md").write_text(f"# Success rates compared\n\n`{' '.join(a.argv)}`\n\n{md}")
+        (a.out / "compare.json").write_text(json.dumps(
+            {"command": a.argv, "provenance": provenance(), "data": data}, indent=1) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="policy", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -277,6 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
                          "the missing one and reports them together")
     st.add_argument("--chunk-execution", action="store_true", help="evaluate without temporal ensembling")
     st.set_defaults(func=cmd_study)
+
+    cp = sub.add_parser("compare", help="success rates of groups from different reports (report.json), compared")
+    cp.add_argument("groups", nargs="+", metavar="REPORT.json:GROUP",
+                    help="a group of a `policy eval` / `policy study` report, e.g. study/report/report.json:act")
+    cp.add_argument("--names", help="comma-separated labels for the groups (default their names)")
+    cp.add_argument("--against-first", action="store_true", help="compare each group with the first only")
+    cp.add_argument("--out", type=Path, help="also write compare.md and compare.json there")
+    cp.set_defaults(func=cmd_compare)
 
     from teleproto.session import add_transport_args
 

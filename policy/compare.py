@@ -1,0 +1,135 @@
+"""Success rates of groups from different reports, compared (`policy compare`).
+
+A study's report compares the groups it evaluated; a remedy evaluated in a study of its own (a new Haptic-ACT
+trained with force dropout or on noise-injected demonstrations, on the same held-out seeds) is compared with the
+first study's groups here, from the report.json files alone: the same statistics as `policy eval`'s (Wilson 95 %
+intervals, Fisher's exact test, the exact test stratified by evaluation seed over the seeds both groups ran), so a
+number quoted across studies in docs/results is one command away from its data.
+
+A group is named `REPORT.json:GROUP` (the group's name in that report; `policy eval`'s and `policy study`'s
+report.json). Groups of different task variants are refused: their success rates answer different questions.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from itertools import combinations
+from pathlib import Path
+
+from teleserver.analysis.report import markdown_table, rounded_floats
+from teleserver.analysis.stats import RateComparison, compare_rates, significance_marks, wilson
+
+
+@dataclass(frozen=True)
+class ReportGroup:
+    """One group of a report.json: per episode its evaluation seed, outcome and events."""
+
+    label: str  # how the comparison names it
+    path: Path
+    name: str  # its name in the report
+    variant: str
+    seeds: list[int]
+    outcomes: list[bool]
+    events: list[dict]
+
+    @property
+    def successes(self) -> int:
+        return sum(self.outcomes)
+
+    def count(self, event: str) -> int | None:
+        """Episodes in which `event` happened; None when an episode does not record it (older rollouts)."""
+        if any(event not in e for e in self.events):
+            return None
+        return sum(e[event] is not None for e in self.events)
+
+    def by_seed(self) -> dict[int, tuple[int, int]]:
+        out: dict[int, tuple[int, int]] = {}
+        for seed, ok in zip(self.seeds, self.outcomes):
+            s, n = out.get(seed, (0, 0))
+            out[seed] = (s + bool(ok), n + 1)
+        return out
+
+
+def parse_spec(spec: str) -> tuple[Path, str]:
+    """'PATH:GROUP' -> (PATH, GROUP); the group is after the last colon."""
+    path, sep, group = spec.rpartition(":")
+    if not sep or not path or not group:
+        raise ValueError(f"{spec!r}: expected REPORT.json:GROUP")
+    return Path(path), group
+
+
+def load_group(spec: str, label: str | None = None) -> ReportGroup:
+    """The group `spec` ('REPORT.json:GROUP') names. Raises ValueError naming what is missing."""
+    path, name = parse_spec(spec)
+    try:
+        data = json.loads(path.read_text())["data"]
+        groups = {g["name"]: g for g in data["groups"]}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a `policy eval` report.json ({e})") from None
+    if name not in groups:
+        raise ValueError(f"{path} has no group {name!r}; it has {', '.join(groups)}")
+    g = groups[name]
+    seeds, outcomes, events = list(g.get("seeds") or []), list(g.get("outcomes") or []), list(g.get("events") or [])
+    if not outcomes or len(outcomes) != len(seeds) or len(events) != len(seeds):
+        raise ValueError(f"{path}:{name} records no per-episode outcomes (a report written before they were kept)")
+    if sum(map(bool, outcomes)) != g["successes"] or len(outcomes) != g["episodes"]:
+        raise ValueError(f"{path}:{name}: its outcomes disagree with its success count")
+    variants = {t.get("variant", "pick_place") for t in g.get("tasks") or []} or {
+        (data.get("task") or {}).get("variant", "pick_place")}
+    if len(variants) != 1:
+        raise ValueError(f"{path}:{name} mixes task variants {sorted(variants)}")
+    return ReportGroup(label or name, path, name, variants.pop(), [int(s) for s in seeds], [bool(o) for o in outcomes],
+                       [dict(e) for e in events])
+
+
+def compare_groups(groups: list[ReportGroup], against_first: bool = False) -> dict[tuple[str, str], RateComparison]:
+    """Every pair (a, b) in the order given, b against a (or each later group against the first)."""
+    if len(groups) < 2:
+        raise ValueError("need at least two groups to compare")
+    labels = [g.label for g in groups]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"group labels repeat: {labels} (give --names)")
+    variants = {g.variant for g in groups}
+    if len(variants) != 1:
+        raise ValueError("groups of different task variants: " + ", ".join(f"{g.label} {g.variant}" for g in groups))
+    pairs = [(groups[0], g) for g in groups[1:]] if against_first else list(combinations(groups, 2))
+    out = {}
+    for a, b in pairs:
+        sa, sb = a.by_seed(), b.by_seed()
+        strata = [(*sa[s], *sb[s]) for s in sorted(sa.keys() & sb.keys())]
+        out[(a.label, b.label)] = compare_rates(a.label, a.successes, len(a.outcomes), b.label, b.successes,
+                                                len(b.outcomes), strata)
+    return out
+
+
+def _p(p: float | None) -> str:
+    return "no shared seed" if p is None else f"{p:.2e}" if p < 1e-3 else f"{p:.3g}"
+
+
+def report(groups: list[ReportGroup], against_first: bool = False) -> tuple[str, dict]:
+    """The comparison as markdown (two tables) and as data (rounded as report.json is)."""
+    cmps = compare_groups(groups, against_first)
+    counts = {g.label: {e: g.count(e) for e in ("broke", "struck")} for g in groups}
+    rows = [[g.label, f"`{g.path}:{g.name}`", wilson(g.successes, len(g.outcomes)).text(),
+             "n/a" if counts[g.label]["broke"] is None else counts[g.label]["broke"],
+             "n/a" if counts[g.label]["struck"] is None else counts[g.label]["struck"]] for g in groups]
+    md = (f"Task: {groups[0].variant}.\n\n"
+          + markdown_table(["group", "from", "success (Wilson 95 %)", "broke", "struck"], rows) + "\n"
+          + markdown_table(["a", "b", "b - a [points]", "p (Fisher)", "marks", "p (stratified by seed)",
+                            "intervals overlap"],
+                           [[a, b, f"{100 * c.diff:+.1f}", _p(c.p_fisher), significance_marks(c.p_fisher),
+                             _p(c.p_stratified) + ("" if c.p_stratified is None else f" ({c.n_strata} seeds)"),
+                             "yes" if c.intervals_overlap else "no"] for (a, b), c in cmps.items()])
+          + "\np (stratified by seed): the exact test stratified by evaluation seed (exact Cochran-Mantel-Haenszel) "
+            "over the seeds both groups ran.\n")
+    data = {"task": groups[0].variant,
+            "groups": [{"label": g.label, "report": str(g.path), "group": g.name, "successes": g.successes,
+                        "episodes": len(g.outcomes), **counts[g.label]} for g in groups],
+            "comparisons": {f"{a} vs {b}": c.to_dict() for (a, b), c in cmps.items()}}
+    return md, rounded_floats(data)
+
+
+__all__ = ["ReportGroup", "compare_groups", "load_group", "parse_spec", "report"]

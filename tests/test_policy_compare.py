@@ -1,0 +1,92 @@
+"""`policy compare`: success rates of groups from different report.json files, with the statistics of `policy eval`
+(Wilson intervals, Fisher's exact test, the exact test stratified by evaluation seed over the shared seeds)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from policy.cli import main
+from policy.compare import compare_groups, load_group, report
+from teleserver.analysis.stats import fisher_exact
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "policy-cpu-small-fragile"
+
+
+def _report(path: Path, groups: dict[str, tuple[list[int], list[bool]]], variant: str = "fragile") -> Path:
+    """A minimal report.json: per group its seeds and outcomes (events record broke; struck on the first only)."""
+    rows = []
+    for i, (name, (seeds, outcomes)) in enumerate(groups.items()):
+        events = [{"broke": None if ok else 100, **({"struck": None} if i == 0 else {})} for ok in outcomes]
+        rows.append({"name": name, "successes": sum(outcomes), "episodes": len(outcomes), "seeds": seeds,
+                     "outcomes": outcomes, "events": events,
+                     "tasks": [{"variant": variant, "seed": s} for s in seeds]})
+    path.write_text(json.dumps({"data": {"task": {"variant": variant}, "groups": rows}}))
+    return path
+
+
+def test_the_committed_cross_study_figures_come_back_from_the_reports(tmp_path, capsys):
+    """docs/results/policy-cpu-small-fragile/README.md quotes force dropout's Haptic-ACT against the first study's
+    groups (11/100 vs 2/100, p 0.018; vs ACT's 18/100, p 0.23): one command from the two report.json files."""
+    rc = main(["compare", f"{RESULTS}/report.json:act", f"{RESULTS}/report.json:haptic-act",
+               f"{RESULTS}/force-dropout/report.json:haptic-act", "--names", "act,haptic-act,haptic-act-fd",
+               "--out", str(tmp_path)])
+    assert rc == 0
+    data = json.loads((tmp_path / "compare.json").read_text())
+    c = data["data"]["comparisons"]
+    assert set(c) == {"act vs haptic-act", "act vs haptic-act-fd", "haptic-act vs haptic-act-fd"}
+    fd = c["haptic-act vs haptic-act-fd"]
+    assert (fd["rate_a"]["successes"], fd["rate_b"]["successes"]) == (2, 11)
+    assert fd["p_fisher"] == pytest.approx(fisher_exact(2, 100, 11, 100), rel=1e-5)
+    assert round(fd["p_fisher"], 3) == 0.018 and fd["n_strata"] == 50 and fd["intervals_overlap"]
+    assert round(c["act vs haptic-act-fd"]["p_fisher"], 2) == 0.23
+    # the first study's own comparison, as its report has it
+    own = json.loads((RESULTS / "report.json").read_text())["data"]["success_comparisons"]["act vs haptic-act"]
+    assert c["act vs haptic-act"]["p_fisher"] == own["p_fisher"]
+    assert c["act vs haptic-act"]["p_stratified"] == pytest.approx(own["p_stratified"], rel=1e-5)
+    groups = {g["label"]: g for g in data["data"]["groups"]}
+    assert groups["haptic-act-fd"]["broke"] == 53 and groups["act"]["struck"] is None  # not recorded then
+    assert data["command"][:2] == ["policy", "compare"] and "git_commit" in data["provenance"]
+    out = capsys.readouterr().out
+    assert "| haptic-act | haptic-act-fd | +9.0 | 0.0184 | * | 0.0189 (50 seeds) | yes |" in out
+    assert (tmp_path / "compare.md").read_text().endswith(out)
+
+
+def test_the_stratified_test_pairs_only_the_seeds_both_groups_ran(tmp_path):
+    a = _report(tmp_path / "a.json", {"x": ([1, 2, 3, 4], [True, True, False, False])})
+    b = _report(tmp_path / "b.json", {"y": ([3, 4, 5, 6], [True, True, False, False]),
+                                       "z": ([7, 8, 9, 10], [False] * 4)})
+    x, y, z = load_group(f"{a}:x"), load_group(f"{b}:y"), load_group(f"{b}:z")
+    c = compare_groups([x, y, z])
+    # x and y share seeds 3 and 4 (x fails both, y passes both); x and z share none
+    assert c[("x", "y")].n_strata == 2 and c[("x", "y")].p_stratified is not None
+    assert c[("x", "z")].p_stratified is None and c[("x", "z")].n_strata == 0
+    assert c[("x", "y")].p_fisher == pytest.approx(fisher_exact(2, 4, 2, 4))
+    assert list(compare_groups([x, y, z], against_first=True)) == [("x", "y"), ("x", "z")]
+    md, data = report([x, z])
+    assert "no shared seed" in md and data["groups"][1]["struck"] is None and data["groups"][0]["struck"] == 0
+
+
+def test_what_cannot_be_compared_is_refused_by_name(tmp_path, capsys):
+    a = _report(tmp_path / "a.json", {"x": ([1, 2], [True, False])})
+    b = _report(tmp_path / "b.json", {"x": ([1, 2], [False, False])}, variant="pick_place")
+    with pytest.raises(ValueError, match="has no group 'nope'; it has x"):
+        load_group(f"{a}:nope")
+    with pytest.raises(ValueError, match="expected REPORT.json:GROUP"):
+        load_group(str(a))
+    with pytest.raises(ValueError, match="different task variants"):
+        compare_groups([load_group(f"{a}:x"), load_group(f"{b}:x", "x2")])
+    with pytest.raises(ValueError, match="labels repeat"):
+        compare_groups([load_group(f"{a}:x"), load_group(f"{a}:x")])
+    old = json.loads(a.read_text())
+    del old["data"]["groups"][0]["outcomes"]
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="no per-episode outcomes"):
+        load_group(f"{tmp_path / 'old.json'}:x")
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["compare", f"{tmp_path / 'bad.json'}:x", f"{a}:x"]) == 2
+    assert "not a `policy eval` report.json" in capsys.readouterr().err
+    assert main(["compare", f"{a}:x", f"{a}:x", "--names", "one"]) == 2
+    assert "--names gives 1 names for 2 groups" in capsys.readouterr().err
