@@ -96,9 +96,11 @@ def test_killed_simulator_holds_at_once_says_why_and_is_restarted():
         np.testing.assert_allclose(after[-1].q, HOME, atol=1e-6)
         st = server.status()
         assert st.counters["backend.fault"] == 0 and st.source == "hold"  # held until someone engages again
-        # The operator takes control again and drives the new simulation.
-        assert c.request("engage").ok
+        # The operator takes control again and drives the new simulation. The anchors are counted before the
+        # engage (held, nothing anchors): read after it, the first tick may already have anchored (a loaded
+        # machine, the test thread late after the reply) and no second anchor would ever come.
         anchors = server.status().counters["clutch.anchors"]
+        assert c.request("engage").ok
         wait_following(server, after=anchors)
         src.position = P0 + np.array([0.0, 0.0, -0.16])
         wait_for(lambda: rec.states and np.linalg.norm(flange_position(rec.states[-1].q) - flange_position(HOME))
