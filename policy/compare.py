@@ -65,9 +65,9 @@ def load_group(spec: str, label: str | None = None) -> ReportGroup:
     try:
         data = json.loads(path.read_text())["data"]
         groups = {g["name"]: g for g in data["groups"]}
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+    except OSError as e:  # missing, a folder, unreadable
+        raise ValueError(f"{path}: {e.strerror or e}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a `policy eval` report.json ({e})") from None
     if name not in groups:
         raise ValueError(f"{path} has no group {name!r}; it has {', '.join(groups)}")

@@ -85,6 +85,10 @@ def test_what_cannot_be_compared_is_refused_by_name(tmp_path, capsys):
     (tmp_path / "old.json").write_text(json.dumps(old))
     with pytest.raises(ValueError, match="no per-episode outcomes"):
         load_group(f"{tmp_path / 'old.json'}:x")
+    with pytest.raises(ValueError, match="No such file"):
+        load_group(f"{tmp_path / 'missing.json'}:x")
+    with pytest.raises(ValueError, match="Is a directory"):
+        load_group(f"{tmp_path}:x")
     (tmp_path / "bad.json").write_text("{}")
     assert main(["compare", f"{tmp_path / 'bad.json'}:x", f"{a}:x"]) == 2
     assert "not a `policy eval` report.json" in capsys.readouterr().err
