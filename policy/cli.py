@@ -177,6 +177,7 @@ def cmd_export_lerobot(args: argparse.Namespace) -> int:
 
 def cmd_compare(a: argparse.Namespace) -> int:
     import json
+    import shlex
 
     from policy.compare import load_group, report
     from teleserver.provenance import provenance
@@ -184,11 +185,15 @@ def cmd_compare(a: argparse.Namespace) -> int:
     names = a.names.split(",") if a.names else [None] * len(a.groups)
     if len(names) != len(a.groups):
         raise ValueError(f"--names gives {len(names)} names for {len(a.groups)} groups")
+    if a.names and not all(names):
+        raise ValueError(f"--names {a.names!r} has an empty name")
+    if a.out is not None and a.out.exists() and not a.out.is_dir():
+        raise ValueError(f"--out {a.out} is a file, not a folder")
     md, data = report([load_group(s, n) for s, n in zip(a.groups, names)], against_first=a.against_first)
     print(md, end="")
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "compare.md").write_text(f"# Success rates compared\n\n`{' '.join(a.argv)}`\n\n{md}")
+        (a.out / "compare.md").write_text(f"# Success rates compared\n\n`{shlex.join(a.argv)}`\n\n{md}")
         (a.out / "compare.json").write_text(json.dumps(
             {"command": a.argv, "provenance": provenance(), "data": data}, indent=1) + "\n")
     return 0
@@ -267,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--task", choices=TASK_VARIANTS, default="fragile", help=TASK_HELP)
     st.add_argument("--out", type=Path, required=True, help="the study's folder (run again to resume)")
     st.add_argument("--budget", choices=("tiny", "cpu"), default="cpu",
-                    help="tiny: a few minutes, checks the pipeline (the tiny preset); cpu: cpu-small, 50 "
+                    help="tiny: about a minute, checks the pipeline (the tiny preset); cpu: cpu-small, 50 "
                          "demonstrations, seeds 0,1, 50 held-out episodes (the options below override either)")
     st.add_argument("--preset", choices=tuple(PRESETS))
     st.add_argument("--demos", type=int, help="scripted demonstrations (seeds 0..N-1)")

@@ -13,7 +13,7 @@ report.json). Groups of different task variants are refused: their success rates
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import combinations
 from pathlib import Path
 
@@ -23,7 +23,7 @@ from teleserver.analysis.stats import RateComparison, compare_rates, significanc
 
 @dataclass(frozen=True)
 class ReportGroup:
-    """One group of a report.json: per episode its evaluation seed, outcome and events."""
+    """One group of a report.json: per episode its evaluation seed, outcome, events and drawn task."""
 
     label: str  # how the comparison names it
     path: Path
@@ -32,6 +32,10 @@ class ReportGroup:
     seeds: list[int]
     outcomes: list[bool]
     events: list[dict]
+    tasks: list[dict] = field(default_factory=list)  # per episode: the seed's draws (limit, mass, ...); may be empty
+    task: dict = field(default_factory=dict)  # the report's task configuration (steps, fps, the limits' ranges)
+    members: tuple[str, ...] = ()  # a pooled group: the groups (training seeds) it pools
+    pooled_in: str = ""  # a training seed's group: the pooled group it is part of
 
     @property
     def successes(self) -> int:
@@ -50,6 +54,13 @@ class ReportGroup:
             out[seed] = (s + bool(ok), n + 1)
         return out
 
+    def task_of_seed(self) -> dict[int, dict]:
+        """Evaluation seed -> what it drew (the first episode of the seed; every episode of a seed draws alike)."""
+        out: dict[int, dict] = {}
+        for seed, t in zip(self.seeds, self.tasks):
+            out.setdefault(seed, t)
+        return out
+
 
 def parse_spec(spec: str) -> tuple[Path, str]:
     """'PATH:GROUP' -> (PATH, GROUP); the group is after the last colon."""
@@ -59,45 +70,97 @@ def parse_spec(spec: str) -> tuple[Path, str]:
     return Path(path), group
 
 
+def _list_of(g: dict, key: str, kind: type | tuple[type, ...], where: str) -> list:
+    v = g.get(key)
+    if v is None:
+        return []
+    if not isinstance(v, list) or not all(isinstance(x, kind) and not (kind is int and isinstance(x, bool))
+                                          for x in v):
+        raise ValueError(f"{where}: `{key}` is not a list of {getattr(kind, '__name__', kind)}")
+    return v
+
+
 def load_group(spec: str, label: str | None = None) -> ReportGroup:
-    """The group `spec` ('REPORT.json:GROUP') names. Raises ValueError naming what is missing."""
+    """The group `spec` ('REPORT.json:GROUP') names. Raises ValueError naming what is missing or malformed."""
     path, name = parse_spec(spec)
     try:
-        data = json.loads(path.read_text())["data"]
+        data = json.loads(path.read_text(encoding="utf-8"))["data"]
+        names = [g["name"] for g in data["groups"]]
         groups = {g["name"]: g for g in data["groups"]}
     except OSError as e:  # missing, a folder, unreadable
         raise ValueError(f"{path}: {e.strerror or e}") from None
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a `policy eval` report.json ({e})") from None
     if name not in groups:
-        raise ValueError(f"{path} has no group {name!r}; it has {', '.join(groups)}")
-    g = groups[name]
-    seeds, outcomes, events = list(g.get("seeds") or []), list(g.get("outcomes") or []), list(g.get("events") or [])
+        raise ValueError(f"{path} has no group {name!r}; it has {', '.join(map(str, names))}")
+    if names.count(name) > 1:  # (`policy eval` of two checkpoints without --names) which one is meant is a guess
+        raise ValueError(f"{path}: {names.count(name)} groups are named {name!r}; the name is ambiguous")
+    g, where = groups[name], f"{path}:{name}"
+    if not isinstance(g, dict) or not isinstance(data.get("task") or {}, dict):
+        raise ValueError(f"{where}: not a `policy eval` report.json group")
+    seeds, outcomes = _list_of(g, "seeds", int, where), _list_of(g, "outcomes", bool, where)
+    events, tasks = _list_of(g, "events", dict, where), _list_of(g, "tasks", dict, where)
+    members = _list_of(g, "members", str, where)
     if not outcomes or len(outcomes) != len(seeds) or len(events) != len(seeds):
-        raise ValueError(f"{path}:{name} records no per-episode outcomes (a report written before they were kept)")
-    if sum(map(bool, outcomes)) != g["successes"] or len(outcomes) != g["episodes"]:
-        raise ValueError(f"{path}:{name}: its outcomes disagree with its success count")
-    variants = {t.get("variant", "pick_place") for t in g.get("tasks") or []} or {
-        (data.get("task") or {}).get("variant", "pick_place")}
+        raise ValueError(f"{where} records no per-episode outcomes (a report written before they were kept)")
+    if tasks and len(tasks) != len(seeds):
+        raise ValueError(f"{where}: {len(tasks)} tasks for {len(seeds)} episodes")
+    successes, episodes = g.get("successes"), g.get("episodes")
+    if (not isinstance(successes, int) or not isinstance(episodes, int) or sum(outcomes) != successes
+            or len(outcomes) != episodes):
+        raise ValueError(f"{where}: its outcomes disagree with its success count")
+    variants = {t.get("variant", "pick_place") for t in tasks} or {(data.get("task") or {}).get("variant",
+                                                                                                "pick_place")}
     if len(variants) != 1:
-        raise ValueError(f"{path}:{name} mixes task variants {sorted(variants)}")
-    return ReportGroup(label or name, path, name, variants.pop(), [int(s) for s in seeds], [bool(o) for o in outcomes],
-                       [dict(e) for e in events])
+        raise ValueError(f"{where} mixes task variants {sorted(map(str, variants))}")
+    pooled_in = g.get("pooled_in") or ""
+    return ReportGroup(label or name, path, name, str(variants.pop()), seeds, outcomes, events, tasks,
+                       dict(data.get("task") or {}), tuple(members), pooled_in if isinstance(pooled_in, str) else "")
+
+
+def _same_samples(a: ReportGroup, b: ReportGroup) -> str | None:
+    """Why a and b are not independent samples (the same group twice, or a pool and one of its members)."""
+    if a.path.resolve() != b.path.resolve():
+        return None
+    if a.name == b.name:
+        return f"{a.label} and {b.label} are the same group ({a.path}:{a.name})"
+    if a.name in b.members or b.pooled_in == a.name or b.name in a.members or a.pooled_in == b.name:
+        return f"{a.label} and {b.label}: one pools the other's episodes ({a.path}); compare pooled groups, or " \
+               "training seeds with each other"
+    return None
+
+
+def _task_mismatch(a: ReportGroup, b: ReportGroup) -> str | None:
+    """Why a's and b's episodes of one seed are not the same task (the stratified test pairs them by seed)."""
+    if a.task and b.task and a.task != b.task:
+        keys = sorted(k for k in a.task.keys() | b.task.keys() if a.task.get(k) != b.task.get(k))
+        return f"{a.label} and {b.label} ran different task configurations (they differ in {', '.join(keys)})"
+    ta, tb = a.task_of_seed(), b.task_of_seed()
+    differ = sorted(s for s in ta.keys() & tb.keys() if ta[s] != tb[s])
+    if differ:
+        return (f"{a.label} and {b.label} drew different tasks on {len(differ)} shared seeds (first {differ[0]}: "
+                f"{ta[differ[0]]} vs {tb[differ[0]]})")
+    return None
 
 
 def compare_groups(groups: list[ReportGroup], against_first: bool = False) -> dict[tuple[str, str], RateComparison]:
-    """Every pair (a, b) in the order given, b against a (or each later group against the first)."""
+    """Every pair (a, b) in the order given, b against a (or each later group against the first).
+
+    Refused: repeated labels, different task variants or configurations, a seed that drew different tasks in the
+    two groups (the stratified test's premise), and two groups that share episodes."""
     if len(groups) < 2:
         raise ValueError("need at least two groups to compare")
     labels = [g.label for g in groups]
-    if len(set(labels)) != len(labels):
-        raise ValueError(f"group labels repeat: {labels} (give --names)")
+    if len(set(labels)) != len(labels) or not all(labels):
+        raise ValueError(f"group labels repeat or are empty: {labels} (give --names)")
     variants = {g.variant for g in groups}
     if len(variants) != 1:
         raise ValueError("groups of different task variants: " + ", ".join(f"{g.label} {g.variant}" for g in groups))
     pairs = [(groups[0], g) for g in groups[1:]] if against_first else list(combinations(groups, 2))
     out = {}
     for a, b in pairs:
+        if why := _same_samples(a, b) or _task_mismatch(a, b):
+            raise ValueError(why)
         sa, sb = a.by_seed(), b.by_seed()
         strata = [(*sa[s], *sb[s]) for s in sorted(sa.keys() & sb.keys())]
         out[(a.label, b.label)] = compare_rates(a.label, a.successes, len(a.outcomes), b.label, b.successes,

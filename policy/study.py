@@ -159,10 +159,14 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     last = folder / "last.pt"
     if last.exists():
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
-        trained_p = ckpt["config"]["train"].get("force_dropout", 0.0)
+        trained = ckpt["config"]["train"]
+        trained_p = trained.get("force_dropout", 0.0)
         if trained_p != dropout:  # (the training's resume refuses it too; a finished one is never resumed)
             raise ValueError(f"{last} was trained with force_dropout {trained_p}, not the study's {dropout}: give "
                              "the study another folder")
+        if trained["batch_size"] != pcfg.train.batch_size:  # its report would name the study's batch
+            raise ValueError(f"{last} was trained with batch size {trained['batch_size']}, not the study's "
+                             f"{pcfg.train.batch_size}: give the study another folder")
         if ckpt["epoch"] + 1 >= pcfg.train.epochs:
             log_fn(f"train {model} seed {seed}: done ({last})")
             return last
@@ -170,6 +174,7 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     # the equivalent `policy train` command, for the report
     command = ["policy", "train", str(out / "demos"), "--out", str(folder), "--model", model, "--task", cfg.task,
                "--preset", cfg.preset, "--seed", str(seed), "--epochs", str(pcfg.train.epochs), "--amp", cfg.amp]
+    command += ["--batch-size", str(pcfg.train.batch_size), "--image-size", "{}x{}".format(*pcfg.model.image_size)]
     if dropout:
         command += ["--force-dropout", repr(dropout)]
     r = train(files, folder, pcfg, resume=True, progress=False, command=command)

@@ -190,6 +190,9 @@ def test_force_dropout_zeroes_the_forces_of_a_seeded_share_of_training_samples_o
     with pytest.raises(ValueError, match="force_dropout 0.5"):
         train(None, tmp_path, PolicyConfig(TINY, dataclasses.replace(base, epochs=2, force_dropout=0.0)),
               resume=True, progress=False, episodes=eps)
+    with pytest.raises(ValueError, match="batch size 2, not the requested 3"):  # another batch: another training
+        train(None, tmp_path, PolicyConfig(TINY, dataclasses.replace(base, epochs=2, batch_size=3)),
+              resume=True, progress=False, episodes=eps)
 
 
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path):

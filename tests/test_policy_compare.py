@@ -61,10 +61,14 @@ def test_the_stratified_test_pairs_only_the_seeds_both_groups_ran(tmp_path):
     x, y, z = load_group(f"{a}:x"), load_group(f"{b}:y"), load_group(f"{b}:z")
     c = compare_groups([x, y, z])
     # x and y share seeds 3 and 4 (x fails both, y passes both); x and z share none
-    assert c[("x", "y")].n_strata == 2 and c[("x", "y")].p_stratified is not None
+    # two strata (x 0/1 and 0/1, y 1/1 and 1/1): the exact conditional test's two-sided p is 0.5
+    assert c[("x", "y")].n_strata == 2 and c[("x", "y")].p_stratified == pytest.approx(0.5, rel=1e-9)
     assert c[("x", "z")].p_stratified is None and c[("x", "z")].n_strata == 0
     assert c[("x", "y")].p_fisher == pytest.approx(fisher_exact(2, 4, 2, 4))
     assert list(compare_groups([x, y, z], against_first=True)) == [("x", "y"), ("x", "z")]
+    assert main(["compare", f"{a}:x", f"{b}:y", f"{b}:z", "--against-first", "--out", str(tmp_path / "o")]) == 0
+    assert set(json.loads((tmp_path / "o" / "compare.json").read_text())["data"]["comparisons"]) == {
+        "x vs y", "x vs z"}
     md, data = report([x, z])
     assert "no shared seed" in md and data["groups"][1]["struck"] is None and data["groups"][0]["struck"] == 0
 
@@ -94,3 +98,60 @@ def test_what_cannot_be_compared_is_refused_by_name(tmp_path, capsys):
     assert "not a `policy eval` report.json" in capsys.readouterr().err
     assert main(["compare", f"{a}:x", f"{a}:x", "--names", "one"]) == 2
     assert "--names gives 1 names for 2 groups" in capsys.readouterr().err
+
+
+def _edit(tmp_path: Path, src: Path, name: str, change) -> Path:
+    data = json.loads(src.read_text())
+    change(data["data"])
+    out = tmp_path / f"{name}.json"
+    out.write_text(json.dumps(data))
+    return out
+
+
+@pytest.mark.parametrize("change, why", [
+    (lambda d: d["groups"][0].pop("successes"), "disagree with its success count"),
+    (lambda d: d["groups"][0].update(successes=2), "disagree with its success count"),
+    (lambda d: d["groups"][0].update(seeds=[None, 2]), "`seeds` is not a list of int"),
+    (lambda d: d["groups"][0].update(seeds=[1.7, 2.2]), "`seeds` is not a list of int"),  # no silent truncation
+    (lambda d: d["groups"][0].update(outcomes=["true", "false"]), "`outcomes` is not a list of bool"),
+    (lambda d: d["groups"][0].update(outcomes="TF"), "`outcomes` is not a list of bool"),
+    (lambda d: d["groups"][0].update(events=[1, 2]), "`events` is not a list of dict"),
+    (lambda d: d["groups"][0].update(tasks=["fragile", "fragile"]), "`tasks` is not a list of dict"),
+    (lambda d: d.update(task="fragile"), "not a `policy eval` report.json group"),
+    (lambda d: d["groups"][0]["tasks"][1].update(variant="heavy"), r"mixes task variants \['fragile', 'heavy'\]"),
+    (lambda d: d["groups"].append(dict(d["groups"][0])), "2 groups are named 'x'; the name is ambiguous"),
+])
+def test_a_malformed_or_ambiguous_group_is_one_clear_line(tmp_path, capsys, change, why):
+    """Whatever a report.json holds, `policy compare` names the group and what is wrong with it (rc 2), never a
+    traceback, and never reads a wrong type as an outcome or a seed."""
+    a = _report(tmp_path / "a.json", {"x": ([1, 2], [True, False])})
+    bad = _edit(tmp_path, a, "bad", change)
+    with pytest.raises(ValueError, match=why):
+        load_group(f"{bad}:x")
+    assert main(["compare", f"{bad}:x", f"{a}:x", "--names", "b,a"]) == 2
+    assert f"{bad}" in capsys.readouterr().err
+
+
+def test_groups_that_are_not_independent_samples_of_one_task_are_refused(tmp_path, capsys):
+    """The stratified test pairs episodes by seed: the seeds must have drawn the same task in both reports, and
+    the groups must not share episodes (a pool and its own training seed, or one group under two labels)."""
+    a = _report(tmp_path / "a.json", {"x": ([1, 2], [True, False])})
+    pool = _edit(tmp_path, a, "pool", lambda d: d["groups"].extend([
+        dict(d["groups"][0], name="x#1", pooled_in="x"), dict(d["groups"][0], name="x#2", pooled_in="x")]))
+    with pytest.raises(ValueError, match="one pools the other's episodes"):
+        compare_groups([load_group(f"{pool}:x"), load_group(f"{pool}:x#1")])
+    with pytest.raises(ValueError, match="are the same group"):
+        compare_groups([load_group(f"{a}:x", "one"), load_group(f"{a}:x", "two")])
+    # a pool's two training seeds are separate samples: compared (as `policy eval` compares them)
+    assert compare_groups([load_group(f"{pool}:x#1"), load_group(f"{pool}:x#2")])
+    other_range = _edit(tmp_path, a, "range", lambda d: d["task"].update(break_force_n=[5.0, 9.0], steps=100))
+    with pytest.raises(ValueError, match="different task configurations .*break_force_n, steps"):
+        compare_groups([load_group(f"{a}:x"), load_group(f"{other_range}:x", "y")])
+    other_draw = _edit(tmp_path, a, "draw", lambda d: d["groups"][0]["tasks"][1].update(break_force_n=8.0))
+    with pytest.raises(ValueError, match="drew different tasks on 1 shared seeds"):
+        compare_groups([load_group(f"{a}:x"), load_group(f"{other_draw}:x", "y")])
+    assert main(["compare", f"{a}:x", f"{other_draw}:x", "--names", "a,"]) == 2
+    assert "has an empty name" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["compare", f"{a}:x", f"{other_draw}:x", "--names", "a,b", "--out", str(tmp_path / "file")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err

@@ -112,6 +112,14 @@ def test_parallel_trainings_give_the_models_of_sequential_ones(tmp_path, capfd):
     # a finished study's Haptic-ACT is not reused under another P (it would be reported as trained with it)
     with pytest.raises(ValueError, match="force_dropout 0.5"):
         _train_all(files, tmp_path / "w2", replace(cfg, amp="bf16"), lambda s: None, {})
+    # ... nor under another batch size; the recorded command names the batch and the image size it trained with
+    with pytest.raises(ValueError, match="batch size 2, not the study's 3"):
+        _train_all(files, tmp_path / "w2", replace(cfg, amp="bf16", force_dropout=0.5, batch_size=3), lambda s: None,
+                   {})
+    assert "--batch-size 2 --image-size 48x64" in " ".join(got[2][2]["command"])
+    # the tiny budget trains the tiny architecture (not the preset's default)
+    model = got[1][0]["config"]["model"]
+    assert model["hidden"] == 64 and tuple(model["image_size"]) == (48, 64)
 
 
 CHILDREN = """

@@ -172,6 +172,9 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         if ckpt["config"]["train"].get("force_dropout", 0.0) != tc.force_dropout:
             raise ValueError(f"{last}: trained with force_dropout {ckpt['config']['train'].get('force_dropout', 0.0)}"
                              f", not the requested {tc.force_dropout}")
+        if ckpt["config"]["train"]["batch_size"] != tc.batch_size:  # another batch: not the training it continues
+            raise ValueError(f"{last}: trained with batch size {ckpt['config']['train']['batch_size']}, not the "
+                             f"requested {tc.batch_size}")
         policy.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
         amp.load_state_dict(ckpt.get("grad_scaler"))
