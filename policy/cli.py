@@ -287,8 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
     st.add_argument("--collect-workers", type=int, help="parallel collection processes (default 1)")
     st.add_argument("--eval-workers", type=int, help="parallel evaluation processes (default 1)")
-    st.add_argument("--amp", choices=("off", "bf16", "fp16"),
-                    help="training precision (policy train --amp; default off: float32)")
+    st.add_argument("--amp", choices=("off", "bf16", "fp16", "auto"),
+                    help="training precision (policy train --amp; default off: float32; auto: bf16 where the "
+                         "hardware has it)")
     st.add_argument("--train-workers", type=int,
                     help="trainings at a time, each a process with --threads threads (default 1)")
     st.add_argument("--force-dropout", type=float, metavar="P",

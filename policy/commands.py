@@ -53,7 +53,8 @@ TRAIN_FLAGS: list[Flag] = [
     flag("--checkpoint-every", "train.checkpoint_every", "epochs between checkpoints"),
     flag("--device", "train.device", "auto (cuda when present), cpu, cuda, cuda:1 ..."),
     flag("--workers", "train.workers", "DataLoader worker processes (0: in the training process)"),
-    flag("--amp", "train.amp", "mixed precision: bf16 (CPU with AVX512-BF16 / AMX, or GPU), fp16 (CUDA, scaled)"),
+    flag("--amp", "train.amp", "mixed precision: bf16 (fast on a CPU with AVX512-BF16 / AMX, or a GPU), fp16 "
+         "(CUDA, scaled), auto (bf16 where the hardware has it, else off)"),
     flag("--corrections", "train.corrections", "DAgger: also the rollouts an operator took over (live-eval "
          "recordings), trained on the operator's steps only, whatever their label", const=True),
     flag("--force-dropout", "train.force_dropout", "Haptic-ACT: the share of training samples whose forces read 0 N "

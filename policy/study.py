@@ -53,7 +53,7 @@ class StudyConfig:
     collect_workers: int = 1  # parallel collection processes
     eval_workers: int = 1  # parallel evaluation processes (each a contiguous range of the held-out seeds)
     train_workers: int = 1  # trainings at a time (model x seed), each a spawned process with `threads` threads
-    amp: Literal["off", "bf16", "fp16"] = "off"  # training precision (TrainConfig.amp); fp16: CUDA only
+    amp: Literal["off", "bf16", "fp16", "auto"] = "off"  # training precision (TrainConfig.amp); fp16: CUDA only
     force_dropout: float = 0.0  # Haptic-ACT's training (TrainConfig.force_dropout); ACT ignores the forces
     closure_noise: float = 0.0  # the demonstrations' noise injection (ScriptedConfig.closure_noise, DART)
     models: tuple[str, ...] = MODELS  # which to train and evaluate (a screening run: one; run again with both)

@@ -102,6 +102,31 @@ def test_fp16_needs_cuda_and_a_bad_mode_is_refused():
         TrainConfig(amp="int8")
 
 
+@pytest.mark.parametrize("hardware", [True, False])
+def test_amp_auto_trains_in_bf16_only_where_the_cpu_has_it_and_records_the_mode(tmp_path, monkeypatch, caplog,
+                                                                                  hardware):
+    """--amp auto: bf16 on a CPU with AVX512-BF16 or AMX, float32 elsewhere (emulated bfloat16 took 14.7x the
+    float32 step on an AVX2-only EPYC); the checkpoint records the mode it trained in, and bf16 asked for on a CPU
+    without it says so."""
+    from policy.act import precision
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: hardware)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    cpu = torch.device("cpu")
+    assert precision.native_bf16(cpu) is hardware
+    assert precision.resolve_amp("auto", cpu) == ("bf16" if hardware else "off")
+    assert precision.resolve_amp("off", cpu) == "off" and precision.resolve_amp("bf16", cpu) == "bf16"
+    with pytest.raises(ValueError, match="resolved before"):
+        MixedPrecision("auto", cpu)
+    with caplog.at_level("WARNING", logger="policy.act.precision"):
+        MixedPrecision("bf16", cpu)
+    assert ("no bfloat16 hardware" in caplog.text) is not hardware
+    tc = TrainConfig(epochs=1, batch_size=2, val_fraction=0.0, device="cpu", amp="auto")
+    train(None, tmp_path, PolicyConfig(TINY, tc), progress=False, episodes=[synthetic_episode()] * 2)
+    policy, cfg, meta = load_checkpoint(tmp_path / "last.pt")
+    assert cfg.train.amp == ("bf16" if hardware else "off")
+
+
 def test_bf16_training_learns_what_float32_learns_and_resumes(tmp_path):
     """train() with amp='bf16' overfits one short episode as float32 does (within 2x of its final loss), writes
     float32 checkpoints that load into the plain model, and resumes."""

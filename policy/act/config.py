@@ -64,7 +64,9 @@ class TrainConfig:
     workers: int = 0  # DataLoader workers (0: in the training process)
     channels_last: bool = True  # the ResNets' weights and activations channels-last (oneDNN's native layout)
     fused_optimizer: bool = True  # AdamW's fused kernel (one pass over every parameter) where torch has it
-    amp: Literal["off", "bf16", "fp16"] = "off"  # mixed precision (policy/act/precision.py); fp16: CUDA only
+    # mixed precision (policy/act/precision.py); fp16: CUDA only; auto: bf16 where the hardware has it, else off
+    # (resolved when the training starts: a checkpoint records the mode it trained in)
+    amp: Literal["off", "bf16", "fp16", "auto"] = "off"
     # DAgger: also train on recorded policy rollouts an operator corrected, on the operator's steps only
     # (policy.dataset.DatasetConfig.corrections); demonstrations are used as without it
     corrections: bool = False
@@ -85,8 +87,8 @@ class TrainConfig:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.kl_weight < 0:
             raise ValueError("kl_weight must be >= 0")
-        if self.amp not in ("off", "bf16", "fp16"):
-            raise ValueError(f"amp must be 'off', 'bf16' or 'fp16', got {self.amp!r}")
+        if self.amp not in ("off", "bf16", "fp16", "auto"):
+            raise ValueError(f"amp must be 'off', 'bf16', 'fp16' or 'auto', got {self.amp!r}")
         if not 0 <= self.force_dropout <= 1:
             raise ValueError(f"force_dropout must be in [0, 1], got {self.force_dropout}")
 

@@ -25,7 +25,7 @@ from policy.act import distributed
 from policy.act.config import PolicyConfig, TrainConfig
 from policy.act.data import ChunkDataset, normalization_stats
 from policy.act.model import ACTPolicy, count_parameters, masked_error
-from policy.act.precision import MixedPrecision
+from policy.act.precision import MixedPrecision, resolve_amp
 from policy.dataset import DatasetConfig, EpisodeData, load_episodes
 from teleserver.provenance import provenance
 
@@ -150,6 +150,10 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         device, own_group = distributed.init(ctx, device)
         progress = progress and ctx.is_main
     main = ctx is None or ctx.is_main
+    if tc.amp == "auto":  # the mode this hardware runs fast; config.json and the checkpoints record that mode
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(tc, amp=resolve_amp(tc.amp, device)))
+        tc = cfg.train
+        log.info("amp auto: %s on %s", tc.amp, device)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(tc.seed)
     episodes = episodes if episodes is not None else load_training_episodes(sources, cfg)
