@@ -11,9 +11,10 @@
 # with no .venv there it uses the image's python3 (3.12, torch) and installs .whl/ into /tmp/site, unpacks .gl/
 # (NVIDIA's EGL through libglvnd), and leaves a tarball of the results and the log in $OUT for the tool to return.
 # Environment overrides: BENCH_S (90: the policy benchmark's bound, 0 skips it), COMPILE (unset), TASK (fragile), EPOCHS (400), SEEDS (0), EPISODES (25), DEMOS (50), WORKERS (14),
-# EVAL_WORKERS (12), TRAIN_WORKERS (2: ACT and Haptic-ACT train at once on the one GPU), AMP (bf16: mixed
-# precision, policy train --amp; off for float32), WORK (runs/gpu-paper-TASK), PYTHON (.venv/bin/python, else
-# python3). Run it again after an interruption: it resumes.
+# EVAL_WORKERS (12), TRAIN_WORKERS (2: ACT and Haptic-ACT train at once on the one GPU), AMP (bf16, the dry run
+# auto: mixed precision, policy train --amp; off for float32; emulated bf16 on a CPU without it is ~15x slower),
+# WORK (runs/gpu-paper-TASK), PYTHON (.venv/bin/python, else python3). Run it again after an interruption: it
+# resumes.
 # The time split is an estimate, not a measurement (no GPU has run it yet): collection ~1 min, training
 # 2 x EPOCHS x ceil(45 / 8) steps (400 epochs: ~2.3 k steps per model), evaluation 3 x EPISODES rollouts at the
 # render + forward-pass rate of the machine. Lower EPOCHS / EPISODES if the first run shows it will not fit.
@@ -54,7 +55,7 @@ if [[ "${1:-}" == "--dry-run" ]]; then
     WORK=${WORK:-$(mktemp -d)/gpu-study-dry-run}
     exec env OMP_NUM_THREADS=1 nice -n 19 "$PYTHON" -m policy.cli study --task "$TASK" --budget tiny \
         --preset paper --image-size 48x64 --batch-size 2 --device cpu --collect-workers 2 --eval-workers 2 \
-        --train-workers "${TRAIN_WORKERS:-2}" --amp "${AMP:-bf16}" --out "$WORK"
+        --train-workers "${TRAIN_WORKERS:-2}" --amp "${AMP:-auto}" --out "$WORK"
 fi
 WORK=${WORK:-runs/gpu-paper-$TASK}
 mkdir -p "$(dirname "$WORK")"
