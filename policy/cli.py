@@ -260,7 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the policies are told the fingertip forces are: the sensors' (default), or 0 N "
                         "throughout (an ablation of Haptic-ACT's force input; ACT ignores it)")
     e.add_argument("--device", default="auto")
-    e.add_argument("--threads", type=int, help="torch CPU threads (default torch's; 1 on a busy 2-core machine)")
+    e.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: on a 2-core machine with anything else running, 2 threads "
+                        "made a query 2-4x slower; alone, 1.3x faster)")
     e.add_argument("--resume", action="store_true",
                    help="keep every rollout in OUT/rollouts/ and reuse the ones already there (an interrupted run)")
     e.add_argument("--eager", action="store_true",

@@ -42,7 +42,9 @@ class EvalConfig:
     query_every: int | None = None
     camera_size: tuple[int, int] = (240, 320)
     device: str = "auto"
-    threads: int | None = None  # torch CPU threads (None: torch's default; 1 is best on a busy small machine)
+    # torch CPU threads (None: torch's default). 1: measured 2026-12-21 on the 2-core VM (cpu-small Haptic-ACT,
+    # one query): idle 29 ms vs 22 ms on 2 threads, but beside two CPU-bound processes 96 ms vs 405 ms
+    threads: int | None = 1
     eager: bool = False  # run the checkpoints' eager model instead of the frozen inference path (policy.act.fast)
     demos: Path | None = None
     live: tuple[Path, ...] = ()  # `policy live-eval` results.json files, one group each
