@@ -238,8 +238,8 @@ def test_policy_eval_infers_on_one_thread_unless_told():
     """Two threads on a 2-core machine with anything else running made a query 2-4x slower (docs/policy.md)."""
     from policy.evaluate import EvalConfig
 
-    assert policy_args(["eval", "x.pt"]).threads == 1 and EvalConfig().threads == 1
-    assert policy_args(["eval", "x.pt", "--threads", "2"]).threads == 2
+    assert policy_args(["eval", "x.pt", "--out", "r"]).threads == 1 and EvalConfig().threads == 1
+    assert policy_args(["eval", "x.pt", "--out", "r", "--threads", "2"]).threads == 2
 
 
 def test_policy_study_options_override_the_budget():
