@@ -1,0 +1,81 @@
+#!/usr/bin/env bash
+# Every policy study that docs/results quotes for issue 19, from seeds, in turn. Each step resumes from what it
+# finished (demonstrations, checkpoints, rollouts), so after an interruption run the same command again.
+#
+#   scripts/studies.sh                     # all steps, in the order below
+#   scripts/studies.sh fragile-fd compare  # some steps (each needs the steps it names as "after")
+#   scripts/studies.sh --print [STEP...]   # the commands only, nothing run
+#
+# Steps (cost on the 2-core VM, two processes at a time; docs/results/README.md has the measured ones):
+#   fragile            ACT and Haptic-ACT, 2 training seeds each, 50 held-out seeds each (~4 h)
+#   fragile-ablations  after fragile: chunk execution, and Haptic-ACT told 0 N (~10 + ~12 min)
+#   fragile-fd         Haptic-ACT trained with force dropout 0.5 (~2 h)
+#   fragile-dart       Haptic-ACT on noise-injected (DART) demonstrations, then ACT on them too (~2 h + ~2 h)
+#   pick               the paper's pick-and-place, 2 training seeds per model (~4 h)
+#   heavy              the heavy block (~4 h)
+#   compare            after fragile, fragile-fd, fragile-dart: the success rates across studies (seconds)
+#
+# Environment: WORK (runs/studies: every study's folder), PYTHON (.venv/bin/python), AMP (auto: bf16 where the
+# hardware has it; the committed results ran bf16 on a CPU with AVX512-BF16), WORKERS (2: processes per stage),
+# NICE (0). The reports land in WORK/<study>/report; docs/results/policy-cpu-small-fragile holds the committed ones
+# (compare them with the regenerated: the same seeds give the same episodes, to the rounding of another CPU).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WORK=${WORK:-runs/studies}
+PYTHON=${PYTHON:-.venv/bin/python}
+W=${WORKERS:-2}
+COMMON=(--collect-workers "$W" --train-workers "$W" --eval-workers "$W" --amp "${AMP:-auto}")
+STEPS=(fragile fragile-ablations fragile-fd fragile-dart pick heavy compare)
+PRINT=
+if [[ "${1:-}" == "--print" ]]; then PRINT=1; shift; fi
+(( $# )) && STEPS=("$@")
+for step in "${STEPS[@]}"; do  # all names checked before anything runs
+    case " fragile fragile-ablations fragile-fd fragile-dart pick heavy compare " in
+    *" $step "*) ;;
+    *) echo "scripts/studies.sh: unknown step '$step'; the steps: fragile fragile-ablations fragile-fd" \
+            "fragile-dart pick heavy compare" >&2
+       exit 2 ;;
+    esac
+done
+
+policy() {  # one command: printed, then run (unless --print)
+    echo "+ policy $*"
+    [[ -n "$PRINT" ]] || nice -n "${NICE:-0}" "$PYTHON" -m policy.cli "$@"
+}
+
+ckpts() {  # study folder, model: its training seeds' last checkpoints
+    echo "$1/ckpt/$2-s0/last.pt" "$1/ckpt/$2-s1/last.pt"
+}
+
+F=$WORK/study-fragile
+for step in "${STEPS[@]}"; do
+    case "$step" in
+    fragile)
+        policy study --task fragile --out "$F" "${COMMON[@]}" ;;
+    fragile-ablations)
+        # shellcheck disable=SC2046  # the checkpoint lists are meant to split
+        policy eval $(ckpts "$F" act) $(ckpts "$F" haptic-act) --names act,act,haptic-act,haptic-act -n 50 \
+            --seed 1000 --task fragile --threads 1 --no-scripted --query-every 10 --out "$WORK/fragile-chunk-execution"
+        # shellcheck disable=SC2046
+        policy eval $(ckpts "$F" haptic-act) --names haptic-act-zero,haptic-act-zero -n 50 --seed 1000 \
+            --task fragile --threads 1 --no-scripted --temporal-ensemble 0.01 --force-input zero \
+            --out "$WORK/fragile-zero-force" ;;
+    fragile-fd)
+        policy study --task fragile --out "$WORK/study-fragile-fd" --force-dropout 0.5 --models haptic-act \
+            "${COMMON[@]}" ;;
+    fragile-dart)  # the screening first (its report is copied before the second run rewrites it)
+        policy study --task fragile --out "$WORK/study-fragile-dart" --closure-noise 0.02 --models haptic-act \
+            "${COMMON[@]}"
+        [[ -n "$PRINT" ]] || cp -r "$WORK/study-fragile-dart/report" "$WORK/study-fragile-dart/report-haptic-act"
+        policy study --task fragile --out "$WORK/study-fragile-dart" --closure-noise 0.02 "${COMMON[@]}" ;;
+    pick)
+        policy study --task pick_place --out "$WORK/study-pick" "${COMMON[@]}" ;;
+    heavy)
+        policy study --task heavy --out "$WORK/study-heavy" "${COMMON[@]}" ;;
+    compare)
+        policy compare "$F/report/report.json:act" "$F/report/report.json:haptic-act" \
+            "$WORK/study-fragile-fd/report/report.json:haptic-act" \
+            "$WORK/study-fragile-dart/report/report.json:act" "$WORK/study-fragile-dart/report/report.json:haptic-act" \
+            --names act,haptic-act,haptic-act-fd,act-dart,haptic-act-dart --out "$WORK/compare-fragile" ;;
+    esac
+done

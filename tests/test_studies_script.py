@@ -1,0 +1,53 @@
+"""scripts/studies.sh, the one command behind issue 19's results: every command it would run parses as the policy
+CLI takes it (so the script cannot drift from the CLI unseen), in the documented order, and an unknown step is
+refused before anything runs."""
+
+from __future__ import annotations
+
+import shlex
+import subprocess
+from pathlib import Path
+
+from policy.cli import build_parser, study_config
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "studies.sh"
+
+
+def _print(*steps: str, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(SCRIPT), "--print", *steps], capture_output=True, text=True, timeout=30,
+                          env={"PATH": "/usr/bin:/bin", **env})
+
+
+def test_every_step_is_a_policy_command_the_cli_takes():
+    p = _print(WORK="/w", AMP="off")
+    assert p.returncode == 0, p.stderr
+    lines = [ln.removeprefix("+ policy ") for ln in p.stdout.splitlines()]
+    assert lines and all(not ln.startswith("+") for ln in lines)
+    args = [build_parser().parse_args(shlex.split(ln)) for ln in lines]  # SystemExit on a flag the CLI lacks
+    assert [a.command for a in args] == ["study", "eval", "eval", "study", "study", "study", "study", "study",
+                                         "compare"]
+    studies = [study_config(a) for a in args if a.command == "study"]
+    assert [(s.task, s.force_dropout, s.closure_noise, s.models) for s in studies] == [
+        ("fragile", 0.0, 0.0, ("act", "haptic-act")),
+        ("fragile", 0.5, 0.0, ("haptic-act",)),
+        ("fragile", 0.0, 0.02, ("haptic-act",)),  # the screening, then ACT on the same demonstrations
+        ("fragile", 0.0, 0.02, ("act", "haptic-act")),
+        ("pick_place", 0.0, 0.0, ("act", "haptic-act")),
+        ("heavy", 0.0, 0.0, ("act", "haptic-act"))]
+    # the cpu budget (the committed results' seeds and sizes), the environment's precision and folder
+    assert all((s.preset, s.demos, s.train_seeds, s.eval_episodes, s.amp) == ("cpu-small", 50, (0, 1), 50, "off")
+               for s in studies)
+    assert [str(a.out) for a in args if a.command == "study"][:2] == ["/w/study-fragile", "/w/study-fragile-fd"]
+    # the ablations evaluate the fragile study's own checkpoints on the study's held-out seeds
+    chunk, zero = (a for a in args if a.command == "eval")
+    assert str(chunk.checkpoints[0]) == "/w/study-fragile/ckpt/act-s0/last.pt" and chunk.query_every == 10
+    assert zero.force_input == "zero" and zero.seed == 1000 and zero.episodes == 50
+    compare = args[-1]
+    assert compare.groups[0] == "/w/study-fragile/report/report.json:act" and len(compare.groups) == 5
+
+
+def test_a_subset_runs_in_the_order_given_and_an_unknown_step_runs_nothing():
+    p = _print("fragile-fd", "compare")
+    assert p.returncode == 0 and [ln.split()[2] for ln in p.stdout.splitlines()] == ["study", "compare"]
+    p = _print("fragile", "nope")
+    assert p.returncode == 2 and p.stdout == "" and "unknown step 'nope'" in p.stderr
