@@ -17,8 +17,9 @@
 #
 # Environment: WORK (runs/studies: every study's folder), PYTHON (.venv/bin/python), AMP (auto: bf16 where the
 # hardware has it; the committed results ran bf16 on a CPU with AVX512-BF16), WORKERS (2: processes per stage),
-# NICE (0). The reports land in WORK/<study>/report; docs/results/policy-cpu-small-fragile holds the committed ones
-# (compare them with the regenerated: the same seeds give the same episodes, to the rounding of another CPU).
+# NICE (0; run in a session of its own, `setsid scripts/studies.sh`, it sets its autogroup's too: see below).
+# The reports land in WORK/<study>/report; docs/results/policy-cpu-small-fragile holds the committed ones (compare
+# them with the regenerated: the same seeds give the same episodes, to the rounding of another CPU).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${WORK:-runs/studies}
@@ -37,6 +38,15 @@ for step in "${STEPS[@]}"; do  # all names checked before anything runs
        exit 2 ;;
     esac
 done
+
+# With autogroup scheduling (Linux's default, /proc/sys/kernel/sched_autogroup_enabled) CPU time is shared between
+# sessions first, so `nice` alone does not yield to another session: measured here, two trainings at nice 19 in a
+# session of their own (setsid) took 60 % of a core each beside the test suite and two burners at nice 0. A script
+# that leads its own session gives its whole autogroup the nice level as well.
+read -r -a stat < /proc/$$/stat  # field 6: the session id (the command name, field 2, is "(bash)": no spaces)
+if [[ -z "$PRINT" && "${NICE:-0}" != 0 && -w /proc/self/autogroup && "${stat[5]}" == "$$" ]]; then
+    echo "$NICE" > /proc/self/autogroup
+fi
 
 policy() {  # one command: printed, then run (unless --print)
     echo "+ policy $*"

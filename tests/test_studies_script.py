@@ -51,3 +51,26 @@ def test_a_subset_runs_in_the_order_given_and_an_unknown_step_runs_nothing():
     assert p.returncode == 0 and [ln.split()[2] for ln in p.stdout.splitlines()] == ["study", "compare"]
     p = _print("fragile", "nope")
     assert p.returncode == 2 and p.stdout == "" and "unknown step 'nope'" in p.stderr
+
+
+def test_in_a_session_of_its_own_nice_reaches_the_autogroup(tmp_path):
+    """Autogroup scheduling shares the CPU between sessions before nice counts, so a study started with setsid at
+    nice 19 took 60 % of a core each beside the suite: the script gives its autogroup the nice level too."""
+    import os
+
+    if not os.access("/proc/self/autogroup", os.W_OK):
+        import pytest
+
+        pytest.skip("no writable /proc/self/autogroup (autogroup scheduling off, or not allowed here)")
+    fake = tmp_path / "python"  # stands in for the interpreter: reports what its process sees
+    fake.write_text("#!/bin/sh\ncat /proc/self/autogroup; echo nice $(cut -d' ' -f19 /proc/self/stat)\n")
+    fake.chmod(0o755)
+    p = subprocess.run(["setsid", "--wait", "bash", str(SCRIPT), "compare"], capture_output=True, text=True,
+                       timeout=30, env={"PATH": "/usr/bin:/bin", "PYTHON": str(fake), "NICE": "7"})
+    assert p.returncode == 0, p.stderr
+    own = os.nice(0)  # the process nice adds to the caller's; the autogroup's is set
+    assert p.stdout.splitlines()[1].endswith(" nice 7") and p.stdout.splitlines()[2] == f"nice {min(19, own + 7)}"
+    # in the caller's session the autogroup is left alone (it holds the caller's shell and everything else)
+    p = subprocess.run(["bash", str(SCRIPT), "compare"], capture_output=True, text=True, timeout=30,
+                       env={"PATH": "/usr/bin:/bin", "PYTHON": str(fake), "NICE": "7"})
+    assert p.returncode == 0 and p.stdout.splitlines()[1] == open("/proc/self/autogroup").read().strip(), p.stdout
