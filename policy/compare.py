@@ -130,13 +130,24 @@ def _same_samples(a: ReportGroup, b: ReportGroup) -> str | None:
     return None
 
 
+def _differ(x: dict, y: dict) -> bool:
+    return any(x[k] != y[k] for k in x.keys() & y.keys())
+
+
+def unshared_task_keys(groups: list[ReportGroup]) -> list[str]:
+    """Task configuration keys some of the groups' reports record and others do not (not compared)."""
+    recorded = [set(g.task) for g in groups if g.task]
+    return sorted(set.union(*recorded) - set.intersection(*recorded)) if recorded else []
+
+
 def _task_mismatch(a: ReportGroup, b: ReportGroup) -> str | None:
     """Why a's and b's episodes of one seed are not the same task (the stratified test pairs them by seed)."""
-    if a.task and b.task and a.task != b.task:
-        keys = sorted(k for k in a.task.keys() | b.task.keys() if a.task.get(k) != b.task.get(k))
+    # keys both record (a newer report may record one an older one did not: strike_force_n, a reporting threshold)
+    keys = sorted(k for k in a.task.keys() & b.task.keys() if a.task[k] != b.task[k])
+    if keys:
         return f"{a.label} and {b.label} ran different task configurations (they differ in {', '.join(keys)})"
     ta, tb = a.task_of_seed(), b.task_of_seed()
-    differ = sorted(s for s in ta.keys() & tb.keys() if ta[s] != tb[s])
+    differ = sorted(s for s in ta.keys() & tb.keys() if _differ(ta[s], tb[s]))
     if differ:
         return (f"{a.label} and {b.label} drew different tasks on {len(differ)} shared seeds (first {differ[0]}: "
                 f"{ta[differ[0]]} vs {tb[differ[0]]})")
@@ -188,10 +199,14 @@ def report(groups: list[ReportGroup], against_first: bool = False) -> tuple[str,
                              "yes" if c.intervals_overlap else "no"] for (a, b), c in cmps.items()])
           + "\np (stratified by seed): the exact test stratified by evaluation seed (exact Cochran-Mantel-Haenszel) "
             "over the seeds both groups ran.\n")
+    if unshared := unshared_task_keys(groups):
+        md += (f"\nTask settings that only some of the reports record (written by another version; not compared): "
+               f"{', '.join(unshared)}.\n")
     data = {"task": groups[0].variant,
             "groups": [{"label": g.label, "report": str(g.path), "group": g.name, "successes": g.successes,
                         "episodes": len(g.outcomes), **counts[g.label]} for g in groups],
-            "comparisons": {f"{a} vs {b}": c.to_dict() for (a, b), c in cmps.items()}}
+            "comparisons": {f"{a} vs {b}": c.to_dict() for (a, b), c in cmps.items()},
+            "task_keys_not_compared": unshared_task_keys(groups)}
     return md, rounded_floats(data)
 
 

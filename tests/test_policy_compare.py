@@ -22,7 +22,7 @@ def _report(path: Path, groups: dict[str, tuple[list[int], list[bool]]], variant
         events = [{"broke": None if ok else 100, **({"struck": None} if i == 0 else {})} for ok in outcomes]
         rows.append({"name": name, "successes": sum(outcomes), "episodes": len(outcomes), "seeds": seeds,
                      "outcomes": outcomes, "events": events,
-                     "tasks": [{"variant": variant, "seed": s} for s in seeds]})
+                     "tasks": [{"variant": variant, "seed": s, "break_force_n": 2.0} for s in seeds]})
     path.write_text(json.dumps({"data": {"task": {"variant": variant}, "groups": rows}}))
     return path
 
@@ -144,9 +144,15 @@ def test_groups_that_are_not_independent_samples_of_one_task_are_refused(tmp_pat
         compare_groups([load_group(f"{a}:x", "one"), load_group(f"{a}:x", "two")])
     # a pool's two training seeds are separate samples: compared (as `policy eval` compares them)
     assert compare_groups([load_group(f"{pool}:x#1"), load_group(f"{pool}:x#2")])
-    other_range = _edit(tmp_path, a, "range", lambda d: d["task"].update(break_force_n=[5.0, 9.0], steps=100))
+    base = _edit(tmp_path, a, "base", lambda d: d["task"].update(break_force_n=[1.5, 3.0], steps=400))
+    other_range = _edit(tmp_path, base, "range", lambda d: d["task"].update(break_force_n=[5.0, 9.0], steps=100))
     with pytest.raises(ValueError, match="different task configurations .*break_force_n, steps"):
-        compare_groups([load_group(f"{a}:x"), load_group(f"{other_range}:x", "y")])
+        compare_groups([load_group(f"{base}:x"), load_group(f"{other_range}:x", "y")])
+    # a setting one report records and an older one does not is not a difference (it is named in the output)
+    newer = _edit(tmp_path, a, "newer", lambda d: (d["task"].update(strike_force_n=10.0),
+                                                   d["groups"][0]["tasks"][1].update(block_mass_kg=0.05)))
+    md, data = report([load_group(f"{a}:x"), load_group(f"{newer}:x", "y")])
+    assert data["task_keys_not_compared"] == ["strike_force_n"] and "not compared): strike_force_n." in md
     other_draw = _edit(tmp_path, a, "draw", lambda d: d["groups"][0]["tasks"][1].update(break_force_n=8.0))
     with pytest.raises(ValueError, match="drew different tasks on 1 shared seeds"):
         compare_groups([load_group(f"{a}:x"), load_group(f"{other_draw}:x", "y")])
