@@ -45,7 +45,7 @@ done
 # that leads its own session gives its whole autogroup the nice level as well.
 read -r -a stat < /proc/$$/stat  # field 6: the session id (the command name, field 2, is "(bash)": no spaces)
 if [[ -z "$PRINT" && "${NICE:-0}" != 0 && -w /proc/self/autogroup && "${stat[5]}" == "$$" ]]; then
-    echo "$NICE" > /proc/self/autogroup
+    echo "$NICE" 2> /dev/null > /proc/self/autogroup || echo "scripts/studies.sh: could not set the autogroup's nice" >&2
 fi
 
 policy() {  # one command: printed, then run (unless --print)

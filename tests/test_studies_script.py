@@ -58,7 +58,9 @@ def test_in_a_session_of_its_own_nice_reaches_the_autogroup(tmp_path):
     nice 19 took 60 % of a core each beside the suite: the script gives its autogroup the nice level too."""
     import os
 
-    if not os.access("/proc/self/autogroup", os.W_OK):
+    probe = subprocess.run(["setsid", "--wait", "sh", "-c", "echo 7 > /proc/self/autogroup"], capture_output=True,
+                           timeout=30)
+    if not os.access("/proc/self/autogroup", os.W_OK) or probe.returncode != 0:
         import pytest
 
         pytest.skip("no writable /proc/self/autogroup (autogroup scheduling off, or not allowed here)")
