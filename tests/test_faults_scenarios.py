@@ -50,7 +50,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize("name", list(SUITE))
 def test_fault_scenario(name):
     m = SUITE[name].run()
-    assert m.passed, m
+    # the failures and notes in full (pytest's repr of the Metrics cuts a long failure off mid-sentence)
+    assert m.passed, "\n".join(["failures:", *m.failures, "notes:", str(m.notes), repr(m)])
 
 
 def test_the_report_needs_neither_pytest_nor_the_tests():
