@@ -70,13 +70,13 @@ def parse_spec(spec: str) -> tuple[Path, str]:
     return Path(path), group
 
 
-def _list_of(g: dict, key: str, kind: type | tuple[type, ...], where: str) -> list:
+def _list_of(g: dict, key: str, kind: type, where: str) -> list:
     v = g.get(key)
     if v is None:
         return []
     if not isinstance(v, list) or not all(isinstance(x, kind) and not (kind is int and isinstance(x, bool))
                                           for x in v):
-        raise ValueError(f"{where}: `{key}` is not a list of {getattr(kind, '__name__', kind)}")
+        raise ValueError(f"{where}: `{key}` is not a list of {kind.__name__}")
     return v
 
 
@@ -86,16 +86,15 @@ def load_group(spec: str, label: str | None = None) -> ReportGroup:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))["data"]
         names = [g["name"] for g in data["groups"]]
-        groups = {g["name"]: g for g in data["groups"]}
     except OSError as e:  # missing, a folder, unreadable
         raise ValueError(f"{path}: {e.strerror or e}") from None
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a `policy eval` report.json ({e})") from None
-    if name not in groups:
+    if name not in names:
         raise ValueError(f"{path} has no group {name!r}; it has {', '.join(map(str, names))}")
     if names.count(name) > 1:  # (`policy eval` of two checkpoints without --names) which one is meant is a guess
         raise ValueError(f"{path}: {names.count(name)} groups are named {name!r}; the name is ambiguous")
-    g, where = groups[name], f"{path}:{name}"
+    g, where = data["groups"][names.index(name)], f"{path}:{name}"
     if not isinstance(g, dict) or not isinstance(data.get("task") or {}, dict):
         raise ValueError(f"{where}: not a `policy eval` report.json group")
     seeds, outcomes = _list_of(g, "seeds", int, where), _list_of(g, "outcomes", bool, where)
@@ -130,8 +129,10 @@ def _same_samples(a: ReportGroup, b: ReportGroup) -> str | None:
     return None
 
 
-def _differ(x: dict, y: dict) -> bool:
-    return any(x[k] != y[k] for k in x.keys() & y.keys())
+def _differing_keys(x: dict, y: dict) -> list[str]:
+    """The keys both record with different values (a newer report may record a key an older one did not:
+    strike_force_n, a reporting threshold)."""
+    return sorted(k for k in x.keys() & y.keys() if x[k] != y[k])
 
 
 def unshared_task_keys(groups: list[ReportGroup]) -> list[str]:
@@ -142,12 +143,10 @@ def unshared_task_keys(groups: list[ReportGroup]) -> list[str]:
 
 def _task_mismatch(a: ReportGroup, b: ReportGroup) -> str | None:
     """Why a's and b's episodes of one seed are not the same task (the stratified test pairs them by seed)."""
-    # keys both record (a newer report may record one an older one did not: strike_force_n, a reporting threshold)
-    keys = sorted(k for k in a.task.keys() & b.task.keys() if a.task[k] != b.task[k])
-    if keys:
+    if keys := _differing_keys(a.task, b.task):
         return f"{a.label} and {b.label} ran different task configurations (they differ in {', '.join(keys)})"
     ta, tb = a.task_of_seed(), b.task_of_seed()
-    differ = sorted(s for s in ta.keys() & tb.keys() if _differ(ta[s], tb[s]))
+    differ = sorted(s for s in ta.keys() & tb.keys() if _differing_keys(ta[s], tb[s]))
     if differ:
         return (f"{a.label} and {b.label} drew different tasks on {len(differ)} shared seeds (first {differ[0]}: "
                 f"{ta[differ[0]]} vs {tb[differ[0]]})")

@@ -147,7 +147,7 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     import torch
 
     from policy.act.config import preset
-    from policy.act.train import train
+    from policy.act.train import check_same_training, train
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -159,14 +159,10 @@ def _train(files: list[Path], out: Path, cfg: StudyConfig, model: str, seed: int
     last = folder / "last.pt"
     if last.exists():
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
-        trained = ckpt["config"]["train"]
-        trained_p = trained.get("force_dropout", 0.0)
-        if trained_p != dropout:  # (the training's resume refuses it too; a finished one is never resumed)
-            raise ValueError(f"{last} was trained with force_dropout {trained_p}, not the study's {dropout}: give "
-                             "the study another folder")
-        if trained["batch_size"] != pcfg.train.batch_size:  # its report would name the study's batch
-            raise ValueError(f"{last} was trained with batch size {trained['batch_size']}, not the study's "
-                             f"{pcfg.train.batch_size}: give the study another folder")
+        try:  # (the training's resume refuses it too, but a finished one is never resumed)
+            check_same_training(ckpt, pcfg.train, last, whose="study's")
+        except ValueError as e:
+            raise ValueError(f"{e}: give the study another folder") from None
         if ckpt["epoch"] + 1 >= pcfg.train.epochs:
             log_fn(f"train {model} seed {seed}: done ({last})")
             return last

@@ -134,6 +134,16 @@ def make_optimizer(policy: ACTPolicy, tc: TrainConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(groups, weight_decay=tc.weight_decay)
 
 
+def check_same_training(ckpt: dict, tc: TrainConfig, where: Path, whose: str = "requested") -> None:
+    """Refuse a checkpoint whose force dropout or batch size is not `tc`'s: continued (or reused) under other
+    settings, it would not be the training its config names."""
+    trained = ckpt["config"]["train"]
+    for key, label in (("force_dropout", "force_dropout"), ("batch_size", "batch size")):
+        got, want = trained.get(key, 0.0 if key == "force_dropout" else None), getattr(tc, key)
+        if got != want:
+            raise ValueError(f"{where}: trained with {label} {got}, not the {whose} {want}")
+
+
 def _batches(loader: DataLoader, device: torch.device):
     for b in loader:
         yield {k: v.to(device, non_blocking=True) for k, v in b.items()}
@@ -173,12 +183,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
         if ckpt["config"]["model"] != cfg.to_dict()["model"]:
             raise ValueError(f"{last}: the checkpoint's model configuration differs from the requested one")
-        if ckpt["config"]["train"].get("force_dropout", 0.0) != tc.force_dropout:
-            raise ValueError(f"{last}: trained with force_dropout {ckpt['config']['train'].get('force_dropout', 0.0)}"
-                             f", not the requested {tc.force_dropout}")
-        if ckpt["config"]["train"]["batch_size"] != tc.batch_size:  # another batch: not the training it continues
-            raise ValueError(f"{last}: trained with batch size {ckpt['config']['train']['batch_size']}, not the "
-                             f"requested {tc.batch_size}")
+        check_same_training(ckpt, tc, last)
         policy.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
         amp.load_state_dict(ckpt.get("grad_scaler"))
@@ -295,5 +300,5 @@ def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, k
     return total / max(n, 1)
 
 
-__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_demonstrators", "check_task", "load_checkpoint", "load_training_episodes", "make_optimizer",
+__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_demonstrators", "check_task", "load_checkpoint", "load_training_episodes", "make_optimizer", "check_same_training",
            "pick_device", "prepare_for_training", "save_checkpoint", "split", "train"]
