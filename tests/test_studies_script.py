@@ -65,7 +65,10 @@ def test_in_a_session_of_its_own_nice_reaches_the_autogroup(tmp_path):
 
         pytest.skip("no writable /proc/self/autogroup (autogroup scheduling off, or not allowed here)")
     fake = tmp_path / "python"  # stands in for the interpreter: reports what its process sees
-    fake.write_text("#!/bin/sh\ncat /proc/self/autogroup; echo nice $(cut -d' ' -f19 /proc/self/stat)\n")
+    # the kernel prints nothing for the default autogroup (a process no ancestor of which called setsid, as under CI),
+    # so each figure goes on a tagged line of its own
+    fake.write_text("#!/bin/sh\necho \"group $(cat /proc/self/autogroup)\"\n"
+                    "echo nice $(cut -d' ' -f19 /proc/self/stat)\n")
     fake.chmod(0o755)
     p = subprocess.run(["setsid", "--wait", "bash", str(SCRIPT), "compare"], capture_output=True, text=True,
                        timeout=30, env={"PATH": "/usr/bin:/bin", "PYTHON": str(fake), "NICE": "7"})
@@ -75,4 +78,5 @@ def test_in_a_session_of_its_own_nice_reaches_the_autogroup(tmp_path):
     # in the caller's session the autogroup is left alone (it holds the caller's shell and everything else)
     p = subprocess.run(["bash", str(SCRIPT), "compare"], capture_output=True, text=True, timeout=30,
                        env={"PATH": "/usr/bin:/bin", "PYTHON": str(fake), "NICE": "7"})
-    assert p.returncode == 0 and p.stdout.splitlines()[1] == open("/proc/self/autogroup").read().strip(), p.stdout
+    own_group = open("/proc/self/autogroup").read().strip()
+    assert p.returncode == 0 and p.stdout.splitlines()[1].strip() == f"group {own_group}".strip(), p.stdout
