@@ -7,6 +7,7 @@ operator and skill group), and the operator grasps by feel with feedback on and 
 
     .venv/bin/python benchmarks/simulated_study.py --episodes 6 -o study_out
     .venv/bin/python benchmarks/simulated_study.py --episodes 2 --skills expert --no-place   # a quick look
+    .venv/bin/python benchmarks/simulated_study.py --lockstep --episodes 16 -o study_lockstep   # deterministic
     .venv/bin/python benchmarks/simulated_study.py --task fragile --care 0.5 --episodes 4 -o study_fragile
     .venv/bin/python benchmarks/simulated_study.py --task fragile --grasp servo --care 0.75 -o study_servo
     .venv/bin/python benchmarks/simulated_study.py --task fragile --grasp fingers --grip-fraction 0.6 -o study_fingers
@@ -15,12 +16,18 @@ operator and skill group), and the operator grasps by feel with feedback on and 
 seed): the block breaks above its force limit, or slips out below its slip force, and the episode's label is the
 server's task check (a broken block fails even in the basket).
 
+`--lockstep` runs each episode without the server's threads and Zenoh: its control core, the lockstep simulation
+and the operator on simulated time, the messages encoded as on the wire with a fixed delay (run_episode_lockstep).
+Its results do not depend on the machine's load; through the real server, a loaded machine delays the glove's
+command and the operator's hands, and a grasp by feel closes further before it stops.
+
 Prints the analysis' summary line (means, relative difference, p-values) and where the report is.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import socket
 import threading
 import time
@@ -130,6 +137,151 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
                          source.log.stopped_closure, source.log.max_duty)
 
 
+def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: int, operator_seed: int,
+                         place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None,
+                         task: str = "pick_place", care: float = 1.0, feel: str = "feel",
+                         grip_fraction: float | None = None, link_delay_s: float = 0.005) -> EpisodeResult:
+    """run_episode's episode with no thread, no Zenoh and no wall clock: deterministic, on any machine load.
+
+    The server's parts as the server wires them, driven in one loop on simulated time: its control core
+    (teleserver.control.core: arbiter, clutch, twin IK, safety filter) at its tick rate, the simulation stepped to
+    each tick (lockstep), the robot state and the glove's command at the state rate (zeros with feedback off), the
+    recorder. The operator and its client: the hands at the client's rate, heartbeats, the liveliness token, the
+    engage request after the first hand. Every message goes encoded and decoded as on the wire and arrives
+    `link_delay_s` [s] after it was sent (each way); the operator's perception is served before each of its samples.
+    The recording has the realtime episode's topics, metadata and label, stamped in simulated time from the wall
+    clock at its start (which names the file). What it leaves out: the scheduling of a real machine, which is what
+    makes run_episode's forces vary from run to run under load."""
+    from clients.client import ClientConfig
+    from clients.sources.operators import OperatorConfig, OperatorSource
+    from teleproto.keys import Keys
+    from teleproto.messages import (ControlRequest, HapticCommand, Heartbeat, OperatorHand, RobotStateMsg, Sequencer,
+                                    TwinSetpoint)
+    from teleserver.control.arbitration import ArbiterConfig
+    from teleserver.control.core import ControlCore, CoreConfig
+    from teleserver.drivers.sim import SimDriver, SimDriverConfig
+    from teleserver.haptics.glove import force_to_duty
+    from teleserver.recording import topics
+    from teleserver.provenance import provenance
+    from teleserver.recording.recorder import Recorder, RecorderConfig, config_metadata, robot_metadata
+    from teleserver.robot.robot import HOME, ROBOT
+    from teleserver.robot.urdf import to_urdf
+    from teleserver.server.config import ServerConfig
+    from teleserver.sim.task import TaskConfig, check_variant
+
+    if link_delay_s < 0:
+        raise ValueError(f"link_delay_s must be >= 0, got {link_delay_s}")
+    t_wall = time.monotonic()
+    scfg = ServerConfig(arbiter=ArbiterConfig(silence_timeout_s=1.0),
+                        sim=SimDriverConfig(mode="lockstep", seed=scene_seed,
+                                            task=TaskConfig(variant=check_variant(task))))
+    ccfg = ClientConfig(client_id="operator-1", operator_id=operator_id or f"sim-{skill}", print_hz=0)
+    keys, cid = Keys(scfg.robot), ccfg.client_id
+    grip_n = None
+    if grip_fraction is not None and feedback == "on":
+        drawn = scfg.sim.task.episode(scene_seed)
+        threshold = drawn.break_force_n if drawn.break_force_n is not None else drawn.slip_force_n
+        if threshold is None:
+            raise ValueError(f"grip_fraction needs a force-critical task (fragile, heavy), not {task}")
+        grip_n = grip_fraction * threshold
+    grasp = feel if feedback == "on" else "sight"
+    source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place, care=care,
+                                           grip_n=grip_n, pinch="precision" if feel == "fingers" else None))
+    core = ControlCore(CoreConfig(rate_hz=scfg.rate_hz, arbiter=scfg.arbiter, policy=scfg.policy, twin=scfg.twin,
+                                  clutch=scfg.clutch, safety=scfg.safety, peers=scfg.peers), HOME)
+    tick_ns, hand_ns = 1e9 / scfg.rate_hz, 1e9 / ccfg.rate_hz
+    every_state = max(1, round(scfg.rate_hz / scfg.state_rate_hz))  # ticks per robot state
+    delay_ns = round(link_delay_s * 1e9)
+    base_ns = time.time_ns()
+    to_core: list[tuple[int, str, bytes]] = []  # (arrival [ns from base], stream, payload), in sending order
+    to_operator: list[tuple[int, object]] = []  # (arrival, message decoded from its bytes)
+    seq = {k: Sequencer() for k in ("state", "haptics", "hand", "heartbeat")}
+    with SimDriver(scfg.sim) as drv, contextlib.ExitStack() as cleanup:
+        # a large queue: the loop produces faster than real time, and nothing may be dropped
+        recorder = Recorder(RecorderConfig(directory=out_dir, queue_size=65536), lambda: {
+            "robot": robot_metadata(scfg.robot, "sim-lockstep", drv.profile), "config": config_metadata(scfg),
+            "software": provenance()}, to_urdf(ROBOT))
+        cleanup.callback(recorder.close)
+        sim_steps_done = 0
+        core.reset(drv.read_state().q, base_ns)  # the set-point starts where the robot is (the server's run())
+        core.liveliness(keys.liveliness("operator", cid), True, base_ns)
+        notes = f"simulated {skill}, grasp by {grasp}, scene {scene_seed} (lockstep)"
+        r = recorder.start(task, ccfg.operator_id, notes, skill, {"haptic_feedback": feedback}, t_ns=base_ns)
+        if not r.ok:
+            raise RuntimeError(f"record start refused: {r.reason}")
+        engaged, next_engage_ns, next_hand, next_hb, tick = False, 0, 0, 0, 0
+        while not source.done and tick * tick_ns < timeout_s * 1e9:
+            now = round(tick * tick_ns)
+            for arrival, stream, payload in [m for m in to_core if m[0] <= now]:  # arrived since the last tick
+                if stream == "control":  # a query: answered at once (its reply is not delayed here)
+                    engaged = core.control_request(keys.control(cid), payload, base_ns + arrival).ok
+                else:
+                    core.receive(stream, keys.operator_hand(cid) if stream == "operator_hand" else keys.heartbeat(cid),
+                                 payload, base_ns + arrival)
+            to_core = [m for m in to_core if m[0] > now]
+            out = core.step(base_ns + now)
+            drv.send_target(out.q)
+            for rec in core.drain():
+                recorder.record(rec.topic, rec.item, rec.log_time_ns)
+            recorder.record(topics.SETPOINT, out.setpoint)
+            to_operator.append((now + delay_ns, TwinSetpoint.decode(out.setpoint.encode())))
+            if tick % every_state == 0:
+                st = drv.read_state()
+                msg = RobotStateMsg(q=st.q, dq=st.dq, motor_values=st.motor_values,
+                                    fingertip_forces=st.fingertip_forces, contact_forces=st.contact_forces,
+                                    state_t_ns=base_ns + now, t_ns=base_ns + now, seq=seq["state"].next(),
+                                    objects={n: np.concatenate([p.position, p.quaternion])
+                                             for n, p in st.objects.items()} or None)
+                on = feedback == "on"
+                f = st.fingertip_forces
+                hap = HapticCommand(forces=f if on else np.zeros(len(f)), duty=force_to_duty(f) if on else
+                                    np.zeros(len(f)), state_t_ns=base_ns + now, t_ns=base_ns + now,
+                                    seq=seq["haptics"].next())
+                recorder.record(topics.ROBOT_STATE, msg, base_ns + now)
+                recorder.record(topics.HAPTICS, hap, base_ns + now)
+                to_operator += [(now + delay_ns, RobotStateMsg.decode(msg.encode())),
+                                (now + delay_ns, HapticCommand.decode(hap.encode()))]
+            # The client's samples before the next tick, each after what reached the operator by then.
+            end = (tick + 1) * tick_ns
+            while next_hand * hand_ns < end:
+                t = round(next_hand * hand_ns)
+                for arrival, m in [m for m in to_operator if m[0] <= t]:
+                    {TwinSetpoint: source.on_setpoint, RobotStateMsg: source.on_robot_state,
+                     HapticCommand: source.on_haptics}[type(m)](m)
+                to_operator = [m for m in to_operator if m[0] > t]
+                sample = source.sample(t / 1e9)
+                if sample is not None:
+                    hand = OperatorHand(client_id=cid, operator_id=ccfg.operator_id, engaged=sample.engaged,
+                                        frame=sample.frame, wrist_position=sample.wrist_position,
+                                        wrist_quaternion=sample.wrist_quaternion, flexion=sample.flexion,
+                                        thumb_abduction=sample.thumb_abduction, seq=seq["hand"].next(),
+                                        t_ns=base_ns + t)
+                    to_core.append((t + delay_ns, "operator_hand", hand.encode()))
+                    if not engaged and t >= next_engage_ns:  # the client asks once it has a hand, then retries
+                        to_core.append((t + delay_ns, "control", ControlRequest(
+                            client_id=cid, operator_id=ccfg.operator_id, action="engage").encode()))
+                        next_engage_ns = t + round(ccfg.retry_s * 1e9)
+                if t >= next_hb * 1e9 / ccfg.heartbeat_hz:
+                    to_core.append((t + delay_ns, "heartbeat", Heartbeat(client_id=cid, role="operator",
+                                                                          seq=seq["heartbeat"].next(),
+                                                                          t_ns=base_ns + t).encode()))
+                    next_hb += 1
+                next_hand += 1
+            # the physics to the next tick, in whole steps (a tick is 4.17 steps of 2 ms: 4 or 5 of them)
+            n = int(end * 1e-9 / drv.sim.timestep + 1e-9) - sim_steps_done
+            drv.step(steps=n)
+            sim_steps_done += n
+            tick += 1
+        label, reason = _label(source, place, drv.scene_status().result)
+        done = recorder.stop(label, reason, t_ns=base_ns + round(tick * tick_ns))
+    if not done.ok:
+        raise RuntimeError(f"record stop failed: {done.reason}")
+    if done.counters.get("dropped", 0):
+        raise RuntimeError(f"the recording dropped {done.counters['dropped']} messages")
+    return EpisodeResult(done.path, skill, feedback, scene_seed, label, reason, time.monotonic() - t_wall,
+                         source.log.stopped_closure, source.log.max_duty)
+
+
 def _label(source, place: bool, result) -> tuple[str, str]:
     """(label, why). place: the server's task check (teleserver.sim.task: in the basket, released, at rest, and
     on fragile not broken). Lift and hold (no place): the block held up and, on fragile, not broken."""
@@ -146,17 +298,22 @@ def _label(source, place: bool, result) -> tuple[str, str]:
 
 def run_study(out_dir: Path, skills: tuple[str, ...] = ("expert", "beginner"), episodes: int = 3,
               place: bool = True, seed: int = 0, log=print, task: str = "pick_place", care: float = 1.0,
-              feel: str = "feel", grip_fraction: float | None = None, cameras: tuple[str, ...] = ()
-              ) -> list[EpisodeResult]:
-    """`episodes` per skill and condition, conditions alternated (off, on, off, ...) like a counterbalanced study."""
+              feel: str = "feel", grip_fraction: float | None = None, cameras: tuple[str, ...] = (),
+              lockstep: bool = False) -> list[EpisodeResult]:
+    """`episodes` per skill and condition, conditions alternated (off, on, off, ...) like a counterbalanced study.
+    lockstep: each episode by run_episode_lockstep (deterministic; no cameras), else through the real server."""
+    if lockstep and cameras:
+        raise ValueError("lockstep episodes render no cameras (run them through the server: lockstep=False)")
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
     for skill in skills:
         for k in range(episodes):
             for feedback in (("off", "on") if k % 2 == 0 else ("on", "off")):
                 scene = SCENE_SEEDS[k % len(SCENE_SEEDS)]
-                r = run_episode(out_dir, skill, feedback, scene, operator_seed=seed * 1000 + k, place=place,
-                                task=task, care=care, feel=feel, grip_fraction=grip_fraction, cameras=cameras)
+                kw = dict(operator_seed=seed * 1000 + k, place=place, task=task, care=care, feel=feel,
+                          grip_fraction=grip_fraction)
+                r = (run_episode_lockstep(out_dir, skill, feedback, scene, **kw) if lockstep else
+                     run_episode(out_dir, skill, feedback, scene, cameras=cameras, **kw))
                 log(f"study: {skill:12s} feedback {feedback:3s} scene {scene}: {r.label:7s} ({r.reason}) "
                     f"closure {r.stopped_closure or 0:.2f} max duty {r.max_duty:.2f} ({r.wall_s:.1f} s) {r.path}")
                 results.append(r)
@@ -186,6 +343,9 @@ def main(argv: list[str] | None = None) -> int:
                         "duty threshold x --care)")
     p.add_argument("--cameras", type=lambda s: tuple(c for c in s.split(",") if c), default=(),
                    help="cameras to render (240x320) and record, e.g. front: episodes a policy can train on")
+    p.add_argument("--lockstep", action="store_true",
+                   help="each episode in lockstep on simulated time (the server's control core, no thread, no Zenoh): "
+                        "deterministic on any machine load, ~3x faster than real time; no cameras")
     args = p.parse_args(argv)
     import teleserver  # noqa: F401  (MUJOCO_GL before mujoco)
     from teleserver.analysis.study import AnalysisConfig, analyze_main
@@ -193,7 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     rec_dir = args.output / "recordings"
     results = run_study(rec_dir, tuple(args.skills), args.episodes, not args.no_place, args.seed, task=args.task,
-                        care=args.care, feel=args.grasp, grip_fraction=args.grip_fraction, cameras=args.cameras)
+                        care=args.care, feel=args.grasp, grip_fraction=args.grip_fraction, cameras=args.cameras,
+                        lockstep=args.lockstep)
     walls = [r.wall_s for r in results]
     print(f"study: {len(results)} episodes of {args.task} in {time.monotonic() - t0:.0f} s (median "
           f"{np.median(walls):.1f} s each), {sum(r.label == 'success' for r in results)} successes")

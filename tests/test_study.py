@@ -16,27 +16,29 @@ from teleserver.recording.reader import read_recording
 
 
 def test_simulated_study_shows_lower_force_with_feedback(tmp_path):
-    # 2 episodes per condition, lift-and-hold episodes (~7 s each): the full study is benchmarks/simulated_study.py.
-    results = run_study(tmp_path / "rec", skills=("expert",), episodes=2, place=False, log=lambda *_: None)
+    """In lockstep (the server's control core, the simulation and the operator on simulated time; no thread), so
+    that the result holds on any machine load: through the real server a loaded machine delays the glove's command,
+    the grasp by feel closes further before it stops, and with 2 episodes per condition the sign flipped once
+    (on 0.520 N vs off 0.437 N) in a suite beside two CPU burners."""
+    results = run_study(tmp_path / "rec", skills=("expert",), episodes=2, place=False, log=lambda *_: None,
+                        lockstep=True)
     assert len(results) == 4
     by = {f: [r for r in results if r.feedback == f] for f in ("off", "on")}
     # The switch reached the glove: off sends zeros (a feel grasp is impossible), on sends the duty law.
     assert all(r.max_duty == 0.0 for r in by["off"]) and all(r.max_duty > 0.5 for r in by["on"])
-    assert sum(r.label == "success" for r in results) >= 3, results
-    off_rec = read_recording(by["off"][0].path)
-    meta = off_rec.metadata["episode"]
-    assert meta["haptic_feedback"] == "off" and meta["operator_group"] == "expert"
-    assert meta["operator_id"] == "sim-expert"
-    assert max(max(m.data["duty"]) for m in off_rec.topic("/glove/haptics")) == 0.0
-    assert max(max(m.data["fingertip_forces"]) for m in off_rec.topic("/robot/state")) > 0.3  # still recorded
-    assert read_recording(by["on"][0].path).metadata["episode"]["haptic_feedback"] == "on"
+    assert all(r.label == "success" for r in results), results
+    # by feel it stops before its closure by sight (the block's forces felt), on each scene
+    for off, on in zip(sorted(by["off"], key=lambda r: r.scene_seed), sorted(by["on"], key=lambda r: r.scene_seed)):
+        assert off.scene_seed == on.scene_seed and on.stopped_closure < off.stopped_closure - 0.02, (off, on)
+    meta = read_recording(by["off"][0].path).metadata["episode"]
+    assert (meta["haptic_feedback"], meta["operator_group"], meta["operator_id"]) == ("off", "expert", "sim-expert")
 
     episodes, skipped = load_all([tmp_path / "rec"])
     assert not skipped and all(e.phase is not None for e in episodes)
     result = analyze(episodes)
     c = result.comparison("condition", ALL)
     assert (c.n_a, c.n_b) == (2, 2)
-    assert c.mean_b < c.mean_a, c  # lower mean force with feedback on
+    assert c.mean_b < 0.8 * c.mean_a, c  # lower mean force with feedback on (this run: 0.26 vs 0.47 N)
     assert math.isfinite(c.p_student) and 0 <= c.p_student <= 1 and math.isfinite(c.p_welch)
     md, js = write_study_report(result, tmp_path / "report", AnalysisConfig(), ["pytest"])
     data = json.loads(js.read_text())["data"]["comparisons"]["condition"][ALL]
@@ -48,6 +50,46 @@ def test_simulated_study_shows_lower_force_with_feedback(tmp_path):
         assert f.mean_b < f.mean_a and np.isfinite(f.t_student), f
 
 
+def test_a_lockstep_episode_is_the_same_twice(tmp_path):
+    """Nothing of the wall clock or the scheduler reaches a lockstep episode: twice the same forces and commands."""
+    from benchmarks.simulated_study import run_episode_lockstep
+
+    runs = [run_episode_lockstep(tmp_path / f"r{i}", "expert", "on", 101, operator_seed=1, place=False)
+            for i in range(2)]
+    recs = [read_recording(r.path, topics={"/robot/state", "/twin/setpoint"}) for r in runs]
+    forces = [np.array([m.data["fingertip_forces"] for m in rec.topic("/robot/state")]) for rec in recs]
+    q = [np.array([m.data["q"] for m in rec.topic("/twin/setpoint")]) for rec in recs]
+    assert forces[0].shape == forces[1].shape and forces[0].sum(1).max() > 0.5
+    np.testing.assert_allclose(forces[0], forces[1], atol=1e-9)
+    np.testing.assert_allclose(q[0], q[1], atol=1e-12)
+    assert runs[0].stopped_closure == runs[1].stopped_closure and runs[0].label == runs[1].label == "success"
+
+
+@pytest.mark.realtime
+def test_a_study_through_the_real_server_records_both_conditions(tmp_path):
+    """The same study through the real server (real-time MuJoCo, Zenoh on loopback, the recorder request switching
+    the glove): what holds on any load. Which condition presses harder is the lockstep test's: here the operator's
+    feel is as late as the machine makes it."""
+    results = run_study(tmp_path / "rec", skills=("expert",), episodes=1, place=False, log=lambda *_: None)
+    by = {r.feedback: r for r in results}
+    assert sorted(by) == ["off", "on"]
+    # The switch reached the glove: off sends zeros (a feel grasp is impossible), on sends the duty law.
+    assert by["off"].max_duty == 0.0 and by["on"].max_duty > 0.5
+    assert by["on"].stopped_closure is not None and by["on"].stopped_closure < 1.0  # stopped by feel
+    off_rec = read_recording(by["off"].path)
+    meta = off_rec.metadata["episode"]
+    assert meta["haptic_feedback"] == "off" and meta["operator_group"] == "expert"
+    assert meta["operator_id"] == "sim-expert"
+    assert max(max(m.data["duty"]) for m in off_rec.topic("/glove/haptics")) == 0.0
+    assert max(max(m.data["fingertip_forces"]) for m in off_rec.topic("/robot/state")) > 0.3  # still recorded
+    assert read_recording(by["on"].path).metadata["episode"]["haptic_feedback"] == "on"
+    episodes, skipped = load_all([tmp_path / "rec"])
+    assert not skipped and all(e.phase is not None for e in episodes)
+    c = analyze(episodes).comparison("condition", ALL)
+    assert (c.n_a, c.n_b) == (1, 1) and math.isfinite(c.mean_a) and math.isfinite(c.mean_b)
+
+
+@pytest.mark.realtime
 def test_a_grasp_by_sight_breaks_the_fragile_block_and_the_server_says_so(tmp_path):
     """--task fragile: the block's limit (1.5-3 N, drawn from the scene seed) is below what a grasp by sight
     presses (~3.5-6 N); the episode's label comes from the server's task check (broken), and the recording names
@@ -205,6 +247,7 @@ def test_a_fingers_grasp_regulates_each_finger_on_its_own_felt_duty():
         OperatorConfig(pinch="fist")
 
 
+@pytest.mark.realtime
 def test_with_feedback_a_fingers_grasp_lifts_the_fragile_block_without_breaking_it(tmp_path):
     """The glove's point on the fragile task, through the real server: the expert regulating each finger on the
     duty it feels, meaning to press 0.6 x the limit it judges from the block's colour, lifts the block (limit
