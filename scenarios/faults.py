@@ -178,6 +178,7 @@ def run_multilink_lossy_from_the_start(name: str = f"tcp + udp multilink, {LOSSY
             t0 = time.monotonic()
             with operator(TransportConfig(config_file=client_file), src):
                 if not wait_driving(r, m, drive_within_s, f"the client driving through {loss} loss"):
+                    m.note(f"udp proxy {up.counters()}; tcp proxy {tp.counters()}")
                     return m
                 m.hold_delay_ms = (time.monotonic() - t0) * 1e3
                 sent0 = up.counters()["up"]["sent"]
@@ -192,7 +193,8 @@ def run_multilink_lossy_from_the_start(name: str = f"tcp + udp multilink, {LOSSY
                 follow_move(r, src, m)
                 c = up.counters()
                 m.note(f"udp proxy dropped {c['up']['dropped']} of {c['up']['received']} datagrams up, "
-                       f"{c['down']['dropped']} of {c['down']['received']} down")
+                       f"{c['down']['dropped']} of {c['down']['received']} down; "
+                       f"{tp.counters()['accepted']} TCP connection(s) through the proxy")
     return m
 
 

@@ -223,3 +223,23 @@ def test_a_forged_far_ahead_seq_is_handled_without_an_exception():
     assert t.observe(2, 4)  # the real sender again (newer t_ns): a restart
     assert t.observe(2**64 - 1, 5) and t.observe(3, 6) and t.observe(2**64 - 1, 7)
     assert t.lost <= UINT64_MAX  # the status' counters are uint64: a larger one makes ServerStatus unbuildable
+
+
+def test_the_docs_lossy_link_profile_is_the_scenarios():
+    """docs/faults.md's lossy-link files are what the scenario runs (a user copies them from there): the same lines,
+    comments and indentation aside, with the docs' placeholders."""
+    from scenarios.harness import lossy_link_client_config, lossy_link_server_config
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "faults.md").read_text()
+
+    def block_after(marker: str) -> list[str]:
+        lines = doc[doc.index(marker):].split("\n\n", 2)[1].splitlines()
+        return [ln.strip() for ln in lines]
+
+    def lines(config: str) -> list[str]:
+        return [ln.strip() for ln in config.strip().splitlines() if not ln.strip().startswith("//")]
+
+    assert block_after("Operator (`teleclient --zenoh-config client.json5`") == lines(
+        lossy_link_client_config("SERVER:7447", "SERVER:7448"))
+    assert block_after("`scenarios.harness.lossy_link_server_config`):") == lines(
+        lossy_link_server_config(7447, 7448, host="0.0.0.0"))
