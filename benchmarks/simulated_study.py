@@ -7,7 +7,7 @@ operator and skill group), and the operator grasps by feel with feedback on and 
 
     .venv/bin/python benchmarks/simulated_study.py --episodes 6 -o study_out
     .venv/bin/python benchmarks/simulated_study.py --episodes 2 --skills expert --no-place   # a quick look
-    .venv/bin/python benchmarks/simulated_study.py --lockstep --episodes 16 -o study_lockstep   # deterministic
+    .venv/bin/python benchmarks/simulated_study.py --lockstep --episodes 4 -o study_lockstep   # deterministic
     .venv/bin/python benchmarks/simulated_study.py --task fragile --care 0.5 --episodes 4 -o study_fragile
     .venv/bin/python benchmarks/simulated_study.py --task fragile --grasp servo --care 0.75 -o study_servo
     .venv/bin/python benchmarks/simulated_study.py --task fragile --grasp fingers --grip-fraction 0.6 -o study_fingers
@@ -145,36 +145,43 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
 
     The server's parts as the server wires them, driven in one loop on simulated time: its control core
     (teleserver.control.core: arbiter, clutch, twin IK, safety filter) at its tick rate, the simulation stepped to
-    each tick (lockstep), the robot state and the glove's command at the state rate (zeros with feedback off), the
-    recorder. The operator and its client: the hands at the client's rate, heartbeats, the liveliness token, the
-    engage request after the first hand. Every message goes encoded and decoded as on the wire and arrives
-    `link_delay_s` [s] after it was sent (each way); the operator's perception is served before each of its samples.
-    The recording has the realtime episode's topics, metadata and label, stamped in simulated time from the wall
-    clock at its start (which names the file). What it leaves out: the scheduling of a real machine, which is what
-    makes run_episode's forces vary from run to run under load."""
+    each tick (lockstep), the robot state and the glove's command at the state rate (the server's own
+    `state_messages`: zeros on the glove key with feedback off), the server's recorder and its file metadata. The
+    operator and its client: the hands at the client's rate, heartbeats, the liveliness token, the engage request
+    after the first hand (retried). Hands, heartbeats, the engage request, set-points, states and glove commands go
+    encoded and decoded as on the wire and arrive `link_delay_s` [s] after they were sent; the engage reply is
+    taken at once. The operator's perception is served before each of its samples. The recording has the realtime
+    episode's topics (not the 1 Hz /server/status), metadata and label, every record stamped in simulated time from
+    the wall clock at its start (which names the file). Simplified: the client never loses control here (no other
+    operator, no status). What it leaves out: the scheduling of a real machine, which is what makes run_episode's
+    forces vary from run to run under load. The recorder writes on its own thread, as in the server; nothing
+    else runs beside the loop."""
+    import dataclasses
+
     from clients.client import ClientConfig
     from clients.sources.operators import OperatorConfig, OperatorSource
     from teleproto.keys import Keys
-    from teleproto.messages import (ControlRequest, HapticCommand, Heartbeat, OperatorHand, RobotStateMsg, Sequencer,
-                                    TwinSetpoint)
+    from teleproto.messages import ControlRequest, HapticCommand, Heartbeat, OperatorHand, RobotStateMsg, TwinSetpoint
     from teleserver.control.arbitration import ArbiterConfig
     from teleserver.control.core import ControlCore, CoreConfig
     from teleserver.drivers.sim import SimDriver, SimDriverConfig
-    from teleserver.haptics.glove import force_to_duty
     from teleserver.recording import topics
-    from teleserver.provenance import provenance
-    from teleserver.recording.recorder import Recorder, RecorderConfig, config_metadata, robot_metadata
+    from teleserver.recording.recorder import Recorder, RecorderConfig
     from teleserver.robot.robot import HOME, ROBOT
     from teleserver.robot.urdf import to_urdf
+    from teleserver.server.app import state_messages, static_metadata
     from teleserver.server.config import ServerConfig
     from teleserver.sim.task import TaskConfig, check_variant
+    from teleproto.messages import Sequencer
 
     if link_delay_s < 0:
         raise ValueError(f"link_delay_s must be >= 0, got {link_delay_s}")
     t_wall = time.monotonic()
+    # a large recorder queue: the loop produces faster than real time, and nothing may be dropped
     scfg = ServerConfig(arbiter=ArbiterConfig(silence_timeout_s=1.0),
                         sim=SimDriverConfig(mode="lockstep", seed=scene_seed,
-                                            task=TaskConfig(variant=check_variant(task))))
+                                            task=TaskConfig(variant=check_variant(task))),
+                        recorder=RecorderConfig(directory=out_dir, queue_size=65536))
     ccfg = ClientConfig(client_id="operator-1", operator_id=operator_id or f"sim-{skill}", print_hz=0)
     keys, cid = Keys(scfg.robot), ccfg.client_id
     grip_n = None
@@ -197,10 +204,7 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
     to_operator: list[tuple[int, object]] = []  # (arrival, message decoded from its bytes)
     seq = {k: Sequencer() for k in ("state", "haptics", "hand", "heartbeat")}
     with SimDriver(scfg.sim) as drv, contextlib.ExitStack() as cleanup:
-        # a large queue: the loop produces faster than real time, and nothing may be dropped
-        recorder = Recorder(RecorderConfig(directory=out_dir, queue_size=65536), lambda: {
-            "robot": robot_metadata(scfg.robot, "sim-lockstep", drv.profile), "config": config_metadata(scfg),
-            "software": provenance()}, to_urdf(ROBOT))
+        recorder = Recorder(scfg.recorder, lambda: static_metadata(scfg, drv), to_urdf(ROBOT))
         cleanup.callback(recorder.close)
         sim_steps_done = 0
         core.reset(drv.read_state().q, base_ns)  # the set-point starts where the robot is (the server's run())
@@ -221,22 +225,14 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
             to_core = [m for m in to_core if m[0] > now]
             out = core.step(base_ns + now)
             drv.send_target(out.q)
-            for rec in core.drain():
-                recorder.record(rec.topic, rec.item, rec.log_time_ns)
-            recorder.record(topics.SETPOINT, out.setpoint)
+            for rec in core.drain():  # every record on the simulated clock (None would be the wall clock)
+                recorder.record(rec.topic, rec.item, base_ns + now if rec.log_time_ns is None else rec.log_time_ns)
+            recorder.record(topics.SETPOINT, out.setpoint, base_ns + now)
             to_operator.append((now + delay_ns, TwinSetpoint.decode(out.setpoint.encode())))
-            if tick % every_state == 0:
-                st = drv.read_state()
-                msg = RobotStateMsg(q=st.q, dq=st.dq, motor_values=st.motor_values,
-                                    fingertip_forces=st.fingertip_forces, contact_forces=st.contact_forces,
-                                    state_t_ns=base_ns + now, t_ns=base_ns + now, seq=seq["state"].next(),
-                                    objects={n: np.concatenate([p.position, p.quaternion])
-                                             for n, p in st.objects.items()} or None)
-                on = feedback == "on"
-                f = st.fingertip_forces
-                hap = HapticCommand(forces=f if on else np.zeros(len(f)), duty=force_to_duty(f) if on else
-                                    np.zeros(len(f)), state_t_ns=base_ns + now, t_ns=base_ns + now,
-                                    seq=seq["haptics"].next())
+            if tick % every_state == 0:  # the server's state thread (its messages, stamped with this tick)
+                st = dataclasses.replace(drv.read_state(), timestamp_ns=base_ns + now)
+                msg, hap = state_messages(st, feedback == "on", seq["state"].next(), seq["haptics"].next(),
+                                          t_ns=base_ns + now)
                 recorder.record(topics.ROBOT_STATE, msg, base_ns + now)
                 recorder.record(topics.HAPTICS, hap, base_ns + now)
                 to_operator += [(now + delay_ns, RobotStateMsg.decode(msg.encode())),
@@ -259,7 +255,7 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
                     to_core.append((t + delay_ns, "operator_hand", hand.encode()))
                     if not engaged and t >= next_engage_ns:  # the client asks once it has a hand, then retries
                         to_core.append((t + delay_ns, "control", ControlRequest(
-                            client_id=cid, operator_id=ccfg.operator_id, action="engage").encode()))
+                            client_id=cid, operator_id=ccfg.operator_id, action="engage", t_ns=base_ns + t).encode()))
                         next_engage_ns = t + round(ccfg.retry_s * 1e9)
                 if t >= next_hb * 1e9 / ccfg.heartbeat_hz:
                     to_core.append((t + delay_ns, "heartbeat", Heartbeat(client_id=cid, role="operator",

@@ -37,7 +37,7 @@ import zenoh
 
 from teleserver.control.arbitration import Arbiter
 from teleserver.control.core import REQUESTS, ControlCore, CoreConfig, Record, TickOutput
-from teleserver.drivers.base import BackendFault, CameraFrame, DriverError, RobotDriver
+from teleserver.drivers.base import BackendFault, CameraFrame, DriverError, RobotDriver, RobotState
 from teleserver.haptics.glove import force_to_duty
 from teleproto.keys import Keys, sender
 from teleproto.messages import (
@@ -86,6 +86,33 @@ class _Publishers:
     haptics: zenoh.Publisher
     status: zenoh.Publisher
     cameras: dict[str, zenoh.Publisher]
+
+
+def static_metadata(config: ServerConfig, driver: RobotDriver) -> dict[str, dict[str, str]]:
+    """The robot / configuration / software entries of each recording the server writes."""
+    return {
+        "robot": robot_metadata(config.robot, driver.name, driver.profile),
+        "config": config_metadata(config),
+        "software": provenance() | {"protocol_schema_version": str(SCHEMA_VERSION)},
+    }
+
+
+def state_messages(state: RobotState, haptics_on: bool, state_seq: int, haptics_seq: int,
+                   t_ns: int | None = None) -> tuple[RobotStateMsg, HapticCommand]:
+    """The robot state and the glove's command the state thread publishes for one driver sample. Feedback off (a
+    study condition): the glove key carries zeros (glove shims brake on forces or duty); the measured forces stay
+    in the robot state, published and recorded as always. `t_ns`: the messages' send time [ns] (None: the wall
+    clock now; a lockstep loop passes its simulated time)."""
+    forces = state.fingertip_forces
+    when = {} if t_ns is None else {"t_ns": t_ns}
+    state_msg = RobotStateMsg(
+        q=state.q, dq=state.dq, motor_values=state.motor_values, fingertip_forces=forces,
+        contact_forces=state.contact_forces, state_t_ns=state.timestamp_ns, seq=state_seq,
+        objects={n: np.concatenate([p.position, p.quaternion]) for n, p in state.objects.items()} or None, **when)
+    haptic = HapticCommand(forces=forces if haptics_on else np.zeros(len(forces)),
+                           duty=force_to_duty(forces) if haptics_on else np.zeros(len(forces)),
+                           state_t_ns=state.timestamp_ns, seq=haptics_seq, **when)
+    return state_msg, haptic
 
 
 class TeleServer:
@@ -385,13 +412,7 @@ class TeleServer:
             self.recorder.record(topic, item, log_time_ns)  # type: ignore[arg-type]
 
     def _static_metadata(self) -> dict[str, dict[str, str]]:
-        profile = self.driver.profile
-        versions = provenance() | {"protocol_schema_version": str(SCHEMA_VERSION)}
-        return {
-            "robot": robot_metadata(self.config.robot, self.driver.name, profile),
-            "config": config_metadata(self.config),
-            "software": versions,
-        }
+        return static_metadata(self.config, self.driver)
 
     # -- the 120 Hz tick -----------------------------------------------------------------------------------------
     def step(self, now_ns: int) -> np.ndarray:
@@ -559,19 +580,9 @@ class TeleServer:
         if state.timestamp_ns < self._scene_epoch_ns:  # read from the scene being replaced
             return
         self.rates["state"].tick()
-        state_msg = RobotStateMsg(
-            q=state.q, dq=state.dq, motor_values=state.motor_values, fingertip_forces=state.fingertip_forces,
-            contact_forces=state.contact_forces, state_t_ns=state.timestamp_ns, seq=self._seq["state"].next(),
-            objects={n: np.concatenate([p.position, p.quaternion]) for n, p in state.objects.items()} or None,
-        )
+        state_msg, haptic = state_messages(state, self.haptics_enabled, self._seq["state"].next(),
+                                           self._seq["haptics"].next())
         self._pubs.state.put(state_msg.encode())
-        forces = state.fingertip_forces
-        # Feedback off (a study condition): the glove key carries zeros (glove shims brake on forces or duty); the
-        # measured forces stay in the robot state, published and recorded as always.
-        on = self.haptics_enabled
-        haptic = HapticCommand(forces=forces if on else np.zeros(len(forces)),
-                               duty=force_to_duty(forces) if on else np.zeros(len(forces)),
-                               state_t_ns=state.timestamp_ns, seq=self._seq["haptics"].next())
         self._pubs.haptics.put(haptic.encode())
         self._record(topics.ROBOT_STATE, state_msg)
         self._record(topics.HAPTICS, haptic)
