@@ -60,6 +60,26 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _operator(task, skill: str, feedback: str, scene_seed: int, operator_seed: int, place: bool, care: float,
+              feel: str, grip_fraction: float | None):
+    """The episode's simulated operator (clients.sources.operators.OperatorSource) on TaskConfig `task`: by `feel`
+    with feedback on, by sight with it off; `grip_fraction` x the drawn threshold as its grip (feedback on)."""
+    from clients.sources.operators import OperatorConfig, OperatorSource
+
+    grip_n = None
+    if grip_fraction is not None and feedback == "on":
+        drawn = task.episode(scene_seed)
+        threshold = drawn.break_force_n if drawn.break_force_n is not None else drawn.slip_force_n
+        if threshold is None:
+            raise ValueError(f"grip_fraction needs a force-critical task (fragile, heavy), not {task.variant}")
+        grip_n = grip_fraction * threshold
+    # the fingers grasp pinches nearer the fingertips; by sight the same operator pinches there too, so that the
+    # conditions differ in the feedback only
+    return OperatorSource(OperatorConfig(skill=skill, grasp=feel if feedback == "on" else "sight", seed=operator_seed,
+                                         place=place, care=care, grip_n=grip_n,
+                                         pinch="precision" if feel == "fingers" else None))
+
+
 def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, operator_seed: int,
                 place: bool = True, timeout_s: float = 40.0, operator_id: str | None = None,
                 task: str = "pick_place", care: float = 1.0, feel: str = "feel",
@@ -72,7 +92,6 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
     (OperatorConfig.grip_n). `cameras` (e.g. ("front",)) are rendered at `camera_size` (HxW) and recorded, so that
     the episodes train a policy (`policy train` on the recordings folder; the scripted demonstrations render
     240x320 too)."""
-    from clients.sources.operators import OperatorConfig, OperatorSource
     from clients.client import ClientConfig, TeleClient
     from teleserver.control.arbitration import ArbiterConfig
     from teleserver.drivers.sim import SimDriver, SimDriverConfig
@@ -96,19 +115,8 @@ def run_episode(out_dir: Path, skill: str, feedback: str, scene_seed: int, opera
                                            task=TaskConfig(variant=check_variant(task))),
                        recorder=RecorderConfig(directory=out_dir))
     server = TeleServer(cfg, SimDriver(cfg.sim))
-    grasp = feel if feedback == "on" else "sight"
-    grip_n = None
-    if grip_fraction is not None and feedback == "on":
-        drawn = cfg.sim.task.episode(scene_seed)
-        threshold = drawn.break_force_n if drawn.break_force_n is not None else drawn.slip_force_n
-        if threshold is None:
-            raise ValueError(f"grip_fraction needs a force-critical task (fragile, heavy), not {task}")
-        grip_n = grip_fraction * threshold
-    # the fingers grasp pinches nearer the fingertips; by sight the same operator pinches there too, so that the
-    # conditions differ in the feedback only
-    pinch = "precision" if feel == "fingers" else None
-    source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place, care=care,
-                                           grip_n=grip_n, pinch=pinch))
+    source = _operator(cfg.sim.task, skill, feedback, scene_seed, operator_seed, place, care, feel, grip_fraction)
+    grasp = source.config.grasp
     who = operator_id or f"sim-{skill}"
     with ServerThread(server):
         session = open_session(client_default(port))
@@ -159,7 +167,6 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
     import dataclasses
 
     from clients.client import ClientConfig
-    from clients.sources.operators import OperatorConfig, OperatorSource
     from teleproto.keys import Keys
     from teleproto.messages import ControlRequest, HapticCommand, Heartbeat, OperatorHand, RobotStateMsg, TwinSetpoint
     from teleserver.control.arbitration import ArbiterConfig
@@ -184,16 +191,8 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
                         recorder=RecorderConfig(directory=out_dir, queue_size=65536))
     ccfg = ClientConfig(client_id="operator-1", operator_id=operator_id or f"sim-{skill}", print_hz=0)
     keys, cid = Keys(scfg.robot), ccfg.client_id
-    grip_n = None
-    if grip_fraction is not None and feedback == "on":
-        drawn = scfg.sim.task.episode(scene_seed)
-        threshold = drawn.break_force_n if drawn.break_force_n is not None else drawn.slip_force_n
-        if threshold is None:
-            raise ValueError(f"grip_fraction needs a force-critical task (fragile, heavy), not {task}")
-        grip_n = grip_fraction * threshold
-    grasp = feel if feedback == "on" else "sight"
-    source = OperatorSource(OperatorConfig(skill=skill, grasp=grasp, seed=operator_seed, place=place, care=care,
-                                           grip_n=grip_n, pinch="precision" if feel == "fingers" else None))
+    source = _operator(scfg.sim.task, skill, feedback, scene_seed, operator_seed, place, care, feel, grip_fraction)
+    grasp = source.config.grasp
     core = ControlCore(CoreConfig(rate_hz=scfg.rate_hz, arbiter=scfg.arbiter, policy=scfg.policy, twin=scfg.twin,
                                   clutch=scfg.clutch, safety=scfg.safety, peers=scfg.peers), HOME)
     tick_ns, hand_ns = 1e9 / scfg.rate_hz, 1e9 / ccfg.rate_hz
