@@ -157,13 +157,16 @@ def run_tcp_lossy_from_the_start(name: str = f"tcp {LOSSY_START} segment loss fr
 
 def run_multilink_lossy_from_the_start(name: str = f"tcp + udp multilink, {LOSSY_START} loss on both from the start "
                                                    "(lossy-link profile)",
-                                       loss: str = LOSSY_START, drive_within_s: float = 30.0) -> Metrics:
+                                       loss: str = LOSSY_START, drive_within_s: float = 30.0,
+                                       open_timeout_ms: int = 5000) -> Metrics:
     """What a user on a lossy network should run (docs/faults.md, "Lossy links"): the server and the client on
     the lossy-link `--zenoh-config` files (`lossy_link_server_config` / `lossy_link_client_config`): one Zenoh
     session over TCP and UDP, the hand stream best-effort on UDP. Both links lose `loss` both ways from the
     first packet (TCP proxy: kernel segment loss; UDP proxy: datagram loss). Expected: the client drives within
     `drive_within_s` (hold_delay_ms), its hands move to the UDP link, and it tracks a move under the loss like
-    on a clean link (lost hands are just lost, as in the shaper's independent-loss rows)."""
+    on a clean link (lost hands are just lost, as in the shaper's independent-loss rows). `open_timeout_ms`: the
+    client's Zenoh open timeout (1000, the profile's former value, reproduces docs/faults.md's session that never
+    carries a hand in about 1 run in 5 on a loaded machine)."""
     m = Metrics(name, notes=f"tcp segloss={loss} + udp loss={loss}, both ways, from the start")
     src = MovableSource()
     port, uport = free_port(), udp_port()
@@ -174,7 +177,8 @@ def run_multilink_lossy_from_the_start(name: str = f"tcp + udp multilink, {LOSSY
                  silence_timeout_s=STALL_TOLERANT_S) as r, \
                 ProxyProcess("tcp", port, up=f"segloss={loss}", down=f"segloss={loss}") as tp, \
                 ProxyProcess("udp", uport, up=f"loss={loss}", down=f"loss={loss}") as up:
-            client_file.write_text(lossy_link_client_config(f"127.0.0.1:{tp.port}", f"127.0.0.1:{up.port}"))
+            client_file.write_text(lossy_link_client_config(f"127.0.0.1:{tp.port}", f"127.0.0.1:{up.port}",
+                                                            open_timeout_ms=open_timeout_ms))
             t0 = time.monotonic()
             with operator(TransportConfig(config_file=client_file), src):
                 if not wait_driving(r, m, drive_within_s, f"the client driving through {loss} loss"):

@@ -411,7 +411,8 @@ def lossy_link_server_config(tcp_port: int = 7447, udp_port: int = 7448, host: s
 """
 
 
-def lossy_link_client_config(tcp: str = "SERVER:7447", udp: str = "SERVER:7448", lease_ms: int = 2000) -> str:
+def lossy_link_client_config(tcp: str = "SERVER:7447", udp: str = "SERVER:7448", lease_ms: int = 2000,
+                             open_timeout_ms: int = 5000) -> str:
     """The operator's `--zenoh-config` for lossy networks: one session over two links to the server, TCP
     (reliable: declarations, control queries, heartbeats, status) and UDP marked unreliable (`?rel=0`), with the
     hand stream best-effort so that it takes the UDP link: a lost datagram is one lost hand, never a
@@ -419,7 +420,7 @@ def lossy_link_client_config(tcp: str = "SERVER:7447", udp: str = "SERVER:7448",
     handshake datagram of the UDP link is retried after 5 s, not Zenoh's default 10 s; and a TCP link whose SYN
     is lost (the kernel retransmits it after 1 s, then 2 s more) still opens within it. With 1 s, one lost SYN
     aborted the TCP link's opening, and in about 1 run in 5 (20 % loss, a loaded machine) the session that came up
-    then never carried a hand to the server (docs/faults.md, "Lossy links")."""
+    then never carried a hand to the server (docs/faults.md, "Lossy links"; `open_timeout_ms=1000` reproduces it)."""
     return f"""{{
   // teleclient --zenoh-config THIS_FILE  (docs/faults.md, "Lossy links")
   mode: "peer",
@@ -427,7 +428,7 @@ def lossy_link_client_config(tcp: str = "SERVER:7447", udp: str = "SERVER:7448",
   connect: {{ endpoints: ["tcp/{tcp}", "udp/{udp}?rel=0"] }},
   scouting: {{ multicast: {{ enabled: false }} }},
   transport: {{
-    unicast: {{ max_links: 2, open_timeout: 5000 }},
+    unicast: {{ max_links: 2, open_timeout: {open_timeout_ms} }},
     link: {{ tx: {{ lease: {lease_ms} }} }},
   }},
   qos: {{
