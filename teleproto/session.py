@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -82,11 +83,14 @@ class ExposureRefused(TransportError):
 
 
 def open_session(tc: TransportConfig) -> zenoh.Session:
-    """Open a Zenoh session. Close it (or use `with`) or the interpreter hangs at exit on Zenoh's threads.
+    """Open a Zenoh session. Close it (or use `with`) or the interpreter hangs at exit on Zenoh's threads. With
+    RUST_LOG set (e.g. `RUST_LOG=zenoh_transport=debug`), Zenoh's own log goes to stdout from then on.
     Raises TransportError (a ConnectionError) when it cannot connect, ExposureRefused (one) when it would
     listen on the network without TLS and access control (see teleproto.exposure)."""
     from teleproto.exposure import check
 
+    if os.environ.get("RUST_LOG"):  # Zenoh's own log (zenoh-python prints it only once asked): RUST_LOG=debug
+        zenoh.try_init_log_from_env()
     conf = zenoh_config(tc)
     try:
         check(conf, "this node", tc.insecure)

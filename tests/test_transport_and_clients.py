@@ -276,3 +276,19 @@ def test_the_client_asks_for_control_only_while_its_source_gives_hands():
             beats.close()
     with pytest.raises(ValueError, match="idle_release_s"):
         ClientConfig(idle_release_s=-1)
+
+
+def test_rust_log_shows_zenohs_own_log_and_nothing_without_it():
+    """zenoh-python prints Zenoh's log only once asked: open_session asks when RUST_LOG is set (how a user
+    diagnoses a link), and leaves the output alone otherwise."""
+    import os
+
+    code = ("import socket\nfrom teleproto.session import TransportConfig, open_session\n"
+            "s = socket.socket(); s.bind(('127.0.0.1', 0)); port = s.getsockname()[1]; s.close()\n"
+            "open_session(TransportConfig(listen=(f'tcp/127.0.0.1:{port}',), connect=())).close()\n")
+    env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}
+    quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          env=env | {"RUST_LOG": "zenoh=info"})
+    assert quiet.returncode == 0 and loud.returncode == 0, (quiet.stderr, loud.stderr)
+    assert "Using ZID" not in quiet.stdout + quiet.stderr and "Using ZID" in loud.stdout + loud.stderr, loud.stdout
