@@ -166,7 +166,7 @@ def run_multilink_lossy_from_the_start(name: str = f"tcp + udp multilink, {LOSSY
     `drive_within_s` (hold_delay_ms), its hands move to the UDP link, and it tracks a move under the loss like
     on a clean link (lost hands are just lost, as in the shaper's independent-loss rows). `open_timeout_ms`: the
     client's Zenoh open timeout (1000, the profile's former value, reproduces docs/faults.md's session that never
-    carries a hand in about 1 run in 10 on a loaded machine)."""
+    carries a hand in about 1 run in 15 on a loaded machine)."""
     m = Metrics(name, notes=f"tcp segloss={loss} + udp loss={loss}, both ways, from the start")
     src = MovableSource()
     port, uport = free_port(), udp_port()

@@ -419,7 +419,7 @@ def lossy_link_client_config(tcp: str = "SERVER:7447", udp: str = "SERVER:7448",
     retransmission that holds up the hands behind it (TCP's head-of-line blocking). open_timeout 5 s: a lost
     handshake datagram of the UDP link is retried after 5 s, not Zenoh's default 10 s; and a TCP link whose SYN
     is lost (the kernel retransmits it after 1 s, then 2 s more) still opens within it. With 1 s, one lost SYN
-    aborted the TCP link's opening, and in about 1 run in 10 (20 % loss, a loaded machine) the session that came up
+    aborted the TCP link's opening, and in about 1 run in 15 (20 % loss, a loaded machine) the session that came up
     then never carried a hand to the server (docs/faults.md, "Lossy links"; `open_timeout_ms=1000` reproduces it)."""
     return f"""{{
   // teleclient --zenoh-config THIS_FILE  (docs/faults.md, "Lossy links")
