@@ -1,4 +1,6 @@
 import teleserver  # noqa: F401  (sets MUJOCO_GL before mujoco is imported anywhere)
+import os
+
 import numpy as np
 import pytest
 
@@ -131,3 +133,11 @@ def pytest_terminal_summary(terminalreporter):
     terminalreporter.write_sep("-", line)
     for t, ms in sorted(stalls, key=lambda s: -s[1])[:5]:
         terminalreporter.write_line(f"  {ms:.0f} ms during {test_at(t)}")
+    # Where the suite ran, for a failure seen in one place only: CI's test process sits in the default autogroup
+    # (the kernel shows it as nothing), a shell of its own session in one of its own, with its nice level.
+    try:
+        group = open("/proc/self/autogroup").read().strip() or "the default one"
+    except OSError:
+        group = "none (autogroup scheduling off or not shown)"
+    terminalreporter.write_line(f"  autogroup of the test process: {group}; "
+                                f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end")
