@@ -139,5 +139,8 @@ def pytest_terminal_summary(terminalreporter):
         group = open("/proc/self/autogroup").read().strip() or "the default one"
     except OSError:
         group = "none (autogroup scheduling off or not shown)"
-    terminalreporter.write_line(f"  autogroup of the test process: {group}; "
-                                f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end")
+    try:
+        load = f"load average {os.getloadavg()[0]:.1f} at the end"
+    except OSError:
+        load = "no load average"
+    terminalreporter.write_line(f"  autogroup of the test process: {group}; {os.cpu_count()} CPUs, {load}")
