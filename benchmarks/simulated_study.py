@@ -166,20 +166,19 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
     else runs beside the loop."""
     import dataclasses
 
-    from clients.client import ClientConfig
+    from clients.client import ClientConfig, hand_message
     from teleproto.keys import Keys
-    from teleproto.messages import ControlRequest, HapticCommand, Heartbeat, OperatorHand, RobotStateMsg, TwinSetpoint
+    from teleproto.messages import ControlRequest, HapticCommand, Heartbeat, RobotStateMsg, Sequencer, TwinSetpoint
     from teleserver.control.arbitration import ArbiterConfig
-    from teleserver.control.core import ControlCore, CoreConfig
+    from teleserver.control.core import ControlCore
     from teleserver.drivers.sim import SimDriver, SimDriverConfig
     from teleserver.recording import topics
     from teleserver.recording.recorder import Recorder, RecorderConfig
     from teleserver.robot.robot import HOME, ROBOT
     from teleserver.robot.urdf import to_urdf
-    from teleserver.server.app import state_messages, static_metadata
+    from teleserver.server.app import core_config, state_messages, static_metadata
     from teleserver.server.config import ServerConfig
     from teleserver.sim.task import TaskConfig, check_variant
-    from teleproto.messages import Sequencer
 
     if link_delay_s < 0:
         raise ValueError(f"link_delay_s must be >= 0, got {link_delay_s}")
@@ -193,8 +192,7 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
     keys, cid = Keys(scfg.robot), ccfg.client_id
     source = _operator(scfg.sim.task, skill, feedback, scene_seed, operator_seed, place, care, feel, grip_fraction)
     grasp = source.config.grasp
-    core = ControlCore(CoreConfig(rate_hz=scfg.rate_hz, arbiter=scfg.arbiter, policy=scfg.policy, twin=scfg.twin,
-                                  clutch=scfg.clutch, safety=scfg.safety, peers=scfg.peers), HOME)
+    core = ControlCore(core_config(scfg), HOME)
     tick_ns, hand_ns = 1e9 / scfg.rate_hz, 1e9 / ccfg.rate_hz
     every_state = max(1, round(scfg.rate_hz / scfg.state_rate_hz))  # ticks per robot state
     delay_ns = round(link_delay_s * 1e9)
@@ -246,11 +244,8 @@ def run_episode_lockstep(out_dir: Path, skill: str, feedback: str, scene_seed: i
                 to_operator = [m for m in to_operator if m[0] > t]
                 sample = source.sample(t / 1e9)
                 if sample is not None:
-                    hand = OperatorHand(client_id=cid, operator_id=ccfg.operator_id, engaged=sample.engaged,
-                                        frame=sample.frame, wrist_position=sample.wrist_position,
-                                        wrist_quaternion=sample.wrist_quaternion, flexion=sample.flexion,
-                                        thumb_abduction=sample.thumb_abduction, seq=seq["hand"].next(),
-                                        t_ns=base_ns + t)
+                    hand = hand_message(dataclasses.replace(sample, t_ns=base_ns + t), cid, ccfg.operator_id,
+                                        seq["hand"].next())
                     to_core.append((t + delay_ns, "operator_hand", hand.encode()))
                     if not engaged and t >= next_engage_ns:  # the client asks once it has a hand, then retries
                         to_core.append((t + delay_ns, "control", ControlRequest(

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from clients.sources import HandSource
+from clients.sources import HandSample, HandSource
 from teleserver.haptics.glove_profiles import NOVA, GloveProfile, glove_duty
 from teleproto.keys import Keys, validate_name
 from teleserver.control.client import request_control
@@ -91,6 +91,14 @@ class ClientStats:
     @property
     def last_status(self) -> ServerStatus | None:
         return self.status_rx[1]
+
+
+def hand_message(sample: HandSample, client_id: str, operator_id: str, seq: int) -> OperatorHand:
+    """The OperatorHand a client sends for one source sample, stamped with the sample's t_ns (None: now)."""
+    return OperatorHand(client_id=client_id, operator_id=operator_id, engaged=sample.engaged, frame=sample.frame,
+                        wrist_position=sample.wrist_position, wrist_quaternion=sample.wrist_quaternion,
+                        flexion=sample.flexion, thumb_abduction=sample.thumb_abduction, seq=seq,
+                        **({"t_ns": sample.t_ns} if sample.t_ns is not None else {}))
 
 
 class TeleClient:
@@ -201,14 +209,7 @@ class TeleClient:
                     hb_pub.put(Heartbeat(client_id=cfg.client_id, role="operator", seq=hb_seq.next()).encode())
                     next_hb += hb_period
                 if sample is not None:
-                    msg = OperatorHand(
-                        client_id=cfg.client_id, operator_id=cfg.operator_id, engaged=sample.engaged,
-                        frame=sample.frame, wrist_position=sample.wrist_position,
-                        wrist_quaternion=sample.wrist_quaternion, flexion=sample.flexion,
-                        thumb_abduction=sample.thumb_abduction, seq=hand_seq.next(),
-                        **({"t_ns": sample.t_ns} if sample.t_ns is not None else {}),
-                    )
-                    hand_pub.put(msg.encode())
+                    hand_pub.put(hand_message(sample, cfg.client_id, cfg.operator_id, hand_seq.next()).encode())
                     self.stats.sent += 1
                 if cfg.print_hz > 0 and now >= next_print:
                     self._print(t, now)

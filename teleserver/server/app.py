@@ -88,6 +88,13 @@ class _Publishers:
     cameras: dict[str, zenoh.Publisher]
 
 
+def core_config(config: ServerConfig) -> CoreConfig:
+    """The control core's rules out of the server's configuration."""
+    c = config
+    return CoreConfig(rate_hz=c.rate_hz, arbiter=c.arbiter, policy=c.policy, twin=c.twin, clutch=c.clutch,
+                      safety=c.safety, peers=c.peers)
+
+
 def static_metadata(config: ServerConfig, driver: RobotDriver) -> dict[str, dict[str, str]]:
     """The robot / configuration / software entries of each recording the server writes."""
     return {
@@ -124,9 +131,7 @@ class TeleServer:
         self.clock = clock
         self._session = session
         self._owns_session = session is None
-        c = config
-        self.core = ControlCore(CoreConfig(rate_hz=c.rate_hz, arbiter=c.arbiter, policy=c.policy, twin=c.twin,
-                                           clutch=c.clutch, safety=c.safety, peers=c.peers), HOME)
+        self.core = ControlCore(core_config(config), HOME)
         self._core_lock = threading.Lock()  # every core call: Zenoh's threads and the tick
         self._started_core = False  # the core's set-point was put where the robot is (run)
         self._budget = RequestBudget(config.requests)  # control / record / scene queries per client id
