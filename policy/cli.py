@@ -34,6 +34,17 @@ def cmd_collect(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_correct(a: argparse.Namespace) -> int:
+    from policy.dagger import CorrectConfig, TakeoverConfig, correct
+
+    takeover = TakeoverConfig(force_ratio=a.force_ratio, grip_check=a.grip_check,
+                              backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio)
+    cfg = CorrectConfig(a.episodes, a.seed, takeover, a.temporal_ensemble, a.camera_size, a.task, a.device,
+                        a.threads)
+    correct(a.checkpoint, a.out, cfg, command=a.argv)
+    return 0
+
+
 def cmd_train(a: argparse.Namespace) -> int:
     from policy.act.train import train
     from policy.commands import train_config
@@ -304,6 +315,28 @@ def build_parser() -> argparse.ArgumentParser:
                          "the missing one and reports them together")
     st.add_argument("--chunk-execution", action="store_true", help="evaluate without temporal ensembling")
     st.set_defaults(func=cmd_study)
+
+    co = sub.add_parser("correct", help="a DAgger round in simulation: the policy drives, the scripted demonstrator "
+                                        "takes over when its grasp goes wrong, every episode recorded")
+    co.add_argument("checkpoint", type=Path, help="the policy's checkpoint (.pt)")
+    co.add_argument("--out", type=Path, required=True, help="the recordings' folder (run again to resume)")
+    co.add_argument("-n", "--episodes", type=int, default=50)
+    co.add_argument("--seed", type=int, default=2000,
+                    help="rollout i uses seed + i (default 2000: apart from demonstrations and evaluation)")
+    co.add_argument("--task", choices=TASK_VARIANTS, default=None, help="default: the checkpoint's")
+    co.add_argument("--force-ratio", type=float, default=1.3,
+                    help="take over when a grasping finger presses over this x the expert's target while closing")
+    co.add_argument("--grip-check", action=argparse.BooleanOptionalAction, default=True,
+                    help="take over when the hand grips under half the expert's target as the lift starts")
+    co.add_argument("--backoff-ratio", type=float, default=1.3,
+                    help="the expert opens a finger over this x its target while closing (0: never; it must match "
+                         "the demonstrations trained with: 1.3 is noise-injected demonstrations', 0 noise-free)")
+    co.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M",
+                    help="the policy's temporal ensembling (default 0.01, as policy study)")
+    co.add_argument("--camera-size", type=image_size, default=(240, 320))
+    co.add_argument("--device", default="auto")
+    co.add_argument("--threads", type=int, default=1)
+    co.set_defaults(func=cmd_correct)
 
     cp = sub.add_parser("compare", help="success rates of groups from different reports (report.json), compared")
     cp.add_argument("groups", nargs="+", metavar="REPORT.json:GROUP",

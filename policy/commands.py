@@ -59,6 +59,8 @@ TRAIN_FLAGS: list[Flag] = [
          "recordings), trained on the operator's steps only, whatever their label", const=True),
     flag("--force-dropout", "train.force_dropout", "Haptic-ACT: the share of training samples whose forces read 0 N "
          "(modality dropout; default 0)", metavar="P"),
+    flag("--init", "train.init_from", "fine-tune: start from this checkpoint's weights and normalisation (a fresh "
+         "optimizer; the same model configuration), e.g. a DAgger round after `policy correct`", metavar="CKPT"),
     flag("--pretrained", "model.pretrained", "ImageNet weights for ResNet18", const=True),
     flag("--no-pretrained", "model.pretrained", "random ResNet18 weights", const=False),
 ]

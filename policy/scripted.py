@@ -159,6 +159,7 @@ class ScriptedPickPlace:
         # The block-centre path, one point per phase boundary.
         self._path = [start, pre, grasp, grasp, lifted, over, down, down, away]
         self._slerp = Slerp([0.0, 1.0], Rotation.from_matrix([T0[:3, :3], R]))
+        self._delay_s = 0.0  # a take-over's rewind of the schedule [s]
         self._hand = q0[_N_ARM:].copy()
         self._closing = np.zeros(6, dtype=bool)
         self.phase = "approach"
@@ -168,6 +169,37 @@ class ScriptedPickPlace:
         self.offset = 0.0  # the offset sent this step (the process, faded out at the close's end) [of the stroke]
         self._expert_hand = self._hand.copy()
         self.expert_action: np.ndarray | None = None  # the last set-point without the offset (what training learns)
+
+    @property
+    def finger_target_n(self) -> float:
+        """This episode's target for each closing finger's fingertip force [N] (set by `reset`)."""
+        return self._finger_target_n
+
+    def phase_of(self, step: int) -> str:
+        """The phase the set-point of control step `step` belongs to (that `act(step, ...)` follows)."""
+        return PHASES[self._phase_at(self._time(step))[0]][0]
+
+    def _time(self, step: int) -> float:
+        """The time on this demonstrator's schedule [s] of the set-point of control step `step`: where the robot
+        should be at the next step, less any delay a take-over rewound the schedule by."""
+        return (step + 1) * self.task.dt - self._delay_s
+
+    def take_over(self, q: np.ndarray, hand_setpoint: np.ndarray, step: int | None = None,
+                  restart: str | None = None) -> None:
+        """Drive from here on (a correction, policy.dagger): the arm's IK restarts at the measured joints `q` (13,
+        rad) and the hand's closure at `hand_setpoint` (6, rad: what the robot was last told), so the first
+        set-point continues from where another controller left the robot instead of jumping to this one's path.
+        With `restart` (a phase name) the schedule is delayed so that this phase starts again at control step
+        `step` (a hand that did not grip by the lift closes again before lifting: the episode's end comes sooner)."""
+        if restart is not None:
+            if step is None:
+                raise ValueError("restart needs the step it restarts at")
+            start = self._bounds[[p for p, _ in PHASES].index(restart)]
+            self._delay_s = max(self._delay_s, (step + 1) * self.task.dt - float(start))
+        self._ik.reset(np.asarray(q, dtype=float))
+        self._hand = np.asarray(hand_setpoint, dtype=float).copy()
+        self._expert_hand = self._hand.copy()
+        self._offset = self.offset = 0.0
 
     def _phase_at(self, t: float) -> tuple[int, float]:
         i = int(np.searchsorted(self._bounds, t, side="right") - 1)
@@ -188,7 +220,7 @@ class ScriptedPickPlace:
 
     def act(self, step: int, q: np.ndarray, forces_n: np.ndarray) -> np.ndarray:
         """The 13-joint set-point [rad] for control step `step`, from the measured joints and fingertip forces."""
-        t = (step + 1) * self.task.dt  # the set-point is where the robot should be at the next step
+        t = self._time(step)
         c = self.config
         i, u = self._phase_at(t)
         self.phase = PHASES[i][0]

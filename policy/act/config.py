@@ -74,6 +74,9 @@ class TrainConfig:
     # sample from the seed; validation never). Against the copycat failure: a model that leans on the force to
     # tell how far the hand has closed learns the images' cues less well (docs/policy.md, fragile).
     force_dropout: float = 0.0
+    # Fine-tuning (a DAgger round: policy.dagger): start from this checkpoint's weights and normalisation instead
+    # of an initialisation (a fresh optimizer; the model configuration must be the checkpoint's). None: from scratch
+    init_from: str | None = None
     device: str = "auto"  # auto: cuda when available, else cpu
 
     def __post_init__(self) -> None:

@@ -144,6 +144,22 @@ def check_same_training(ckpt: dict, tc: TrainConfig, where: Path, whose: str = "
             raise ValueError(f"{where}: trained with {label} {got}, not the {whose} {want}")
 
 
+def init_from(policy: ACTPolicy, path: str | Path, cfg: PolicyConfig) -> dict[str, np.ndarray]:
+    """Load `path`'s weights and normalisation statistics into `policy` (fine-tuning); returns the statistics.
+    The checkpoint's model configuration must be `cfg`'s (ImageNet weights or not aside: the weights replace them)."""
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} file (format {ckpt.get('format')!r})")
+    theirs, ours = dict(ckpt["config"]["model"]), cfg.to_dict()["model"]
+    theirs.pop("pretrained", None)
+    differ = sorted(k for k in set(theirs) | set(ours) if k != "pretrained" and theirs.get(k) != ours.get(k))
+    if differ:
+        raise ValueError(f"{path}: its model configuration differs from the requested one in {differ}")
+    policy.load_state_dict(ckpt["state_dict"])
+    log.info("fine-tuning from %s (epoch %s)", path, ckpt.get("epoch"))
+    return {n: b.detach().cpu().numpy() for n, b in policy.named_buffers() if "." not in n}
+
+
 def _batches(loader: DataLoader, device: torch.device):
     for b in loader:
         yield {k: v.to(device, non_blocking=True) for k, v in b.items()}
@@ -193,6 +209,8 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         log.info("resumed from %s at epoch %d", last, start_epoch)
     elif resume:
         log.warning("--resume: no %s yet; starting from scratch", last)
+    if tc.init_from and start_epoch == 0:
+        stats = init_from(policy, tc.init_from, cfg)
     ds = ChunkDataset(train_eps, cfg.model.cameras, cfg.model.chunk, tc.seed, force_dropout=tc.force_dropout)
     gen = torch.Generator().manual_seed(tc.seed)
     if ctx is None:
@@ -300,5 +318,5 @@ def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, k
     return total / max(n, 1)
 
 
-__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_demonstrators", "check_task", "load_checkpoint", "load_training_episodes", "make_optimizer", "check_same_training",
+__all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_demonstrators", "check_task", "init_from", "load_checkpoint", "load_training_episodes", "make_optimizer", "check_same_training",
            "pick_device", "prepare_for_training", "save_checkpoint", "split", "train"]

@@ -1,0 +1,198 @@
+"""`policy correct`: a round of DAgger in lockstep, the scripted demonstrator as the expert who takes over.
+
+HG-DAgger (Kelly et al. 2019) with a simulated expert: a trained policy drives each episode; the scripted
+demonstrator watches with privileged knowledge (the block's pose and the episode's drawn limit) and takes over, for
+the rest of the episode, the first time the policy's grasp goes wrong:
+- **pressing**: during the close, a grasping finger (thumb, index, middle) presses over `force_ratio` x the
+  expert's own target for it, which is where the expert itself would open that finger (ScriptedConfig.backoff_ratio);
+- **no grip**: at the lift's first step, the three grasping fingers together press less than half the expert's
+  summed target (the hand would lift nothing).
+From the take-over on the expert drives from where the policy left the robot (ScriptedPickPlace.take_over: its IK
+restarts at the measured joints, its closure at the hand's last set-point) and regulates the grip on the measured
+forces as in its demonstrations; after "no grip" it first closes again, its schedule delayed by the close's
+length (the arm holds at the grasp meanwhile), so the episode's end leaves it less time to place the block.
+Every episode is recorded as a live rollout is (policy.rollout.EpisodeRecorder): each set-point names what moved
+it (`driver` policy, then operator), so `policy train DEMOS ROLLOUTS --corrections` trains on the expert's steps
+only (policy.dataset). `summary.json` lists each seed's outcome and take-over.
+
+The expert's configuration is recorded in each file as a demonstration's is, so `policy train` refuses to mix
+corrections with demonstrations of a differently regulating demonstrator (policy.act.train.check_demonstrators):
+the default (back-off 1.3) is that of noise-injected demonstrations (`policy collect --closure-noise`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from policy.rollout import EpisodeRecorder, Observation, RolloutConfig, run_episode
+from policy.scripted import ScriptedConfig, ScriptedPickPlace
+from teleserver.provenance import provenance
+from teleserver.sim.scene import BlockSpec
+from teleserver.sim.task import EpisodeTask, TaskConfig
+
+_N_ARM = 7
+_GRASPING = slice(0, 3)  # thumb, index, middle (FINGERS order): the fingers whose targets the expert sets
+TAKEOVER_REASONS = ("pressing", "no grip")
+
+
+@dataclass(frozen=True)
+class TakeoverConfig:
+    force_ratio: float = 1.3  # pressing: a grasping finger over this x the expert's target for it, while closing
+    grip_check: bool = True  # no grip: under half the expert's summed target at the lift's start
+    # the expert itself (ScriptedConfig.noise_injected(0) with this back-off: it opens a finger over it x target)
+    backoff_ratio: float | None = 1.3
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.force_ratio <= 5:
+            raise ValueError(f"force_ratio must be in [1, 5], got {self.force_ratio}")
+        if self.backoff_ratio is not None and not 1 < self.backoff_ratio <= 3:
+            raise ValueError(f"backoff_ratio must be None or in (1, 3], got {self.backoff_ratio}")
+
+    def expert(self) -> ScriptedConfig:
+        return ScriptedConfig(backoff_ratio=self.backoff_ratio)
+
+
+class TakeoverController:
+    """A policy that drives until the expert (the scripted demonstrator) takes over; a rollout controller
+    (policy.rollout.Controller). `name` is the policy's until the take-over and "scripted" after it, so each
+    recorded set-point names what moved it."""
+
+    needs_images = True
+
+    def __init__(self, policy, config: TakeoverConfig = TakeoverConfig(), task: TaskConfig = TaskConfig(),
+                 scene=None) -> None:
+        from teleserver.sim.scene import SceneConfig
+
+        self.policy, self.config = policy, config
+        self.expert = ScriptedPickPlace(config.expert(), task, scene or SceneConfig())
+        self.takeover_step: int | None = None
+        self.reason: str | None = None
+        self._last: np.ndarray | None = None  # the last set-point sent [rad]
+
+    @property
+    def name(self) -> str:
+        return self.policy.name if self.takeover_step is None else "scripted"
+
+    def reset(self, block: BlockSpec, task: EpisodeTask | None = None) -> None:
+        self.policy.reset(block, task)
+        self.expert.reset(block, task=task)
+        self.takeover_step, self.reason, self._last = None, None, None
+
+    def check(self, step: int, forces_n: np.ndarray) -> str | None:
+        """The reason the expert takes over at `step` given the measured fingertip forces [N], or None."""
+        phase, target = self.expert.phase_of(step), self.expert.finger_target_n
+        grasp = np.asarray(forces_n, dtype=float)[_GRASPING]
+        if phase == "close" and grasp.max() > self.config.force_ratio * target:
+            return "pressing"
+        if (self.config.grip_check and phase == "lift" and self.expert.phase_of(step - 1) == "close"
+                and grasp.sum() < 0.5 * 3 * target):
+            return "no grip"
+        return None
+
+    def act(self, obs: Observation) -> np.ndarray:
+        if self.takeover_step is None:
+            self.reason = self.check(obs.step, obs.forces_n)
+            if self.reason is None:
+                self._last = np.asarray(self.policy.act(obs), dtype=float)
+                return self._last
+            self.takeover_step = obs.step
+            hand = obs.q[_N_ARM:] if self._last is None else self._last[_N_ARM:]
+            # no grip: the close again (the arm holds at the grasp), then the lift, later than scheduled
+            self.expert.take_over(obs.q, hand, obs.step, "close" if self.reason == "no grip" else None)
+        self._last = self.expert.act(obs.step, obs.q, obs.forces_n)
+        return self._last
+
+
+@dataclass(frozen=True)
+class CorrectConfig:
+    episodes: int = 50
+    seed: int = 2000  # rollout i uses seed + i: apart from the demonstrations (0..) and the evaluation (1000..)
+    takeover: TakeoverConfig = field(default_factory=TakeoverConfig)
+    ensemble_m: float | None = 0.01  # the policy's temporal ensembling (ACT's and the live server's default)
+    camera_size: tuple[int, int] = (240, 320)
+    task: str | None = None  # None: the checkpoint's
+    device: str = "auto"
+    threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError("episodes must be >= 1")
+
+
+def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig = CorrectConfig(), log=print,
+            command: list[str] | None = None) -> dict:
+    """Roll the policy out on `config.episodes` seeds with the expert ready to take over, each episode recorded
+    into `out_dir`. Resumable: the seeds already in `out_dir/rows.jsonl` are kept, and a recording of an episode
+    that did not finish (no row) is removed before it is run again."""
+    from policy.act.inference import InferenceConfig, PolicyController, PolicyRunner
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runner = PolicyRunner(checkpoint, InferenceConfig(config.ensemble_m, None, config.device, config.threads))
+    task = TaskConfig(fps=runner.cfg.rate_hz, variant=config.task or runner.cfg.task)
+    rollout = RolloutConfig(task=task, cameras=runner.cameras, camera_size=config.camera_size)
+    ctl = TakeoverController(PolicyController(runner), config.takeover, task, rollout.scene())
+    rows_path = out / "rows.jsonl"
+    done = {r["seed"]: r for r in _rows(rows_path)}
+    for f in out.glob("*.mcap"):  # an episode cut short by an interruption: run again
+        if f.name not in {r["file"] for r in done.values()}:
+            f.unlink()
+    current: dict[str, dict[str, str]] = {}
+    expert_meta = {"scripted": {"json": json.dumps(asdict(config.takeover.expert()))},
+                   "takeover": {"json": json.dumps(asdict(config.takeover)), "checkpoint": str(checkpoint)}}
+    rec = EpisodeRecorder(out, rollout, operator_id=f"policy:{runner.name}",
+                          extra_metadata=lambda: expert_meta | current)
+    t0 = time.perf_counter()
+    try:
+        for i in range(config.episodes):
+            seed = config.seed + i
+            if seed in done:
+                continue
+            current["task"] = {k: str(v) for k, v in task.episode(seed).to_dict().items()}
+            ep = run_episode(seed, ctl, rollout, rec)
+            r = ep.result
+            row = {"seed": seed, "success": r.success, "reason": r.reason, "file": ep.path.name,
+                   "takeover_step": ctl.takeover_step, "takeover": ctl.reason, "task": r.task,
+                   "peak_force_n": r.peak_force_n}
+            with rows_path.open("a") as f:
+                f.write(json.dumps(row, separators=(",", ":")) + "\n")
+            done[seed] = row
+            log(f"episode {i + 1}/{config.episodes} seed {seed}: {'success' if r.success else 'failure'} "
+                f"({r.reason}); " + (f"expert took over at step {ctl.takeover_step} ({ctl.reason})"
+                                     if ctl.reason else "the policy drove throughout") + f" {ep.wall_s:.1f} s")
+    finally:
+        rec.close()
+    rows = [done[s] for s in sorted(done)]
+    taken = [r for r in rows if r["takeover"]]
+    summary = {"task": task.variant, "checkpoint": str(checkpoint), "episodes": len(rows),
+               "successes": sum(r["success"] for r in rows), "takeovers": len(taken),
+               "takeover_reasons": {k: sum(r["takeover"] == k for r in rows) for k in TAKEOVER_REASONS},
+               "successes_without_takeover": sum(r["success"] and not r["takeover"] for r in rows),
+               "seconds": round(time.perf_counter() - t0, 1),
+               "config": json.loads(json.dumps(asdict(config), default=str)),
+               "command": list(sys.argv if command is None else command), "provenance": provenance(), "rows": rows}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    log(f"{len(rows)} rollouts into {out}: the expert took over {len(taken)} "
+        f"({summary['takeover_reasons']}); {summary['successes']} succeeded, "
+        f"{summary['successes_without_takeover']} without a take-over")
+    return summary
+
+
+def _rows(path: Path) -> list[dict]:
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut short by the interruption
+                continue
+    return rows
+
+
+__all__ = ["CorrectConfig", "TAKEOVER_REASONS", "TakeoverConfig", "TakeoverController", "correct"]

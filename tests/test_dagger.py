@@ -1,0 +1,147 @@
+"""DAgger in lockstep (policy.dagger): the scripted demonstrator takes over a policy's grasp that goes wrong, the
+rollouts are recorded with what drove each step, and a fine-tuning round trains on the expert's steps only."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from policy.act.config import PolicyConfig, TrainConfig  # noqa: E402
+from policy.act.train import train  # noqa: E402
+from policy.dagger import CorrectConfig, TakeoverConfig, TakeoverController, correct  # noqa: E402
+from policy.dataset import DatasetConfig, load_episodes  # noqa: E402
+from policy.rollout import RolloutConfig, ScriptedController, run_episode  # noqa: E402
+from policy.scripted import ScriptedConfig  # noqa: E402
+from teleserver.sim.task import TaskConfig  # noqa: E402
+from tests.test_act_model import TINY, synthetic_episode  # noqa: E402
+
+torch.set_num_threads(1)
+TASK = TaskConfig(variant="fragile")
+ROLLOUT = RolloutConfig(task=TASK, cameras=("front",), camera_size=(48, 64))
+
+
+class _Stand(ScriptedController):
+    """A stand-in for a trained policy: the scripted demonstrator configured to go wrong."""
+
+    name = "stand-in"
+
+
+class _NeverGrips(_Stand):
+    """The demonstrator, its hand held as the reach leaves it (pre-shaped, short of the block)."""
+
+    def act(self, obs) -> np.ndarray:
+        a = super().act(obs)
+        if self.demo.phase in ("approach", "reach"):
+            self._open = a[7:].copy()
+        a[7:] = self._open
+        return a
+
+
+def _squeezer() -> _Stand:
+    # its summed target 0.95 x the limit (the demonstrations': 0.6), so each finger ~0.32 x the limit
+    return _Stand(ScriptedConfig(fragile_fraction=0.95), TASK, ROLLOUT.scene())
+
+
+def test_the_expert_takes_over_a_grasp_that_presses_too_hard_and_the_block_survives():
+    """Alone, the squeezer breaks the block; with the expert watching, it drives until a grasping finger presses
+    over 1.3 x the expert's target while closing, then the expert opens the finger and the block survives."""
+    seed = 1004  # alone: a peak of 4.5 N on a 2.68 N block; with the expert 2.0 N
+    alone = run_episode(seed, _squeezer(), ROLLOUT)
+    assert alone.result.events.broke is not None, alone.result.reason
+    ctl = TakeoverController(_squeezer(), TakeoverConfig(), TASK, ROLLOUT.scene())
+    ep = run_episode(seed, ctl, ROLLOUT)
+    k = ctl.takeover_step
+    assert ctl.reason == "pressing" and k is not None
+    assert ctl.expert.phase_of(k) == "close"
+    target = ctl.expert.finger_target_n
+    assert ep.forces_n[k, :3].max() > 1.3 * target  # the rule, on what the controller was shown
+    closing = [j for j in range(k) if ctl.expert.phase_of(j) == "close"]
+    assert closing and all(ep.forces_n[j, :3].max() <= 1.3 * target for j in closing)  # the first such step
+    np.testing.assert_allclose(ep.actions[:k], alone.actions[:k], atol=1e-9)  # the policy drove until then
+    assert ep.result.events.broke is None, ep.result.reason
+
+
+def test_the_expert_takes_over_a_hand_that_never_grips_as_the_lift_starts():
+    seed = 1000
+    ctl = TakeoverController(_NeverGrips(ScriptedConfig(), TASK, ROLLOUT.scene()), TakeoverConfig(), TASK,
+                             ROLLOUT.scene())
+    ep = run_episode(seed, ctl, ROLLOUT)
+    k = ctl.takeover_step
+    assert ctl.reason == "no grip"
+    schedule = ctl.policy.demo  # the schedule as it was (the expert's own is delayed by its take-over)
+    assert (schedule.phase_of(k - 1), schedule.phase_of(k)) == ("close", "lift")
+    assert ctl.expert.phase_of(k) == "close"
+    assert ep.forces_n[:k, :3].max() < 0.05  # it never touched the block
+    assert ep.forces_n[k:, :3].sum(1).max() > ctl.expert.finger_target_n  # the expert closed on it
+    assert ep.result.events.lift is not None and ep.result.events.lift > k + 25  # and lifted it, late
+    # the expert's first set-point continues the hand from where the policy left it (no jump to its own closure)
+    assert np.abs(ep.actions[k, 7:] - ep.actions[k - 1, 7:]).max() < 0.05
+    off = TakeoverController(_NeverGrips(ScriptedConfig(), TASK, ROLLOUT.scene()),
+                             TakeoverConfig(grip_check=False), TASK, ROLLOUT.scene())
+    run_episode(seed, off, ROLLOUT)
+    assert off.takeover_step is None
+
+
+def _tiny_checkpoint(tmp_path):
+    eps = [dataclasses.replace(synthetic_episode(n=40, seed=s), episode_id=f"demo-{s}", task="fragile")
+           for s in range(2)]
+    cfg = PolicyConfig(TINY, TrainConfig(epochs=1, batch_size=2, val_fraction=0.0, device="cpu"), task="fragile")
+    train(None, tmp_path / "ckpt", cfg, progress=False, episodes=eps)
+    return tmp_path / "ckpt" / "last.pt", cfg, eps
+
+
+def test_corrected_rollouts_are_recorded_resumed_and_trained_on_the_experts_steps(tmp_path):
+    ckpt, cfg, demos = _tiny_checkpoint(tmp_path)
+    out = tmp_path / "corrections"
+    logged: list[str] = []
+    cc = CorrectConfig(episodes=1, seed=1000, camera_size=(48, 64), device="cpu")
+    correct(ckpt, out, cc, log=logged.append)
+    first = json.loads((out / "summary.json").read_text())["rows"]
+    (out / "cut-short.mcap").write_bytes(b"not a finished episode")  # an interrupted episode's file
+    summary = correct(ckpt, out, dataclasses.replace(cc, episodes=2), log=logged.append)
+    assert not (out / "cut-short.mcap").exists()
+    rows = summary["rows"]
+    assert [r["seed"] for r in rows] == [1000, 1001] and rows[0] == first[0]  # the first kept, not run again
+    assert sum("episode" in line for line in logged) == 2
+    assert sorted(p.name for p in out.glob("*.mcap")) == sorted(r["file"] for r in rows)
+    # a 1-epoch tiny model cannot grasp: the expert takes over every episode
+    assert all(r["takeover"] in ("pressing", "no grip") for r in rows), rows
+    assert summary["takeovers"] == 2
+    eps = load_episodes(out, DatasetConfig(cameras=("front",), corrections=True))
+    assert len(eps) == 2
+    for ep, row in zip(sorted(eps, key=lambda e: e.metadata["sim"]["seed"]), rows):
+        k = row["takeover_step"]
+        assert ep.metadata["sim"]["seed"] == str(row["seed"])
+        assert json.loads(ep.metadata["scripted"]["json"])["backoff_ratio"] == 1.3
+        # the grid starts with the first camera frame: step i of the episode is grid index i - offset
+        offset = 400 - len(ep)
+        expected = np.arange(offset, 400) >= k
+        np.testing.assert_array_equal(ep.expert, expected)
+        assert set(ep.drivers[~ep.expert]) == {"policy"} and set(ep.drivers[ep.expert]) == {"operator"}
+    # a DAgger round: fine-tuned from the checkpoint on the demonstrations and the corrections' expert steps
+    tuned = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, corrections=True, init_from=str(ckpt)))
+    train(None, tmp_path / "round1", tuned, progress=False, episodes=demos + eps)
+    meta = json.loads((tmp_path / "round1" / "config.json").read_text())
+    assert len(meta["meta"]["corrected_rollouts"]) == 2 and meta["train"]["init_from"] == str(ckpt)
+
+
+def test_fine_tuning_starts_from_the_checkpoints_weights_and_normalisation(tmp_path):
+    ckpt, cfg, demos = _tiny_checkpoint(tmp_path)
+    base = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    other = [dataclasses.replace(synthetic_episode(n=40, seed=7), episode_id="other", task="fragile")]
+    other[0].q[:] += 1.0  # other statistics: a training from scratch would normalise by them
+    tc = dataclasses.replace(cfg.train, lr=1e-12, lr_backbone=1e-12, init_from=str(ckpt))
+    train(None, tmp_path / "tuned", dataclasses.replace(cfg, train=tc), progress=False, episodes=other)
+    tuned = torch.load(tmp_path / "tuned" / "last.pt", map_location="cpu", weights_only=False)["state_dict"]
+    for name, w in base.items():
+        torch.testing.assert_close(tuned[name], w, atol=1e-6, rtol=0, msg=name)
+    meta = json.loads((tmp_path / "tuned" / "config.json").read_text())["meta"]
+    np.testing.assert_allclose(meta["stats"]["state_mean"], base["state_mean"].numpy(), atol=1e-6)
+    wider = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, hidden=32), train=tc)
+    with pytest.raises(ValueError, match="differs from the requested one in .*hidden"):
+        train(None, tmp_path / "wider", wider, progress=False, episodes=other)
