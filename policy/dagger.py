@@ -132,6 +132,8 @@ def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig =
     that did not finish (no row) is removed before it is run again."""
     from policy.act.inference import InferenceConfig, PolicyController, PolicyRunner
 
+    if not Path(checkpoint).is_file():
+        raise FileNotFoundError(f"no checkpoint at {checkpoint}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runner = PolicyRunner(checkpoint, InferenceConfig(config.ensemble_m, None, config.device, config.threads))

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -145,3 +147,16 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_normalisation(tmp_p
     wider = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, hidden=32), train=tc)
     with pytest.raises(ValueError, match="differs from the requested one in .*hidden"):
         train(None, tmp_path / "wider", wider, progress=False, episodes=other)
+
+
+@pytest.mark.parametrize("args, text", [
+    (["missing.pt"], "no checkpoint at missing.pt"),
+    (["missing.pt", "--force-ratio", "9"], "force_ratio must be in [1, 5], got 9.0"),
+    (["missing.pt", "--backoff-ratio", "4"], "backoff_ratio must be None or in (1, 3], got 4.0"),
+])
+def test_bad_correct_options_are_one_clear_line(tmp_path, args, text):
+    p = subprocess.run([sys.executable, "-m", "policy.cli", "correct", *args, "--out", str(tmp_path / "c")],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert text in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "c").exists()  # nothing written
