@@ -9,8 +9,9 @@ the rest of the episode, the first time the policy's grasp goes wrong:
   summed target (the hand would lift nothing).
 From the take-over on the expert drives from where the policy left the robot (ScriptedPickPlace.take_over: its IK
 restarts at the measured joints, its closure at the hand's last set-point) and regulates the grip on the measured
-forces as in its demonstrations; after "no grip" it first closes again, its schedule delayed by the close's
-length (the arm holds at the grasp meanwhile), so the episode's end leaves it less time to place the block.
+forces as in its demonstrations; after "no grip" it first closes again (the arm held at the grasp), or, with the
+flange over `regrasp_m` from the grasp pose, reaches again from the stand-off and then closes, its schedule
+delayed to match: the episode's end then leaves it less time to place the block.
 Every episode is recorded as a live rollout is (policy.rollout.EpisodeRecorder): each set-point names what moved
 it (`driver` policy, then operator), so `policy train DEMOS ROLLOUTS --corrections` trains on the expert's steps
 only (policy.dataset). `summary.json` lists each seed's outcome and take-over.
@@ -45,6 +46,9 @@ TAKEOVER_REASONS = ("pressing", "no grip")
 class TakeoverConfig:
     force_ratio: float = 1.3  # pressing: a grasping finger over this x the expert's target for it, while closing
     grip_check: bool = True  # no grip: under half the expert's summed target at the lift's start
+    # no grip: the expert closes again where the hand is (the flange within this of the grasp pose [m]), else it
+    # reaches again from the stand-off first (an arm swept straight onto the block strikes it)
+    regrasp_m: float = 0.02
     # the expert itself (ScriptedConfig.noise_injected(0) with this back-off: it opens a finger over it x target)
     backoff_ratio: float | None = 1.3
 
@@ -73,6 +77,7 @@ class TakeoverController:
         self.expert = ScriptedPickPlace(config.expert(), task, scene or SceneConfig())
         self.takeover_step: int | None = None
         self.reason: str | None = None
+        self.restart: str | None = None
         self._last: np.ndarray | None = None  # the last set-point sent [rad]
 
     @property
@@ -83,6 +88,7 @@ class TakeoverController:
         self.policy.reset(block, task)
         self.expert.reset(block, task=task)
         self.takeover_step, self.reason, self._last = None, None, None
+        self.restart: str | None = None  # the phase a "no grip" take-over restarts the expert's schedule at
 
     def check(self, step: int, forces_n: np.ndarray) -> str | None:
         """The reason the expert takes over at `step` given the measured fingertip forces [N], or None."""
@@ -103,8 +109,12 @@ class TakeoverController:
                 return self._last
             self.takeover_step = obs.step
             hand = obs.q[_N_ARM:] if self._last is None else self._last[_N_ARM:]
-            # no grip: the close again (the arm holds at the grasp), then the lift, later than scheduled
-            self.expert.take_over(obs.q, hand, obs.step, "close" if self.reason == "no grip" else None)
+            restart = None
+            if self.reason == "no grip":  # the close again, or the reach and the close, then the lift, late
+                near = self.expert.grasp_offset_m(obs.q) <= self.config.regrasp_m
+                restart = "close" if near else "reach"
+            self.restart = restart
+            self.expert.take_over(obs.q, hand, obs.step, restart)
         self._last = self.expert.act(obs.step, obs.q, obs.forces_n)
         return self._last
 
@@ -160,7 +170,8 @@ def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig =
             ep = run_episode(seed, ctl, rollout, rec)
             r = ep.result
             row = {"seed": seed, "success": r.success, "reason": r.reason, "file": ep.path.name,
-                   "takeover_step": ctl.takeover_step, "takeover": ctl.reason, "task": r.task,
+                   "takeover_step": ctl.takeover_step, "takeover": ctl.reason, "restart": ctl.restart,
+                   "task": r.task,
                    "peak_force_n": r.peak_force_n}
             with rows_path.open("a") as f:
                 f.write(json.dumps(row, separators=(",", ":")) + "\n")

@@ -28,7 +28,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from teleserver.sim.task import EpisodeTask, TaskConfig, block_yaw_mod_quarter
 from teleserver.robot import inspire_hand
-from teleserver.robot.robot import ARM_JOINT_NAMES, HOME
+from teleserver.robot.kinematics import link_poses
+from teleserver.robot.robot import ARM_JOINT_NAMES, FLANGE, HOME, ROBOT, full_joint_positions
 from teleserver.sim.scene import BlockSpec, SceneConfig
 from teleserver.twin.ik import TwinConfig, TwinIK
 
@@ -183,6 +184,12 @@ class ScriptedPickPlace:
         """The time on this demonstrator's schedule [s] of the set-point of control step `step`: where the robot
         should be at the next step, less any delay a take-over rewound the schedule by."""
         return (step + 1) * self.task.dt - self._delay_s
+
+    def grasp_offset_m(self, q: np.ndarray) -> float:
+        """How far the flange at the joints `q` (13, rad) is from where this episode's grasp puts it [m]."""
+        flange = link_poses(ROBOT, full_joint_positions(np.asarray(q, dtype=float)))[FLANGE]
+        grasp = self.target_pose(float(self._bounds[[p for p, _ in PHASES].index("close")]))
+        return float(np.linalg.norm(flange[:3, 3] - grasp[:3, 3]))
 
     def take_over(self, q: np.ndarray, hand_setpoint: np.ndarray, step: int | None = None,
                   restart: str | None = None) -> None:

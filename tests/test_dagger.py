@@ -77,7 +77,7 @@ def test_the_expert_takes_over_a_hand_that_never_grips_as_the_lift_starts():
     assert ctl.reason == "no grip"
     schedule = ctl.policy.demo  # the schedule as it was (the expert's own is delayed by its take-over)
     assert (schedule.phase_of(k - 1), schedule.phase_of(k)) == ("close", "lift")
-    assert ctl.expert.phase_of(k) == "close"
+    assert ctl.expert.phase_of(k) == "close" and ctl.restart == "close"  # the hand is at the grasp: close again
     assert ep.forces_n[:k, :3].max() < 0.05  # it never touched the block
     assert ep.forces_n[k:, :3].sum(1).max() > ctl.expert.finger_target_n  # the expert closed on it
     assert ep.result.events.lift is not None and ep.result.events.lift > k + 25  # and lifted it, late
@@ -87,6 +87,22 @@ def test_the_expert_takes_over_a_hand_that_never_grips_as_the_lift_starts():
                              TakeoverConfig(grip_check=False), TASK, ROLLOUT.scene())
     run_episode(seed, off, ROLLOUT)
     assert off.takeover_step is None
+
+
+def test_a_hand_that_grips_above_the_block_is_taken_over_and_reaches_again_before_closing():
+    """The stand-in grasps 5 cm above the block (its grasp point off): no grip at the lift, the flange far from the
+    grasp pose, so the expert reaches again from the stand-off, then closes and lifts (late: the episode ends
+    before it places the block)."""
+    seed = 1000
+    high = ScriptedConfig(grasp_point=(-0.075, 0.075, 0.13))  # the block 5 cm lower in the hand than it should be
+    ctl = TakeoverController(_Stand(high, TASK, ROLLOUT.scene()), TakeoverConfig(), TASK, ROLLOUT.scene())
+    ep = run_episode(seed, ctl, ROLLOUT)
+    k = ctl.takeover_step
+    assert (ctl.reason, ctl.restart) == ("no grip", "reach")
+    assert ctl.expert.grasp_offset_m(ep.q[k]) > 0.04
+    assert ctl.expert.phase_of(k) == "reach" and ep.forces_n[:k, :3].max() < 0.05
+    assert ep.forces_n[k:, :3].sum(1).max() > ctl.expert.finger_target_n
+    assert ep.result.events.broke is None and ep.result.events.lift is not None and ep.result.events.lift > k + 75
 
 
 def _tiny_checkpoint(tmp_path):
