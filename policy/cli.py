@@ -325,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rollout i uses seed + i (default 2000: apart from demonstrations and evaluation)")
     co.add_argument("--task", choices=TASK_VARIANTS, default=None, help="default: the checkpoint's")
     co.add_argument("--force-ratio", type=float, default=1.3,
-                    help="take over when a grasping finger presses over this x the expert's target while closing")
+                    help="take over when a grasping finger presses over this x the expert's target before the lift")
     co.add_argument("--grip-check", action=argparse.BooleanOptionalAction, default=True,
                     help="take over when the hand grips under half the expert's target as the lift starts")
     co.add_argument("--backoff-ratio", type=float, default=1.3,

@@ -3,8 +3,10 @@
 HG-DAgger (Kelly et al. 2019) with a simulated expert: a trained policy drives each episode; the scripted
 demonstrator watches with privileged knowledge (the block's pose and the episode's drawn limit) and takes over, for
 the rest of the episode, the first time the policy's grasp goes wrong:
-- **pressing**: during the close, a grasping finger (thumb, index, middle) presses over `force_ratio` x the
-  expert's own target for it, which is where the expert itself would open that finger (ScriptedConfig.backoff_ratio);
+- **pressing**: before the lift (the reach, where the expert pre-shapes the hand, and the close), a grasping finger
+  (thumb, index, middle) presses over `force_ratio` x the expert's own target for it, which is where the expert
+  itself would open that finger (ScriptedConfig.backoff_ratio); a policy that closes early breaks the block in
+  the reach, before any close;
 - **no grip**: at the lift's first step, the three grasping fingers together press less than half the expert's
   summed target (the hand would lift nothing).
 From the take-over on the expert drives from where the policy left the robot (ScriptedPickPlace.take_over: its IK
@@ -44,7 +46,7 @@ TAKEOVER_REASONS = ("pressing", "no grip")
 
 @dataclass(frozen=True)
 class TakeoverConfig:
-    force_ratio: float = 1.3  # pressing: a grasping finger over this x the expert's target for it, while closing
+    force_ratio: float = 1.3  # pressing: a grasping finger over this x the expert's target for it, before the lift
     grip_check: bool = True  # no grip: under half the expert's summed target at the lift's start
     # no grip: the expert closes again where the hand is (the flange within this of the grasp pose [m]), else it
     # reaches again from the stand-off first (an arm swept straight onto the block strikes it)
@@ -94,7 +96,7 @@ class TakeoverController:
         """The reason the expert takes over at `step` given the measured fingertip forces [N], or None."""
         phase, target = self.expert.phase_of(step), self.expert.finger_target_n
         grasp = np.asarray(forces_n, dtype=float)[_GRASPING]
-        if phase == "close" and grasp.max() > self.config.force_ratio * target:
+        if phase in ("reach", "close") and grasp.max() > self.config.force_ratio * target:
             return "pressing"
         if (self.config.grip_check and phase == "lift" and self.expert.phase_of(step - 1) == "close"
                 and grasp.sum() < 0.5 * 3 * target):

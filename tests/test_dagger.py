@@ -44,26 +44,28 @@ class _NeverGrips(_Stand):
         return a
 
 
-def _squeezer() -> _Stand:
-    # its summed target 0.95 x the limit (the demonstrations': 0.6), so each finger ~0.32 x the limit
-    return _Stand(ScriptedConfig(fragile_fraction=0.95), TASK, ROLLOUT.scene())
-
-
-def test_the_expert_takes_over_a_grasp_that_presses_too_hard_and_the_block_survives():
-    """Alone, the squeezer breaks the block; with the expert watching, it drives until a grasping finger presses
-    over 1.3 x the expert's target while closing, then the expert opens the finger and the block survives."""
-    seed = 1004  # alone: a peak of 4.5 N on a 2.68 N block; with the expert 2.0 N
-    alone = run_episode(seed, _squeezer(), ROLLOUT)
+@pytest.mark.parametrize("stand_in, seed, phase", [
+    # its summed target 0.95 x the limit (the demonstrations': 0.6), so each finger ~0.32 x the limit;
+    # alone: a peak of 4.5 N on a 2.68 N block, with the expert 2.0 N
+    (ScriptedConfig(fragile_fraction=0.95), 1004, "close"),
+    # it pre-shapes the hand 90 % closed in the reach (the demonstrations: 50 %), as the DART checkpoints break
+    # the block before any close; alone: 9.7 N on a 2.38 N block, with the expert 1.8 N
+    (ScriptedConfig(fragile_preshape=0.9), 1000, "reach"),
+], ids=["squeezes-in-the-close", "closes-in-the-reach"])
+def test_the_expert_takes_over_a_grasp_that_presses_too_hard_and_the_block_survives(stand_in, seed, phase):
+    """Alone, the stand-in breaks the block; with the expert watching, it drives until a grasping finger presses
+    over 1.3 x the expert's target before the lift, then the expert eases off and the block survives."""
+    alone = run_episode(seed, _Stand(stand_in, TASK, ROLLOUT.scene()), ROLLOUT)
     assert alone.result.events.broke is not None, alone.result.reason
-    ctl = TakeoverController(_squeezer(), TakeoverConfig(), TASK, ROLLOUT.scene())
+    ctl = TakeoverController(_Stand(stand_in, TASK, ROLLOUT.scene()), TakeoverConfig(), TASK, ROLLOUT.scene())
     ep = run_episode(seed, ctl, ROLLOUT)
     k = ctl.takeover_step
-    assert ctl.reason == "pressing" and k is not None
-    assert ctl.expert.phase_of(k) == "close"
+    assert ctl.reason == "pressing" and k is not None and k < alone.result.events.broke
+    assert ctl.expert.phase_of(k) == phase
     target = ctl.expert.finger_target_n
     assert ep.forces_n[k, :3].max() > 1.3 * target  # the rule, on what the controller was shown
-    closing = [j for j in range(k) if ctl.expert.phase_of(j) == "close"]
-    assert closing and all(ep.forces_n[j, :3].max() <= 1.3 * target for j in closing)  # the first such step
+    watched = [j for j in range(k) if ctl.expert.phase_of(j) in ("reach", "close")]
+    assert watched and all(ep.forces_n[j, :3].max() <= 1.3 * target for j in watched)  # the first such step
     np.testing.assert_allclose(ep.actions[:k], alone.actions[:k], atol=1e-9)  # the policy drove until then
     assert ep.result.events.broke is None, ep.result.reason
 
