@@ -173,8 +173,7 @@ def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig =
             r = ep.result
             row = {"seed": seed, "success": r.success, "reason": r.reason, "file": ep.path.name,
                    "takeover_step": ctl.takeover_step, "takeover": ctl.reason, "restart": ctl.restart,
-                   "task": r.task,
-                   "peak_force_n": r.peak_force_n}
+                   "task": r.task, "peak_force_n": r.peak_force_n, "wall_s": round(ep.wall_s, 2)}
             with rows_path.open("a") as f:
                 f.write(json.dumps(row, separators=(",", ":")) + "\n")
             done[seed] = row
@@ -189,7 +188,8 @@ def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig =
                "successes": sum(r["success"] for r in rows), "takeovers": len(taken),
                "takeover_reasons": {k: sum(r["takeover"] == k for r in rows) for k in TAKEOVER_REASONS},
                "successes_without_takeover": sum(r["success"] and not r["takeover"] for r in rows),
-               "seconds": round(time.perf_counter() - t0, 1),
+               "seconds": round(sum(r.get("wall_s", 0.0) for r in rows), 1),  # every run's episodes
+               "this_run_s": round(time.perf_counter() - t0, 1),
                "config": json.loads(json.dumps(asdict(config), default=str)),
                "command": list(sys.argv if command is None else command), "provenance": provenance(), "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -132,6 +132,7 @@ def test_corrected_rollouts_are_recorded_resumed_and_trained_on_the_experts_step
     # a 1-epoch tiny model cannot grasp: the expert takes over every episode
     assert all(r["takeover"] in ("pressing", "no grip") for r in rows), rows
     assert summary["takeovers"] == 2
+    assert summary["seconds"] == pytest.approx(sum(r["wall_s"] for r in rows), abs=0.1) and summary["seconds"] > 0
     eps = load_episodes(out, DatasetConfig(cameras=("front",), corrections=True))
     assert len(eps) == 2
     for ep, row in zip(sorted(eps, key=lambda e: e.metadata["sim"]["seed"]), rows):
