@@ -163,6 +163,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_normalisation(tmp_p
         torch.testing.assert_close(tuned[name], w, atol=1e-6, rtol=0, msg=name)
     meta = json.loads((tmp_path / "tuned" / "config.json").read_text())["meta"]
     np.testing.assert_allclose(meta["stats"]["state_mean"], base["state_mean"].numpy(), atol=1e-6)
+    assert meta["weights_source"] == f"from {ckpt} (epoch 0)"
     wider = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, hidden=32), train=tc)
     with pytest.raises(ValueError, match="differs from the requested one in .*hidden"):
         train(None, tmp_path / "wider", wider, progress=False, episodes=other)

@@ -156,6 +156,7 @@ def init_from(policy: ACTPolicy, path: str | Path, cfg: PolicyConfig) -> dict[st
     if differ:
         raise ValueError(f"{path}: its model configuration differs from the requested one in {differ}")
     policy.load_state_dict(ckpt["state_dict"])
+    policy.model.weights_source = f"from {path} (epoch {ckpt.get('epoch')})"  # what the log and config.json say
     log.info("fine-tuning from %s (epoch %s)", path, ckpt.get("epoch"))
     return {n: b.detach().cpu().numpy() for n, b in policy.named_buffers() if "." not in n}
 
@@ -208,7 +209,7 @@ def train(sources, out_dir: str | Path, cfg: PolicyConfig, resume: bool = False,
         torch.set_rng_state(ckpt["torch_rng"])
         log.info("resumed from %s at epoch %d", last, start_epoch)
     elif resume:
-        log.warning("--resume: no %s yet; starting from scratch", last)
+        log.warning("--resume: no %s yet; starting from %s", last, tc.init_from or "scratch")
     if tc.init_from and start_epoch == 0:
         stats = init_from(policy, tc.init_from, cfg)
     ds = ChunkDataset(train_eps, cfg.model.cameras, cfg.model.chunk, tc.seed, force_dropout=tc.force_dropout)
