@@ -55,6 +55,12 @@ def cmd_train(a: argparse.Namespace) -> int:
         return 0
     if not a.data or a.out is None:
         raise ValueError("give DATA (a folder of episodes) and --out DIR")
+    if a.threads is not None:
+        if a.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {a.threads}")
+        import torch
+
+        torch.set_num_threads(a.threads)
     r = train(a.data, a.out, cfg, resume=a.resume, progress=not a.no_progress, command=a.argv)
     last = r.history[-1] if r.history else {}
     name = "haptic-act" if cfg.model.haptic else "act"
@@ -237,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
                                            "or collected, and recorded rollouts; the successful ones are used")
     t.add_argument("--out", type=Path, help="checkpoint folder")
     add_train_config_args(t)
+    t.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default torch's: one per core). Give 1 to each of several trainings "
+                        "side by side: two trainings of 2 threads on 2 cores ran 2.6x slower or worse than two of 1")
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=cmd_train)

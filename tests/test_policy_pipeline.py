@@ -46,7 +46,7 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     assert eps[0].metadata["software"]["mujoco"] == summary["provenance"]["mujoco"]
 
     run("train", str(demos), "--out", str(ckpt), "--model", "haptic-act", "--preset", "cpu-small", "--epochs", "2",
-        "--image-size", "64x64", "--checkpoint-every", "1", "--no-progress")
+        "--image-size", "64x64", "--checkpoint-every", "1", "--no-progress", "--threads", "1")
     assert (ckpt / "last.pt").exists() and (ckpt / "best.pt").exists()
     history = json.loads((ckpt / "history.json").read_text())
     assert [h["epoch"] for h in history] == [0, 1] and all("val_recon" in h for h in history)
@@ -86,5 +86,8 @@ def test_bad_arguments_are_one_clear_line(tmp_path: Path):
     p = subprocess.run([*POLICY, "train", str(tmp_path), "--out", str(tmp_path / "c"), "--preset", "cpu-small"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "no successful episodes" in p.stderr
+    p = subprocess.run([*POLICY, "train", str(tmp_path), "--out", str(tmp_path / "c"), "--threads", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--threads must be >= 1, got 0" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run([*POLICY, "collect", "--camera-size", "big"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "HEIGHTxWIDTH" in p.stderr
