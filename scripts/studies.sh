@@ -11,9 +11,10 @@
 #   fragile-ablations  after fragile: chunk execution, and Haptic-ACT told 0 N (~10 + ~12 min)
 #   fragile-fd         Haptic-ACT trained with force dropout 0.5 (~2 h)
 #   fragile-dart       Haptic-ACT on noise-injected (DART) demonstrations, then ACT on them too (~2 h + ~2 h)
+#   fragile-dagger     after fragile-dart: a round of simulated DAgger on its Haptic-ACT checkpoints (~1 h)
 #   pick               the paper's pick-and-place, 2 training seeds per model (~4 h)
 #   heavy              the heavy block (~4 h)
-#   compare            after fragile, fragile-fd, fragile-dart: the success rates across studies (seconds)
+#   compare            after the fragile steps: the success rates across studies (seconds)
 #
 # Environment: WORK (runs/studies: every study's folder), PYTHON (.venv/bin/python), AMP (auto: bf16 where the
 # hardware has it; the committed results ran bf16 on a CPU with AVX512-BF16), WORKERS (2: processes per stage),
@@ -26,15 +27,15 @@ WORK=${WORK:-runs/studies}
 PYTHON=${PYTHON:-.venv/bin/python}
 W=${WORKERS:-2}
 COMMON=(--collect-workers "$W" --train-workers "$W" --eval-workers "$W" --amp "${AMP:-auto}")
-STEPS=(fragile fragile-ablations fragile-fd fragile-dart pick heavy compare)
+STEPS=(fragile fragile-ablations fragile-fd fragile-dart fragile-dagger pick heavy compare)
 PRINT=
 if [[ "${1:-}" == "--print" ]]; then PRINT=1; shift; fi
 (( $# )) && STEPS=("$@")
 for step in "${STEPS[@]}"; do  # all names checked before anything runs
-    case " fragile fragile-ablations fragile-fd fragile-dart pick heavy compare " in
+    case " fragile fragile-ablations fragile-fd fragile-dart fragile-dagger pick heavy compare " in
     *" $step "*) ;;
     *) echo "scripts/studies.sh: unknown step '$step'; the steps: fragile fragile-ablations fragile-fd" \
-            "fragile-dart pick heavy compare" >&2
+            "fragile-dart fragile-dagger pick heavy compare" >&2
        exit 2 ;;
     esac
 done
@@ -58,6 +59,7 @@ ckpts() {  # study folder, model: its training seeds' last checkpoints
 }
 
 F=$WORK/study-fragile
+G=$WORK/dagger-fragile
 for step in "${STEPS[@]}"; do
     case "$step" in
     fragile)
@@ -78,6 +80,20 @@ for step in "${STEPS[@]}"; do
             "${COMMON[@]}"
         [[ -n "$PRINT" ]] || cp -r "$WORK/study-fragile-dart/report" "$WORK/study-fragile-dart/report-haptic-act"
         policy study --task fragile --out "$WORK/study-fragile-dart" --closure-noise 0.02 "${COMMON[@]}" ;;
+    fragile-dagger)  # the expert's corrections on seeds 2000-2049, a fine-tuning on them, the study's seeds
+        for s in 0 1; do
+            policy correct "$WORK/study-fragile-dart/ckpt/haptic-act-s$s/last.pt" --out "$G/corrections-s$s" -n 50 \
+                --seed 2000
+        done
+        for s in 0 1; do
+            policy train "$WORK/study-fragile-dart/demos/part-0" "$WORK/study-fragile-dart/demos/part-1" \
+                "$G/corrections-s$s" --corrections --init "$WORK/study-fragile-dart/ckpt/haptic-act-s$s/last.pt" \
+                --preset cpu-small --model haptic-act --task fragile --seed "$s" --epochs 150 --checkpoint-every 25 \
+                --amp off --resume --no-progress --out "$G/ckpt/haptic-act-s$s"
+        done
+        # shellcheck disable=SC2046
+        policy eval $(ckpts "$G" haptic-act) --names haptic-act-dagger,haptic-act-dagger -n 50 --seed 1000 \
+            --task fragile --threads 1 --no-scripted --temporal-ensemble 0.01 --resume --out "$G/report" ;;
     pick)
         policy study --task pick_place --out "$WORK/study-pick" "${COMMON[@]}" ;;
     heavy)
@@ -86,6 +102,8 @@ for step in "${STEPS[@]}"; do
         policy compare "$F/report/report.json:act" "$F/report/report.json:haptic-act" \
             "$WORK/study-fragile-fd/report/report.json:haptic-act" \
             "$WORK/study-fragile-dart/report/report.json:act" "$WORK/study-fragile-dart/report/report.json:haptic-act" \
-            --names act,haptic-act,haptic-act-fd,act-dart,haptic-act-dart --out "$WORK/compare-fragile" ;;
+            "$G/report/report.json:haptic-act-dagger" \
+            --names act,haptic-act,haptic-act-fd,act-dart,haptic-act-dart,haptic-act-dagger \
+            --out "$WORK/compare-fragile" ;;
     esac
 done

@@ -24,8 +24,8 @@ def test_every_step_is_a_policy_command_the_cli_takes():
     lines = [ln.removeprefix("+ policy ") for ln in p.stdout.splitlines()]
     assert lines and all(not ln.startswith("+") for ln in lines)
     args = [build_parser().parse_args(shlex.split(ln)) for ln in lines]  # SystemExit on a flag the CLI lacks
-    assert [a.command for a in args] == ["study", "eval", "eval", "study", "study", "study", "study", "study",
-                                         "compare"]
+    assert [a.command for a in args] == ["study", "eval", "eval", "study", "study", "study", "correct", "correct",
+                                         "train", "train", "eval", "study", "study", "compare"]
     studies = [study_config(a) for a in args if a.command == "study"]
     assert [(s.task, s.force_dropout, s.closure_noise, s.models) for s in studies] == [
         ("fragile", 0.0, 0.0, ("act", "haptic-act")),
@@ -39,11 +39,20 @@ def test_every_step_is_a_policy_command_the_cli_takes():
                for s in studies)
     assert [str(a.out) for a in args if a.command == "study"][:2] == ["/w/study-fragile", "/w/study-fragile-fd"]
     # the ablations evaluate the fragile study's own checkpoints on the study's held-out seeds
-    chunk, zero = (a for a in args if a.command == "eval")
+    chunk, zero, dagger = (a for a in args if a.command == "eval")
     assert str(chunk.checkpoints[0]) == "/w/study-fragile/ckpt/act-s0/last.pt" and chunk.query_every == 10
     assert zero.force_input == "zero" and zero.seed == 1000 and zero.episodes == 50
+    # the DAgger round: the DART study's Haptic-ACT checkpoints corrected, fine-tuned, evaluated on the same seeds
+    corrects = [a for a in args if a.command == "correct"]
+    assert [str(a.checkpoint) for a in corrects] == [f"/w/study-fragile-dart/ckpt/haptic-act-s{s}/last.pt"
+                                                     for s in (0, 1)]
+    assert all(a.seed == 2000 and a.episodes == 50 for a in corrects)
+    trains = [a for a in args if a.command == "train"]
+    assert [a.flag_init for a in trains] == [str(a.checkpoint) for a in corrects]
+    assert all(a.flag_corrections and a.data[-1] == str(c.out) for a, c in zip(trains, corrects))
+    assert [str(c) for c in dagger.checkpoints] == [f"{a.out}/last.pt" for a in trains] and dagger.seed == 1000
     compare = args[-1]
-    assert compare.groups[0] == "/w/study-fragile/report/report.json:act" and len(compare.groups) == 5
+    assert compare.groups[0] == "/w/study-fragile/report/report.json:act" and len(compare.groups) == 6
 
 
 def test_a_subset_runs_in_the_order_given_and_an_unknown_step_runs_nothing():
