@@ -54,6 +54,26 @@ def test_the_committed_cross_study_figures_come_back_from_the_reports(tmp_path, 
     assert (tmp_path / "compare.md").read_text().endswith(out)
 
 
+def test_the_committed_dart_and_dagger_figures_come_back_from_the_reports(tmp_path):
+    """The README's DART and DAgger rows: 0/100 (vs 2/100 p 0.50, vs force dropout's 11/100 p 0.0007, vs ACT's 18/100
+    p 3e-6), then 1/100 after a DAgger round (vs DART p 1.0), breaking 31 times instead of 88."""
+    rc = main(["compare", f"{RESULTS}/report.json:act", f"{RESULTS}/report.json:haptic-act",
+               f"{RESULTS}/force-dropout/report.json:haptic-act", f"{RESULTS}/dart/report.json:haptic-act",
+               f"{RESULTS}/dagger/report.json:haptic-act-dagger",
+               "--names", "act,haptic-act,haptic-act-fd,haptic-act-dart,haptic-act-dagger", "--out", str(tmp_path)])
+    assert rc == 0
+    data = json.loads((tmp_path / "compare.json").read_text())["data"]
+    c = data["comparisons"]
+    assert round(c["haptic-act vs haptic-act-dart"]["p_fisher"], 2) == 0.50
+    assert round(c["haptic-act-fd vs haptic-act-dart"]["p_fisher"], 4) == 0.0007
+    assert f'{c["act vs haptic-act-dart"]["p_fisher"]:.0e}' == "3e-06"
+    assert c["haptic-act-dart vs haptic-act-dagger"]["p_fisher"] == pytest.approx(1.0)
+    groups = {g["label"]: g for g in data["groups"]}
+    assert (groups["haptic-act-dart"]["successes"], groups["haptic-act-dagger"]["successes"]) == (0, 1)
+    assert (groups["haptic-act-dart"]["broke"], groups["haptic-act-dagger"]["broke"]) == (88, 31)
+    assert (groups["haptic-act-dart"]["struck"], groups["haptic-act-dagger"]["struck"]) == (69, 87)
+
+
 def test_the_stratified_test_pairs_only_the_seeds_both_groups_ran(tmp_path):
     a = _report(tmp_path / "a.json", {"x": ([1, 2, 3, 4], [True, True, False, False])})
     b = _report(tmp_path / "b.json", {"y": ([3, 4, 5, 6], [True, True, False, False]),
