@@ -33,13 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.rollout import EpisodeRecorder, Observation, RolloutConfig, run_episode
+from policy.rollout import EpisodeRecorder, Observation, RolloutConfig, read_rows, run_episode
 from policy.scripted import ScriptedConfig, ScriptedPickPlace
 from teleserver.provenance import provenance
+from teleserver.robot.robot import ARM_JOINT_NAMES
 from teleserver.sim.scene import BlockSpec
 from teleserver.sim.task import EpisodeTask, TaskConfig
 
-_N_ARM = 7
+_N_ARM = len(ARM_JOINT_NAMES)
 _GRASPING = slice(0, 3)  # thumb, index, middle (FINGERS order): the fingers whose targets the expert sets
 TAKEOVER_REASONS = ("pressing", "no grip")
 
@@ -79,7 +80,7 @@ class TakeoverController:
         self.expert = ScriptedPickPlace(config.expert(), task, scene or SceneConfig())
         self.takeover_step: int | None = None
         self.reason: str | None = None
-        self.restart: str | None = None
+        self.restart: str | None = None  # the phase a "no grip" take-over restarts the expert's schedule at
         self._last: np.ndarray | None = None  # the last set-point sent [rad]
 
     @property
@@ -89,8 +90,7 @@ class TakeoverController:
     def reset(self, block: BlockSpec, task: EpisodeTask | None = None) -> None:
         self.policy.reset(block, task)
         self.expert.reset(block, task=task)
-        self.takeover_step, self.reason, self._last = None, None, None
-        self.restart: str | None = None  # the phase a "no grip" take-over restarts the expert's schedule at
+        self.takeover_step, self.reason, self.restart, self._last = None, None, None, None
 
     def check(self, step: int, forces_n: np.ndarray) -> str | None:
         """The reason the expert takes over at `step` given the measured fingertip forces [N], or None."""
@@ -153,9 +153,10 @@ def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig =
     rollout = RolloutConfig(task=task, cameras=runner.cameras, camera_size=config.camera_size)
     ctl = TakeoverController(PolicyController(runner), config.takeover, task, rollout.scene())
     rows_path = out / "rows.jsonl"
-    done = {r["seed"]: r for r in _rows(rows_path)}
+    done = {r["seed"]: r for r in read_rows(rows_path)}
+    finished = {r["file"] for r in done.values()}
     for f in out.glob("*.mcap"):  # an episode cut short by an interruption: run again
-        if f.name not in {r["file"] for r in done.values()}:
+        if f.name not in finished:
             f.unlink()
     current: dict[str, dict[str, str]] = {}
     expert_meta = {"scripted": {"json": json.dumps(asdict(config.takeover.expert()))},
@@ -197,17 +198,6 @@ def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig =
         f"({summary['takeover_reasons']}); {summary['successes']} succeeded, "
         f"{summary['successes_without_takeover']} without a take-over")
     return summary
-
-
-def _rows(path: Path) -> list[dict]:
-    rows = []
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:  # a line cut short by the interruption
-                continue
-    return rows
 
 
 __all__ = ["CorrectConfig", "TAKEOVER_REASONS", "TakeoverConfig", "TakeoverController", "correct"]

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, run_episode
+from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -166,15 +166,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
     ends and the episodes already there under the same `key` (what the controller and the rollouts are) are
     read back instead of run again: an interrupted evaluation resumes where it stopped."""
     key = json.loads(json.dumps(key or {}, default=str))
-    done: dict[int, dict] = {}
-    if cache is not None and cache.exists():
-        for line in cache.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:  # a line cut short by the interruption
-                continue
-            if row.get("key") == key:
-                done[row["seed"]] = row
+    done = {row["seed"]: row for row in (read_rows(cache) if cache is not None else []) if row.get("key") == key}
     rows = []
     for i in range(cfg.episodes):
         seed = cfg.seed + i

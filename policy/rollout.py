@@ -230,6 +230,21 @@ def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpeg
                                                    t_ns=t_ns, seq=seq["camera"].next()), t_ns)
 
 
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a JSON-lines file of finished episodes (an interrupted run's resume point); none if it does not
+    exist, and a last line cut short by the interruption is skipped."""
+    import json
+
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
 class ScriptedController:
     """The scripted demonstrator as a rollout controller."""
 
@@ -255,4 +270,4 @@ class ScriptedController:
 
 
 __all__ = ["Controller", "EpisodeRecorder", "EpisodeRollout", "Observation", "RolloutConfig", "ScriptedController",
-           "run_episode"]
+           "read_rows", "run_episode"]

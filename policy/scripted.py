@@ -188,7 +188,7 @@ class ScriptedPickPlace:
     def grasp_offset_m(self, q: np.ndarray) -> float:
         """How far the flange at the joints `q` (13, rad) is from where this episode's grasp puts it [m]."""
         flange = link_poses(ROBOT, full_joint_positions(np.asarray(q, dtype=float)))[FLANGE]
-        grasp = self.target_pose(float(self._bounds[[p for p, _ in PHASES].index("close")]))
+        grasp = self.target_pose(self._phase_start("close"))
         return float(np.linalg.norm(flange[:3, 3] - grasp[:3, 3]))
 
     def take_over(self, q: np.ndarray, hand_setpoint: np.ndarray, step: int | None = None,
@@ -201,12 +201,15 @@ class ScriptedPickPlace:
         if restart is not None:
             if step is None:
                 raise ValueError("restart needs the step it restarts at")
-            start = self._bounds[[p for p, _ in PHASES].index(restart)]
-            self._delay_s = max(self._delay_s, (step + 1) * self.task.dt - float(start))
+            self._delay_s = max(self._delay_s, (step + 1) * self.task.dt - self._phase_start(restart))
         self._ik.reset(np.asarray(q, dtype=float))
         self._hand = np.asarray(hand_setpoint, dtype=float).copy()
         self._expert_hand = self._hand.copy()
         self._offset = self.offset = 0.0
+
+    def _phase_start(self, name: str) -> float:
+        """When phase `name` starts on the schedule, without delay [s]."""
+        return float(self._bounds[[p for p, _ in PHASES].index(name)])
 
     def _phase_at(self, t: float) -> tuple[int, float]:
         i = int(np.searchsorted(self._bounds, t, side="right") - 1)

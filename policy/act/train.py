@@ -89,11 +89,17 @@ def _save_state(path: Path, state_dict: dict, cfg: PolicyConfig, **extra) -> Non
     tmp.replace(path)  # a crash mid-write never leaves a truncated checkpoint
 
 
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ACTPolicy, PolicyConfig, dict]:
-    """The policy (eval mode, on `device`), its configuration and the checkpoint's other entries."""
+def read_checkpoint(path: str | Path) -> dict:
+    """A checkpoint file's entries (on the CPU); ValueError if it is not one of ours."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
     if ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} file (format {ckpt.get('format')!r})")
+    return ckpt
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ACTPolicy, PolicyConfig, dict]:
+    """The policy (eval mode, on `device`), its configuration and the checkpoint's other entries."""
+    ckpt = read_checkpoint(path)
     cfg = PolicyConfig.from_dict(ckpt["config"])
     model_cfg = dataclasses.replace(cfg.model, pretrained=False)  # the weights come from the checkpoint
     policy = ACTPolicy(model_cfg)
@@ -147,9 +153,7 @@ def check_same_training(ckpt: dict, tc: TrainConfig, where: Path, whose: str = "
 def init_from(policy: ACTPolicy, path: str | Path, cfg: PolicyConfig) -> dict[str, np.ndarray]:
     """Load `path`'s weights and normalisation statistics into `policy` (fine-tuning); returns the statistics.
     The checkpoint's model configuration must be `cfg`'s (ImageNet weights or not aside: the weights replace them)."""
-    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} file (format {ckpt.get('format')!r})")
+    ckpt = read_checkpoint(path)
     theirs, ours = dict(ckpt["config"]["model"]), cfg.to_dict()["model"]
     theirs.pop("pretrained", None)
     differ = sorted(k for k in set(theirs) | set(ours) if k != "pretrained" and theirs.get(k) != ours.get(k))
@@ -320,4 +324,4 @@ def evaluate_loss(policy: ACTPolicy, loader: DataLoader, device: torch.device, k
 
 
 __all__ = ["CHECKPOINT_FORMAT", "TrainResult", "check_demonstrators", "check_task", "init_from", "load_checkpoint", "load_training_episodes", "make_optimizer", "check_same_training",
-           "pick_device", "prepare_for_training", "save_checkpoint", "split", "train"]
+           "pick_device", "prepare_for_training", "read_checkpoint", "save_checkpoint", "split", "train"]
