@@ -29,16 +29,26 @@ def cmd_collect(a: argparse.Namespace) -> int:
 
     cfg = CollectConfig(a.episodes, a.seed, RolloutConfig(TaskConfig(variant=a.task), cameras=a.cameras,
                                                           camera_size=a.camera_size),
-                        ScriptedConfig.noise_injected(a.closure_noise, grasp_force_n=a.grasp_force))
+                        ScriptedConfig.noise_injected(a.closure_noise, grasp_force_n=a.grasp_force,
+                                                      **preshape_option(a.preshape, a.task)))
     collect(a.out, cfg, command=a.argv)
     return 0
+
+
+def preshape_option(preshape: float | None, task: str) -> dict:
+    """ScriptedConfig's keyword for `--preshape` (none where not given); only the fragile demonstrator pre-shapes."""
+    if preshape is None:
+        return {}
+    if task != "fragile":
+        raise ValueError(f"--preshape is the fragile demonstrator's (its hand pre-closes in the reach), not {task}'s")
+    return {"fragile_preshape": preshape}
 
 
 def cmd_correct(a: argparse.Namespace) -> int:
     from policy.dagger import CorrectConfig, TakeoverConfig, correct
 
     takeover = TakeoverConfig(force_ratio=a.force_ratio, grip_check=a.grip_check,
-                              backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio)
+                              backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio, preshape=a.preshape)
     cfg = CorrectConfig(a.episodes, a.seed, takeover, a.temporal_ensemble, a.camera_size, a.task, a.device,
                         a.threads)
     correct(a.checkpoint, a.out, cfg, command=a.argv)
@@ -86,7 +96,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
                      camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
                      live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume,
                      obs_delay_s=a.obs_delay_ms / 1e3, query_hz=a.query_hz, camera_age_s=a.camera_age_ms / 1e3,
-                     force_input=a.force_input)
+                     force_input=a.force_input, preshape=a.preshape)
     report = evaluate(a.checkpoints, a.names, a.out, cfg, command=a.argv)
     print(report["markdown_path"])
     return 0
@@ -151,7 +161,7 @@ def study_config(a: argparse.Namespace):
                               "eval_workers": a.eval_workers, "train_workers": a.train_workers, "amp": a.amp,
                               "camera_size": a.camera_size, "image_size": a.image_size,
                               "force_dropout": a.force_dropout, "closure_noise": a.closure_noise,
-                              "models": a.models}.items()
+                              "preshape": a.preshape, "models": a.models}.items()
             if v is not None}
     if a.chunk_execution:
         over["temporal_ensemble"] = None
@@ -234,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "while it closes, a fraction of the full stroke (e.g. 0.02); the demonstrator regulates on "
                         "the force it makes (and opens a finger over 1.3 x its target), and its intended set-point "
                         "is recorded as what training learns (default 0)")
+    c.add_argument("--preshape", type=float, metavar="F",
+                   help="fragile: how far the hand pre-closes in the reach, of the way to closed (default 0.5; 0.25 "
+                        "leaves a policy's closure a margin there: policy margin)")
     c.set_defaults(func=cmd_collect)
 
     from policy.commands import add_serve_config_args, add_train_config_args
@@ -260,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the task variant to roll out (default: the checkpoints', pick_place without any)")
     e.add_argument("--scripted", action=argparse.BooleanOptionalAction, default=True,
                    help="also roll out the scripted demonstrator on the same seeds")
+    e.add_argument("--preshape", type=float, metavar="F",
+                   help="the scripted demonstrator's fragile pre-shape (policy collect --preshape; default 0.5)")
     e.add_argument("--demos", type=Path, help="a folder of recorded demonstrations to include as a group")
     e.add_argument("--live", type=Path, nargs="+", default=[], metavar="RESULTS_JSON",
                    help="`policy live-eval` results to include, one group each (runs through the live server)")
@@ -319,6 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "--force-dropout; default 0)")
     st.add_argument("--closure-noise", type=float, metavar="SD",
                     help="the demonstrations with noise injection (policy collect --closure-noise; default 0)")
+    st.add_argument("--preshape", type=float, metavar="F",
+                    help="fragile: the demonstrator's pre-shape (policy collect --preshape; default 0.5)")
     st.add_argument("--models", type=lambda s: tuple(x for x in s.split(",") if x),
                     help="comma-separated, of act,haptic-act (default both); a study run again with both trains "
                          "the missing one and reports them together")
@@ -340,6 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--backoff-ratio", type=float, default=1.3,
                     help="the expert opens a finger over this x its target while closing (0: never; it must match "
                          "the demonstrations trained with: 1.3 is noise-injected demonstrations', 0 noise-free)")
+    co.add_argument("--preshape", type=float, default=0.5, metavar="F",
+                    help="the expert's fragile pre-shape (policy collect --preshape: the demonstrations'; default 0.5)")
     co.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M",
                     help="the policy's temporal ensembling (default 0.01, as policy study)")
     co.add_argument("--camera-size", type=image_size, default=(240, 320))

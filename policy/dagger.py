@@ -54,15 +54,18 @@ class TakeoverConfig:
     regrasp_m: float = 0.02
     # the expert itself (ScriptedConfig.noise_injected(0) with this back-off: it opens a finger over it x target)
     backoff_ratio: float | None = 1.3
+    # ... and this pre-shape (ScriptedConfig.fragile_preshape): the demonstrations' (policy collect --preshape)
+    preshape: float = ScriptedConfig.fragile_preshape
 
     def __post_init__(self) -> None:
+        ScriptedConfig(fragile_preshape=self.preshape)  # its range check
         if not 1 <= self.force_ratio <= 5:
             raise ValueError(f"force_ratio must be in [1, 5], got {self.force_ratio}")
         if self.backoff_ratio is not None and not 1 < self.backoff_ratio <= 3:
             raise ValueError(f"backoff_ratio must be None or in (1, 3], got {self.backoff_ratio}")
 
     def expert(self) -> ScriptedConfig:
-        return ScriptedConfig(backoff_ratio=self.backoff_ratio)
+        return ScriptedConfig(backoff_ratio=self.backoff_ratio, fragile_preshape=self.preshape)
 
 
 class TakeoverController:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
+from policy.scripted import ScriptedConfig
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -49,6 +50,7 @@ class EvalConfig:
     demos: Path | None = None
     live: tuple[Path, ...] = ()  # `policy live-eval` results.json files, one group each
     scripted: bool = True
+    preshape: float | None = None  # the scripted group's fragile pre-shape (ScriptedConfig.fragile_preshape; None: 0.5)
     contact_threshold_n: float = 0.05
     task: str | None = None  # the task variant (None: the checkpoints' own, pick_place without checkpoints)
     resume: bool = False  # keep every rollout in OUT/rollouts/*.jsonl and reuse those already there
@@ -69,6 +71,8 @@ class EvalConfig:
             raise ValueError("obs_delay_s must be in [0, 1] s and query_hz in [0.1, 1000] Hz")
         if not 0 <= self.camera_age_s <= 1:
             raise ValueError(f"camera_age_s must be in [0, 1] s, got {self.camera_age_s}")
+        if self.preshape is not None:
+            ScriptedConfig(fragile_preshape=self.preshape)  # its range check
 
 
 def _live_timing_text(cfg: EvalConfig) -> str:
@@ -322,8 +326,13 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         groups.insert(at + 1, pooled(name, members))
     if cfg.scripted:
         rollout = RolloutConfig(task=task, cameras=(), camera_size=cfg.camera_size)
-        groups.append(rollouts_group("scripted", ScriptedController(task=task), cfg, rollout, log,
-                                     _cache(out, cfg, "scripted"), {"scripted": True, "task": task.variant}))
+        key = {"scripted": True, "task": task.variant}
+        demonstrator = ScriptedConfig()
+        if cfg.preshape is not None:  # (absent otherwise: the rollouts cached before this option still match)
+            key["preshape"] = cfg.preshape
+            demonstrator = ScriptedConfig(fragile_preshape=cfg.preshape)
+        groups.append(rollouts_group("scripted", ScriptedController(demonstrator, task=task), cfg, rollout, log,
+                                     _cache(out, cfg, "scripted"), key))
     for path in cfg.live:
         g, command = live_group(path, cfg)
         if any(g.name == other.name for other in groups):

@@ -41,6 +41,7 @@ _CLOSED = np.array([inspire_hand.THUMB_YAW_RANGE[1], inspire_hand.THUMB_PITCH_RA
 # Which fingertip force (FINGERS order) stops each hand DoF closing; ring and pinky follow the middle finger.
 _FORCE_OF_DOF = (None, 0, 1, 2, 2, 2)
 MAX_CLOSURE_NOISE = 0.3  # of the full stroke
+MAX_PRESHAPE = 0.9  # of the way to closed: more closes on the block in the reach
 _CLOSURE_NOISE_STREAM = 23  # the noise's random stream: (episode seed, this), apart from the task's draws
 
 # (phase, duration [s]); 8.0 s in all = the paper's 400 steps at 50 FPS.
@@ -67,7 +68,9 @@ class ScriptedConfig:
     fragile_fraction: float = 0.6  # fragile: the summed target as a fraction of the block's break force
     heavy_margin: float = 2.0  # heavy: the summed target as a multiple of the block's slip force
     # fragile: a slower touch (the first contact's impact is what breaks a soft block): the fingers pre-close to
-    # this fraction of the way to closed during the reach, then close at fragile_close_speed
+    # this fraction of the way to closed during the reach, then close at fragile_close_speed. 0.5 leaves a policy
+    # almost no margin: a closure 0.15 rad ahead of it in the reach breaks the block in every episode, 0.25 in few
+    # (`policy margin`; docs/results/policy-cpu-small-fragile). `policy collect --preshape`.
     fragile_preshape: float = 0.5
     fragile_close_speed: float = 0.3
     # DART: the sd of the closure offset added while the hand closes, as a fraction of each finger's full stroke
@@ -103,6 +106,9 @@ class ScriptedConfig:
             raise ValueError(f"grasp_force_n must be in [0.05, 10] N, got {self.grasp_force_n}")
         if not 0 < self.close_speed <= 1:
             raise ValueError(f"close_speed must be in (0, 1], got {self.close_speed}")
+        if not 0 <= self.fragile_preshape <= MAX_PRESHAPE:
+            raise ValueError(f"fragile_preshape must be in [0, {MAX_PRESHAPE}] (of the way to closed), got "
+                             f"{self.fragile_preshape}")
 
 
 def min_jerk(u: float) -> float:

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Literal
 
 from policy.lifetime import child_env, die_with_parent
-from policy.scripted import MAX_CLOSURE_NOISE
+from policy.scripted import MAX_CLOSURE_NOISE, ScriptedConfig
 from teleserver.sim.task import check_variant
 from teleserver.provenance import provenance
 
@@ -56,6 +56,7 @@ class StudyConfig:
     amp: Literal["off", "bf16", "fp16", "auto"] = "off"  # training precision (TrainConfig.amp); fp16: CUDA only
     force_dropout: float = 0.0  # Haptic-ACT's training (TrainConfig.force_dropout); ACT ignores the forces
     closure_noise: float = 0.0  # the demonstrations' noise injection (ScriptedConfig.closure_noise, DART)
+    preshape: float | None = None  # fragile: the demonstrator's pre-shape (ScriptedConfig.fragile_preshape; None: 0.5)
     models: tuple[str, ...] = MODELS  # which to train and evaluate (a screening run: one; run again with both)
 
     def __post_init__(self) -> None:
@@ -68,6 +69,15 @@ class StudyConfig:
             raise ValueError(f"force_dropout must be in [0, 1], got {self.force_dropout}")
         if not 0 <= self.closure_noise <= MAX_CLOSURE_NOISE:
             raise ValueError(f"closure_noise must be in [0, {MAX_CLOSURE_NOISE}], got {self.closure_noise}")
+        if self.preshape is not None:
+            if self.task != "fragile":
+                raise ValueError(f"preshape is the fragile demonstrator's, not {self.task}'s")
+            ScriptedConfig(fragile_preshape=self.preshape)  # its range check
+
+    @property
+    def scripted_preshape(self) -> float:
+        """The demonstrator's fragile pre-shape, as its summaries record it."""
+        return ScriptedConfig.fragile_preshape if self.preshape is None else self.preshape
         if not self.models or len(set(self.models)) != len(self.models) or set(self.models) - set(MODELS):
             raise ValueError(f"models must be distinct names from {MODELS}, got {self.models}")
         if len(set(self.train_seeds)) != len(self.train_seeds):
@@ -104,20 +114,26 @@ def _collection_plan(out: Path, cfg: StudyConfig) -> list[tuple[Path, list[str] 
         if summary.exists():
             done = json.loads(summary.read_text())
             task = done.get("task", "pick_place")
-            noise = done.get("config", {}).get("scripted", {}).get("closure_noise", 0.0)
+            scripted = done.get("config", {}).get("scripted", {})
+            noise = scripted.get("closure_noise", 0.0)
+            preshape = scripted.get("fragile_preshape", ScriptedConfig.fragile_preshape)
             seeds = [r["seed"] for r in done.get("rows", [])]
-            if task == cfg.task and noise == cfg.closure_noise and seeds == list(range(lo, hi)):
+            if (task == cfg.task and noise == cfg.closure_noise and preshape == cfg.scripted_preshape
+                    and seeds == list(range(lo, hi))):
                 plan.append((part, None))
                 continue
             if trained:
                 held = f"seeds {seeds[0]}..{seeds[-1]}" if seeds else "no seeds"
-                raise ValueError(f"{part} holds {task} demonstrations with closure noise {noise} ({held}), and "
-                                 f"checkpoints were trained on them; this study asks for {cfg.task} with "
-                                 f"{cfg.closure_noise} (seeds {lo}..{hi - 1}): give the study another folder")
+                raise ValueError(f"{part} holds {task} demonstrations with closure noise {noise} and pre-shape "
+                                 f"{preshape} ({held}), and checkpoints were trained on them; this study asks for "
+                                 f"{cfg.task} with {cfg.closure_noise} and {cfg.scripted_preshape} (seeds "
+                                 f"{lo}..{hi - 1}): give the study another folder")
         cmd = [sys.executable, "-m", "policy.cli", "collect", "--out", str(part), "-n", str(hi - lo), "--seed",
                str(lo), "--task", cfg.task, "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}"]
         if cfg.closure_noise:
             cmd += ["--closure-noise", repr(cfg.closure_noise)]
+        if cfg.preshape is not None:
+            cmd += ["--preshape", repr(cfg.preshape)]
         plan.append((part, cmd))
     return plan
 
@@ -249,6 +265,8 @@ def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyCo
             cmd += ["--threads", str(cfg.threads)]
         if cfg.temporal_ensemble is not None:
             cmd += ["--temporal-ensemble", repr(cfg.temporal_ensemble)]
+        if cfg.preshape is not None:  # the scripted group: the demonstrations' demonstrator
+            cmd += ["--preshape", repr(cfg.preshape)]
         log_fn(f"evaluate: seeds {cfg.eval_seed + lo}..{cfg.eval_seed + hi - 1} -> {part}")
         env = os.environ | {"OMP_NUM_THREADS": str(cfg.threads or 1)}
         procs.append((_start(cmd, env), part))

@@ -151,7 +151,8 @@ def test_a_noisy_demonstration_trains_on_its_expert_actions_and_never_beside_noi
     assert noisy["with_opening"] == 1 and noisy["opening_median"] >= 1 and plain["with_opening"] == 0
     both = load_episodes([tmp_path / "noisy", tmp_path / "plain"], dcfg)
     check_demonstrators(both[:1])
-    with pytest.raises(ValueError, match="regulate differently.*backoff_ratio 1.3: 1.*backoff_ratio None: 1"):
+    with pytest.raises(ValueError, match="behave differently.*backoff_ratio 1.3, fragile_preshape 0.5: 1"
+                                         ".*backoff_ratio None, fragile_preshape 0.5: 1"):
         check_demonstrators(both)
 
 

@@ -57,17 +57,21 @@ def check_task(episodes: list[EpisodeData], task: str) -> None:
 
 
 def check_demonstrators(episodes: list[EpisodeData]) -> None:
-    """Refuse scripted demonstrations of differently behaving demonstrators (ScriptedConfig.backoff_ratio, which
-    noise injection sets): where one opens a finger pressing too hard the other holds, and a model trained on both
-    learns from labels that contradict each other. Episodes that record no scripted demonstrator pass."""
-    kinds: dict[object, list[EpisodeData]] = {}
+    """Refuse scripted demonstrations of differently behaving demonstrators: one that opens a finger pressing too
+    hard (ScriptedConfig.backoff_ratio, which noise injection sets) where the other holds, or one that pre-closes the
+    hand further in the fragile reach (fragile_preshape): a model trained on both learns from labels that contradict
+    each other. Episodes that record no scripted demonstrator pass."""
+    kinds: dict[tuple, list[EpisodeData]] = {}
     for e in episodes:
         if "scripted" in e.metadata:
-            kinds.setdefault(json.loads(e.metadata["scripted"].get("json", "{}")).get("backoff_ratio"), []).append(e)
+            c = json.loads(e.metadata["scripted"].get("json", "{}"))
+            # older recordings lack the pre-shape: theirs was the default, 0.5
+            kinds.setdefault((c.get("backoff_ratio"), c.get("fragile_preshape", 0.5)), []).append(e)
     if len(kinds) > 1:
-        seen = "; ".join(f"backoff_ratio {k}: {len(v)} ({v[0].path.name} ...)" for k, v in kinds.items())
-        raise ValueError(f"the scripted demonstrations come from demonstrators that regulate differently ({seen}); "
-                         "train on one kind (noise-injected demonstrations apart from noise-free ones)")
+        seen = "; ".join(f"backoff_ratio {k[0]}, fragile_preshape {k[1]}: {len(v)} ({v[0].path.name} ...)"
+                         for k, v in kinds.items())
+        raise ValueError(f"the scripted demonstrations come from demonstrators that behave differently ({seen}); "
+                         "train on one kind (noise-injected demonstrations apart from noise-free ones, one pre-shape)")
 
 
 def split(episodes: list[EpisodeData], val_fraction: float, seed: int) -> tuple[list[EpisodeData], list[EpisodeData]]:
