@@ -44,6 +44,22 @@ def preshape_option(preshape: float | None, task: str) -> dict:
     return {"fragile_preshape": preshape}
 
 
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def cmd_margin(a: argparse.Namespace) -> int:
+    from policy.margin import MarginConfig, margin
+
+    cfg = MarginConfig(a.preshape, a.lead, a.over, a.episodes, a.seed)
+    margin(a.out, cfg, command=a.argv)
+    print(a.out / "margin.md")
+    return 0
+
+
 def cmd_correct(a: argparse.Namespace) -> int:
     from policy.dagger import CorrectConfig, TakeoverConfig, correct
 
@@ -365,6 +381,19 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--device", default="auto")
     co.add_argument("--threads", type=int, default=1)
     co.set_defaults(func=cmd_correct)
+
+    m = sub.add_parser("margin", help="fragile: how far a closure may stray from the scripted demonstrator's before "
+                                      "the block breaks (the demonstrator with that error, over held-out seeds)")
+    m.add_argument("--out", type=Path, required=True, help="folder for margin.json and margin.md")
+    m.add_argument("--preshape", type=_floats, default=(0.5, 0.25), metavar="F,...",
+                   help="the demonstrator's pre-shapes, a sweep each (default 0.5,0.25)")
+    m.add_argument("--lead", type=_floats, default=(0.0, 0.05, 0.1, 0.15, 0.2, 0.3), metavar="RAD,...",
+                   help="closure errors ahead of the demonstrator in the reach (default 0,0.05,0.1,0.15,0.2,0.3)")
+    m.add_argument("--over", type=_floats, default=(0.05, 0.1, 0.15, 0.2), metavar="RAD,...",
+                   help="closure errors past its force target, from the close on (default 0.05,0.1,0.15,0.2)")
+    m.add_argument("-n", "--episodes", type=int, default=50, help="per cell (default 50)")
+    m.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i (default 1000: evaluation's)")
+    m.set_defaults(func=cmd_margin)
 
     cp = sub.add_parser("compare", help="success rates of groups from different reports (report.json), compared")
     cp.add_argument("groups", nargs="+", metavar="REPORT.json:GROUP",

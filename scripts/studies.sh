@@ -12,6 +12,8 @@
 #   fragile-fd         Haptic-ACT trained with force dropout 0.5 (~2 h)
 #   fragile-dart       Haptic-ACT on noise-injected (DART) demonstrations, then ACT on them too (~2 h + ~2 h)
 #   fragile-dagger     after fragile-dart: a round of simulated DAgger on its Haptic-ACT checkpoints (~1 h)
+#   fragile-margin     how far a closure or arm error may go before the scripted grasp breaks the block (~10 min)
+#   fragile-wide       ACT and Haptic-ACT on demonstrations with a wider reach (pre-shape 0.25, not 0.5) (~4 h)
 #   pick               the paper's pick-and-place, 2 training seeds per model (~4 h)
 #   heavy              the heavy block (~4 h)
 #   compare            after the fragile steps: the success rates across studies (seconds)
@@ -27,15 +29,16 @@ WORK=${WORK:-runs/studies}
 PYTHON=${PYTHON:-.venv/bin/python}
 W=${WORKERS:-2}
 COMMON=(--collect-workers "$W" --train-workers "$W" --eval-workers "$W" --amp "${AMP:-auto}")
-STEPS=(fragile fragile-ablations fragile-fd fragile-dart fragile-dagger pick heavy compare)
+STEPS=(fragile fragile-ablations fragile-fd fragile-dart fragile-dagger fragile-margin fragile-wide pick heavy
+       compare)
+STEPS_ALL=("${STEPS[@]}")
 PRINT=
 if [[ "${1:-}" == "--print" ]]; then PRINT=1; shift; fi
 (( $# )) && STEPS=("$@")
 for step in "${STEPS[@]}"; do  # all names checked before anything runs
-    case " fragile fragile-ablations fragile-fd fragile-dart fragile-dagger pick heavy compare " in
+    case " ${STEPS_ALL[*]} " in
     *" $step "*) ;;
-    *) echo "scripts/studies.sh: unknown step '$step'; the steps: fragile fragile-ablations fragile-fd" \
-            "fragile-dart fragile-dagger pick heavy compare" >&2
+    *) echo "scripts/studies.sh: unknown step '$step'; the steps: ${STEPS_ALL[*]}" >&2
        exit 2 ;;
     esac
 done
@@ -94,6 +97,11 @@ for step in "${STEPS[@]}"; do
         # shellcheck disable=SC2046
         policy eval $(ckpts "$G" haptic-act) --names haptic-act-dagger,haptic-act-dagger -n 50 --seed 1000 \
             --task fragile --threads 1 --no-scripted --temporal-ensemble 0.01 --resume --out "$G/report" ;;
+    fragile-margin)
+        policy margin --preshape 0.5,0.25 --lead 0,0.05,0.1,0.15,0.2,0.3 --over 0.05,0.1,0.15,0.2 -n 50 --seed 1000 \
+            --out "$WORK/fragile-margin" ;;
+    fragile-wide)
+        policy study --task fragile --out "$WORK/study-fragile-wide" --preshape 0.25 "${COMMON[@]}" ;;
     pick)
         policy study --task pick_place --out "$WORK/study-pick" "${COMMON[@]}" ;;
     heavy)
@@ -103,7 +111,8 @@ for step in "${STEPS[@]}"; do
             "$WORK/study-fragile-fd/report/report.json:haptic-act" \
             "$WORK/study-fragile-dart/report/report.json:act" "$WORK/study-fragile-dart/report/report.json:haptic-act" \
             "$G/report/report.json:haptic-act-dagger" \
-            --names act,haptic-act,haptic-act-fd,act-dart,haptic-act-dart,haptic-act-dagger \
+            "$WORK/study-fragile-wide/report/report.json:act" "$WORK/study-fragile-wide/report/report.json:haptic-act" \
+            --names act,haptic-act,haptic-act-fd,act-dart,haptic-act-dart,haptic-act-dagger,act-wide,haptic-act-wide \
             --out "$WORK/compare-fragile" ;;
     esac
 done
