@@ -25,15 +25,16 @@ def test_every_step_is_a_policy_command_the_cli_takes():
     assert lines and all(not ln.startswith("+") for ln in lines)
     args = [build_parser().parse_args(shlex.split(ln)) for ln in lines]  # SystemExit on a flag the CLI lacks
     assert [a.command for a in args] == ["study", "eval", "eval", "study", "study", "study", "correct", "correct",
-                                         "train", "train", "eval", "study", "study", "compare"]
+                                         "train", "train", "eval", "margin", "study", "study", "study", "compare"]
     studies = [study_config(a) for a in args if a.command == "study"]
-    assert [(s.task, s.force_dropout, s.closure_noise, s.models) for s in studies] == [
-        ("fragile", 0.0, 0.0, ("act", "haptic-act")),
-        ("fragile", 0.5, 0.0, ("haptic-act",)),
-        ("fragile", 0.0, 0.02, ("haptic-act",)),  # the screening, then ACT on the same demonstrations
-        ("fragile", 0.0, 0.02, ("act", "haptic-act")),
-        ("pick_place", 0.0, 0.0, ("act", "haptic-act")),
-        ("heavy", 0.0, 0.0, ("act", "haptic-act"))]
+    assert [(s.task, s.force_dropout, s.closure_noise, s.preshape, s.models) for s in studies] == [
+        ("fragile", 0.0, 0.0, None, ("act", "haptic-act")),
+        ("fragile", 0.5, 0.0, None, ("haptic-act",)),
+        ("fragile", 0.0, 0.02, None, ("haptic-act",)),  # the screening, then ACT on the same demonstrations
+        ("fragile", 0.0, 0.02, None, ("act", "haptic-act")),
+        ("fragile", 0.0, 0.0, 0.25, ("act", "haptic-act")),  # the wider reach
+        ("pick_place", 0.0, 0.0, None, ("act", "haptic-act")),
+        ("heavy", 0.0, 0.0, None, ("act", "haptic-act"))]
     # the cpu budget (the committed results' seeds and sizes), the environment's precision and folder
     assert all((s.preset, s.demos, s.train_seeds, s.eval_episodes, s.amp) == ("cpu-small", 50, (0, 1), 50, "off")
                for s in studies)
@@ -51,8 +52,12 @@ def test_every_step_is_a_policy_command_the_cli_takes():
     assert [a.flag_init for a in trains] == [str(a.checkpoint) for a in corrects]
     assert all(a.flag_corrections and a.data[-1] == str(c.out) for a, c in zip(trains, corrects))
     assert [str(c) for c in dagger.checkpoints] == [f"{a.out}/last.pt" for a in trains] and dagger.seed == 1000
+    # the margin sweep: the demonstrations' pre-shape and the wider one, on the held-out seeds
+    (margin,) = (a for a in args if a.command == "margin")
+    assert margin.preshape == (0.5, 0.25) and margin.seed == 1000 and margin.episodes == 50
     compare = args[-1]
-    assert compare.groups[0] == "/w/study-fragile/report/report.json:act" and len(compare.groups) == 6
+    assert compare.groups[0] == "/w/study-fragile/report/report.json:act" and len(compare.groups) == 8
+    assert compare.groups[-1] == "/w/study-fragile-wide/report/report.json:haptic-act"
 
 
 def test_a_subset_runs_in_the_order_given_and_an_unknown_step_runs_nothing():

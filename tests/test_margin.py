@@ -1,0 +1,132 @@
+"""`policy margin` and the fragile demonstrator's pre-shape: the closure error goes into the set-points sent and
+nowhere else, a closure ahead in the reach breaks the block at the demonstrations' pre-shape (0.5) and not at 0.25,
+the error past the force target breaks it at both; the sweep's tables; `--preshape` through collection, studies
+and training."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import numpy as np
+import pytest
+
+from policy.margin import MarginConfig, PerturbedDemonstrator, run_cell
+from policy.rollout import RolloutConfig, ScriptedController, run_episode
+from policy.scripted import ScriptedConfig, min_jerk
+from teleserver.sim.task import TaskConfig
+
+FRAGILE = TaskConfig(variant="fragile")
+SEED = 1000  # evaluation's first held-out seed; margins below from `policy margin -n 2` (this CPU)
+
+
+def test_the_closure_error_is_in_the_set_points_sent_and_nowhere_else():
+    cfg = ScriptedConfig(fragile_preshape=0.25)  # no contact in the reach: both runs see the same forces there
+    rollout = RolloutConfig(task=FRAGILE, cameras=())
+    ctl = PerturbedDemonstrator(0.1, 0.0, cfg, FRAGILE)
+    plain = run_episode(SEED, ScriptedController(cfg, FRAGILE), rollout)
+    lead = run_episode(SEED, ctl, rollout)
+    phases = [ctl.demo.phase_of(k) for k in range(FRAGILE.steps)]
+    reach = [k for k, p in enumerate(phases) if p == "reach"]
+    before = [k for k, p in enumerate(phases) if p == "approach"]
+    assert len(reach) == 50 and before == list(range(reach[0]))
+    # the arm and the thumb's yaw as the demonstrator's; the closing DoFs ahead by exactly the ramped lead
+    np.testing.assert_allclose(lead.actions[: reach[-1] + 1, :8], plain.actions[: reach[-1] + 1, :8], atol=1e-9)
+    np.testing.assert_allclose(lead.actions[before], plain.actions[before], atol=1e-9)
+    d = ctl.demo
+    ramp = np.array([0.1 * min_jerk(d._phase_at(d._time(k))[1]) for k in reach])
+    np.testing.assert_allclose(lead.actions[reach, 8:] - plain.actions[reach, 8:], ramp[:, None] * np.ones(5),
+                               atol=1e-9)
+    assert ramp[-1] > 0.099
+    # over: nothing in the reach, ramped in over the close, held to the release, gone after
+    over = PerturbedDemonstrator(0.0, 0.2, cfg, FRAGILE)
+    run_episode(SEED, over, rollout)  # (reset by the episode)
+    errs = {p: [over.error(k) for k in range(FRAGILE.steps) if phases[k] == p] for p in dict.fromkeys(phases)}
+    assert max(errs["approach"] + errs["reach"] + errs["release"] + errs["retreat"]) == 0
+    assert errs["close"] == sorted(errs["close"]) and errs["close"][0] < 0.01 < errs["close"][-1]
+    assert 0 < errs["close"][1] and errs["close"][-1] > 0.199
+    assert set(errs["lift"] + errs["carry"] + errs["lower"]) == {0.2}
+
+
+def test_a_closure_ahead_in_the_reach_breaks_the_block_at_pre_shape_half_not_at_a_quarter():
+    """The knife edge the fragile studies' policies fell off: at the demonstrations' pre-shape 0.5 a hand 0.3 rad
+    ahead in the reach breaks the block there (this seed: at 6.2 x its limit), at 0.25 it still succeeds (0.67 x);
+    closing 0.2 rad past the force target breaks it in the close at either (1.6 x, 1.2 x)."""
+    ok = run_cell(0.5, 0.0, 0.0, 1, SEED)
+    assert ok["successes"] == 1 and ok["median_peak_over_limit"] < 0.9
+    ahead = run_cell(0.5, 0.3, 0.0, 1, SEED)
+    assert ahead["broke_in_reach"] == 1 and ahead["median_peak_over_limit"] > 2
+    wide = run_cell(0.25, 0.3, 0.0, 1, SEED)
+    assert wide["successes"] == 1 and wide["broke"] == 0 and wide["median_peak_over_limit"] < 0.9
+    past = run_cell(0.25, 0.0, 0.2, 1, SEED)
+    assert past["rows"][0]["broke_in"] == "close" and past["broke_before_lift"] == 1 and past["successes"] == 0
+
+
+def test_policy_margin_writes_a_table_per_sweep_and_refuses_bad_options(tmp_path, capsys):
+    from policy.cli import main
+
+    assert main(["margin", "--out", str(tmp_path / "m"), "--preshape", "0.25", "--lead", "0", "--over", "0.2",
+                 "-n", "1", "--seed", str(SEED)]) == 0
+    result = json.loads((tmp_path / "m" / "margin.json").read_text())
+    assert [(c["preshape"], c["lead_rad"], c["over_rad"]) for c in result["cells"]] == [(0.25, 0, 0), (0.25, 0, 0.2)]
+    assert [c["successes"] for c in result["cells"]] == [1, 0] and result["command"][:2] == ["policy", "margin"]
+    md = (tmp_path / "m" / "margin.md").read_text()
+    assert "| 0.2 | 0/1 (0-79 %) / 1 (1), " in md and md.count("| 0 | 1/1 (21-100 %) / 0 (0), ") == 2
+    assert MarginConfig(leads=(0.0, 0.1), overs=(0.0, 0.2), preshapes=(0.5,)).cells() == [
+        (0.5, 0.0, 0.0), (0.5, 0.1, 0.0), (0.5, 0.0, 0.2)]  # the shared 0 once
+    capsys.readouterr()
+    for argv, message in ((["--preshape", "0.95"], "pre-shapes must be in [0, 0.9], got 0.95"),
+                          (["--lead", "-0.1"], "errors must be in [0, 1.0] rad, got -0.1")):
+        assert main(["margin", "--out", str(tmp_path / "bad"), *argv]) == 2
+        assert capsys.readouterr().err.strip() == f"policy margin: {message}"
+    with pytest.raises(SystemExit):
+        main(["margin", "--out", str(tmp_path / "bad"), "--lead", "x"])
+    assert not (tmp_path / "bad").exists()
+
+
+def test_training_refuses_demonstrations_of_two_pre_shapes():
+    from policy.act.train import check_demonstrators
+
+    def episode(name, **scripted):
+        return types.SimpleNamespace(path=types.SimpleNamespace(name=name),
+                                     metadata={"scripted": {"json": json.dumps(scripted)}})
+
+    same = [episode("a.mcap", backoff_ratio=None, fragile_preshape=0.5), episode("b.mcap", backoff_ratio=None)]
+    check_demonstrators(same)  # a recording without the field was the default's, 0.5
+    with pytest.raises(ValueError, match=r"fragile_preshape 0.5: 2 \(a.mcap ...\); backoff_ratio None, "
+                                         r"fragile_preshape 0.25: 1 \(c.mcap"):
+        check_demonstrators(same + [episode("c.mcap", backoff_ratio=None, fragile_preshape=0.25)])
+
+
+def test_a_study_collects_with_its_pre_shape_and_never_swaps_the_demonstrations(tmp_path):
+    from policy.study import StudyConfig, _collection_plan
+
+    wide = StudyConfig(task="fragile", demos=2, preshape=0.25)
+    ((part, cmd),) = _collection_plan(tmp_path, wide)
+    assert cmd[cmd.index("--preshape") + 1] == "0.25" and cmd[cmd.index("--task") + 1] == "fragile"
+    assert "--preshape" not in _collection_plan(tmp_path, StudyConfig(task="fragile", demos=2))[0][1]
+    part.mkdir(parents=True)
+    (part / "summary.json").write_text(json.dumps({"task": "fragile", "rows": [{"seed": 0}, {"seed": 1}],
+                                                   "config": {"scripted": {"fragile_preshape": 0.25}}}))
+    assert _collection_plan(tmp_path, wide) == [(part, None)]  # done: the same demonstrator
+    assert _collection_plan(tmp_path, StudyConfig(task="fragile", demos=2))[0][1] is not None  # another: again
+    (tmp_path / "ckpt" / "act-s0").mkdir(parents=True)
+    (tmp_path / "ckpt" / "act-s0" / "last.pt").write_bytes(b"")
+    with pytest.raises(ValueError, match="pre-shape 0.25 .*asks for fragile with 0.0 and 0.5"):
+        _collection_plan(tmp_path, StudyConfig(task="fragile", demos=2))
+    with pytest.raises(ValueError, match="preshape is the fragile demonstrator's, not pick_place's"):
+        StudyConfig(task="pick_place", preshape=0.25)
+
+
+def test_policy_eval_rolls_the_scripted_group_out_with_the_demonstrations_pre_shape(tmp_path):
+    from policy.evaluate import EvalConfig, evaluate
+
+    grasps = {}
+    for preshape in (None, 0.25):
+        out = tmp_path / str(preshape)
+        evaluate([], None, out, EvalConfig(episodes=1, seed=SEED, task="fragile", preshape=preshape, resume=True))
+        (row,) = [json.loads(line) for line in (out / "rollouts" / "scripted.jsonl").read_text().splitlines()]
+        assert row["success"] and ("preshape" in row["key"]) == (preshape is not None)
+        grasps[preshape] = row["events"]["grasp"]
+    # fingers that start the close further open touch the block later
+    assert grasps[0.25] > grasps[None] + 5, grasps
