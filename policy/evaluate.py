@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
-from policy.scripted import ScriptedConfig
+from policy.scripted import ScriptedConfig, schedule_phase
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -155,6 +155,17 @@ def _group(name: str, forces_list: list[np.ndarray], dt: float, threshold: float
     samples = np.concatenate(curves) if curves else np.zeros((0, len(FINGERS)))
     return GroupResult(name, successes, len(forces_list), list(seeds), events, reasons, means, samples, curves,
                        act_ms, source)
+
+
+def broke_in(events: list[dict], task: TaskConfig) -> dict[str, int]:
+    """How many episodes broke the block in each phase of the scripted schedule (schedule_phase of the event's
+    step): "before" (approach and reach: before the demonstrator closes), "close", "after" (from the lift on)."""
+    counts = {"before": 0, "close": 0, "after": 0}
+    for e in events:
+        if e.get("broke") is not None:
+            phase = schedule_phase(int(e["broke"]), task)
+            counts["before" if phase in ("approach", "reach") else "close" if phase == "close" else "after"] += 1
+    return counts
 
 
 def _episode_row(ep: EpisodeRollout, key: dict) -> dict:
@@ -422,12 +433,17 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         drops = sum(e.get("drop") is not None for e in g.events)
         never = sum(e.get("lift") is None for e in g.events)
         peaks = [p for p in g.peak_forces_n if p is not None]
-        outcomes.append([g.name, g.successes, g.broke, drops, never, "n/a" if g.struck is None else g.struck,
+        where = broke_in(g.events, task)
+        outcomes.append([g.name, g.successes, g.broke, " / ".join(str(where[k]) for k in ("before", "close", "after")),
+                         drops, never, "n/a" if g.struck is None else g.struck,
                          f"{np.median(peaks):.2f}" if peaks else "", f"{max(peaks):.2f}" if peaks else ""])
     if outcomes:
         sections.append(("Outcomes per group", markdown_table(
-            ["group", "successes", "broke", "dropped", "never lifted", "struck table or basket",
-             "median peak force [N]", "max peak force [N]"], outcomes)
+            ["group", "successes", "broke", "broke before / in / after the close", "dropped", "never lifted",
+             "struck table or basket", "median peak force [N]", "max peak force [N]"], outcomes)
+            + "\nBroke before / in / after the close: the step the block broke at, placed on the scripted schedule "
+              "(before: the approach and the reach, where the demonstrator has not started closing; after: from the "
+              "lift on).\n"
             + f"\nStruck: a robot part pressed on the table or the basket over {task.strike_force_n:g} N (the arm "
               "driven into the table, the fingers onto the basket's wall; it does not decide success); n/a: not "
               "recorded (live runs, rollouts cached before the event).\n"))
@@ -478,7 +494,8 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
             "groups": [{"name": g.name, "source": g.source, "successes": g.successes, "episodes": g.episodes,
                         "success_rate": g.success_rate, "wilson_95": [g.rate.low, g.rate.high],
                         "members": g.members, "pooled_in": g.pooled_in, "tasks": g.tasks,
-                        "peak_force_n": g.peak_forces_n, "broke": g.broke, "struck": g.struck,
+                        "peak_force_n": g.peak_forces_n, "broke": g.broke, "broke_in": broke_in(g.events, task),
+                        "struck": g.struck,
                         "seeds": g.seeds, "outcomes": g.outcomes, "events": g.events, "reasons": g.reasons,
                         "act_ms_median": g.act_ms_median,
                         "episode_mean_force_n": g.episode_means.tolist(),

@@ -111,6 +111,15 @@ class ScriptedConfig:
                              f"{self.fragile_preshape}")
 
 
+def schedule_phase(step: int, task: TaskConfig = TaskConfig()) -> str:
+    """The phase of the scripted schedule that control step `step`'s set-point follows (a demonstrator that no
+    take-over delayed: ScriptedPickPlace.phase_of); reports place a policy's events in it (the reach: steps 100-149 of
+    the 400)."""
+    bounds = np.cumsum([0.0] + [d for _, d in PHASES]) * task.duration_s / sum(d for _, d in PHASES)
+    i = int(np.searchsorted(bounds, (step + 1) * task.dt, side="right") - 1)
+    return PHASES[min(max(i, 0), len(PHASES) - 1)][0]
+
+
 def min_jerk(u: float) -> float:
     u = min(max(u, 0.0), 1.0)
     return u**3 * (10 - 15 * u + 6 * u * u)
@@ -135,6 +144,7 @@ class ScriptedPickPlace:
         self._bounds = np.cumsum([0.0] + [d for _, d in PHASES])
         scale = task.duration_s / self._bounds[-1]
         self._bounds *= scale  # the phases fill the episode, whatever its length
+        self._delay_s = 0.0  # a take-over's rewind of the schedule [s] (reset sets it again)
         self.phase = "approach"
 
     def reset(self, block: BlockSpec, q0: np.ndarray = HOME, task: EpisodeTask | None = None) -> None:
@@ -284,4 +294,4 @@ class ScriptedPickPlace:
         return q
 
 
-__all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk"]
+__all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk", "schedule_phase"]

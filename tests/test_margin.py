@@ -130,3 +130,15 @@ def test_policy_eval_rolls_the_scripted_group_out_with_the_demonstrations_pre_sh
         grasps[preshape] = row["events"]["grasp"]
     # fingers that start the close further open touch the block later
     assert grasps[0.25] > grasps[None] + 5, grasps
+
+
+def test_a_break_is_placed_on_the_scripted_schedule():
+    from policy.evaluate import broke_in
+    from policy.scripted import ScriptedPickPlace, schedule_phase
+
+    demo = ScriptedPickPlace(task=FRAGILE)
+    assert all(schedule_phase(k, FRAGILE) == demo.phase_of(k) for k in range(FRAGILE.steps))
+    assert [schedule_phase(k, FRAGILE) for k in (98, 99, 148, 149, 198, 199)] == [
+        "approach", "reach", "reach", "close", "close", "lift"]  # set-point k follows the schedule at (k + 1) dt
+    events = [{"broke": 120}, {"broke": 99}, {"broke": 160}, {"broke": 250}, {"broke": None}, {}]
+    assert broke_in(events, FRAGILE) == {"before": 2, "close": 1, "after": 1}

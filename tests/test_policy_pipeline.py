@@ -72,7 +72,9 @@ def test_collect_train_eval_end_to_end(tmp_path: Path):
     scripted = data["data"]["groups"][1]
     assert scripted["successes"] == 1 and scripted["seeds"] == [1000]
     assert scripted["events"][0]["struck"] is None and scripted["struck"] == 0 and "| struck table or basket |" in md
-    assert "| scripted | 1 | 0 | 0 | 0 | 0 |" in md  # successes, broke, dropped, never lifted, struck
+    # successes, broke, broke before / in / after the close, dropped, never lifted, struck
+    assert "| scripted | 1 | 0 | 0 / 0 / 0 | 0 | 0 | 0 |" in md and scripted["broke_in"] == {"before": 0, "close": 0,
+                                                                                          "after": 0}
     assert "haptic-act vs scripted" in data["data"]["comparisons"]
     assert "policy eval" in md and "policy train" in md and "policy collect" in md  # the producing commands
     assert "p Welch" in md and "scripted" in md
