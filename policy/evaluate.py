@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
-from policy.scripted import ScriptedConfig, schedule_phase
+from policy.scripted import ScriptedConfig, reach_lead_rad, schedule_phase
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -105,6 +105,8 @@ class GroupResult:
     members: list[str] = field(default_factory=list)  # a pooled group: its per-seed groups
     pooled_in: str = ""  # a training seed's group: the pooled group it is part of (compared only there)
     outcomes: list[bool] = field(default_factory=list)  # per episode, with `seeds`: did it succeed
+    # per episode: the hand's closure ahead of the demonstrator's in the reach [rad] (policy.scripted.reach_lead_rad)
+    reach_leads: list[float | None] = field(default_factory=list)
 
     def strata_with(self, other: GroupResult) -> list[tuple[int, int, int, int]]:
         """Per evaluation seed both groups ran (the same block pose and limit): (successes, episodes) of this
@@ -168,9 +170,12 @@ def broke_in(events: list[dict], task: TaskConfig) -> dict[str, int]:
     return counts
 
 
-def _episode_row(ep: EpisodeRollout, key: dict) -> dict:
+def _episode_row(ep: EpisodeRollout, key: dict, task: TaskConfig, preshape: float) -> dict:
+    """One rollout's row; `preshape`: the demonstrator's in the reach, that the hand's lead is measured against."""
     r = ep.result
+    lead = reach_lead_rad(ep.actions, task, preshape)
     return {"key": key, "seed": ep.seed, "success": r.success, "reason": r.reason, "events": asdict(r.events),
+            "reach_lead_rad": round(lead, 4),
             "task": r.task, "peak_force_n": r.peak_force_n, "act_ms_median": round(float(np.median(ep.act_s)) * 1e3, 3),
             "forces_n": np.round(ep.forces_n, 4).tolist()}
 
@@ -182,6 +187,9 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
     read back instead of run again: an interrupted evaluation resumes where it stopped."""
     key = json.loads(json.dumps(key or {}, default=str))
     done = {row["seed"]: row for row in (read_rows(cache) if cache is not None else []) if row.get("key") == key}
+    # the reach's reference: the demonstrations' pre-shape where the demonstrator pre-shapes (fragile), else open
+    preshape = (ScriptedConfig.fragile_preshape if cfg.preshape is None else cfg.preshape) \
+        if rollout.task.variant == "fragile" else 0.0
     rows = []
     for i in range(cfg.episodes):
         seed = cfg.seed + i
@@ -189,7 +197,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
             rows.append(done[seed])
             continue
         ep = run_episode(seed, controller, rollout)
-        rows.append(_episode_row(ep, key))
+        rows.append(_episode_row(ep, key, rollout.task, preshape))
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             with cache.open("a") as f:
@@ -202,6 +210,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
                [r["events"] for r in rows], [r["reason"] for r in rows], act_ms)
     g.tasks, g.peak_forces_n = [r["task"] for r in rows], [r["peak_force_n"] for r in rows]
     g.outcomes = [bool(r["success"]) for r in rows]
+    g.reach_leads = [r.get("reach_lead_rad") for r in rows]  # None: cached before the field
     return g
 
 
@@ -216,6 +225,8 @@ def pooled(name: str, members: list[GroupResult]) -> GroupResult:
                     f"pooled over {len(members)} training seeds: " + ", ".join(m.name for m in members),
                     [t for m in members for t in m.tasks], [p for m in members for p in m.peak_forces_n])
     g.members = [m.name for m in members]
+    g.reach_leads = [x for m in members for x in m.reach_leads] \
+        if all(len(m.reach_leads) == m.episodes for m in members) else []
     g.outcomes = [o for m in members for o in m.outcomes] if all(len(m.outcomes) == m.episodes for m in members) \
         else []
     return g
@@ -434,16 +445,21 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         never = sum(e.get("lift") is None for e in g.events)
         peaks = [p for p in g.peak_forces_n if p is not None]
         where = broke_in(g.events, task)
+        leads = [x for x in g.reach_leads if x is not None]
         outcomes.append([g.name, g.successes, g.broke, " / ".join(str(where[k]) for k in ("before", "close", "after")),
                          drops, never, "n/a" if g.struck is None else g.struck,
+                         f"{np.median(leads):.3f}" if leads and len(leads) == g.episodes else "n/a",
                          f"{np.median(peaks):.2f}" if peaks else "", f"{max(peaks):.2f}" if peaks else ""])
     if outcomes:
         sections.append(("Outcomes per group", markdown_table(
             ["group", "successes", "broke", "broke before / in / after the close", "dropped", "never lifted",
-             "struck table or basket", "median peak force [N]", "max peak force [N]"], outcomes)
+             "struck table or basket", "median reach lead [rad]", "median peak force [N]", "max peak force [N]"],
+            outcomes)
             + "\nBroke before / in / after the close: the step the block broke at, placed on the scripted schedule "
               "(before: the approach and the reach, where the demonstrator has not started closing; after: from the "
-              "lift on).\n"
+              "lift on). Reach lead: per episode, the most the hand's closure (the mean of its five closing DoFs) ran "
+              "ahead of the scripted demonstrator's in the reach (`policy margin` shows what a lead costs); n/a: not "
+              "rolled out here.\n"
             + f"\nStruck: a robot part pressed on the table or the basket over {task.strike_force_n:g} N (the arm "
               "driven into the table, the fingers onto the basket's wall; it does not decide success); n/a: not "
               "recorded (live runs, rollouts cached before the event).\n"))
@@ -495,7 +511,7 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                         "success_rate": g.success_rate, "wilson_95": [g.rate.low, g.rate.high],
                         "members": g.members, "pooled_in": g.pooled_in, "tasks": g.tasks,
                         "peak_force_n": g.peak_forces_n, "broke": g.broke, "broke_in": broke_in(g.events, task),
-                        "struck": g.struck,
+                        "struck": g.struck, "reach_lead_rad": g.reach_leads,
                         "seeds": g.seeds, "outcomes": g.outcomes, "events": g.events, "reasons": g.reasons,
                         "act_ms_median": g.act_ms_median,
                         "episode_mean_force_n": g.episode_means.tolist(),

@@ -111,13 +111,41 @@ class ScriptedConfig:
                              f"{self.fragile_preshape}")
 
 
+def _schedule_bounds(task: TaskConfig) -> np.ndarray:
+    """The phases' boundaries [s]: PHASES scaled to fill the episode, whatever its length."""
+    return np.cumsum([0.0] + [d for _, d in PHASES]) * task.duration_s / sum(d for _, d in PHASES)
+
+
 def schedule_phase(step: int, task: TaskConfig = TaskConfig()) -> str:
     """The phase of the scripted schedule that control step `step`'s set-point follows (a demonstrator that no
     take-over delayed: ScriptedPickPlace.phase_of); reports place a policy's events in it (the reach: steps 100-149 of
     the 400)."""
-    bounds = np.cumsum([0.0] + [d for _, d in PHASES]) * task.duration_s / sum(d for _, d in PHASES)
+    bounds = _schedule_bounds(task)
     i = int(np.searchsorted(bounds, (step + 1) * task.dt, side="right") - 1)
     return PHASES[min(max(i, 0), len(PHASES) - 1)][0]
+
+
+def preshape_closure(u: float, preshape: float) -> np.ndarray:
+    """The hand set-point (6, rad) a fraction `u` into the reach of a demonstrator pre-shaping to `preshape` of the
+    way to closed (the thumb's yaw stays opposed)."""
+    hand = _OPEN + min_jerk(u) * preshape * (_CLOSED - _OPEN)
+    hand[0] = _OPEN[0]
+    return hand
+
+
+def reach_lead_rad(actions: np.ndarray, task: TaskConfig, preshape: float) -> float:
+    """How far a hand closed ahead of the scripted demonstrator in the reach [rad]: the largest, over the reach's
+    steps, of the mean over the five closing DoFs of the set-point (`actions`, (steps, 13) rad) less the
+    demonstrator's pre-shape (`preshape`; 0 where it does not pre-shape). `policy margin` adds exactly such a lead."""
+    bounds = _schedule_bounds(task)
+    i = [p for p, _ in PHASES].index("reach")
+    lead = []
+    for k in range(len(actions)):
+        t = (k + 1) * task.dt
+        if bounds[i] <= t < bounds[i + 1]:
+            ref = preshape_closure((t - bounds[i]) / (bounds[i + 1] - bounds[i]), preshape)
+            lead.append(float(np.mean(np.asarray(actions[k][_N_ARM + 1:_N_ARM + 6]) - ref[1:])))
+    return max(lead) if lead else float("nan")
 
 
 def min_jerk(u: float) -> float:
@@ -141,9 +169,7 @@ class ScriptedPickPlace:
         self._ik = TwinIK(TwinConfig(rate_hz=task.fps))
         rated = np.abs(_CLOSED - _OPEN) / inspire_hand.STROKE_TIME  # rad/s
         self._close_step = config.close_speed * rated * task.dt
-        self._bounds = np.cumsum([0.0] + [d for _, d in PHASES])
-        scale = task.duration_s / self._bounds[-1]
-        self._bounds *= scale  # the phases fill the episode, whatever its length
+        self._bounds = _schedule_bounds(task)
         self._delay_s = 0.0  # a take-over's rewind of the schedule [s] (reset sets it again)
         self.phase = "approach"
 
@@ -251,8 +277,7 @@ class ScriptedPickPlace:
         i, u = self._phase_at(t)
         self.phase = PHASES[i][0]
         if self.phase == "reach" and self._preshape > 0:
-            self._hand = _OPEN + min_jerk(u) * self._preshape * (_CLOSED - _OPEN)
-            self._hand[0] = _OPEN[0]
+            self._hand = preshape_closure(u, self._preshape)
         elif self.phase in ("approach", "reach"):
             self._hand = _OPEN.copy()
         elif self.phase in ("close", "lift", "carry", "lower"):
@@ -294,4 +319,5 @@ class ScriptedPickPlace:
         return q
 
 
-__all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk", "schedule_phase"]
+__all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk", "preshape_closure",
+           "reach_lead_rad", "schedule_phase"]

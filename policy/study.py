@@ -73,15 +73,15 @@ class StudyConfig:
             if self.task != "fragile":
                 raise ValueError(f"preshape is the fragile demonstrator's, not {self.task}'s")
             ScriptedConfig(fragile_preshape=self.preshape)  # its range check
+        if not self.models or len(set(self.models)) != len(self.models) or set(self.models) - set(MODELS):
+            raise ValueError(f"models must be distinct names from {MODELS}, got {self.models}")
+        if len(set(self.train_seeds)) != len(self.train_seeds):
+            raise ValueError(f"training seeds repeat: {self.train_seeds}")
 
     @property
     def scripted_preshape(self) -> float:
         """The demonstrator's fragile pre-shape, as its summaries record it."""
         return ScriptedConfig.fragile_preshape if self.preshape is None else self.preshape
-        if not self.models or len(set(self.models)) != len(self.models) or set(self.models) - set(MODELS):
-            raise ValueError(f"models must be distinct names from {MODELS}, got {self.models}")
-        if len(set(self.train_seeds)) != len(self.train_seeds):
-            raise ValueError(f"training seeds repeat: {self.train_seeds}")
 
 
 # Budgets: `tiny` checks the pipeline end to end in a few minutes of a 2-core CPU (its numbers mean nothing).

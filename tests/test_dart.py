@@ -183,7 +183,7 @@ def test_the_study_collects_with_the_noise_and_never_swaps_the_demonstrations_of
     for refused in (StudyConfig(**(tiny | {"demos": 2})), StudyConfig(**(tiny | {"task": "heavy", "closure_noise": 0.01,
                                                                               "demos": 2})),
                     StudyConfig(**(tiny | {"closure_noise": 0.01}))):  # the same but 1 demonstration
-        with pytest.raises(ValueError, match=r"closure noise 0.01 \(seeds 0..1\).*another folder"):
+        with pytest.raises(ValueError, match=r"closure noise 0.01 and pre-shape 0.5 \(seeds 0..1\).*another folder"):
             study(tmp_path, refused, log_fn=lambda s: None)
     assert (tmp_path / "study.json").read_text() == "the record"  # refused before anything was written
     with pytest.raises(ValueError, match="closure_noise"):

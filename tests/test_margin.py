@@ -13,7 +13,7 @@ import pytest
 
 from policy.margin import MarginConfig, PerturbedDemonstrator, run_cell
 from policy.rollout import RolloutConfig, ScriptedController, run_episode
-from policy.scripted import ScriptedConfig, min_jerk
+from policy.scripted import _CLOSED, _OPEN, ScriptedConfig, min_jerk, reach_lead_rad
 from teleserver.sim.task import TaskConfig
 
 FRAGILE = TaskConfig(variant="fragile")
@@ -38,6 +38,13 @@ def test_the_closure_error_is_in_the_set_points_sent_and_nowhere_else():
     np.testing.assert_allclose(lead.actions[reach, 8:] - plain.actions[reach, 8:], ramp[:, None] * np.ones(5),
                                atol=1e-9)
     assert ramp[-1] > 0.099
+    # the reports' measure of it: the lead against the demonstrations' pre-shape, 0 for the demonstrator itself
+    assert reach_lead_rad(lead.actions, FRAGILE, 0.25) == pytest.approx(ramp.max(), abs=1e-9)
+    assert abs(reach_lead_rad(plain.actions, FRAGILE, 0.25)) < 1e-9
+    assert reach_lead_rad(plain.actions, FRAGILE, 0.5) == pytest.approx(0, abs=1e-9)  # behind it: never ahead
+    u_end = d._phase_at(d._time(reach[-1]))[1]
+    ahead = np.mean(0.15 * (_CLOSED - _OPEN)[1:]) * min_jerk(u_end)  # a quarter-closed hand ahead of a 0.1 one
+    assert reach_lead_rad(plain.actions, FRAGILE, 0.1) == pytest.approx(ahead, abs=1e-9) and ahead > 0.1
     # over: nothing in the reach, ramped in over the close, held to the release, gone after
     over = PerturbedDemonstrator(0.0, 0.2, cfg, FRAGILE)
     run_episode(SEED, over, rollout)  # (reset by the episode)
@@ -127,6 +134,7 @@ def test_policy_eval_rolls_the_scripted_group_out_with_the_demonstrations_pre_sh
         evaluate([], None, out, EvalConfig(episodes=1, seed=SEED, task="fragile", preshape=preshape, resume=True))
         (row,) = [json.loads(line) for line in (out / "rollouts" / "scripted.jsonl").read_text().splitlines()]
         assert row["success"] and ("preshape" in row["key"]) == (preshape is not None)
+        assert abs(row["reach_lead_rad"]) < 1e-9  # the demonstrator against its own pre-shape
         grasps[preshape] = row["events"]["grasp"]
     # fingers that start the close further open touch the block later
     assert grasps[0.25] > grasps[None] + 5, grasps
