@@ -150,3 +150,25 @@ def test_a_break_is_placed_on_the_scripted_schedule():
         "approach", "reach", "reach", "close", "close", "lift"]  # set-point k follows the schedule at (k + 1) dt
     events = [{"broke": 120}, {"broke": 99}, {"broke": 160}, {"broke": 250}, {"broke": None}, {}]
     assert broke_in(events, FRAGILE) == {"before": 2, "close": 1, "after": 1}
+
+
+def test_the_committed_margin_table_comes_back_from_margin_json():
+    """docs/results/policy-cpu-small-fragile/README.md's margin table, cell by cell, from the committed run."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "policy-cpu-small-fragile"
+    cells = {(c["preshape"], c["lead_rad"], c["over_rad"]): c
+             for c in json.loads((root / "margin" / "margin.json").read_text())["cells"]}
+    text = (root / "README.md").read_text()
+    section = text[text.index("## The task's margin"):text.index("## Cost")]
+    rows = [ln for ln in section.splitlines() if re.match(r"\| (none|lead [\d.]+|over [\d.]+)", ln)]
+    assert len(rows) == 9
+    for ln in rows:
+        label, *cols = [c.strip() for c in ln.strip("|").split("|")]
+        kind, _, value = label.partition(":")[0].partition(" ")
+        lead, over = (float(value), 0.0) if kind == "lead" else (0.0, float(value)) if kind == "over" else (0.0, 0.0)
+        for preshape, col in zip((0.5, 0.25), cols):
+            ok, n, broke, reach = map(int, re.fullmatch(r"\**(\d+)/(\d+), (\d+) \((\d+)\)\**", col).groups())
+            c = cells[(preshape, lead, over)]
+            assert (ok, n, broke, reach) == (c["successes"], c["n"], c["broke"], c["broke_in_reach"]), (label, col)
