@@ -64,7 +64,8 @@ def cmd_correct(a: argparse.Namespace) -> int:
     from policy.dagger import CorrectConfig, TakeoverConfig, correct
 
     takeover = TakeoverConfig(force_ratio=a.force_ratio, grip_check=a.grip_check,
-                              backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio, preshape=a.preshape)
+                              backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio, preshape=a.preshape,
+                              lead_rad=a.lead_limit)
     cfg = CorrectConfig(a.episodes, a.seed, takeover, a.temporal_ensemble, a.camera_size, a.task, a.device,
                         a.threads)
     correct(a.checkpoint, a.out, cfg, command=a.argv)
@@ -373,6 +374,10 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--backoff-ratio", type=float, default=1.3,
                     help="the expert opens a finger over this x its target while closing (0: never; it must match "
                          "the demonstrations trained with: 1.3 is noise-injected demonstrations', 0 noise-free)")
+    co.add_argument("--lead-limit", type=float, metavar="RAD",
+                    help="also take over when the hand closes over RAD ahead of the expert's pre-shape in the reach "
+                         "(before any contact: the error policy margin shows breaking the block; default: no such "
+                         "rule)")
     co.add_argument("--preshape", type=float, default=0.5, metavar="F",
                     help="the expert's fragile pre-shape (policy collect --preshape: the demonstrations'; default 0.5)")
     co.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M",

@@ -9,6 +9,12 @@ the rest of the episode, the first time the policy's grasp goes wrong:
   the reach, before any close;
 - **no grip**: at the lift's first step, the three grasping fingers together press less than half the expert's
   summed target (the hand would lift nothing).
+- **leading** (with `lead_rad` set; off by default, as the committed round ran): in the reach, the hand's last
+  set-point closes ahead of the expert's pre-shape by over `lead_rad` (the mean of the five closing DoFs, as
+  policy.scripted.reach_lead_rad measures it): the error that breaks the block on the way in (`policy margin`),
+  caught before any finger touches it, where a force rule comes after the impact. The expert's hand returns to
+  its pre-shape (an opening, away from the block, as fast as the twin's joint speed limits allow), its arm goes on
+  from the measured joints.
 From the take-over on the expert drives from where the policy left the robot (ScriptedPickPlace.take_over: its IK
 restarts at the measured joints, its closure at the hand's last set-point) and regulates the grip on the measured
 forces as in its demonstrations; after "no grip" it first closes again (the arm held at the grasp), or, with the
@@ -42,7 +48,8 @@ from teleserver.sim.task import EpisodeTask, TaskConfig
 
 _N_ARM = len(ARM_JOINT_NAMES)
 _GRASPING = slice(0, 3)  # thumb, index, middle (FINGERS order): the fingers whose targets the expert sets
-TAKEOVER_REASONS = ("pressing", "no grip")
+_CLOSING = slice(_N_ARM + 1, _N_ARM + 6)  # thumb pitch, index, middle, ring, pinky: the set-point's closing DoFs
+TAKEOVER_REASONS = ("pressing", "no grip", "leading")
 
 
 @dataclass(frozen=True)
@@ -56,11 +63,15 @@ class TakeoverConfig:
     backoff_ratio: float | None = 1.3
     # ... and this pre-shape (ScriptedConfig.fragile_preshape): the demonstrations' (policy collect --preshape)
     preshape: float = ScriptedConfig.fragile_preshape
+    # leading: the hand ahead of the expert's pre-shape in the reach by over this [rad] (None: no such rule)
+    lead_rad: float | None = None
 
     def __post_init__(self) -> None:
         ScriptedConfig(fragile_preshape=self.preshape)  # its range check
         if not 1 <= self.force_ratio <= 5:
             raise ValueError(f"force_ratio must be in [1, 5], got {self.force_ratio}")
+        if self.lead_rad is not None and not 0 < self.lead_rad <= 1:
+            raise ValueError(f"lead_rad must be None or in (0, 1] rad, got {self.lead_rad}")
         if self.backoff_ratio is not None and not 1 < self.backoff_ratio <= 3:
             raise ValueError(f"backoff_ratio must be None or in (1, 3], got {self.backoff_ratio}")
 
@@ -95,12 +106,17 @@ class TakeoverController:
         self.expert.reset(block, task=task)
         self.takeover_step, self.reason, self.restart, self._last = None, None, None, None
 
-    def check(self, step: int, forces_n: np.ndarray) -> str | None:
-        """The reason the expert takes over at `step` given the measured fingertip forces [N], or None."""
+    def check(self, step: int, forces_n: np.ndarray, last: np.ndarray | None = None) -> str | None:
+        """The reason the expert takes over at `step` given the measured fingertip forces [N] and the last set-point
+        sent (`last`, 13 rad; None at the first step), or None."""
         phase, target = self.expert.phase_of(step), self.expert.finger_target_n
         grasp = np.asarray(forces_n, dtype=float)[_GRASPING]
         if phase in ("reach", "close") and grasp.max() > self.config.force_ratio * target:
             return "pressing"
+        if self.config.lead_rad is not None and last is not None and self.expert.phase_of(step - 1) == "reach":
+            lead = np.mean(last[_CLOSING] - self.expert.reach_closure(step - 1)[1:])
+            if lead > self.config.lead_rad:
+                return "leading"
         if (self.config.grip_check and phase == "lift" and self.expert.phase_of(step - 1) == "close"
                 and grasp.sum() < 0.5 * 3 * target):
             return "no grip"
@@ -108,7 +124,7 @@ class TakeoverController:
 
     def act(self, obs: Observation) -> np.ndarray:
         if self.takeover_step is None:
-            self.reason = self.check(obs.step, obs.forces_n)
+            self.reason = self.check(obs.step, obs.forces_n, self._last)
             if self.reason is None:
                 self._last = np.asarray(self.policy.act(obs), dtype=float)
                 return self._last

@@ -222,6 +222,11 @@ class ScriptedPickPlace:
         """The phase the set-point of control step `step` belongs to (that `act(step, ...)` follows)."""
         return PHASES[self._phase_at(self._time(step))[0]][0]
 
+    def reach_closure(self, step: int) -> np.ndarray:
+        """The hand set-point (6, rad) this demonstrator's reach gives control step `step` (its pre-shape so far;
+        the open hand where it does not pre-shape); only meaningful for a step in the reach."""
+        return preshape_closure(self._phase_at(self._time(step))[1], self._preshape)
+
     def _time(self, step: int) -> float:
         """The time on this demonstrator's schedule [s] of the set-point of control step `step`: where the robot
         should be at the next step, less any delay a take-over rewound the schedule by."""

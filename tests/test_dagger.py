@@ -107,6 +107,41 @@ def test_a_hand_that_grips_above_the_block_is_taken_over_and_reaches_again_befor
     assert ep.result.events.broke is None and ep.result.events.lift is not None and ep.result.events.lift > k + 75
 
 
+def test_a_hand_closing_ahead_in_the_reach_is_taken_over_before_it_touches_the_block():
+    """The leading rule (`--lead-limit`): a hand 0.3 rad ahead of the expert's pre-shape (policy margin: at pre-shape
+    0.5 that breaks 50 of 50 blocks in the reach) is taken over the first step its lead passes 0.1 rad, before any
+    finger touches; the force rule alone comes only after the impact (alone: broken in the reach)."""
+    from policy.margin import PerturbedDemonstrator
+
+    seed = 1000
+
+    def ahead():
+        stand = PerturbedDemonstrator(0.3, 0.0, ScriptedConfig(), TASK)
+        stand.name = "stand-in"
+        return stand
+
+    alone = run_episode(seed, ahead(), ROLLOUT)
+    assert alone.result.events.broke is not None and ahead().demo.phase_of(alone.result.events.broke) == "reach"
+    forced = TakeoverController(ahead(), TakeoverConfig(), TASK, ROLLOUT.scene())
+    late = run_episode(seed, forced, ROLLOUT)  # here: the force rule fires the step after the block broke
+    assert forced.reason == "pressing" and late.result.events.broke is not None
+    ctl = TakeoverController(ahead(), TakeoverConfig(lead_rad=0.1), TASK, ROLLOUT.scene())
+    ep = run_episode(seed, ctl, ROLLOUT)
+    k = ctl.takeover_step
+    assert ctl.reason == "leading" and ctl.expert.phase_of(k - 1) == "reach" and k < forced.takeover_step
+    lead = [np.mean(ep.actions[j, 8:13] - ctl.expert.reach_closure(j)[1:]) for j in range(k)]
+    assert lead[-1] > 0.1 and all(x <= 0.1 for x in lead[:-1] if x is not None)  # the first step over the limit
+    assert ep.forces_n[:k + 1, :3].max() < 0.05  # no finger had touched the block
+    np.testing.assert_allclose(ep.actions[:k], alone.actions[:k], atol=1e-9)  # the stand-in drove until then
+    # the expert's hand back on its pre-shape (as fast as the twin's joint speed limits let the thumb), then its
+    # grasp: the block survives and is lifted
+    after = [np.mean(ep.actions[j, 8:13] - ctl.expert.reach_closure(j)[1:]) for j in range(k, k + 6)]
+    assert after[0] < lead[-1] - 0.05 and after[-1] < 0.01, after
+    assert ep.result.events.broke is None and ep.result.events.lift is not None, ep.result.reason
+    with pytest.raises(ValueError, match=r"lead_rad must be None or in \(0, 1\] rad, got 0"):
+        TakeoverConfig(lead_rad=0)
+
+
 def _tiny_checkpoint(tmp_path):
     eps = [dataclasses.replace(synthetic_episode(n=40, seed=s), episode_id=f"demo-{s}", task="fragile")
            for s in range(2)]
@@ -173,6 +208,8 @@ def test_fine_tuning_starts_from_the_checkpoints_weights_and_normalisation(tmp_p
     (["missing.pt"], "no checkpoint at missing.pt"),
     (["missing.pt", "--force-ratio", "9"], "force_ratio must be in [1, 5], got 9.0"),
     (["missing.pt", "--backoff-ratio", "4"], "backoff_ratio must be None or in (1, 3], got 4.0"),
+    (["missing.pt", "--lead-limit", "2"], "lead_rad must be None or in (0, 1] rad, got 2.0"),
+    (["missing.pt", "--preshape", "0.95"], "fragile_preshape must be in [0, 0.9] (of the way to closed), got 0.95"),
 ])
 def test_bad_correct_options_are_one_clear_line(tmp_path, args, text):
     p = subprocess.run([sys.executable, "-m", "policy.cli", "correct", *args, "--out", str(tmp_path / "c")],
