@@ -11,7 +11,8 @@
 # with no .venv there it uses the image's python3 (3.12, torch) and installs .whl/ into /tmp/site, unpacks .gl/
 # (NVIDIA's EGL through libglvnd), and leaves a tarball of the results and the log in $OUT for the tool to return.
 # Environment overrides: BENCH_S (90: the policy benchmark's bound, 0 skips it), COMPILE (unset), TASK (fragile), EPOCHS (400), SEEDS (0), EPISODES (25), DEMOS (50), WORKERS (14),
-# EVAL_WORKERS (12), TRAIN_WORKERS (2: ACT and Haptic-ACT train at once on the one GPU), AMP (bf16, the dry run
+# EVAL_WORKERS (12), TRAIN_WORKERS (2: ACT and Haptic-ACT train at once on the one GPU), PRESHAPE (unset: 0.5;
+# fragile only: the demonstrator's pre-shape, policy study --preshape, 0.25 for the wider reach), AMP (bf16, the dry run
 # auto: mixed precision, policy train --amp; off for float32; emulated bf16 on a CPU without it is ~15x slower),
 # WORK (runs/gpu-paper-TASK), PYTHON (.venv/bin/python, else python3). Run it again after an interruption: it
 # resumes.
@@ -55,14 +56,14 @@ if [[ "${1:-}" == "--dry-run" ]]; then
     WORK=${WORK:-$(mktemp -d)/gpu-study-dry-run}
     exec env OMP_NUM_THREADS=1 nice -n 19 "$PYTHON" -m policy.cli study --task "$TASK" --budget tiny \
         --preset paper --image-size 48x64 --batch-size 2 --device cpu --collect-workers 2 --eval-workers 2 \
-        --train-workers "${TRAIN_WORKERS:-2}" --amp "${AMP:-auto}" --out "$WORK"
+        --train-workers "${TRAIN_WORKERS:-2}" --amp "${AMP:-auto}" ${PRESHAPE:+--preshape "$PRESHAPE"} --out "$WORK"
 fi
 WORK=${WORK:-runs/gpu-paper-$TASK}
 mkdir -p "$(dirname "$WORK")"
 OMP_NUM_THREADS=1 "$PYTHON" -m policy.cli study --task "$TASK" --preset paper --device cuda --threads 1 \
     --demos "${DEMOS:-50}" --train-seeds "${SEEDS:-0}" --epochs "${EPOCHS:-400}" -n "${EPISODES:-25}" \
     --collect-workers "${WORKERS:-14}" --eval-workers "${EVAL_WORKERS:-12}" --train-workers "${TRAIN_WORKERS:-2}" \
-    --amp "${AMP:-bf16}" --out "$WORK" 2>&1 | tee "$WORK.log"
+    --amp "${AMP:-bf16}" ${PRESHAPE:+--preshape "$PRESHAPE"} --out "$WORK" 2>&1 | tee "$WORK.log"
 mkdir -p "$RESULTS"
 cp "$WORK"/report/*.md "$WORK"/report/*.json "$WORK"/report/*.png "$WORK"/study.json "$WORK"/cost.json "$RESULTS"/
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$RESULTS/gpu.txt" 2>/dev/null || true
