@@ -37,11 +37,10 @@ def cmd_collect(a: argparse.Namespace) -> int:
 
 def preshape_option(preshape: float | None, task: str) -> dict:
     """ScriptedConfig's keyword for `--preshape` (none where not given); only the fragile demonstrator pre-shapes."""
-    if preshape is None:
-        return {}
-    if task != "fragile":
-        raise ValueError(f"--preshape is the fragile demonstrator's (its hand pre-closes in the reach), not {task}'s")
-    return {"fragile_preshape": preshape}
+    from policy.scripted import check_preshape_task
+
+    check_preshape_task(preshape, task)
+    return {} if preshape is None else {"fragile_preshape": preshape}
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -64,8 +63,8 @@ def cmd_correct(a: argparse.Namespace) -> int:
     from policy.dagger import CorrectConfig, TakeoverConfig, correct
 
     takeover = TakeoverConfig(force_ratio=a.force_ratio, grip_check=a.grip_check,
-                              backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio, preshape=a.preshape,
-                              lead_rad=a.lead_limit)
+                              backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio,
+                              lead_rad=a.lead_limit, **({} if a.preshape is None else {"preshape": a.preshape}))
     cfg = CorrectConfig(a.episodes, a.seed, takeover, a.temporal_ensemble, a.camera_size, a.task, a.device,
                         a.threads)
     correct(a.checkpoint, a.out, cfg, command=a.argv)
@@ -106,15 +105,21 @@ def _shown(cfg, a: argparse.Namespace, command: str) -> str:
                             "--config FILE` loads it back unchanged; \"none\" stands for no value.")
 
 
-def cmd_eval(a: argparse.Namespace) -> int:
-    from policy.evaluate import EvalConfig, evaluate
+def eval_config(a: argparse.Namespace):
+    """`policy eval`'s EvalConfig."""
+    from policy.evaluate import EvalConfig
 
-    cfg = EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
-                     camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
-                     live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume,
-                     obs_delay_s=a.obs_delay_ms / 1e3, query_hz=a.query_hz, camera_age_s=a.camera_age_ms / 1e3,
-                     force_input=a.force_input, preshape=a.preshape)
-    report = evaluate(a.checkpoints, a.names, a.out, cfg, command=a.argv)
+    return EvalConfig(episodes=a.episodes, seed=a.seed, ensemble_m=a.temporal_ensemble, query_every=a.query_every,
+                      camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
+                      live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume,
+                      obs_delay_s=a.obs_delay_ms / 1e3, query_hz=a.query_hz, camera_age_s=a.camera_age_ms / 1e3,
+                      force_input=a.force_input, preshape=a.preshape)
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    from policy.evaluate import evaluate
+
+    report = evaluate(a.checkpoints, a.names, a.out, eval_config(a), command=a.argv)
     print(report["markdown_path"])
     return 0
 
@@ -378,7 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also take over when the hand closes over RAD ahead of the expert's pre-shape in the reach "
                          "(before any contact: the error policy margin shows breaking the block; default: no such "
                          "rule)")
-    co.add_argument("--preshape", type=float, default=0.5, metavar="F",
+    co.add_argument("--preshape", type=float, metavar="F",
                     help="the expert's fragile pre-shape (policy collect --preshape: the demonstrations'; default 0.5)")
     co.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M",
                     help="the policy's temporal ensembling (default 0.01, as policy study)")

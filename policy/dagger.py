@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRecorder, Observation, RolloutConfig, read_rows, run_episode
-from policy.scripted import ScriptedConfig, ScriptedPickPlace
+from policy.scripted import ScriptedConfig, ScriptedPickPlace, check_preshape_task
 from teleserver.provenance import provenance
 from teleserver.robot.robot import ARM_JOINT_NAMES
 from teleserver.sim.scene import BlockSpec
@@ -169,6 +169,8 @@ def correct(checkpoint: str | Path, out_dir: str | Path, config: CorrectConfig =
     out.mkdir(parents=True, exist_ok=True)
     runner = PolicyRunner(checkpoint, InferenceConfig(config.ensemble_m, None, config.device, config.threads))
     task = TaskConfig(fps=runner.cfg.rate_hz, variant=config.task or runner.cfg.task)
+    if config.takeover.preshape != ScriptedConfig.fragile_preshape:
+        check_preshape_task(config.takeover.preshape, task.variant)
     rollout = RolloutConfig(task=task, cameras=runner.cameras, camera_size=config.camera_size)
     ctl = TakeoverController(PolicyController(runner), config.takeover, task, rollout.scene())
     rows_path = out / "rows.jsonl"

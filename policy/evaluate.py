@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
-from policy.scripted import ScriptedConfig, reach_lead_rad, schedule_phase
+from policy.scripted import LEGACY_PRESHAPE, ScriptedConfig, broke_in, check_preshape_task, reach_lead_rad
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -50,7 +50,9 @@ class EvalConfig:
     demos: Path | None = None
     live: tuple[Path, ...] = ()  # `policy live-eval` results.json files, one group each
     scripted: bool = True
-    preshape: float | None = None  # the scripted group's fragile pre-shape (ScriptedConfig.fragile_preshape; None: 0.5)
+    # fragile: the demonstrations' pre-shape (ScriptedConfig.fragile_preshape; None: its default): the scripted
+    # group's demonstrator, and what every group's reach lead is measured against
+    preshape: float | None = None
     contact_threshold_n: float = 0.05
     task: str | None = None  # the task variant (None: the checkpoints' own, pick_place without checkpoints)
     resume: bool = False  # keep every rollout in OUT/rollouts/*.jsonl and reuse those already there
@@ -159,21 +161,11 @@ def _group(name: str, forces_list: list[np.ndarray], dt: float, threshold: float
                        act_ms, source)
 
 
-def broke_in(events: list[dict], task: TaskConfig) -> dict[str, int]:
-    """How many episodes broke the block in each phase of the scripted schedule (schedule_phase of the event's
-    step): "before" (approach and reach: before the demonstrator closes), "close", "after" (from the lift on)."""
-    counts = {"before": 0, "close": 0, "after": 0}
-    for e in events:
-        if e.get("broke") is not None:
-            phase = schedule_phase(int(e["broke"]), task)
-            counts["before" if phase in ("approach", "reach") else "close" if phase == "close" else "after"] += 1
-    return counts
-
-
-def _episode_row(ep: EpisodeRollout, key: dict, task: TaskConfig, preshape: float) -> dict:
-    """One rollout's row; `preshape`: the demonstrator's in the reach, that the hand's lead is measured against."""
+def _episode_row(ep: EpisodeRollout, key: dict, task: TaskConfig, preshape: float, contact_n: float) -> dict:
+    """One rollout's row; `preshape`: the demonstrator's in the reach, that the hand's lead (until it first touches
+    the block, over `contact_n`) is measured against."""
     r = ep.result
-    lead = reach_lead_rad(ep.actions, task, preshape)
+    lead = reach_lead_rad(ep.actions, task, preshape, ep.forces_n, contact_n)
     return {"key": key, "seed": ep.seed, "success": r.success, "reason": r.reason, "events": asdict(r.events),
             "reach_lead_rad": round(lead, 4),
             "task": r.task, "peak_force_n": r.peak_force_n, "act_ms_median": round(float(np.median(ep.act_s)) * 1e3, 3),
@@ -188,8 +180,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
     key = json.loads(json.dumps(key or {}, default=str))
     done = {row["seed"]: row for row in (read_rows(cache) if cache is not None else []) if row.get("key") == key}
     # the reach's reference: the demonstrations' pre-shape where the demonstrator pre-shapes (fragile), else open
-    preshape = (ScriptedConfig.fragile_preshape if cfg.preshape is None else cfg.preshape) \
-        if rollout.task.variant == "fragile" else 0.0
+    preshape = _preshape(cfg) if rollout.task.variant == "fragile" else 0.0
     rows = []
     for i in range(cfg.episodes):
         seed = cfg.seed + i
@@ -197,7 +188,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
             rows.append(done[seed])
             continue
         ep = run_episode(seed, controller, rollout)
-        rows.append(_episode_row(ep, key, rollout.task, preshape))
+        rows.append(_episode_row(ep, key, rollout.task, preshape, cfg.contact_threshold_n))
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             with cache.open("a") as f:
@@ -295,6 +286,18 @@ def compare_groups(groups: list[GroupResult]) -> dict[tuple[str, str], dict[str,
     } for a, b in combinations(groups, 2)}
 
 
+def _preshape(cfg: EvalConfig) -> float:
+    return ScriptedConfig.fragile_preshape if cfg.preshape is None else cfg.preshape
+
+
+def _preshape_key(cfg: EvalConfig, task: TaskConfig) -> dict:
+    """The pre-shape's part of a group's cache key: none for the legacy 0.5, which every row cached before the
+    option was rolled out with (or measured against); refuses `--preshape` for a task whose demonstrator does not
+    pre-shape."""
+    check_preshape_task(cfg.preshape, task.variant)
+    return {} if task.variant != "fragile" or _preshape(cfg) == LEGACY_PRESHAPE else {"preshape": _preshape(cfg)}
+
+
 def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cfg: EvalConfig = EvalConfig(),
              log=print, command: list[str] | None = None) -> dict:
     from policy.act.inference import InferenceConfig, PolicyController, PolicyRunner
@@ -336,6 +339,7 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
                 key["camera_delay_steps"] = runner.config.camera_delay_steps
         if cfg.force_input != "measured":  # (likewise)
             key["force_input"] = cfg.force_input
+        key |= _preshape_key(cfg, task)  # the reach lead's reference
         g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
         trained = runner.training_provenance
         g.source = (f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed}"
@@ -348,11 +352,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         groups.insert(at + 1, pooled(name, members))
     if cfg.scripted:
         rollout = RolloutConfig(task=task, cameras=(), camera_size=cfg.camera_size)
-        key = {"scripted": True, "task": task.variant}
-        demonstrator = ScriptedConfig()
-        if cfg.preshape is not None:  # (absent otherwise: the rollouts cached before this option still match)
-            key["preshape"] = cfg.preshape
-            demonstrator = ScriptedConfig(fragile_preshape=cfg.preshape)
+        key = {"scripted": True, "task": task.variant} | _preshape_key(cfg, task)
+        demonstrator = ScriptedConfig(fragile_preshape=_preshape(cfg))
         groups.append(rollouts_group("scripted", ScriptedController(demonstrator, task=task), cfg, rollout, log,
                                      _cache(out, cfg, "scripted"), key))
     for path in cfg.live:
@@ -458,8 +459,10 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
             + "\nBroke before / in / after the close: the step the block broke at, placed on the scripted schedule "
               "(before: the approach and the reach, where the demonstrator has not started closing; after: from the "
               "lift on). Reach lead: per episode, the most the hand's closure (the mean of its five closing DoFs) ran "
-              "ahead of the scripted demonstrator's in the reach (`policy margin` shows what a lead costs); n/a: not "
-              "rolled out here.\n"
+              "ahead of the scripted demonstrator's pre-shape in the reach before it first touched the block "
+              "(`policy margin` shows what a lead costs); n/a: not rolled out here, or rollouts cached before the "
+              "field. The schedule is the lockstep rollouts' (live runs and demonstrations are placed on it as "
+              "well).\n"
             + f"\nStruck: a robot part pressed on the table or the basket over {task.strike_force_n:g} N (the arm "
               "driven into the table, the fingers onto the basket's wall; it does not decide success); n/a: not "
               "recorded (live runs, rollouts cached before the event).\n"))

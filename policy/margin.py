@@ -3,14 +3,17 @@ breaks: the demonstrator itself, with a closure error added to what it sends, ov
 
 Two errors, each a policy's failure in one phase (hand DoFs 1-5: thumb pitch and the four fingers, in rad):
 - **lead**: the hand closes ahead of the demonstrator in the reach, before any contact (ramped in with the
-  reach's min-jerk profile, gone at the close's start, where the demonstrator closes from its own pre-shape).
-  No force is felt until the fingers touch, so sensing cannot save this: only an accurate closure can.
-- **over**: the hand closes past where the demonstrator stops at its force target (ramped in over the close, held
-  through the lift, carry and lower): a policy that does not stop at the contact. Feeling the force can.
+  reach's min-jerk profile, then held until the release, while the demonstrator regulates its own closure on the
+  forces the lead makes, so the close ends at its force target all the same unless the lead alone presses past
+  it). No force is felt until the fingers touch, so sensing cannot save the reach: only an accurate closure can.
+- **over**: the demonstrator's own closure, replayed blind (its set-points of the same seed without error: no force
+  loop, as a policy that copies the closure from the pixels), plus an error ramped in over the close and held
+  through the lift, carry and lower: so the hand ends exactly `over` past where the demonstrator stopped at its
+  force target. Feeling the force is what would stop it.
 
-The demonstrator regulates on the forces the perturbed hand makes, as it would under a policy's error: only the
-set-point sent carries the error. The task is the training's (`TaskConfig(variant="fragile")`, seeds as
-evaluation's), so a cell's success rate is what a policy with exactly that error would score.
+The arm is the demonstrator's in both (its path does not depend on the forces). The task is the training's
+(`TaskConfig(variant="fragile")`, seeds as evaluation's), so a cell's success rate is what a policy with exactly
+that error would score.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import Observation, RolloutConfig, ScriptedController, run_episode
-from policy.scripted import _CLOSED, MAX_PRESHAPE, PHASES, ScriptedConfig, min_jerk
+from policy.scripted import _CLOSED, GRIP_PHASES, MAX_PRESHAPE, ScriptedConfig, broke_in, min_jerk
 from teleserver.analysis.stats import wilson
 from teleserver.provenance import provenance
 from teleserver.robot.robot import ARM_JOINT_NAMES
@@ -32,36 +35,38 @@ from teleserver.sim.task import TaskConfig
 
 _N_ARM = len(ARM_JOINT_NAMES)
 _FINGERS = slice(_N_ARM + 1, _N_ARM + 6)  # thumb pitch, index, middle, ring, pinky (the closing DoFs)
-_HELD = ("lift", "carry", "lower")  # the over-closure is held through these (the demonstrator's grip)
 MAX_ERROR_RAD = 1.0
 
 
 class PerturbedDemonstrator(ScriptedController):
-    """The scripted demonstrator with a closure error in what it sends (`lead_rad` in the reach, `over_rad` from the
-    close until the release; module docstring)."""
+    """The scripted demonstrator with a closure error in what it sends (module docstring): `lead_rad` in the reach;
+    `over_rad` on top of `replay` ((steps, 6) rad: the hand set-points of the demonstrator's own run of the seed,
+    sent instead of its regulated closure), from the close until the release."""
 
     name = "scripted-perturbed"
 
     def __init__(self, lead_rad: float = 0.0, over_rad: float = 0.0, config: ScriptedConfig = ScriptedConfig(),
-                 task: TaskConfig = TaskConfig(variant="fragile")) -> None:
+                 task: TaskConfig = TaskConfig(variant="fragile"), replay: np.ndarray | None = None) -> None:
         if not (0 <= lead_rad <= MAX_ERROR_RAD and 0 <= over_rad <= MAX_ERROR_RAD):
             raise ValueError(f"lead and over must be in [0, {MAX_ERROR_RAD}] rad, got {lead_rad}, {over_rad}")
+        if over_rad and replay is None:
+            raise ValueError("an over-closure is added to a replayed closure: give the demonstrator's own (replay)")
         super().__init__(config, task)
-        self.lead_rad, self.over_rad = lead_rad, over_rad
+        self.lead_rad, self.over_rad, self.replay = lead_rad, over_rad, replay
 
     def error(self, step: int) -> float:
         """The closure error [rad] added to each closing DoF's set-point of control step `step`."""
-        d = self.demo
-        i, u = d._phase_at(d._time(step))
-        phase = PHASES[i][0]
+        phase, u = self.demo.position(step)
         if phase == "reach":
             return self.lead_rad * min_jerk(u)
         if phase == "close":
-            return self.over_rad * min_jerk(u)
-        return self.over_rad if phase in _HELD else 0.0
+            return self.lead_rad + self.over_rad * min_jerk(u)
+        return self.lead_rad + self.over_rad if phase in GRIP_PHASES else 0.0
 
     def act(self, obs: Observation) -> np.ndarray:
         a = np.array(super().act(obs), dtype=float)
+        if self.replay is not None:
+            a[_N_ARM:] = self.replay[obs.step]
         e = self.error(obs.step)
         if e:
             a[_FINGERS] = np.minimum(a[_FINGERS] + e, _CLOSED[1:])
@@ -77,8 +82,10 @@ class MarginConfig:
     seed: int = 1000  # episode i uses seed + i: evaluation's held-out seeds
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or not self.preshapes or not (self.leads or self.overs):
-            raise ValueError("need episodes >= 1, a pre-shape and an error to sweep")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if not self.preshapes:
+            raise ValueError("no pre-shape to sweep")
         for p in self.preshapes:
             if not 0 <= p <= MAX_PRESHAPE:
                 raise ValueError(f"pre-shapes must be in [0, {MAX_PRESHAPE}], got {p}")
@@ -88,27 +95,37 @@ class MarginConfig:
 
     def cells(self) -> list[tuple[float, float, float]]:
         """(pre-shape, lead, over) of every cell, in the tables' order (duplicates once)."""
-        per = [(lead, 0.0) for lead in self.leads] + [(0.0, over) for over in self.overs]
-        return [(p, lead, over) for p in self.preshapes for lead, over in dict.fromkeys(per)]
+        per = [(0.0, 0.0)] + [(lead, 0.0) for lead in self.leads] + [(0.0, over) for over in self.overs]
+        return [(p, lead, over) for p in dict.fromkeys(self.preshapes) for lead, over in dict.fromkeys(per)]
 
 
-def run_cell(preshape: float, lead: float, over: float, episodes: int, seed: int) -> dict:
-    """One cell: `episodes` episodes from `seed`, their outcomes, and the cell's figures."""
+def run_cell(preshape: float, lead: float, over: float, episodes: int, seed: int,
+             replays: dict[tuple[float, int], np.ndarray] | None = None) -> dict:
+    """One cell: `episodes` episodes from `seed`, their outcomes, and the cell's figures. `replays` caches the
+    demonstrator's own hand set-points per (pre-shape, seed), which an over-closure is added to."""
     task = TaskConfig(variant="fragile")
     rollout = RolloutConfig(task=task, cameras=())
+    config = ScriptedConfig(fragile_preshape=preshape)
+    replays = {} if replays is None else replays
     rows = []
     for s in range(seed, seed + episodes):
-        ctl = PerturbedDemonstrator(lead, over, ScriptedConfig(fragile_preshape=preshape), task)
-        r = run_episode(s, ctl, rollout).result
+        replay = None
+        if over:
+            if (preshape, s) not in replays:
+                replays[(preshape, s)] = run_episode(s, ScriptedController(config, task), rollout).actions[:, _N_ARM:]
+            replay = replays[(preshape, s)]
+        ctl = PerturbedDemonstrator(lead, over, config, task, replay)
+        ep = run_episode(s, ctl, rollout)
+        if not lead and not over:
+            replays[(preshape, s)] = ep.actions[:, _N_ARM:]
+        r = ep.result
         rows.append({"seed": s, "success": r.success, "broke": r.events.broke,
-                     "broke_in": None if r.events.broke is None else ctl.demo.phase_of(r.events.broke),
                      "peak_over_limit": round(r.peak_force_n / r.task["break_force_n"], 3)})
     broke = sorted(x["broke"] for x in rows if x["broke"] is not None)
     rate = wilson(sum(x["success"] for x in rows), len(rows))
-    before = sum(x["broke_in"] in ("approach", "reach", "close") for x in rows)
     return {"preshape": preshape, "lead_rad": lead, "over_rad": over, "n": len(rows), "successes": rate.successes,
-            "success": rate.to_dict(), "broke": len(broke), "broke_before_lift": before,
-            "broke_in_reach": sum(x["broke_in"] == "reach" for x in rows),
+            "success": {k: round(v, 4) if isinstance(v, float) else v for k, v in rate.to_dict().items()},
+            "broke": len(broke), "broke_in": broke_in([{"broke": x["broke"]} for x in rows], task),
             "median_broke_step": float(np.median(broke)) if broke else None,
             "median_peak_over_limit": float(np.median([x["peak_over_limit"] for x in rows])), "rows": rows}
 
@@ -119,8 +136,8 @@ def _table(cells: list[dict], key: str, label: str) -> list[str]:
     cells = [c for c in cells if c[other] == 0]
     shapes = list(dict.fromkeys(c["preshape"] for c in cells))
     errors = sorted(set(c[key] for c in cells))
-    lines = [f"| {label} [rad] | " + " | ".join(f"pre-shape {p}: success / broke (before lift), peak/limit"
-                                                for p in shapes) + " |",
+    lines = [f"| {label} [rad] | " + " | ".join(f"pre-shape {p}: success / broke (before / in / after the close), "
+                                                "peak/limit" for p in shapes) + " |",
              "|---|" + "---|" * len(shapes)]
     for e in errors:
         row = []
@@ -128,7 +145,8 @@ def _table(cells: list[dict], key: str, label: str) -> list[str]:
             c = next((c for c in cells if c["preshape"] == p and c[key] == e), None)
             row.append("-" if c is None else
                        f"{c['successes']}/{c['n']} ({100 * c['success']['low']:.0f}-{100 * c['success']['high']:.0f} "
-                       f"%) / {c['broke']} ({c['broke_before_lift']}), {c['median_peak_over_limit']:.2f}")
+                       f"%) / {c['broke']} ({' / '.join(str(c['broke_in'][k]) for k in ('before', 'close', 'after'))})"
+                       f", {c['median_peak_over_limit']:.2f}")
         lines.append(f"| {e:g} | " + " | ".join(row) + " |")
     return lines
 
@@ -139,21 +157,23 @@ def margin(out: str | Path, config: MarginConfig = MarginConfig(), log=print, co
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    cells = []
+    cells, replays = [], {}
     for preshape, lead, over in config.cells():
-        c = run_cell(preshape, lead, over, config.episodes, config.seed)
+        c = run_cell(preshape, lead, over, config.episodes, config.seed, replays)
         cells.append(c)
         log(f"pre-shape {preshape} lead {lead} over {over}: {c['successes']}/{c['n']} succeeded, {c['broke']} broke "
-            f"({c['broke_before_lift']} before the lift), median peak {c['median_peak_over_limit']:.2f} x the limit")
+            f"({c['broke_in']['before']} before the close, {c['broke_in']['close']} in it), median peak "
+            f"{c['median_peak_over_limit']:.2f} x the limit")
     result = {"config": asdict(config), "seconds": round(time.perf_counter() - t0, 1), "cells": cells,
               "command": list(sys.argv if command is None else command), "provenance": provenance()}
     (out / "margin.json").write_text(json.dumps(result, indent=1))
     md = ["# How far a closure may stray before the fragile block breaks", "",
           f"The scripted demonstrator with a closure error added to its set-points (policy/margin.py), "
           f"{config.episodes} episodes per cell, seeds {config.seed}..{config.seed + config.episodes - 1}; "
-          "success with its 95 % Wilson interval, broken blocks (before the lift), the median of each episode's "
-          "peak summed force over its drawn limit. `lead`: the hand ahead of the demonstrator in the reach; `over`: "
-          "past where it stops at its force target, in the close and held after.", "",
+          "success with its 95 % Wilson interval, broken blocks (before / in / after the close, on the scripted "
+          "schedule), the median of each episode's peak summed force over its drawn limit. `lead`: the hand ahead of "
+          "the demonstrator in the reach (held after it, the demonstrator regulating on the force); `over`: its own closure "
+          "replayed blind, plus this much from the close on.", "",
           *_table(cells, "lead_rad", "lead"), "", *_table(cells, "over_rad", "over"), "",
           f"Command: `{' '.join(result['command'])}` ({result['seconds']:.0f} s)."]
     (out / "margin.md").write_text("\n".join(md) + "\n")

@@ -42,11 +42,14 @@ _CLOSED = np.array([inspire_hand.THUMB_YAW_RANGE[1], inspire_hand.THUMB_PITCH_RA
 _FORCE_OF_DOF = (None, 0, 1, 2, 2, 2)
 MAX_CLOSURE_NOISE = 0.3  # of the full stroke
 MAX_PRESHAPE = 0.9  # of the way to closed: more closes on the block in the reach
+# A fragile recording whose configuration lacks `fragile_preshape` came from the demonstrator of its day: 0.5.
+LEGACY_PRESHAPE = 0.5
 _CLOSURE_NOISE_STREAM = 23  # the noise's random stream: (episode seed, this), apart from the task's draws
 
 # (phase, duration [s]); 8.0 s in all = the paper's 400 steps at 50 FPS.
 PHASES = (("approach", 2.0), ("reach", 1.0), ("close", 1.0), ("lift", 0.8), ("carry", 1.5), ("lower", 0.5),
           ("release", 0.5), ("retreat", 0.7))
+GRIP_PHASES = ("close", "lift", "carry", "lower")  # the hand regulates its grip on the forces
 
 
 @dataclass(frozen=True)
@@ -111,18 +114,48 @@ class ScriptedConfig:
                              f"{self.fragile_preshape}")
 
 
+def check_preshape_task(preshape: float | None, variant: str) -> None:
+    """Refuse a pre-shape (`--preshape`) for a task whose demonstrator does not pre-shape: only fragile's does."""
+    if preshape is not None and variant != "fragile":
+        raise ValueError(f"--preshape is the fragile demonstrator's (its hand pre-closes in the reach), not "
+                         f"{variant}'s")
+
+
 def _schedule_bounds(task: TaskConfig) -> np.ndarray:
     """The phases' boundaries [s]: PHASES scaled to fill the episode, whatever its length."""
     return np.cumsum([0.0] + [d for _, d in PHASES]) * task.duration_s / sum(d for _, d in PHASES)
 
 
+def _position(bounds: np.ndarray, t: float) -> tuple[int, float]:
+    """The phase index at schedule time t [s] and the fraction of it done (0-1)."""
+    i = int(np.searchsorted(bounds, t, side="right") - 1)
+    i = min(max(i, 0), len(PHASES) - 1)
+    u = (t - bounds[i]) / (bounds[i + 1] - bounds[i])
+    return i, min(max(u, 0.0), 1.0)
+
+
+def schedule_position(step: int, task: TaskConfig = TaskConfig()) -> tuple[str, float]:
+    """The phase of the scripted schedule that control step `step`'s set-point follows, and the fraction of it done
+    (a demonstrator that no take-over delayed: ScriptedPickPlace.position): set-point k aims at time (k + 1) dt,
+    so of the 400 steps the approach is 0-98, the reach 99-148, the close 149-198."""
+    i, u = _position(_schedule_bounds(task), (step + 1) * task.dt)
+    return PHASES[i][0], u
+
+
 def schedule_phase(step: int, task: TaskConfig = TaskConfig()) -> str:
-    """The phase of the scripted schedule that control step `step`'s set-point follows (a demonstrator that no
-    take-over delayed: ScriptedPickPlace.phase_of); reports place a policy's events in it (the reach: steps 100-149 of
-    the 400)."""
-    bounds = _schedule_bounds(task)
-    i = int(np.searchsorted(bounds, (step + 1) * task.dt, side="right") - 1)
-    return PHASES[min(max(i, 0), len(PHASES) - 1)][0]
+    """schedule_position's phase; reports place a policy's events in it."""
+    return schedule_position(step, task)[0]
+
+
+def broke_in(events: list[dict], task: TaskConfig = TaskConfig()) -> dict[str, int]:
+    """How many episodes broke the block in each part of the scripted schedule (schedule_phase of the `broke`
+    event's step): "before" the close (the approach and the reach), in the "close", "after" it (from the lift on)."""
+    counts = {"before": 0, "close": 0, "after": 0}
+    for e in events:
+        if e.get("broke") is not None:
+            phase = schedule_phase(int(e["broke"]), task)
+            counts["before" if phase in ("approach", "reach") else "close" if phase == "close" else "after"] += 1
+    return counts
 
 
 def preshape_closure(u: float, preshape: float) -> np.ndarray:
@@ -133,18 +166,24 @@ def preshape_closure(u: float, preshape: float) -> np.ndarray:
     return hand
 
 
-def reach_lead_rad(actions: np.ndarray, task: TaskConfig, preshape: float) -> float:
+def reach_lead_rad(actions: np.ndarray, task: TaskConfig, preshape: float, forces_n: np.ndarray | None = None,
+                   contact_n: float = 0.05) -> float:
     """How far a hand closed ahead of the scripted demonstrator in the reach [rad]: the largest, over the reach's
     steps, of the mean over the five closing DoFs of the set-point (`actions`, (steps, 13) rad) less the
-    demonstrator's pre-shape (`preshape`; 0 where it does not pre-shape). `policy margin` adds exactly such a lead."""
-    bounds = _schedule_bounds(task)
-    i = [p for p, _ in PHASES].index("reach")
+    demonstrator's pre-shape (`preshape`; 0 where it does not pre-shape); nan with no such step. With `forces_n`
+    ((steps, 5) N), only the steps before the fingertips first sum over `contact_n`: the closure that met the block,
+    not what followed. The lead is against the schedule's time, so a hand whose whole motion runs early leads too.
+    `policy margin` adds exactly such a lead to the demonstrator."""
+    end = len(actions)
+    if forces_n is not None:
+        touching = np.flatnonzero(np.asarray(forces_n).sum(1) > contact_n)
+        end = int(touching[0]) if len(touching) else end
     lead = []
-    for k in range(len(actions)):
-        t = (k + 1) * task.dt
-        if bounds[i] <= t < bounds[i + 1]:
-            ref = preshape_closure((t - bounds[i]) / (bounds[i + 1] - bounds[i]), preshape)
-            lead.append(float(np.mean(np.asarray(actions[k][_N_ARM + 1:_N_ARM + 6]) - ref[1:])))
+    for k in range(end):
+        phase, u = schedule_position(k, task)
+        if phase == "reach":
+            hand = np.asarray(actions[k][_N_ARM + 1:_N_ARM + 6])
+            lead.append(float(np.mean(hand - preshape_closure(u, preshape)[1:])))
     return max(lead) if lead else float("nan")
 
 
@@ -220,12 +259,18 @@ class ScriptedPickPlace:
 
     def phase_of(self, step: int) -> str:
         """The phase the set-point of control step `step` belongs to (that `act(step, ...)` follows)."""
-        return PHASES[self._phase_at(self._time(step))[0]][0]
+        return self.position(step)[0]
+
+    def position(self, step: int) -> tuple[str, float]:
+        """The phase of control step `step`'s set-point and the fraction of it done, on this demonstrator's schedule
+        (delayed by any take-over)."""
+        i, u = self._phase_at(self._time(step))
+        return PHASES[i][0], u
 
     def reach_closure(self, step: int) -> np.ndarray:
         """The hand set-point (6, rad) this demonstrator's reach gives control step `step` (its pre-shape so far;
         the open hand where it does not pre-shape); only meaningful for a step in the reach."""
-        return preshape_closure(self._phase_at(self._time(step))[1], self._preshape)
+        return preshape_closure(self.position(step)[1], self._preshape)
 
     def _time(self, step: int) -> float:
         """The time on this demonstrator's schedule [s] of the set-point of control step `step`: where the robot
@@ -259,10 +304,7 @@ class ScriptedPickPlace:
         return float(self._bounds[[p for p, _ in PHASES].index(name)])
 
     def _phase_at(self, t: float) -> tuple[int, float]:
-        i = int(np.searchsorted(self._bounds, t, side="right") - 1)
-        i = min(max(i, 0), len(PHASES) - 1)
-        u = (t - self._bounds[i]) / (self._bounds[i + 1] - self._bounds[i])
-        return i, min(max(u, 0.0), 1.0)
+        return _position(self._bounds, t)
 
     def target_pose(self, t: float) -> np.ndarray:
         """The flange target (4x4, world = robot base) at episode time t [s]."""
@@ -285,7 +327,7 @@ class ScriptedPickPlace:
             self._hand = preshape_closure(u, self._preshape)
         elif self.phase in ("approach", "reach"):
             self._hand = _OPEN.copy()
-        elif self.phase in ("close", "lift", "carry", "lower"):
+        elif self.phase in GRIP_PHASES:
             self._hand[0] = _OPEN[0]
             for dof in range(1, 6):
                 f = forces_n[_FORCE_OF_DOF[dof]]
@@ -324,5 +366,6 @@ class ScriptedPickPlace:
         return q
 
 
-__all__ = ["PHASES", "ScriptedConfig", "ScriptedPickPlace", "hand_rotation", "min_jerk", "preshape_closure",
-           "reach_lead_rad", "schedule_phase"]
+__all__ = ["GRIP_PHASES", "LEGACY_PRESHAPE", "PHASES", "ScriptedConfig", "ScriptedPickPlace", "broke_in",
+           "check_preshape_task", "hand_rotation", "min_jerk", "preshape_closure", "reach_lead_rad", "schedule_phase",
+           "schedule_position"]

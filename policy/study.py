@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Literal
 
 from policy.lifetime import child_env, die_with_parent
-from policy.scripted import MAX_CLOSURE_NOISE, ScriptedConfig
+from policy.scripted import LEGACY_PRESHAPE, MAX_CLOSURE_NOISE, ScriptedConfig, check_preshape_task
 from teleserver.sim.task import check_variant
 from teleserver.provenance import provenance
 
@@ -70,8 +70,7 @@ class StudyConfig:
         if not 0 <= self.closure_noise <= MAX_CLOSURE_NOISE:
             raise ValueError(f"closure_noise must be in [0, {MAX_CLOSURE_NOISE}], got {self.closure_noise}")
         if self.preshape is not None:
-            if self.task != "fragile":
-                raise ValueError(f"preshape is the fragile demonstrator's, not {self.task}'s")
+            check_preshape_task(self.preshape, self.task)
             ScriptedConfig(fragile_preshape=self.preshape)  # its range check
         if not self.models or len(set(self.models)) != len(self.models) or set(self.models) - set(MODELS):
             raise ValueError(f"models must be distinct names from {MODELS}, got {self.models}")
@@ -116,7 +115,7 @@ def _collection_plan(out: Path, cfg: StudyConfig) -> list[tuple[Path, list[str] 
             task = done.get("task", "pick_place")
             scripted = done.get("config", {}).get("scripted", {})
             noise = scripted.get("closure_noise", 0.0)
-            preshape = scripted.get("fragile_preshape", ScriptedConfig.fragile_preshape)
+            preshape = scripted.get("fragile_preshape", LEGACY_PRESHAPE)
             seeds = [r["seed"] for r in done.get("rows", [])]
             if (task == cfg.task and noise == cfg.closure_noise and preshape == cfg.scripted_preshape
                     and seeds == list(range(lo, hi))):
@@ -251,6 +250,30 @@ def _train_all(files: list[Path], out: Path, cfg: StudyConfig, log_fn, cost: dic
     return [last for last, _ in results], names
 
 
+def _eval_config(cfg: StudyConfig):
+    """The study's evaluation (policy.evaluate.EvalConfig): its seeds, ensembling, sizes, task and pre-shape."""
+    from policy.evaluate import EvalConfig
+
+    return EvalConfig(episodes=cfg.eval_episodes, seed=cfg.eval_seed, ensemble_m=cfg.temporal_ensemble,
+                      camera_size=cfg.camera_size, device=cfg.device, threads=cfg.threads, demos=None,
+                      task=cfg.task, resume=True, preshape=cfg.preshape)
+
+
+def _eval_args(ckpts: list[Path], names: list[str], part: Path, cfg: StudyConfig, lo: int, hi: int) -> list[str]:
+    """`policy eval`'s arguments for the held-out seeds lo..hi-1 into `part`: the evaluation of _eval_config, so
+    the rows it caches are the final evaluation's (the same keys)."""
+    args = ["eval", *map(str, ckpts), "--names", ",".join(names), "--out", str(part), "-n", str(hi - lo), "--seed",
+            str(cfg.eval_seed + lo), "--task", cfg.task, "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}",
+            "--device", cfg.device, "--resume"]
+    if cfg.threads:
+        args += ["--threads", str(cfg.threads)]
+    if cfg.temporal_ensemble is not None:
+        args += ["--temporal-ensemble", repr(cfg.temporal_ensemble)]
+    if cfg.preshape is not None:  # the scripted group's demonstrator, the reach lead's reference
+        args += ["--preshape", repr(cfg.preshape)]
+    return args
+
+
 def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyConfig, log_fn) -> None:
     """The rollouts of `eval_workers` `policy eval` processes, each a contiguous range of the held-out seeds into
     OUT/report/parts/part-K (resumable as any evaluation), merged into OUT/report/rollouts, where the final
@@ -258,15 +281,7 @@ def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyCo
     procs = []
     for i, lo, hi in _ranges(cfg.eval_episodes, cfg.eval_workers):
         part = out / "report" / "parts" / f"part-{i}"
-        cmd = [sys.executable, "-m", "policy.cli", "eval", *map(str, ckpts), "--names", ",".join(names),
-               "--out", str(part), "-n", str(hi - lo), "--seed", str(cfg.eval_seed + lo), "--task", cfg.task,
-               "--camera-size", f"{cfg.camera_size[0]}x{cfg.camera_size[1]}", "--device", cfg.device, "--resume"]
-        if cfg.threads:
-            cmd += ["--threads", str(cfg.threads)]
-        if cfg.temporal_ensemble is not None:
-            cmd += ["--temporal-ensemble", repr(cfg.temporal_ensemble)]
-        if cfg.preshape is not None:  # the scripted group: the demonstrations' demonstrator
-            cmd += ["--preshape", repr(cfg.preshape)]
+        cmd = [sys.executable, "-m", "policy.cli", *_eval_args(ckpts, names, part, cfg, lo, hi)]
         log_fn(f"evaluate: seeds {cfg.eval_seed + lo}..{cfg.eval_seed + hi - 1} -> {part}")
         env = os.environ | {"OMP_NUM_THREADS": str(cfg.threads or 1)}
         procs.append((_start(cmd, env), part))
@@ -284,7 +299,7 @@ def _evaluate_parts(ckpts: list[Path], names: list[str], out: Path, cfg: StudyCo
 def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, command: list[str] | None = None
           ) -> dict:
     """Run (or resume) the study into `out_dir`; returns `policy eval`'s report (markdown_path, json_path, data)."""
-    from policy.evaluate import EvalConfig, evaluate
+    from policy.evaluate import evaluate
 
     out = Path(out_dir)
     plan = _collection_plan(out, cfg)  # refuses a mismatched folder before anything is written
@@ -301,10 +316,7 @@ def study(out_dir: str | Path, cfg: StudyConfig = StudyConfig(), log_fn=print, c
     t = time.perf_counter()
     if cfg.eval_workers > 1:
         _evaluate_parts(ckpts, names, out, cfg, log_fn)
-    ecfg = EvalConfig(episodes=cfg.eval_episodes, seed=cfg.eval_seed, ensemble_m=cfg.temporal_ensemble,
-                      camera_size=cfg.camera_size, device=cfg.device, threads=cfg.threads, demos=None,
-                      task=cfg.task, resume=True)
-    report = evaluate(ckpts, names, out / "report", ecfg, log=log_fn, command=command or sys.argv)
+    report = evaluate(ckpts, names, out / "report", _eval_config(cfg), log=log_fn, command=command or sys.argv)
     cost["evaluate_s"] = time.perf_counter() - t
     # this run's cost (a resumed run counts only what it did)
     (out / "cost.json").write_text(json.dumps({k: round(v, 1) for k, v in cost.items()}, indent=1))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -45,28 +46,41 @@ def test_the_closure_error_is_in_the_set_points_sent_and_nowhere_else():
     u_end = d._phase_at(d._time(reach[-1]))[1]
     ahead = np.mean(0.15 * (_CLOSED - _OPEN)[1:]) * min_jerk(u_end)  # a quarter-closed hand ahead of a 0.1 one
     assert reach_lead_rad(plain.actions, FRAGILE, 0.1) == pytest.approx(ahead, abs=1e-9) and ahead > 0.1
-    # over: nothing in the reach, ramped in over the close, held to the release, gone after
-    over = PerturbedDemonstrator(0.0, 0.2, cfg, FRAGILE)
-    run_episode(SEED, over, rollout)  # (reset by the episode)
+    # the lead is held from the close to the release (the demonstrator regulating under it), then gone
+    assert {round(ctl.error(k), 12) for k, p in enumerate(phases) if p in ("close", "lift", "carry", "lower")} == {0.1}
+    assert max(ctl.error(k) for k, p in enumerate(phases) if p in ("release", "retreat")) == 0
+    # over: the demonstrator's own closure replayed blind, plus the error: nothing in the reach, ramped in over the
+    # close, held to the release, gone after; with no error the replay is the demonstrator's run to the last bit
+    replay = plain.actions[:, 7:]
+    again = run_episode(SEED, PerturbedDemonstrator(0.0, 0.0, cfg, FRAGILE, replay), rollout)
+    np.testing.assert_array_equal(again.forces_n, plain.forces_n)
+    over = PerturbedDemonstrator(0.0, 0.2, cfg, FRAGILE, replay)
+    past = run_episode(SEED, over, rollout)
     errs = {p: [over.error(k) for k in range(FRAGILE.steps) if phases[k] == p] for p in dict.fromkeys(phases)}
     assert max(errs["approach"] + errs["reach"] + errs["release"] + errs["retreat"]) == 0
     assert errs["close"] == sorted(errs["close"]) and errs["close"][0] < 0.01 < errs["close"][-1]
     assert 0 < errs["close"][1] and errs["close"][-1] > 0.199
     assert set(errs["lift"] + errs["carry"] + errs["lower"]) == {0.2}
+    # what reaches the hand: exactly the replayed closure plus the error (to the closed stop), whatever it felt
+    sent = np.minimum(replay[:, 1:] + np.array([over.error(k) for k in range(FRAGILE.steps)])[:, None], _CLOSED[1:])
+    np.testing.assert_allclose(past.actions[:, 8:], sent, atol=1e-9)
+    np.testing.assert_allclose(past.actions[:, :7], plain.actions[:, :7], atol=1e-9)  # the arm: the demonstrator's
+    with pytest.raises(ValueError, match="give the demonstrator's own"):
+        PerturbedDemonstrator(0.0, 0.1, cfg, FRAGILE)
 
 
 def test_a_closure_ahead_in_the_reach_breaks_the_block_at_pre_shape_half_not_at_a_quarter():
     """The knife edge the fragile studies' policies fell off: at the demonstrations' pre-shape 0.5 a hand 0.3 rad
     ahead in the reach breaks the block there (this seed: at 6.2 x its limit), at 0.25 it still succeeds (0.67 x);
-    closing 0.2 rad past the force target breaks it in the close at either (1.6 x, 1.2 x)."""
+    a blind copy of its closure 0.2 rad past the force target breaks it in the close."""
     ok = run_cell(0.5, 0.0, 0.0, 1, SEED)
     assert ok["successes"] == 1 and ok["median_peak_over_limit"] < 0.9
     ahead = run_cell(0.5, 0.3, 0.0, 1, SEED)
-    assert ahead["broke_in_reach"] == 1 and ahead["median_peak_over_limit"] > 2
+    assert ahead["broke_in"] == {"before": 1, "close": 0, "after": 0} and ahead["median_peak_over_limit"] > 2
     wide = run_cell(0.25, 0.3, 0.0, 1, SEED)
     assert wide["successes"] == 1 and wide["broke"] == 0 and wide["median_peak_over_limit"] < 0.9
     past = run_cell(0.25, 0.0, 0.2, 1, SEED)
-    assert past["rows"][0]["broke_in"] == "close" and past["broke_before_lift"] == 1 and past["successes"] == 0
+    assert past["broke_in"] == {"before": 0, "close": 1, "after": 0} and past["successes"] == 0
 
 
 def test_policy_margin_writes_a_table_per_sweep_and_refuses_bad_options(tmp_path, capsys):
@@ -78,9 +92,9 @@ def test_policy_margin_writes_a_table_per_sweep_and_refuses_bad_options(tmp_path
     assert [(c["preshape"], c["lead_rad"], c["over_rad"]) for c in result["cells"]] == [(0.25, 0, 0), (0.25, 0, 0.2)]
     assert [c["successes"] for c in result["cells"]] == [1, 0] and result["command"][:2] == ["policy", "margin"]
     md = (tmp_path / "m" / "margin.md").read_text()
-    assert "| 0.2 | 0/1 (0-79 %) / 1 (1), " in md and md.count("| 0 | 1/1 (21-100 %) / 0 (0), ") == 2
-    assert MarginConfig(leads=(0.0, 0.1), overs=(0.0, 0.2), preshapes=(0.5,)).cells() == [
-        (0.5, 0.0, 0.0), (0.5, 0.1, 0.0), (0.5, 0.0, 0.2)]  # the shared 0 once
+    assert "| 0.2 | 0/1 (0-79 %) / 1 (0 / 1 / 0), " in md and md.count("| 0 | 1/1 (21-100 %) / 0 (0 / 0 / 0), ") == 2
+    assert MarginConfig(leads=(0.0, 0.1), overs=(0.0, 0.2), preshapes=(0.5, 0.5)).cells() == [
+        (0.5, 0.0, 0.0), (0.5, 0.1, 0.0), (0.5, 0.0, 0.2)]  # the shared 0 once, a pre-shape once
     capsys.readouterr()
     for argv, message in ((["--preshape", "0.95"], "pre-shapes must be in [0, 0.9], got 0.95"),
                           (["--lead", "-0.1"], "errors must be in [0, 1.0] rad, got -0.1")):
@@ -121,8 +135,25 @@ def test_a_study_collects_with_its_pre_shape_and_never_swaps_the_demonstrations(
     (tmp_path / "ckpt" / "act-s0" / "last.pt").write_bytes(b"")
     with pytest.raises(ValueError, match="pre-shape 0.25 .*asks for fragile with 0.0 and 0.5"):
         _collection_plan(tmp_path, StudyConfig(task="fragile", demos=2))
-    with pytest.raises(ValueError, match="preshape is the fragile demonstrator's, not pick_place's"):
+    with pytest.raises(ValueError, match="--preshape is the fragile demonstrator's .*, not pick_place's"):
         StudyConfig(task="pick_place", preshape=0.25)
+
+
+def test_a_studys_evaluation_parts_evaluate_as_its_final_evaluation():
+    """The parts' `policy eval` commands parse to the final evaluation's EvalConfig (its pre-shape too), so the rows
+    they cache are read back under the same keys instead of rolled out again."""
+    import dataclasses
+
+    from policy.cli import build_parser, eval_config
+    from policy.study import StudyConfig, _eval_args, _eval_config
+
+    cfg = StudyConfig(task="fragile", preshape=0.25, eval_workers=2)
+    final = _eval_config(cfg)
+    assert final.preshape == 0.25 and final.ensemble_m == 0.01 and final.resume
+    args = _eval_args([Path("a/last.pt")], ["act"], Path("p"), cfg, 25, 50)
+    part = eval_config(build_parser().parse_args(args))
+    assert (part.episodes, part.seed) == (25, 1025)
+    assert dataclasses.replace(part, episodes=final.episodes, seed=final.seed) == final
 
 
 def test_policy_eval_rolls_the_scripted_group_out_with_the_demonstrations_pre_shape(tmp_path):
@@ -134,28 +165,46 @@ def test_policy_eval_rolls_the_scripted_group_out_with_the_demonstrations_pre_sh
         evaluate([], None, out, EvalConfig(episodes=1, seed=SEED, task="fragile", preshape=preshape, resume=True))
         (row,) = [json.loads(line) for line in (out / "rollouts" / "scripted.jsonl").read_text().splitlines()]
         assert row["success"] and ("preshape" in row["key"]) == (preshape is not None)
-        assert abs(row["reach_lead_rad"]) < 1e-9  # the demonstrator against its own pre-shape
+        assert row["reach_lead_rad"] == 0.0  # the demonstrator against its own pre-shape (rounded to 1e-4)
         grasps[preshape] = row["events"]["grasp"]
     # fingers that start the close further open touch the block later
     assert grasps[0.25] > grasps[None] + 5, grasps
+    # a cached row from before the reach lead (the legacy pre-shape: the same key) loads, its lead n/a
+    cache = tmp_path / "None" / "rollouts" / "scripted.jsonl"
+    row = json.loads(cache.read_text())
+    del row["reach_lead_rad"]
+    cache.write_text(json.dumps(row) + "\n")
+    report = evaluate([], None, tmp_path / "None", EvalConfig(episodes=1, seed=SEED, task="fragile", preshape=0.5,
+                                                                resume=True))
+    (group,) = report["data"]["groups"]
+    assert group["reach_lead_rad"] == [None] and group["successes"] == 1  # read back, not rolled out again
+    assert "| scripted | 1 | 0 | 0 / 0 / 0 | 0 | 0 | 0 | n/a |" in Path(report["markdown_path"]).read_text()
+    with pytest.raises(ValueError, match="--preshape is the fragile demonstrator's .* not pick_place's"):
+        evaluate([], None, tmp_path / "pp", EvalConfig(episodes=1, seed=SEED, task="pick_place", preshape=0.25))
 
 
 def test_a_break_is_placed_on_the_scripted_schedule():
-    from policy.evaluate import broke_in
-    from policy.scripted import ScriptedPickPlace, schedule_phase
+    from policy.scripted import broke_in, schedule_phase
 
-    demo = ScriptedPickPlace(task=FRAGILE)
-    assert all(schedule_phase(k, FRAGILE) == demo.phase_of(k) for k in range(FRAGILE.steps))
     assert [schedule_phase(k, FRAGILE) for k in (98, 99, 148, 149, 198, 199)] == [
         "approach", "reach", "reach", "close", "close", "lift"]  # set-point k follows the schedule at (k + 1) dt
-    events = [{"broke": 120}, {"broke": 99}, {"broke": 160}, {"broke": 250}, {"broke": None}, {}]
-    assert broke_in(events, FRAGILE) == {"before": 2, "close": 1, "after": 1}
+    events = [{"broke": 120}, {"broke": 99}, {"broke": 148}, {"broke": 149}, {"broke": 160}, {"broke": 250},
+              {"broke": None}, {}]
+    assert broke_in(events, FRAGILE) == {"before": 3, "close": 2, "after": 1}
+    # the reach lead's window is the reach's steps, cut at the first contact when forces are given
+    actions = np.zeros((FRAGILE.steps, 13))
+    actions[:, 8:] = np.arange(FRAGILE.steps)[:, None] * 1e-3  # a closure that grows 1 mrad a step
+    assert reach_lead_rad(actions, FRAGILE, 0.0) == pytest.approx(0.148)  # the reach's last step, 148
+    forces = np.zeros((FRAGILE.steps, 5))
+    forces[120:, 1] = 0.2  # the index touches at step 120
+    assert reach_lead_rad(actions, FRAGILE, 0.0, forces) == pytest.approx(0.119)
+    forces[50:, 1] = 0.2  # a touch before the reach: no reach step to measure
+    assert np.isnan(reach_lead_rad(actions, FRAGILE, 0.0, forces))
 
 
 def test_the_committed_margin_table_comes_back_from_margin_json():
     """docs/results/policy-cpu-small-fragile/README.md's margin table, cell by cell, from the committed run."""
     import re
-    from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "docs" / "results" / "policy-cpu-small-fragile"
     cells = {(c["preshape"], c["lead_rad"], c["over_rad"]): c

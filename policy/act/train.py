@@ -61,12 +61,14 @@ def check_demonstrators(episodes: list[EpisodeData]) -> None:
     hard (ScriptedConfig.backoff_ratio, which noise injection sets) where the other holds, or one that pre-closes the
     hand further in the fragile reach (fragile_preshape): a model trained on both learns from labels that contradict
     each other. Episodes that record no scripted demonstrator pass."""
+    from policy.scripted import LEGACY_PRESHAPE
+
     kinds: dict[tuple, list[EpisodeData]] = {}
     for e in episodes:
         if "scripted" in e.metadata:
             c = json.loads(e.metadata["scripted"].get("json", "{}"))
-            # older recordings lack the pre-shape: theirs was the default, 0.5
-            kinds.setdefault((c.get("backoff_ratio"), c.get("fragile_preshape", 0.5)), []).append(e)
+            # older recordings lack the pre-shape: theirs was 0.5
+            kinds.setdefault((c.get("backoff_ratio"), c.get("fragile_preshape", LEGACY_PRESHAPE)), []).append(e)
     if len(kinds) > 1:
         seen = "; ".join(f"backoff_ratio {k[0]}, fragile_preshape {k[1]}: {len(v)} ({v[0].path.name} ...)"
                          for k, v in kinds.items())
