@@ -397,10 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", type=Path, required=True, help="folder for margin.json and margin.md")
     m.add_argument("--preshape", type=_floats, default=(0.5, 0.25), metavar="F,...",
                    help="the demonstrator's pre-shapes, a sweep each (default 0.5,0.25)")
-    m.add_argument("--lead", type=_floats, default=(0.0, 0.05, 0.1, 0.15, 0.2, 0.3), metavar="RAD,...",
-                   help="closure errors ahead of the demonstrator in the reach (default 0,0.05,0.1,0.15,0.2,0.3)")
+    m.add_argument("--lead", type=_floats, default=(0.05, 0.1, 0.125, 0.15, 0.2, 0.3), metavar="RAD,...",
+                   help="closure errors ahead of the demonstrator in the reach, held after it (default "
+                        "0.05,0.1,0.125,0.15,0.2,0.3; the error-free cell is always run)")
     m.add_argument("--over", type=_floats, default=(0.05, 0.1, 0.15, 0.2), metavar="RAD,...",
-                   help="closure errors past its force target, from the close on (default 0.05,0.1,0.15,0.2)")
+                   help="closure errors past its force target: its closure replayed blind plus this, from the close "
+                        "on (default 0.05,0.1,0.15,0.2)")
     m.add_argument("-n", "--episodes", type=int, default=50, help="per cell (default 50)")
     m.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i (default 1000: evaluation's)")
     m.set_defaults(func=cmd_margin)

@@ -76,8 +76,8 @@ class PerturbedDemonstrator(ScriptedController):
 @dataclass(frozen=True)
 class MarginConfig:
     preshapes: tuple[float, ...] = (0.5, 0.25)  # ScriptedConfig.fragile_preshape, one sweep each
-    leads: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3)  # rad, each with over 0
-    overs: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2)  # rad, each with lead 0 (over 0 is the lead sweep's 0)
+    leads: tuple[float, ...] = (0.05, 0.1, 0.125, 0.15, 0.2, 0.3)  # rad, each with over 0 (and the cell 0, 0)
+    overs: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2)  # rad, each with lead 0
     episodes: int = 50
     seed: int = 1000  # episode i uses seed + i: evaluation's held-out seeds
 
@@ -172,8 +172,8 @@ def margin(out: str | Path, config: MarginConfig = MarginConfig(), log=print, co
           f"{config.episodes} episodes per cell, seeds {config.seed}..{config.seed + config.episodes - 1}; "
           "success with its 95 % Wilson interval, broken blocks (before / in / after the close, on the scripted "
           "schedule), the median of each episode's peak summed force over its drawn limit. `lead`: the hand ahead of "
-          "the demonstrator in the reach (held after it, the demonstrator regulating on the force); `over`: its own closure "
-          "replayed blind, plus this much from the close on.", "",
+          "the demonstrator in the reach (held after it, the demonstrator regulating on the force); `over`: its own "
+          "closure replayed blind, plus this much from the close on.", "",
           *_table(cells, "lead_rad", "lead"), "", *_table(cells, "over_rad", "over"), "",
           f"Command: `{' '.join(result['command'])}` ({result['seconds']:.0f} s)."]
     (out / "margin.md").write_text("\n".join(md) + "\n")

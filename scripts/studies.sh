@@ -12,7 +12,8 @@
 #   fragile-fd         Haptic-ACT trained with force dropout 0.5 (~2 h)
 #   fragile-dart       Haptic-ACT on noise-injected (DART) demonstrations, then ACT on them too (~2 h + ~2 h)
 #   fragile-dagger     after fragile-dart: a round of simulated DAgger on its Haptic-ACT checkpoints (~1 h)
-#   fragile-margin     how far a closure or arm error may go before the scripted grasp breaks the block (~10 min)
+#   fragile-margin     how far a closure error may go before the scripted grasp breaks the block (~10 min;
+#                      it reruns in full)
 #   fragile-wide       ACT and Haptic-ACT on demonstrations with a wider reach (pre-shape 0.25, not 0.5) (~4 h)
 #   pick               the paper's pick-and-place, 2 training seeds per model (~4 h)
 #   heavy              the heavy block (~4 h)
@@ -98,7 +99,7 @@ for step in "${STEPS[@]}"; do
         policy eval $(ckpts "$G" haptic-act) --names haptic-act-dagger,haptic-act-dagger -n 50 --seed 1000 \
             --task fragile --threads 1 --no-scripted --temporal-ensemble 0.01 --resume --out "$G/report" ;;
     fragile-margin)
-        policy margin --preshape 0.5,0.25 --lead 0,0.05,0.1,0.15,0.2,0.3 --over 0.05,0.1,0.15,0.2 -n 50 --seed 1000 \
+        policy margin --preshape 0.5,0.25 --lead 0.05,0.1,0.125,0.15,0.2,0.3 --over 0.05,0.1,0.15,0.2 -n 50 --seed 1000 \
             --out "$WORK/fragile-margin" ;;
     fragile-wide)
         policy study --task fragile --out "$WORK/study-fragile-wide" --preshape 0.25 "${COMMON[@]}" ;;
