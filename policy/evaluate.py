@@ -107,8 +107,10 @@ class GroupResult:
     members: list[str] = field(default_factory=list)  # a pooled group: its per-seed groups
     pooled_in: str = ""  # a training seed's group: the pooled group it is part of (compared only there)
     outcomes: list[bool] = field(default_factory=list)  # per episode, with `seeds`: did it succeed
-    # per episode: the hand's closure ahead of the demonstrator's in the reach [rad] (policy.scripted.reach_lead_rad)
+    # per episode: the hand's closure ahead of the demonstrator's in the reach [rad] (policy.scripted.reach_lead_rad;
+    # None: no reach step before the first contact, or a row cached before the field); how many rows had the field
     reach_leads: list[float | None] = field(default_factory=list)
+    reach_lead_rows: int = 0
 
     def strata_with(self, other: GroupResult) -> list[tuple[int, int, int, int]]:
         """Per evaluation seed both groups ran (the same block pose and limit): (successes, episodes) of this
@@ -167,7 +169,7 @@ def _episode_row(ep: EpisodeRollout, key: dict, task: TaskConfig, preshape: floa
     r = ep.result
     lead = reach_lead_rad(ep.actions, task, preshape, ep.forces_n, contact_n)
     return {"key": key, "seed": ep.seed, "success": r.success, "reason": r.reason, "events": asdict(r.events),
-            "reach_lead_rad": round(lead, 4),
+            "reach_lead_rad": round(lead, 4) if np.isfinite(lead) else None,  # None: touched before the reach
             "task": r.task, "peak_force_n": r.peak_force_n, "act_ms_median": round(float(np.median(ep.act_s)) * 1e3, 3),
             "forces_n": np.round(ep.forces_n, 4).tolist()}
 
@@ -201,7 +203,8 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
                [r["events"] for r in rows], [r["reason"] for r in rows], act_ms)
     g.tasks, g.peak_forces_n = [r["task"] for r in rows], [r["peak_force_n"] for r in rows]
     g.outcomes = [bool(r["success"]) for r in rows]
-    g.reach_leads = [r.get("reach_lead_rad") for r in rows]  # None: cached before the field
+    g.reach_leads = [r.get("reach_lead_rad") for r in rows]
+    g.reach_lead_rows = sum("reach_lead_rad" in r for r in rows)
     return g
 
 
@@ -218,6 +221,7 @@ def pooled(name: str, members: list[GroupResult]) -> GroupResult:
     g.members = [m.name for m in members]
     g.reach_leads = [x for m in members for x in m.reach_leads] \
         if all(len(m.reach_leads) == m.episodes for m in members) else []
+    g.reach_lead_rows = sum(m.reach_lead_rows for m in members)
     g.outcomes = [o for m in members for o in m.outcomes] if all(len(m.outcomes) == m.episodes for m in members) \
         else []
     return g
@@ -446,10 +450,10 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         never = sum(e.get("lift") is None for e in g.events)
         peaks = [p for p in g.peak_forces_n if p is not None]
         where = broke_in(g.events, task)
-        leads = [x for x in g.reach_leads if x is not None]
+        leads = [x for x in g.reach_leads if x is not None] if g.reach_lead_rows == g.episodes else []
         outcomes.append([g.name, g.successes, g.broke, " / ".join(str(where[k]) for k in ("before", "close", "after")),
                          drops, never, "n/a" if g.struck is None else g.struck,
-                         f"{np.median(leads):.3f}" if leads and len(leads) == g.episodes else "n/a",
+                         f"{np.median(leads):.3f}" if leads else "n/a",
                          f"{np.median(peaks):.2f}" if peaks else "", f"{max(peaks):.2f}" if peaks else ""])
     if outcomes:
         sections.append(("Outcomes per group", markdown_table(
@@ -460,9 +464,9 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
               "(before: the approach and the reach, where the demonstrator has not started closing; after: from the "
               "lift on). Reach lead: per episode, the most the hand's closure (the mean of its five closing DoFs) ran "
               "ahead of the scripted demonstrator's pre-shape in the reach before it first touched the block "
-              "(`policy margin` shows what a lead costs); n/a: not rolled out here, or rollouts cached before the "
-              "field. The schedule is the lockstep rollouts' (live runs and demonstrations are placed on it as "
-              "well).\n"
+              "(`policy margin` shows what a lead costs; the median over the episodes that reached the reach "
+              "untouched); n/a: not rolled out here, or rollouts cached before the field. The schedule is the "
+              "lockstep rollouts' (live runs and demonstrations are placed on it as well).\n"
             + f"\nStruck: a robot part pressed on the table or the basket over {task.strike_force_n:g} N (the arm "
               "driven into the table, the fingers onto the basket's wall; it does not decide success); n/a: not "
               "recorded (live runs, rollouts cached before the event).\n"))

@@ -212,12 +212,25 @@ def test_the_committed_margin_table_comes_back_from_margin_json():
     text = (root / "README.md").read_text()
     section = text[text.index("## The task's margin"):text.index("## Cost")]
     rows = [ln for ln in section.splitlines() if re.match(r"\| (none|lead [\d.]+|over [\d.]+)", ln)]
-    assert len(rows) == 9
+    assert len(rows) == 10
     for ln in rows:
         label, *cols = [c.strip() for c in ln.strip("|").split("|")]
-        kind, _, value = label.partition(":")[0].partition(" ")
+        kind, _, value = label.partition(" (")[0].partition(" ")
         lead, over = (float(value), 0.0) if kind == "lead" else (0.0, float(value)) if kind == "over" else (0.0, 0.0)
         for preshape, col in zip((0.5, 0.25), cols):
-            ok, n, broke, reach = map(int, re.fullmatch(r"\**(\d+)/(\d+), (\d+) \((\d+)\)\**", col).groups())
+            figures = re.fullmatch(r"\**(\d+)/(\d+), (\d+) \((\d+) / (\d+) / (\d+)\)\**", col).groups()
             c = cells[(preshape, lead, over)]
-            assert (ok, n, broke, reach) == (c["successes"], c["n"], c["broke"], c["broke_in_reach"]), (label, col)
+            expected = (c["successes"], c["n"], c["broke"], *c["broke_in"].values())
+            assert tuple(map(int, figures)) == expected, (label, col)
+    # the committed reports' breaks, placed on the schedule (the same section)
+    from policy.scripted import broke_in
+
+    reports = {"ACT": ("report.json", "act"), "Haptic-ACT": ("report.json", "haptic-act"),
+               "force dropout": ("force-dropout/report.json", "haptic-act"), "DART": ("dart/report.json", "haptic-act"),
+               "DAgger": ("dagger/report.json", "haptic-act-dagger")}
+    flat = " ".join(section.split())
+    for label, (path, group) in reports.items():
+        (g,) = [g for g in json.loads((root / path).read_text())["data"]["groups"] if g["name"] == group]
+        where = broke_in(g["events"], FRAGILE)
+        n = sum(e.get("broke") is not None for e in g["events"])
+        assert f"{label} {where['before']} / {where['close']} / {where['after']} of {n}" in flat, label

@@ -104,7 +104,7 @@ def test_the_arm_driven_into_the_table_is_a_strike_and_stays_off_the_wire():
             lenient.update()
         status = drv.scene_status()
     struck = status.result.events.struck
-    assert struck is not None and 100 <= struck < 150, struck  # in the reach (steps 100-149)
+    assert struck is not None and 99 <= struck < 149, struck  # in the reach (steps 99-148)
     assert lenient.result().events.struck is None and 100 < lenient.strike_force_n() < 1000
     # The SceneReply carries the protocol's events only: a client that knows no `struck` still reads the reply.
     reply = TeleServer._scene_reply("status", status, "")
