@@ -40,15 +40,12 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRecorder, Observation, RolloutConfig, read_rows, run_episode
-from policy.scripted import ScriptedConfig, ScriptedPickPlace, check_preshape_task
+from policy.scripted import HAND, ScriptedConfig, ScriptedPickPlace, check_preshape_task, closure_lead_rad
 from teleserver.provenance import provenance
-from teleserver.robot.robot import ARM_JOINT_NAMES
 from teleserver.sim.scene import BlockSpec
 from teleserver.sim.task import EpisodeTask, TaskConfig
 
-_N_ARM = len(ARM_JOINT_NAMES)
 _GRASPING = slice(0, 3)  # thumb, index, middle (FINGERS order): the fingers whose targets the expert sets
-_CLOSING = slice(_N_ARM + 1, _N_ARM + 6)  # thumb pitch, index, middle, ring, pinky: the set-point's closing DoFs
 TAKEOVER_REASONS = ("pressing", "no grip", "leading")
 
 
@@ -114,8 +111,7 @@ class TakeoverController:
         if phase in ("reach", "close") and grasp.max() > self.config.force_ratio * target:
             return "pressing"
         if self.config.lead_rad is not None and last is not None and self.expert.phase_of(step - 1) == "reach":
-            lead = np.mean(last[_CLOSING] - self.expert.reach_closure(step - 1)[1:])
-            if lead > self.config.lead_rad:
+            if closure_lead_rad(last, self.expert.reach_closure(step - 1)) > self.config.lead_rad:
                 return "leading"
         if (self.config.grip_check and phase == "lift" and self.expert.phase_of(step - 1) == "close"
                 and grasp.sum() < 0.5 * 3 * target):
@@ -129,7 +125,7 @@ class TakeoverController:
                 self._last = np.asarray(self.policy.act(obs), dtype=float)
                 return self._last
             self.takeover_step = obs.step
-            hand = obs.q[_N_ARM:] if self._last is None else self._last[_N_ARM:]
+            hand = obs.q[HAND] if self._last is None else self._last[HAND]
             restart = None
             if self.reason == "no grip":  # the close again, or the reach and the close, then the lift, late
                 near = self.expert.grasp_offset_m(obs.q) <= self.config.regrasp_m

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
-from policy.scripted import LEGACY_PRESHAPE, ScriptedConfig, broke_in, check_preshape_task, reach_lead_rad
+from policy.scripted import (LEGACY_PRESHAPE, ScriptedConfig, broke_in, check_preshape_task, reach_lead_rad,
+                             resolve_preshape)
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -182,7 +183,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
     key = json.loads(json.dumps(key or {}, default=str))
     done = {row["seed"]: row for row in (read_rows(cache) if cache is not None else []) if row.get("key") == key}
     # the reach's reference: the demonstrations' pre-shape where the demonstrator pre-shapes (fragile), else open
-    preshape = _preshape(cfg) if rollout.task.variant == "fragile" else 0.0
+    preshape = resolve_preshape(cfg.preshape) if rollout.task.variant == "fragile" else 0.0
     rows = []
     for i in range(cfg.episodes):
         seed = cfg.seed + i
@@ -290,16 +291,13 @@ def compare_groups(groups: list[GroupResult]) -> dict[tuple[str, str], dict[str,
     } for a, b in combinations(groups, 2)}
 
 
-def _preshape(cfg: EvalConfig) -> float:
-    return ScriptedConfig.fragile_preshape if cfg.preshape is None else cfg.preshape
-
-
 def _preshape_key(cfg: EvalConfig, task: TaskConfig) -> dict:
     """The pre-shape's part of a group's cache key: none for the legacy 0.5, which every row cached before the
     option was rolled out with (or measured against); refuses `--preshape` for a task whose demonstrator does not
     pre-shape."""
     check_preshape_task(cfg.preshape, task.variant)
-    return {} if task.variant != "fragile" or _preshape(cfg) == LEGACY_PRESHAPE else {"preshape": _preshape(cfg)}
+    preshape = resolve_preshape(cfg.preshape)
+    return {} if task.variant != "fragile" or preshape == LEGACY_PRESHAPE else {"preshape": preshape}
 
 
 def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cfg: EvalConfig = EvalConfig(),
@@ -357,7 +355,7 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     if cfg.scripted:
         rollout = RolloutConfig(task=task, cameras=(), camera_size=cfg.camera_size)
         key = {"scripted": True, "task": task.variant} | _preshape_key(cfg, task)
-        demonstrator = ScriptedConfig(fragile_preshape=_preshape(cfg))
+        demonstrator = ScriptedConfig(fragile_preshape=resolve_preshape(cfg.preshape))
         groups.append(rollouts_group("scripted", ScriptedController(demonstrator, task=task), cfg, rollout, log,
                                      _cache(out, cfg, "scripted"), key))
     for path in cfg.live:

@@ -27,14 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import Observation, RolloutConfig, ScriptedController, run_episode
-from policy.scripted import _CLOSED, GRIP_PHASES, MAX_PRESHAPE, ScriptedConfig, broke_in, min_jerk
+from policy.scripted import (_CLOSED, CLOSING, GRIP_PHASES, HAND, MAX_PRESHAPE, ScriptedConfig, broke_in,
+                             min_jerk)
 from teleserver.analysis.stats import wilson
 from teleserver.provenance import provenance
-from teleserver.robot.robot import ARM_JOINT_NAMES
 from teleserver.sim.task import TaskConfig
 
-_N_ARM = len(ARM_JOINT_NAMES)
-_FINGERS = slice(_N_ARM + 1, _N_ARM + 6)  # thumb pitch, index, middle, ring, pinky (the closing DoFs)
 MAX_ERROR_RAD = 1.0
 
 
@@ -66,10 +64,10 @@ class PerturbedDemonstrator(ScriptedController):
     def act(self, obs: Observation) -> np.ndarray:
         a = np.array(super().act(obs), dtype=float)
         if self.replay is not None:
-            a[_N_ARM:] = self.replay[obs.step]
+            a[HAND] = self.replay[obs.step]
         e = self.error(obs.step)
         if e:
-            a[_FINGERS] = np.minimum(a[_FINGERS] + e, _CLOSED[1:])
+            a[CLOSING] = np.minimum(a[CLOSING] + e, _CLOSED[1:])
         return a
 
 
@@ -112,12 +110,12 @@ def run_cell(preshape: float, lead: float, over: float, episodes: int, seed: int
         replay = None
         if over:
             if (preshape, s) not in replays:
-                replays[(preshape, s)] = run_episode(s, ScriptedController(config, task), rollout).actions[:, _N_ARM:]
+                replays[(preshape, s)] = run_episode(s, ScriptedController(config, task), rollout).actions[:, HAND]
             replay = replays[(preshape, s)]
         ctl = PerturbedDemonstrator(lead, over, config, task, replay)
         ep = run_episode(s, ctl, rollout)
         if not lead and not over:
-            replays[(preshape, s)] = ep.actions[:, _N_ARM:]
+            replays[(preshape, s)] = ep.actions[:, HAND]
         r = ep.result
         rows.append({"seed": s, "success": r.success, "broke": r.events.broke,
                      "peak_over_limit": round(r.peak_force_n / r.task["break_force_n"], 3)})
@@ -125,7 +123,7 @@ def run_cell(preshape: float, lead: float, over: float, episodes: int, seed: int
     rate = wilson(sum(x["success"] for x in rows), len(rows))
     return {"preshape": preshape, "lead_rad": lead, "over_rad": over, "n": len(rows), "successes": rate.successes,
             "success": {k: round(v, 4) if isinstance(v, float) else v for k, v in rate.to_dict().items()},
-            "broke": len(broke), "broke_in": broke_in([{"broke": x["broke"]} for x in rows], task),
+            "broke": len(broke), "broke_in": broke_in(rows, task),
             "median_broke_step": float(np.median(broke)) if broke else None,
             "median_peak_over_limit": float(np.median([x["peak_over_limit"] for x in rows])), "rows": rows}
 

@@ -34,6 +34,8 @@ from teleserver.sim.scene import BlockSpec, SceneConfig
 from teleserver.twin.ik import TwinConfig, TwinIK
 
 _N_ARM = len(ARM_JOINT_NAMES)
+HAND = slice(_N_ARM, None)  # the hand's 6 DoFs in a 13-joint set-point
+CLOSING = slice(_N_ARM + 1, _N_ARM + 6)  # its closing DoFs: thumb pitch, index, middle, ring, pinky
 # Hand DoF order: thumb yaw, thumb pitch, index, middle, ring, pinky (ACTUATED).
 _OPEN = np.array([inspire_hand.THUMB_YAW_RANGE[1], 0.0, 0.0, 0.0, 0.0, 0.0])  # thumb opposed, fingers open
 _CLOSED = np.array([inspire_hand.THUMB_YAW_RANGE[1], inspire_hand.THUMB_PITCH_RANGE[1],
@@ -114,6 +116,11 @@ class ScriptedConfig:
                              f"{self.fragile_preshape}")
 
 
+def resolve_preshape(preshape: float | None) -> float:
+    """A `--preshape` option's value: None is the demonstrator's default (ScriptedConfig.fragile_preshape)."""
+    return ScriptedConfig.fragile_preshape if preshape is None else preshape
+
+
 def check_preshape_task(preshape: float | None, variant: str) -> None:
     """Refuse a pre-shape (`--preshape`) for a task whose demonstrator does not pre-shape: only fragile's does."""
     if preshape is not None and variant != "fragile":
@@ -178,13 +185,18 @@ def reach_lead_rad(actions: np.ndarray, task: TaskConfig, preshape: float, force
     if forces_n is not None:
         touching = np.flatnonzero(np.asarray(forces_n).sum(1) > contact_n)
         end = int(touching[0]) if len(touching) else end
+    bounds, reach = _schedule_bounds(task), [p for p, _ in PHASES].index("reach")
     lead = []
     for k in range(end):
-        phase, u = schedule_position(k, task)
-        if phase == "reach":
-            hand = np.asarray(actions[k][_N_ARM + 1:_N_ARM + 6])
-            lead.append(float(np.mean(hand - preshape_closure(u, preshape)[1:])))
+        i, u = _position(bounds, (k + 1) * task.dt)
+        if i == reach:
+            lead.append(closure_lead_rad(actions[k], preshape_closure(u, preshape)))
     return max(lead) if lead else float("nan")
+
+
+def closure_lead_rad(setpoint: np.ndarray, hand: np.ndarray) -> float:
+    """How far a 13-joint set-point's closing DoFs are ahead of the hand set-point `hand` (6), on average [rad]."""
+    return float(np.mean(np.asarray(setpoint)[CLOSING] - np.asarray(hand)[1:]))
 
 
 def min_jerk(u: float) -> float:
@@ -366,6 +378,6 @@ class ScriptedPickPlace:
         return q
 
 
-__all__ = ["GRIP_PHASES", "LEGACY_PRESHAPE", "PHASES", "ScriptedConfig", "ScriptedPickPlace", "broke_in",
-           "check_preshape_task", "hand_rotation", "min_jerk", "preshape_closure", "reach_lead_rad", "schedule_phase",
-           "schedule_position"]
+__all__ = ["CLOSING", "GRIP_PHASES", "HAND", "LEGACY_PRESHAPE", "PHASES", "ScriptedConfig", "ScriptedPickPlace",
+           "broke_in", "check_preshape_task", "closure_lead_rad", "hand_rotation", "min_jerk", "preshape_closure",
+           "reach_lead_rad", "resolve_preshape", "schedule_phase", "schedule_position"]

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Literal
 
 from policy.lifetime import child_env, die_with_parent
-from policy.scripted import LEGACY_PRESHAPE, MAX_CLOSURE_NOISE, ScriptedConfig, check_preshape_task
+from policy.scripted import LEGACY_PRESHAPE, MAX_CLOSURE_NOISE, ScriptedConfig, check_preshape_task, resolve_preshape
 from teleserver.sim.task import check_variant
 from teleserver.provenance import provenance
 
@@ -80,7 +80,7 @@ class StudyConfig:
     @property
     def scripted_preshape(self) -> float:
         """The demonstrator's fragile pre-shape, as its summaries record it."""
-        return ScriptedConfig.fragile_preshape if self.preshape is None else self.preshape
+        return resolve_preshape(self.preshape)
 
 
 # Budgets: `tiny` checks the pipeline end to end in a few minutes of a 2-core CPU (its numbers mean nothing).
