@@ -25,7 +25,7 @@ import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
 from policy.scripted import (LEGACY_PRESHAPE, ScriptedConfig, broke_in, check_preshape_task, reach_lead_rad,
-                             resolve_preshape)
+                             reach_path_m, reach_path_offset_m, resolve_preshape)
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -112,6 +112,10 @@ class GroupResult:
     # None: no reach step before the first contact, or a row cached before the field); how many rows had the field
     reach_leads: list[float | None] = field(default_factory=list)
     reach_lead_rows: int = 0
+    # per episode: how far the arm strayed from the demonstrator's way in, in the reach [m]
+    # (policy.scripted.reach_path_offset_m; None as for the lead); how many rows had the field
+    reach_offsets: list[float | None] = field(default_factory=list)
+    reach_offset_rows: int = 0
 
     def strata_with(self, other: GroupResult) -> list[tuple[int, int, int, int]]:
         """Per evaluation seed both groups ran (the same block pose and limit): (successes, episodes) of this
@@ -164,13 +168,17 @@ def _group(name: str, forces_list: list[np.ndarray], dt: float, threshold: float
                        act_ms, source)
 
 
-def _episode_row(ep: EpisodeRollout, key: dict, task: TaskConfig, preshape: float, contact_n: float) -> dict:
+def _episode_row(ep: EpisodeRollout, key: dict, rollout: RolloutConfig, preshape: float, contact_n: float) -> dict:
     """One rollout's row; `preshape`: the demonstrator's in the reach, that the hand's lead (until it first touches
-    the block, over `contact_n`) is measured against."""
-    r = ep.result
+    the block, over `contact_n`) is measured against; the arm's offset is measured against the demonstrator's way
+    in for the episode's block, up to the same contact."""
+    r, task = ep.result, rollout.task
     lead = reach_lead_rad(ep.actions, task, preshape, ep.forces_n, contact_n)
+    offset = reach_path_offset_m(ep.actions, reach_path_m(ep.block, task, scene=rollout.scene()), task,
+                                 forces_n=ep.forces_n, contact_n=contact_n)
     return {"key": key, "seed": ep.seed, "success": r.success, "reason": r.reason, "events": asdict(r.events),
             "reach_lead_rad": round(lead, 4) if np.isfinite(lead) else None,  # None: touched before the reach
+            "reach_offset_m": round(offset, 4) if np.isfinite(offset) else None,
             "task": r.task, "peak_force_n": r.peak_force_n, "act_ms_median": round(float(np.median(ep.act_s)) * 1e3, 3),
             "forces_n": np.round(ep.forces_n, 4).tolist()}
 
@@ -191,7 +199,7 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
             rows.append(done[seed])
             continue
         ep = run_episode(seed, controller, rollout)
-        rows.append(_episode_row(ep, key, rollout.task, preshape, cfg.contact_threshold_n))
+        rows.append(_episode_row(ep, key, rollout, preshape, cfg.contact_threshold_n))
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             with cache.open("a") as f:
@@ -206,6 +214,8 @@ def rollouts_group(name: str, controller, cfg: EvalConfig, rollout: RolloutConfi
     g.outcomes = [bool(r["success"]) for r in rows]
     g.reach_leads = [r.get("reach_lead_rad") for r in rows]
     g.reach_lead_rows = sum("reach_lead_rad" in r for r in rows)
+    g.reach_offsets = [r.get("reach_offset_m") for r in rows]
+    g.reach_offset_rows = sum("reach_offset_m" in r for r in rows)
     return g
 
 
@@ -223,6 +233,9 @@ def pooled(name: str, members: list[GroupResult]) -> GroupResult:
     g.reach_leads = [x for m in members for x in m.reach_leads] \
         if all(len(m.reach_leads) == m.episodes for m in members) else []
     g.reach_lead_rows = sum(m.reach_lead_rows for m in members)
+    g.reach_offsets = [x for m in members for x in m.reach_offsets] \
+        if all(len(m.reach_offsets) == m.episodes for m in members) else []
+    g.reach_offset_rows = sum(m.reach_offset_rows for m in members)
     g.outcomes = [o for m in members for o in m.outcomes] if all(len(m.outcomes) == m.episodes for m in members) \
         else []
     return g
@@ -449,21 +462,27 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
         peaks = [p for p in g.peak_forces_n if p is not None]
         where = broke_in(g.events, task)
         leads = [x for x in g.reach_leads if x is not None] if g.reach_lead_rows == g.episodes else []
+        offsets = [x for x in g.reach_offsets if x is not None] if g.reach_offset_rows == g.episodes else []
         outcomes.append([g.name, g.successes, g.broke, " / ".join(str(where[k]) for k in ("before", "close", "after")),
                          drops, never, "n/a" if g.struck is None else g.struck,
                          f"{np.median(leads):.3f}" if leads else "n/a",
+                         f"{1e3 * np.median(offsets):.1f}" if offsets else "n/a",
                          f"{np.median(peaks):.2f}" if peaks else "", f"{max(peaks):.2f}" if peaks else ""])
     if outcomes:
         sections.append(("Outcomes per group", markdown_table(
             ["group", "successes", "broke", "broke before / in / after the close", "dropped", "never lifted",
-             "struck table or basket", "median reach lead [rad]", "median peak force [N]", "max peak force [N]"],
+             "struck table or basket", "median reach lead [rad]", "median reach offset [mm]", "median peak force [N]",
+             "max peak force [N]"],
             outcomes)
             + "\nBroke before / in / after the close: the step the block broke at, placed on the scripted schedule "
               "(before: the approach and the reach, where the demonstrator has not started closing; after: from the "
               "lift on). Reach lead: per episode, the most the hand's closure (the mean of its five closing DoFs) ran "
               "ahead of the scripted demonstrator's pre-shape in the reach before it first touched the block "
               "(`policy margin` shows what a lead costs; the median over the episodes that reached the reach "
-              "untouched); n/a: not rolled out here, or rollouts cached before the field. The schedule is the "
+              "untouched); n/a: not rolled out here, or rollouts cached before the field. Reach offset: per "
+              "episode, the most the grasp point (where the demonstrator's hand holds the block's centre) of a "
+              "set-point in the reach lay off the demonstrator's own way in for that block, before the first touch "
+              "(early or late along that way counts nothing; the demonstrator strays under 1 mm). The schedule is the "
               "lockstep rollouts' (live runs and demonstrations are placed on it as well).\n"
             + f"\nStruck: a robot part pressed on the table or the basket over {task.strike_force_n:g} N (the arm "
               "driven into the table, the fingers onto the basket's wall; it does not decide success); n/a: not "
@@ -516,7 +535,7 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                         "success_rate": g.success_rate, "wilson_95": [g.rate.low, g.rate.high],
                         "members": g.members, "pooled_in": g.pooled_in, "tasks": g.tasks,
                         "peak_force_n": g.peak_forces_n, "broke": g.broke, "broke_in": broke_in(g.events, task),
-                        "struck": g.struck, "reach_lead_rad": g.reach_leads,
+                        "struck": g.struck, "reach_lead_rad": g.reach_leads, "reach_offset_m": g.reach_offsets,
                         "seeds": g.seeds, "outcomes": g.outcomes, "events": g.events, "reasons": g.reasons,
                         "act_ms_median": g.act_ms_median,
                         "episode_mean_force_n": g.episode_means.tolist(),

@@ -85,6 +85,7 @@ class EpisodeRollout:
     path: Path | None  # the recording, if one was written
     wall_s: float
     act_s: np.ndarray  # (steps,) seconds the controller took per step
+    block: BlockSpec | None = None  # the episode's block (its seed's draw)
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -199,7 +200,7 @@ def run_episode(seed: int, controller: Controller, config: RolloutConfig = Rollo
     if record:
         path = recorder.stop(result.success, f"seed={seed}; {result.reason}", base_ns + task.steps * step_ns)
     return EpisodeRollout(seed, controller.name, result, forces, qs, actions, path, time.perf_counter() - t_wall,
-                          act_s)
+                          act_s, sim.block)
 
 
 def _record_step(rec: EpisodeRecorder, t_ns: int, state, q_cmd: np.ndarray, jpegs: dict[str, bytes],

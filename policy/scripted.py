@@ -194,6 +194,46 @@ def reach_lead_rad(actions: np.ndarray, task: TaskConfig, preshape: float, force
     return max(lead) if lead else float("nan")
 
 
+def grasp_point_m(setpoint: np.ndarray, config: ScriptedConfig = ScriptedConfig()) -> np.ndarray:
+    """Where a 13-joint set-point (rad) puts the point the demonstrator brings to the block's centre
+    (`config.grasp_point`, in the hand frame): world (= robot base) position [m]."""
+    flange = link_poses(ROBOT, full_joint_positions(np.asarray(setpoint, dtype=float)))[FLANGE]
+    return flange[:3, 3] + flange[:3, :3] @ np.asarray(config.grasp_point)
+
+
+def reach_path_m(block: BlockSpec, task: TaskConfig = TaskConfig(), config: ScriptedConfig = ScriptedConfig(),
+                 scene: SceneConfig = SceneConfig()) -> np.ndarray:
+    """The scripted demonstrator's own way to the grasp for `block`: the grasp point (`grasp_point_m`) of its
+    set-points over the approach and the reach, (steps, 3) [m]. Its arm there depends on nothing measured (the IK
+    tracks its own twin, the hand pre-shapes on the schedule), so no simulation is needed."""
+    demo = ScriptedPickPlace(config, task, scene)
+    demo.reset(block)
+    reach_end = next(k for k in range(task.steps) if schedule_phase(k, task) not in ("approach", "reach"))
+    return np.array([grasp_point_m(demo.act(k, HOME, np.zeros(5)), config) for k in range(reach_end)])
+
+
+def reach_path_offset_m(actions: np.ndarray, path: np.ndarray, task: TaskConfig, config: ScriptedConfig =
+                        ScriptedConfig(), forces_n: np.ndarray | None = None, contact_n: float = 0.05) -> float:
+    """How far a rollout's arm strayed from the demonstrator's way in (`reach_path_m`) in the reach [m]: the largest,
+    over the reach's steps, of the distance from the set-point's grasp point (`actions`, (steps, 13) rad) to the
+    nearest point of that path (any of its steps: a hand early or late along the way strays nothing); nan with no
+    such step. With `forces_n` ((steps, 5) N), only the steps before the fingertips first sum over `contact_n`, as
+    `reach_lead_rad`. The demonstrator's own set-points stray under 1 mm."""
+    end = len(actions)
+    if forces_n is not None:
+        touching = np.flatnonzero(np.asarray(forces_n).sum(1) > contact_n)
+        end = int(touching[0]) if len(touching) else end
+    steps = [k for k in range(min(end, len(actions))) if schedule_phase(k, task) == "reach"]
+    if not steps:
+        return float("nan")
+    points = np.array([grasp_point_m(actions[k], config) for k in steps])  # (m, 3)
+    a, b = path[:-1], path[1:]  # the path's segments (n, 3)
+    ab = b - a
+    u = np.einsum("mnk,nk->mn", points[:, None, :] - a[None], ab) / np.maximum(np.einsum("nk,nk->n", ab, ab), 1e-12)
+    nearest = a[None] + np.clip(u, 0.0, 1.0)[..., None] * ab[None]
+    return float(np.linalg.norm(points[:, None, :] - nearest, axis=2).min(axis=1).max())
+
+
 def closure_lead_rad(setpoint: np.ndarray, hand: np.ndarray) -> float:
     """How far a 13-joint set-point's closing DoFs are ahead of the hand set-point `hand` (6), on average [rad]."""
     return float(np.mean(np.asarray(setpoint)[CLOSING] - np.asarray(hand)[1:]))
@@ -379,5 +419,6 @@ class ScriptedPickPlace:
 
 
 __all__ = ["CLOSING", "GRIP_PHASES", "HAND", "LEGACY_PRESHAPE", "PHASES", "ScriptedConfig", "ScriptedPickPlace",
-           "broke_in", "check_preshape_task", "closure_lead_rad", "hand_rotation", "min_jerk", "preshape_closure",
-           "reach_lead_rad", "resolve_preshape", "schedule_phase", "schedule_position"]
+           "broke_in", "check_preshape_task", "closure_lead_rad", "grasp_point_m", "hand_rotation", "min_jerk",
+           "preshape_closure", "reach_lead_rad", "reach_path_m", "reach_path_offset_m", "resolve_preshape",
+           "schedule_phase", "schedule_position"]

@@ -166,6 +166,7 @@ def test_policy_eval_rolls_the_scripted_group_out_with_the_demonstrations_pre_sh
         (row,) = [json.loads(line) for line in (out / "rollouts" / "scripted.jsonl").read_text().splitlines()]
         assert row["success"] and ("preshape" in row["key"]) == (preshape is not None)
         assert row["reach_lead_rad"] == 0.0  # the demonstrator against its own pre-shape (rounded to 1e-4)
+        assert row["reach_offset_m"] == 0.0  # ... and its arm on its own way in
         grasps[preshape] = row["events"]["grasp"]
     # fingers that start the close further open touch the block later
     assert grasps[0.25] > grasps[None] + 5, grasps
@@ -200,6 +201,37 @@ def test_a_break_is_placed_on_the_scripted_schedule():
     assert reach_lead_rad(actions, FRAGILE, 0.0, forces) == pytest.approx(0.119)
     forces[50:, 1] = 0.2  # a touch before the reach: no reach step to measure
     assert np.isnan(reach_lead_rad(actions, FRAGILE, 0.0, forces))
+
+
+def test_the_reach_offset_measures_the_arm_off_the_demonstrators_way_in_not_early_or_late_along_it():
+    from policy.scripted import grasp_point_m, reach_path_m, reach_path_offset_m, schedule_phase
+    from teleserver.drivers.sim import SimDriver, SimDriverConfig
+
+    rollout = RolloutConfig(task=FRAGILE, cameras=())
+    plain = run_episode(SEED, ScriptedController(ScriptedConfig(), FRAGILE), rollout)
+    with SimDriver(SimDriverConfig(mode="lockstep", seed=SEED, cameras=(), task=FRAGILE, scene=rollout.scene())) as d:
+        assert d.sim.block == plain.block
+    path = reach_path_m(plain.block, FRAGILE, scene=rollout.scene())
+    reach = [k for k in range(FRAGILE.steps) if schedule_phase(k, FRAGILE) == "reach"]
+    assert len(path) == reach[-1] + 1  # the approach and the reach
+    # the demonstrator's rollout is its way in, set-point for set-point (its arm depends on nothing measured)
+    np.testing.assert_allclose([grasp_point_m(a) for a in plain.actions[:len(path)]], path, atol=1e-9)
+    assert reach_path_offset_m(plain.actions, path, FRAGILE) < 1e-9
+    # late by 10 steps along the same way: nothing; the reach lead would count such a hand as behind, this not
+    late = np.concatenate([np.repeat(plain.actions[:1], 10, axis=0), plain.actions[:-10]])
+    assert reach_path_offset_m(late, path, FRAGILE) < 1e-9
+    # the wrist's last joint turned 0.1 rad through the reach: the grasp point (0.15 m out) swings off the way
+    turned = plain.actions.copy()
+    turned[reach, 6] += 0.1
+    off = max(np.linalg.norm(grasp_point_m(turned[k]) - grasp_point_m(plain.actions[k])) for k in reach)
+    got = reach_path_offset_m(turned, path, FRAGILE)
+    assert 0.005 < got <= off + 1e-9, (got, off)  # at most the displacement (the way may pass nearer); 7.9 mm
+    forces = np.zeros((FRAGILE.steps, 5))
+    forces[reach[0] + 1:, 2] = 0.2  # touching from the reach's second step: only its first step counts
+    first = np.linalg.norm(grasp_point_m(turned[reach[0]]) - grasp_point_m(plain.actions[reach[0]]))
+    assert reach_path_offset_m(turned, path, FRAGILE, forces_n=forces) <= first + 1e-9
+    forces[:, 2] = 0.2  # touching before the reach
+    assert np.isnan(reach_path_offset_m(turned, path, FRAGILE, forces_n=forces))
 
 
 def test_the_committed_margin_table_comes_back_from_margin_json():
