@@ -64,7 +64,8 @@ def cmd_correct(a: argparse.Namespace) -> int:
 
     takeover = TakeoverConfig(force_ratio=a.force_ratio, grip_check=a.grip_check,
                               backoff_ratio=None if a.backoff_ratio == 0 else a.backoff_ratio,
-                              lead_rad=a.lead_limit, **({} if a.preshape is None else {"preshape": a.preshape}))
+                              lead_rad=a.lead_limit, stray_m=a.stray_limit,
+                              **({} if a.preshape is None else {"preshape": a.preshape}))
     cfg = CorrectConfig(a.episodes, a.seed, takeover, a.temporal_ensemble, a.camera_size, a.task, a.device,
                         a.threads)
     correct(a.checkpoint, a.out, cfg, command=a.argv)
@@ -383,6 +384,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also take over when the hand closes over RAD ahead of the expert's pre-shape in the reach "
                          "(before any contact: the error policy margin shows breaking the block; default: no such "
                          "rule)")
+    co.add_argument("--stray-limit", type=float, metavar="M",
+                    help="also take over when the hand's grasp point lies over M metres off the expert's way in, in "
+                         "the reach (the arm taking the hand into the block; the expert reaches again from the "
+                         "stand-off; default: no such rule)")
     co.add_argument("--preshape", type=float, metavar="F",
                     help="the expert's fragile pre-shape (policy collect --preshape: the demonstrations'; default 0.5)")
     co.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M",

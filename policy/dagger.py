@@ -15,6 +15,11 @@ the rest of the episode, the first time the policy's grasp goes wrong:
   caught before any finger touches it, where a force rule comes after the impact. The expert's hand returns to
   its pre-shape (an opening, away from the block, as fast as the twin's joint speed limits allow), its arm goes on
   from the measured joints.
+- **straying** (with `stray_m` set; off by default): in the reach, the grasp point of the hand's last set-point
+  (where the expert's hand holds the block's centre) lies over `stray_m` off the expert's own way in for this
+  block (policy.scripted.reach_path_m; early or late along it counts nothing, as the reports' reach offset): an arm
+  that takes the hand into the block from the side, which no closure rule sees. The expert reaches again from the
+  stand-off (its schedule delayed so that its reach starts again there), its hand opening to its pre-shape.
 From the take-over on the expert drives from where the policy left the robot (ScriptedPickPlace.take_over: its IK
 restarts at the measured joints, its closure at the hand's last set-point) and regulates the grip on the measured
 forces as in its demonstrations; after "no grip" it first closes again (the arm held at the grasp), or, with the
@@ -40,13 +45,14 @@ from pathlib import Path
 import numpy as np
 
 from policy.rollout import EpisodeRecorder, Observation, RolloutConfig, read_rows, run_episode
-from policy.scripted import HAND, ScriptedConfig, ScriptedPickPlace, check_preshape_task, closure_lead_rad
+from policy.scripted import (HAND, ScriptedConfig, ScriptedPickPlace, check_preshape_task, closure_lead_rad,
+                             grasp_point_m, path_distance_m, reach_path_m)
 from teleserver.provenance import provenance
 from teleserver.sim.scene import BlockSpec
 from teleserver.sim.task import EpisodeTask, TaskConfig
 
 _GRASPING = slice(0, 3)  # thumb, index, middle (FINGERS order): the fingers whose targets the expert sets
-TAKEOVER_REASONS = ("pressing", "no grip", "leading")
+TAKEOVER_REASONS = ("pressing", "no grip", "leading", "straying")
 
 
 @dataclass(frozen=True)
@@ -62,6 +68,8 @@ class TakeoverConfig:
     preshape: float = ScriptedConfig.fragile_preshape
     # leading: the hand ahead of the expert's pre-shape in the reach by over this [rad] (None: no such rule)
     lead_rad: float | None = None
+    # straying: the hand's grasp point off the expert's way in, in the reach, by over this [m] (None: no such rule)
+    stray_m: float | None = None
 
     def __post_init__(self) -> None:
         ScriptedConfig(fragile_preshape=self.preshape)  # its range check
@@ -69,6 +77,8 @@ class TakeoverConfig:
             raise ValueError(f"force_ratio must be in [1, 5], got {self.force_ratio}")
         if self.lead_rad is not None and not 0 < self.lead_rad <= 1:
             raise ValueError(f"lead_rad must be None or in (0, 1] rad, got {self.lead_rad}")
+        if self.stray_m is not None and not 0 < self.stray_m <= 0.2:
+            raise ValueError(f"stray_m must be None or in (0, 0.2] m, got {self.stray_m}")
         if self.backoff_ratio is not None and not 1 < self.backoff_ratio <= 3:
             raise ValueError(f"backoff_ratio must be None or in (1, 3], got {self.backoff_ratio}")
 
@@ -93,6 +103,7 @@ class TakeoverController:
         self.reason: str | None = None
         self.restart: str | None = None  # the phase a "no grip" take-over restarts the expert's schedule at
         self._last: np.ndarray | None = None  # the last set-point sent [rad]
+        self._path: np.ndarray | None = None  # the expert's way in for this block (straying) [m]
 
     @property
     def name(self) -> str:
@@ -102,6 +113,8 @@ class TakeoverController:
         self.policy.reset(block, task)
         self.expert.reset(block, task=task)
         self.takeover_step, self.reason, self.restart, self._last = None, None, None, None
+        if self.config.stray_m is not None:
+            self._path = reach_path_m(block, self.expert.task, self.config.expert(), self.expert.scene)
 
     def check(self, step: int, forces_n: np.ndarray, last: np.ndarray | None = None) -> str | None:
         """The reason the expert takes over at `step` given the measured fingertip forces [N] and the last set-point
@@ -113,6 +126,9 @@ class TakeoverController:
         if self.config.lead_rad is not None and last is not None and self.expert.phase_of(step - 1) == "reach":
             if closure_lead_rad(last, self.expert.reach_closure(step - 1)) > self.config.lead_rad:
                 return "leading"
+        if self.config.stray_m is not None and last is not None and self.expert.phase_of(step - 1) == "reach":
+            if path_distance_m(grasp_point_m(last, self.expert.config)[None], self._path)[0] > self.config.stray_m:
+                return "straying"
         if (self.config.grip_check and phase == "lift" and self.expert.phase_of(step - 1) == "close"
                 and grasp.sum() < 0.5 * 3 * target):
             return "no grip"
@@ -130,6 +146,8 @@ class TakeoverController:
             if self.reason == "no grip":  # the close again, or the reach and the close, then the lift, late
                 near = self.expert.grasp_offset_m(obs.q) <= self.config.regrasp_m
                 restart = "close" if near else "reach"
+            elif self.reason == "straying":  # the reach again, from the stand-off
+                restart = "reach"
             self.restart = restart
             self.expert.take_over(obs.q, hand, obs.step, restart)
         self._last = self.expert.act(obs.step, obs.q, obs.forces_n)

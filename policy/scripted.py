@@ -226,12 +226,16 @@ def reach_path_offset_m(actions: np.ndarray, path: np.ndarray, task: TaskConfig,
     steps = [k for k in range(min(end, len(actions))) if schedule_phase(k, task) == "reach"]
     if not steps:
         return float("nan")
-    points = np.array([grasp_point_m(actions[k], config) for k in steps])  # (m, 3)
-    a, b = path[:-1], path[1:]  # the path's segments (n, 3)
+    return float(path_distance_m(np.array([grasp_point_m(actions[k], config) for k in steps]), path).max())
+
+
+def path_distance_m(points: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """The distance of each of `points` ((m, 3) [m]) to the polyline `path` ((n, 3)): (m,) [m]."""
+    a, b = path[:-1], path[1:]  # the path's segments (n - 1, 3)
     ab = b - a
     u = np.einsum("mnk,nk->mn", points[:, None, :] - a[None], ab) / np.maximum(np.einsum("nk,nk->n", ab, ab), 1e-12)
     nearest = a[None] + np.clip(u, 0.0, 1.0)[..., None] * ab[None]
-    return float(np.linalg.norm(points[:, None, :] - nearest, axis=2).min(axis=1).max())
+    return np.linalg.norm(points[:, None, :] - nearest, axis=2).min(axis=1)
 
 
 def closure_lead_rad(setpoint: np.ndarray, hand: np.ndarray) -> float:
@@ -420,5 +424,5 @@ class ScriptedPickPlace:
 
 __all__ = ["CLOSING", "GRIP_PHASES", "HAND", "LEGACY_PRESHAPE", "PHASES", "ScriptedConfig", "ScriptedPickPlace",
            "broke_in", "check_preshape_task", "closure_lead_rad", "grasp_point_m", "hand_rotation", "min_jerk",
-           "preshape_closure", "reach_lead_rad", "reach_path_m", "reach_path_offset_m", "resolve_preshape",
-           "schedule_phase", "schedule_position"]
+           "path_distance_m", "preshape_closure", "reach_lead_rad", "reach_path_m", "reach_path_offset_m",
+           "resolve_preshape", "schedule_phase", "schedule_position"]

@@ -142,6 +142,31 @@ def test_a_hand_closing_ahead_in_the_reach_is_taken_over_before_it_touches_the_b
         TakeoverConfig(lead_rad=0)
 
 
+def test_an_arm_off_the_experts_way_in_is_taken_over_and_the_expert_reaches_again():
+    """The straying rule (`--stray-limit`): the stand-in of the no-grip test above (its grasp point 5 cm too high: it
+    grips nothing) is taken over in the reach, the first step its grasp point lies over 2 cm off the expert's way in
+    (before any contact); the expert reaches again from the stand-off, grasps, lifts and places the block."""
+    from policy.scripted import grasp_point_m, path_distance_m, reach_path_m
+
+    seed = 1000
+    high = ScriptedConfig(grasp_point=(-0.075, 0.075, 0.13))
+    ctl = TakeoverController(_Stand(high, TASK, ROLLOUT.scene()), TakeoverConfig(stray_m=0.02), TASK,
+                             ROLLOUT.scene())
+    ep = run_episode(seed, ctl, ROLLOUT)
+    k = ctl.takeover_step
+    assert (ctl.reason, ctl.restart) == ("straying", "reach")
+    schedule = ctl.policy.demo  # the stand-in's schedule (the expert's own is delayed by its take-over)
+    assert schedule.phase_of(k - 1) == "reach" and ep.forces_n[:k + 1, :3].max() < 0.05  # before any contact
+    path = reach_path_m(ep.block, TASK, ScriptedConfig(), ROLLOUT.scene())
+    off = path_distance_m(np.array([grasp_point_m(a) for a in ep.actions[:k]]), path)
+    reach = [j for j in range(k) if schedule.phase_of(j) == "reach"]
+    assert off[reach[-1]] > 0.02 and all(off[j] <= 0.02 for j in reach[:-1])  # the first reach step over it
+    assert ctl.expert.phase_of(k) == "reach" and ctl.expert.position(k)[1] < 0.05  # the reach from its start
+    assert ep.result.success, ep.result.reason
+    with pytest.raises(ValueError, match=r"stray_m must be None or in \(0, 0.2\] m, got 0.5"):
+        TakeoverConfig(stray_m=0.5)
+
+
 def _tiny_checkpoint(tmp_path):
     eps = [dataclasses.replace(synthetic_episode(n=40, seed=s), episode_id=f"demo-{s}", task="fragile")
            for s in range(2)]
