@@ -18,8 +18,10 @@ the rest of the episode, the first time the policy's grasp goes wrong:
 - **straying** (with `stray_m` set; off by default): in the reach, the grasp point of the hand's last set-point
   (where the expert's hand holds the block's centre) lies over `stray_m` off the expert's own way in for this
   block (policy.scripted.reach_path_m; early or late along it counts nothing, as the reports' reach offset): an arm
-  that takes the hand into the block from the side, which no closure rule sees. The expert reaches again from the
-  stand-off (its schedule delayed so that its reach starts again there), its hand opening to its pre-shape.
+  that takes the hand into the block from the side, which no closure rule sees (a position only, and not cut at
+  the first contact as the reports' measure is). The expert reaches again from the stand-off (its schedule delayed
+  so that its reach starts again there: up to 1 s late, too late to release the block in time, after a take-over
+  at the reach's end), its hand opening to its pre-shape.
 From the take-over on the expert drives from where the policy left the robot (ScriptedPickPlace.take_over: its IK
 restarts at the measured joints, its closure at the hand's last set-point) and regulates the grip on the measured
 forces as in its demonstrations; after "no grip" it first closes again (the arm held at the grasp), or, with the
@@ -101,7 +103,7 @@ class TakeoverController:
         self.expert = ScriptedPickPlace(config.expert(), task, scene or SceneConfig())
         self.takeover_step: int | None = None
         self.reason: str | None = None
-        self.restart: str | None = None  # the phase a "no grip" take-over restarts the expert's schedule at
+        self.restart: str | None = None  # the phase a "no grip" or "straying" take-over restarts the schedule at
         self._last: np.ndarray | None = None  # the last set-point sent [rad]
         self._path: np.ndarray | None = None  # the expert's way in for this block (straying) [m]
 
@@ -114,7 +116,7 @@ class TakeoverController:
         self.expert.reset(block, task=task)
         self.takeover_step, self.reason, self.restart, self._last = None, None, None, None
         if self.config.stray_m is not None:
-            self._path = reach_path_m(block, self.expert.task, self.config.expert(), self.expert.scene)
+            self._path = reach_path_m(block, self.expert.task, self.expert.config, self.expert.scene)
 
     def check(self, step: int, forces_n: np.ndarray, last: np.ndarray | None = None) -> str | None:
         """The reason the expert takes over at `step` given the measured fingertip forces [N] and the last set-point

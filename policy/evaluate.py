@@ -25,7 +25,7 @@ import numpy as np
 
 from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
 from policy.scripted import (LEGACY_PRESHAPE, ScriptedConfig, broke_in, check_preshape_task, reach_lead_rad,
-                             reach_path_m, reach_path_offset_m, resolve_preshape)
+                             reach_path_m, reach_offset_m, resolve_preshape)
 from teleserver.provenance import describe
 from teleserver.sim.task import TaskConfig, check_variant
 from teleserver.analysis import plots
@@ -113,7 +113,7 @@ class GroupResult:
     reach_leads: list[float | None] = field(default_factory=list)
     reach_lead_rows: int = 0
     # per episode: how far the arm strayed from the demonstrator's way in, in the reach [m]
-    # (policy.scripted.reach_path_offset_m; None as for the lead); how many rows had the field
+    # (policy.scripted.reach_offset_m; None as for the lead); how many rows had the field
     reach_offsets: list[float | None] = field(default_factory=list)
     reach_offset_rows: int = 0
 
@@ -174,7 +174,7 @@ def _episode_row(ep: EpisodeRollout, key: dict, rollout: RolloutConfig, preshape
     in for the episode's block, up to the same contact."""
     r, task = ep.result, rollout.task
     lead = reach_lead_rad(ep.actions, task, preshape, ep.forces_n, contact_n)
-    offset = reach_path_offset_m(ep.actions, reach_path_m(ep.block, task, scene=rollout.scene()), task,
+    offset = reach_offset_m(ep.actions, reach_path_m(ep.block, task, scene=rollout.scene()), task,
                                  forces_n=ep.forces_n, contact_n=contact_n)
     return {"key": key, "seed": ep.seed, "success": r.success, "reason": r.reason, "events": asdict(r.events),
             "reach_lead_rad": round(lead, 4) if np.isfinite(lead) else None,  # None: touched before the reach
@@ -482,7 +482,8 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
               "untouched); n/a: not rolled out here, or rollouts cached before the field. Reach offset: per "
               "episode, the most the grasp point (where the demonstrator's hand holds the block's centre) of a "
               "set-point in the reach lay off the demonstrator's own way in for that block, before the first touch "
-              "(early or late along that way counts nothing; the demonstrator strays under 1 mm). The schedule is the "
+              "(early or late along that way counts nothing, nor a hand turned about that point; the demonstrator's "
+              "own rollouts stray 0); n/a as for the lead. The schedule is the "
               "lockstep rollouts' (live runs and demonstrations are placed on it as well).\n"
             + f"\nStruck: a robot part pressed on the table or the basket over {task.strike_force_n:g} N (the arm "
               "driven into the table, the fingers onto the basket's wall; it does not decide success); n/a: not "

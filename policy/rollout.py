@@ -85,7 +85,7 @@ class EpisodeRollout:
     path: Path | None  # the recording, if one was written
     wall_s: float
     act_s: np.ndarray  # (steps,) seconds the controller took per step
-    block: BlockSpec | None = None  # the episode's block (its seed's draw)
+    block: BlockSpec  # the episode's block (its seed's draw)
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:

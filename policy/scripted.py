@@ -173,24 +173,28 @@ def preshape_closure(u: float, preshape: float) -> np.ndarray:
     return hand
 
 
+def untouched_reach(steps: int, task: TaskConfig, forces_n: np.ndarray | None = None,
+                    contact_n: float = 0.05) -> list[tuple[int, float]]:
+    """The reach's control steps among the first `steps` (each with the fraction of the reach done), on the
+    undelayed schedule; with `forces_n` ((steps, 5) N) only those before the fingertips first sum over `contact_n`:
+    where a hand meets the block with nothing felt yet. The window of the reports' reach lead and reach offset."""
+    if forces_n is not None:
+        touching = np.flatnonzero(np.asarray(forces_n)[:steps].sum(1) > contact_n)
+        steps = int(touching[0]) if len(touching) else steps
+    bounds, reach = _schedule_bounds(task), [p for p, _ in PHASES].index("reach")
+    return [(k, u) for k, (i, u) in ((k, _position(bounds, (k + 1) * task.dt)) for k in range(steps)) if i == reach]
+
+
 def reach_lead_rad(actions: np.ndarray, task: TaskConfig, preshape: float, forces_n: np.ndarray | None = None,
                    contact_n: float = 0.05) -> float:
     """How far a hand closed ahead of the scripted demonstrator in the reach [rad]: the largest, over the reach's
     steps, of the mean over the five closing DoFs of the set-point (`actions`, (steps, 13) rad) less the
     demonstrator's pre-shape (`preshape`; 0 where it does not pre-shape); nan with no such step. With `forces_n`
     ((steps, 5) N), only the steps before the fingertips first sum over `contact_n`: the closure that met the block,
-    not what followed. The lead is against the schedule's time, so a hand whose whole motion runs early leads too.
-    `policy margin` adds exactly such a lead to the demonstrator."""
-    end = len(actions)
-    if forces_n is not None:
-        touching = np.flatnonzero(np.asarray(forces_n).sum(1) > contact_n)
-        end = int(touching[0]) if len(touching) else end
-    bounds, reach = _schedule_bounds(task), [p for p, _ in PHASES].index("reach")
-    lead = []
-    for k in range(end):
-        i, u = _position(bounds, (k + 1) * task.dt)
-        if i == reach:
-            lead.append(closure_lead_rad(actions[k], preshape_closure(u, preshape)))
+    not what followed (`untouched_reach`). The lead is against the schedule's time, so a hand whose whole motion
+    runs early leads too. `policy margin` adds exactly such a lead to the demonstrator."""
+    lead = [closure_lead_rad(actions[k], preshape_closure(u, preshape))
+            for k, u in untouched_reach(len(actions), task, forces_n, contact_n)]
     return max(lead) if lead else float("nan")
 
 
@@ -208,22 +212,18 @@ def reach_path_m(block: BlockSpec, task: TaskConfig = TaskConfig(), config: Scri
     tracks its own twin, the hand pre-shapes on the schedule), so no simulation is needed."""
     demo = ScriptedPickPlace(config, task, scene)
     demo.reset(block)
-    reach_end = next(k for k in range(task.steps) if schedule_phase(k, task) not in ("approach", "reach"))
-    return np.array([grasp_point_m(demo.act(k, HOME, np.zeros(5)), config) for k in range(reach_end)])
+    end = untouched_reach(task.steps, task)[-1][0] + 1
+    return np.array([grasp_point_m(demo.act(k, HOME, np.zeros(5)), config) for k in range(end)])
 
 
-def reach_path_offset_m(actions: np.ndarray, path: np.ndarray, task: TaskConfig, config: ScriptedConfig =
-                        ScriptedConfig(), forces_n: np.ndarray | None = None, contact_n: float = 0.05) -> float:
+def reach_offset_m(actions: np.ndarray, path: np.ndarray, task: TaskConfig, config: ScriptedConfig =
+                   ScriptedConfig(), forces_n: np.ndarray | None = None, contact_n: float = 0.05) -> float:
     """How far a rollout's arm strayed from the demonstrator's way in (`reach_path_m`) in the reach [m]: the largest,
     over the reach's steps, of the distance from the set-point's grasp point (`actions`, (steps, 13) rad) to the
     nearest point of that path (any of its steps: a hand early or late along the way strays nothing); nan with no
-    such step. With `forces_n` ((steps, 5) N), only the steps before the fingertips first sum over `contact_n`, as
-    `reach_lead_rad`. The demonstrator's own set-points stray under 1 mm."""
-    end = len(actions)
-    if forces_n is not None:
-        touching = np.flatnonzero(np.asarray(forces_n).sum(1) > contact_n)
-        end = int(touching[0]) if len(touching) else end
-    steps = [k for k in range(min(end, len(actions))) if schedule_phase(k, task) == "reach"]
+    such step. With `forces_n`, only the steps before the first contact, as `reach_lead_rad`. A position only: a
+    hand turned about its grasp point strays nothing. The demonstrator's own set-points stray 0 (to rounding)."""
+    steps = [k for k, _ in untouched_reach(len(actions), task, forces_n, contact_n)]
     if not steps:
         return float("nan")
     return float(path_distance_m(np.array([grasp_point_m(actions[k], config) for k in steps]), path).max())
@@ -424,5 +424,5 @@ class ScriptedPickPlace:
 
 __all__ = ["CLOSING", "GRIP_PHASES", "HAND", "LEGACY_PRESHAPE", "PHASES", "ScriptedConfig", "ScriptedPickPlace",
            "broke_in", "check_preshape_task", "closure_lead_rad", "grasp_point_m", "hand_rotation", "min_jerk",
-           "path_distance_m", "preshape_closure", "reach_lead_rad", "reach_path_m", "reach_path_offset_m",
-           "resolve_preshape", "schedule_phase", "schedule_position"]
+           "path_distance_m", "preshape_closure", "reach_lead_rad", "reach_offset_m", "reach_path_m",
+           "resolve_preshape", "schedule_phase", "schedule_position", "untouched_reach"]

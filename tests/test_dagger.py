@@ -143,9 +143,10 @@ def test_a_hand_closing_ahead_in_the_reach_is_taken_over_before_it_touches_the_b
 
 
 def test_an_arm_off_the_experts_way_in_is_taken_over_and_the_expert_reaches_again():
-    """The straying rule (`--stray-limit`): the stand-in of the no-grip test above (its grasp point 5 cm too high: it
-    grips nothing) is taken over in the reach, the first step its grasp point lies over 2 cm off the expert's way in
-    (before any contact); the expert reaches again from the stand-off, grasps, lifts and places the block."""
+    """The straying rule (`--stray-limit`): the stand-in of test_a_hand_that_grips_above_the_block_... (its grasp
+    point 5 cm too high: it grips nothing) is taken over in the reach, the first step its grasp point lies over
+    2 cm off the expert's way in (before any contact); the expert reaches again from the stand-off, grasps, lifts
+    and places the block."""
     from policy.scripted import grasp_point_m, path_distance_m, reach_path_m
 
     seed = 1000

@@ -173,13 +173,14 @@ def test_policy_eval_rolls_the_scripted_group_out_with_the_demonstrations_pre_sh
     # a cached row from before the reach lead (the legacy pre-shape: the same key) loads, its lead n/a
     cache = tmp_path / "None" / "rollouts" / "scripted.jsonl"
     row = json.loads(cache.read_text())
-    del row["reach_lead_rad"]
+    del row["reach_lead_rad"], row["reach_offset_m"]
     cache.write_text(json.dumps(row) + "\n")
     report = evaluate([], None, tmp_path / "None", EvalConfig(episodes=1, seed=SEED, task="fragile", preshape=0.5,
                                                                 resume=True))
     (group,) = report["data"]["groups"]
     assert group["reach_lead_rad"] == [None] and group["successes"] == 1  # read back, not rolled out again
-    assert "| scripted | 1 | 0 | 0 / 0 / 0 | 0 | 0 | 0 | n/a |" in Path(report["markdown_path"]).read_text()
+    assert group["reach_offset_m"] == [None]
+    assert "| scripted | 1 | 0 | 0 / 0 / 0 | 0 | 0 | 0 | n/a | n/a |" in Path(report["markdown_path"]).read_text()
     with pytest.raises(ValueError, match="--preshape is the fragile demonstrator's .* not pick_place's"):
         evaluate([], None, tmp_path / "pp", EvalConfig(episodes=1, seed=SEED, task="pick_place", preshape=0.25))
 
@@ -204,7 +205,7 @@ def test_a_break_is_placed_on_the_scripted_schedule():
 
 
 def test_the_reach_offset_measures_the_arm_off_the_demonstrators_way_in_not_early_or_late_along_it():
-    from policy.scripted import grasp_point_m, reach_path_m, reach_path_offset_m, schedule_phase
+    from policy.scripted import grasp_point_m, path_distance_m, reach_offset_m, reach_path_m, schedule_phase
     from teleserver.drivers.sim import SimDriver, SimDriverConfig
 
     rollout = RolloutConfig(task=FRAGILE, cameras=())
@@ -216,22 +217,23 @@ def test_the_reach_offset_measures_the_arm_off_the_demonstrators_way_in_not_earl
     assert len(path) == reach[-1] + 1  # the approach and the reach
     # the demonstrator's rollout is its way in, set-point for set-point (its arm depends on nothing measured)
     np.testing.assert_allclose([grasp_point_m(a) for a in plain.actions[:len(path)]], path, atol=1e-9)
-    assert reach_path_offset_m(plain.actions, path, FRAGILE) < 1e-9
+    assert reach_offset_m(plain.actions, path, FRAGILE) < 1e-9
     # late by 10 steps along the same way: nothing; the reach lead would count such a hand as behind, this not
     late = np.concatenate([np.repeat(plain.actions[:1], 10, axis=0), plain.actions[:-10]])
-    assert reach_path_offset_m(late, path, FRAGILE) < 1e-9
-    # the wrist's last joint turned 0.1 rad through the reach: the grasp point (0.15 m out) swings off the way
+    assert reach_offset_m(late, path, FRAGILE) < 1e-9
+    # the wrist's last joint turned through the reach, up to 0.1 rad: the grasp point (0.15 m out) swings off the way
     turned = plain.actions.copy()
-    turned[reach, 6] += 0.1
-    off = max(np.linalg.norm(grasp_point_m(turned[k]) - grasp_point_m(plain.actions[k])) for k in reach)
-    got = reach_path_offset_m(turned, path, FRAGILE)
-    assert 0.005 < got <= off + 1e-9, (got, off)  # at most the displacement (the way may pass nearer); 7.9 mm
+    turned[reach, 6] += 0.1 * (np.arange(len(reach)) + 1) / len(reach)
+    dist = path_distance_m(np.array([grasp_point_m(turned[k]) for k in reach]), path)
+    moved = [np.linalg.norm(grasp_point_m(turned[k]) - grasp_point_m(plain.actions[k])) for k in reach]
+    assert np.all(dist <= np.array(moved) + 1e-9)  # at most the displacement (the way may pass nearer)
+    assert reach_offset_m(turned, path, FRAGILE) == pytest.approx(dist.max(), abs=1e-9) and dist.max() > 0.005
     forces = np.zeros((FRAGILE.steps, 5))
-    forces[reach[0] + 1:, 2] = 0.2  # touching from the reach's second step: only its first step counts
-    first = np.linalg.norm(grasp_point_m(turned[reach[0]]) - grasp_point_m(plain.actions[reach[0]]))
-    assert reach_path_offset_m(turned, path, FRAGILE, forces_n=forces) <= first + 1e-9
+    forces[reach[10]:, 2] = 0.2  # touching from the reach's 11th step: its first 10 count
+    assert reach_offset_m(turned, path, FRAGILE, forces_n=forces) == pytest.approx(dist[:10].max(), abs=1e-9)
+    assert dist[:10].max() < 0.3 * dist.max()
     forces[:, 2] = 0.2  # touching before the reach
-    assert np.isnan(reach_path_offset_m(turned, path, FRAGILE, forces_n=forces))
+    assert np.isnan(reach_offset_m(turned, path, FRAGILE, forces_n=forces))
 
 
 def test_the_committed_margin_table_comes_back_from_margin_json():
