@@ -114,7 +114,7 @@ def eval_config(a: argparse.Namespace):
                       camera_size=a.camera_size, device=a.device, threads=a.threads, eager=a.eager, demos=a.demos,
                       live=tuple(a.live), scripted=a.scripted, task=a.task, resume=a.resume,
                       obs_delay_s=a.obs_delay_ms / 1e3, query_hz=a.query_hz, camera_age_s=a.camera_age_ms / 1e3,
-                      force_input=a.force_input, preshape=a.preshape)
+                      force_input=a.force_input, preshape=a.preshape, arm=a.arm)
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
@@ -317,6 +317,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--force-input", choices=("measured", "zero"), default="measured",
                    help="what the policies are told the fingertip forces are: the sensors' (default), or 0 N "
                         "throughout (an ablation of Haptic-ACT's force input; ACT ignores it)")
+    e.add_argument("--arm", choices=("policy", "scripted"), default="policy",
+                   help="what drives the policies' arm: their own set-points (default), or the scripted "
+                        "demonstrator's, the policy keeping the hand (the hand's skill alone, the arm's error taken "
+                        "away; with --preshape, the demonstrations')")
     e.add_argument("--device", default="auto")
     e.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: on a 2-core machine with anything else running, 2 threads "

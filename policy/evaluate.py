@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.rollout import EpisodeRollout, RolloutConfig, ScriptedController, read_rows, run_episode
+from policy.rollout import (EpisodeRollout, RolloutConfig, ScriptedArmController, ScriptedController, read_rows,
+                            run_episode)
 from policy.scripted import (LEGACY_PRESHAPE, ScriptedConfig, broke_in, check_preshape_task, reach_lead_rad,
                              reach_path_m, reach_offset_m, resolve_preshape)
 from teleserver.provenance import describe
@@ -64,6 +65,9 @@ class EvalConfig:
     query_hz: float | None = None
     camera_age_s: float = 0.0  # the frames are this much older again than the state [s] (live: 26-53 ms p50 measured)
     force_input: str = "measured"  # InferenceConfig.force_input: "zero" tells the policies 0 N throughout (ablation)
+    # what drives the policies' arm: their own set-points ("policy"), or the scripted demonstrator's ("scripted": the
+    # hand's skill alone, policy.rollout.ScriptedArmController; the demonstrator pre-shaped as `preshape`)
+    arm: str = "policy"
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -76,6 +80,8 @@ class EvalConfig:
             raise ValueError(f"camera_age_s must be in [0, 1] s, got {self.camera_age_s}")
         if self.preshape is not None:
             ScriptedConfig(fragile_preshape=self.preshape)  # its range check
+        if self.arm not in ("policy", "scripted"):
+            raise ValueError(f"arm must be 'policy' or 'scripted', got {self.arm!r}")
 
 
 def _live_timing_text(cfg: EvalConfig) -> str:
@@ -355,7 +361,12 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         if cfg.force_input != "measured":  # (likewise)
             key["force_input"] = cfg.force_input
         key |= _preshape_key(cfg, task)  # the reach lead's reference
-        g = rollouts_group(label, PolicyController(runner), cfg, rollout, log, _cache(out, cfg, label), key)
+        controller = PolicyController(runner)
+        if cfg.arm == "scripted":  # (absent otherwise, as above)
+            key["arm"] = "scripted"
+            demonstrator = ScriptedConfig(fragile_preshape=resolve_preshape(cfg.preshape))
+            controller = ScriptedArmController(controller, demonstrator, task, rollout.scene())
+        g = rollouts_group(label, controller, cfg, rollout, log, _cache(out, cfg, label), key)
         trained = runner.training_provenance
         g.source = (f"{ck} (epoch {runner.epoch}, training seed {runner.cfg.train.seed}"
                     + (f", trained at {describe(trained).split(';')[0]})" if trained.get("git_commit") else ")"))
@@ -431,7 +442,9 @@ def _write(groups: list[GroupResult], comparisons: dict, cfg: EvalConfig, out: P
                         else f" with temporal ensembling m={cfg.ensemble_m}")
                      + _live_timing_text(cfg) + f"; cameras rendered at {cfg.camera_size[0]}x{cfg.camera_size[1]}"
                      + ("; the policies are told the fingertip forces are 0 N throughout (--force-input zero)"
-                        if cfg.force_input == "zero" else "") + ".")
+                        if cfg.force_input == "zero" else "")
+                     + ("; the policies' hands on the scripted demonstrator's arm (--arm scripted: the arm's error "
+                        "taken away, the hand's skill alone)" if cfg.arm == "scripted" else "") + ".")
     if cfg.live:
         setup.append("Live groups (`policy live-eval`): through `teleserver serve` on the realtime simulation, per "
                      "episode a scene reset, a settling pause, the handover to the running policy worker, driving for "

@@ -270,5 +270,38 @@ class ScriptedController:
         return self.demo.expert_action if self.demo.config.closure_noise > 0 else None
 
 
-__all__ = ["Controller", "EpisodeRecorder", "EpisodeRollout", "Observation", "RolloutConfig", "ScriptedController",
-           "read_rows", "run_episode"]
+class ScriptedArmController:
+    """A policy's hand on the scripted demonstrator's arm (`policy eval --arm scripted`): every set-point's seven arm
+    joints are the demonstrator's, its six hand DoFs the policy's. The hand's skill alone, the arm's error taken
+    away: the arm brings the hand to the block as in the demonstrations, so whether the block is grasped, lifted
+    whole and placed is decided by the closure the policy chose. The policy still sees everything it was trained
+    on (the cameras, the joints as measured, the forces) and its chunks still predict the arm; that part is unused."""
+
+    needs_images = True
+
+    def __init__(self, policy, config=None, task: TaskConfig = TaskConfig(), scene: SceneConfig = SceneConfig()
+                 ) -> None:
+        from policy.scripted import ScriptedConfig, ScriptedPickPlace
+
+        self.policy = policy
+        self.demo = ScriptedPickPlace(config or ScriptedConfig(), task, scene)
+
+    @property
+    def name(self) -> str:
+        return self.policy.name
+
+    def reset(self, block: BlockSpec, task: EpisodeTask | None = None) -> None:
+        self.policy.reset(block, task)
+        self.demo.reset(block, task=task)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        from policy.scripted import HAND
+
+        hand = np.asarray(self.policy.act(obs), dtype=float)[HAND]
+        q = np.array(self.demo.act(obs.step, obs.q, obs.forces_n), dtype=float)  # its arm tracks its own twin
+        q[HAND] = hand
+        return q
+
+
+__all__ = ["Controller", "EpisodeRecorder", "EpisodeRollout", "Observation", "RolloutConfig", "ScriptedArmController",
+           "ScriptedController", "read_rows", "run_episode"]
