@@ -268,3 +268,46 @@ def test_the_committed_margin_table_comes_back_from_margin_json():
         where = broke_in(g["events"], FRAGILE)
         n = sum(e.get("broke") is not None for e in g["events"])
         assert f"{label} {where['before']} / {where['close']} / {where['after']} of {n}" in flat, label
+
+
+def test_the_committed_wide_reach_table_comes_back_from_its_reports():
+    """docs/results/policy-cpu-small-fragile/README.md's wide-reach table, row by row, from the committed reports:
+    successes, breaks on the schedule, never lifted, grasps (before the lift), the medians of reach lead and offset,
+    and the grasp's lag behind the demonstrator on the same seed."""
+    import re
+
+    from policy.scripted import broke_in, schedule_phase
+
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "policy-cpu-small-fragile"
+
+    def groups(path):
+        return {g["name"]: g for g in json.loads((root / "wide" / path).read_text())["data"]["groups"]}
+
+    demo = groups("report.json")["scripted"]
+    demo_grasp = dict(zip(demo["seeds"], (e["grasp"] for e in demo["events"])))
+
+    def row(g):
+        ev, where = g["events"], broke_in(g["events"], FRAGILE)
+        grasps = [(s, e["grasp"]) for s, e in zip(g["seeds"], ev) if e["grasp"] is not None]
+        before = sum(schedule_phase(k, FRAGILE) in ("approach", "reach", "close") for _, k in grasps)
+        lag = [k - demo_grasp[s] for s, k in grasps if demo_grasp.get(s) is not None]
+        leads = [x for x in g["reach_lead_rad"] if x is not None]
+        offsets = [x for x in g["reach_offset_m"] if x is not None]
+        return [f"{g['successes']}/{g['episodes']}", f"{g['broke']} ({where['before']} / {where['close']} / "
+                f"{where['after']})", str(sum(e["lift"] is None for e in ev)), f"{len(grasps)} ({before})",
+                f"{np.median(leads):.3f}", f"{1e3 * np.median(offsets):.1f}",
+                f"{np.median(lag):+.0f}" if lag else "none grasped"]
+
+    expected = {"scripted demonstrator": demo}
+    for model, label in (("act", "ACT"), ("haptic-act", "Haptic-ACT")):
+        expected[f"{label}, its own arm"] = groups("report.json")[model]
+        expected[f"{label}, the demonstrator's arm"] = groups("scripted-arm/report.json")[f"{model}-arm"]
+        expected[f"{label}, the demonstrator's arm, chunk execution"] = \
+            groups(f"scripted-arm-chunk/{model}-report.json")[f"{model}-arm-chunk"]
+    text = (root / "README.md").read_text()
+    section = text[text.index("## The wider reach"):text.index("## Cost")]
+    rows = {cols[0]: cols[1:] for cols in ([c.strip() for c in ln.strip("|").split("|")]
+                                           for ln in section.splitlines() if re.match(r"\| (scripted|ACT|Haptic)", ln))}
+    assert rows.keys() == expected.keys()
+    for label, g in expected.items():
+        assert rows[label] == row(g), label
