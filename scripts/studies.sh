@@ -12,9 +12,11 @@
 #   fragile-fd         Haptic-ACT trained with force dropout 0.5 (~2 h)
 #   fragile-dart       Haptic-ACT on noise-injected (DART) demonstrations, then ACT on them too (~2 h + ~2 h)
 #   fragile-dagger     after fragile-dart: a round of simulated DAgger on its Haptic-ACT checkpoints (~1 h)
+#   fragile-dagger2    after fragile-dart: the same, the expert also correcting the closure and the arm (~1 h)
 #   fragile-margin     how far a closure error may go before the scripted grasp breaks the block (~10 min;
 #                      it reruns in full)
-#   fragile-wide       ACT and Haptic-ACT on demonstrations with a wider reach (pre-shape 0.25, not 0.5) (~4 h)
+#   fragile-wide       ACT and Haptic-ACT on demonstrations with a wider reach (pre-shape 0.25, not 0.5): a
+#                      screening (seed 0), its hands on the scripted arm, then seed 1 (~1.6 h + 25 min + ~1.6 h)
 #   pick               the paper's pick-and-place, 2 training seeds per model (~4 h)
 #   heavy              the heavy block (~4 h)
 #   compare            after the fragile steps: the success rates across studies (seconds)
@@ -30,8 +32,8 @@ WORK=${WORK:-runs/studies}
 PYTHON=${PYTHON:-.venv/bin/python}
 W=${WORKERS:-2}
 COMMON=(--collect-workers "$W" --train-workers "$W" --eval-workers "$W" --amp "${AMP:-auto}")
-STEPS=(fragile fragile-ablations fragile-fd fragile-dart fragile-dagger fragile-margin fragile-wide pick heavy
-       compare)
+STEPS=(fragile fragile-ablations fragile-fd fragile-dart fragile-dagger fragile-dagger2 fragile-margin fragile-wide
+       pick heavy compare)
 STEPS_ALL=("${STEPS[@]}")
 PRINT=
 if [[ "${1:-}" == "--print" ]]; then PRINT=1; shift; fi
@@ -62,6 +64,24 @@ ckpts() {  # study folder, model: its training seeds' last checkpoints
     echo "$1/ckpt/$2-s0/last.pt" "$1/ckpt/$2-s1/last.pt"
 }
 
+dagger_round() {  # folder, group name, the expert's extra take-over rules: DAgger on the DART Haptic-ACT checkpoints
+    local out=$1 name=$2 s
+    shift 2
+    for s in 0 1; do
+        policy correct "$WORK/study-fragile-dart/ckpt/haptic-act-s$s/last.pt" --out "$out/corrections-s$s" -n 50 \
+            --seed 2000 "$@"
+    done
+    for s in 0 1; do
+        policy train "$WORK/study-fragile-dart/demos/part-0" "$WORK/study-fragile-dart/demos/part-1" \
+            "$out/corrections-s$s" --corrections --init "$WORK/study-fragile-dart/ckpt/haptic-act-s$s/last.pt" \
+            --preset cpu-small --model haptic-act --task fragile --seed "$s" --epochs 150 --checkpoint-every 25 \
+            --amp off --resume --no-progress --out "$out/ckpt/haptic-act-s$s"
+    done
+    # shellcheck disable=SC2046
+    policy eval $(ckpts "$out" haptic-act) --names "$name,$name" -n 50 --seed 1000 --task fragile --threads 1 \
+        --no-scripted --temporal-ensemble 0.01 --resume --out "$out/report"
+}
+
 F=$WORK/study-fragile
 G=$WORK/dagger-fragile
 for step in "${STEPS[@]}"; do
@@ -85,24 +105,24 @@ for step in "${STEPS[@]}"; do
         [[ -n "$PRINT" ]] || cp -r "$WORK/study-fragile-dart/report" "$WORK/study-fragile-dart/report-haptic-act"
         policy study --task fragile --out "$WORK/study-fragile-dart" --closure-noise 0.02 "${COMMON[@]}" ;;
     fragile-dagger)  # the expert's corrections on seeds 2000-2049, a fine-tuning on them, the study's seeds
-        for s in 0 1; do
-            policy correct "$WORK/study-fragile-dart/ckpt/haptic-act-s$s/last.pt" --out "$G/corrections-s$s" -n 50 \
-                --seed 2000
-        done
-        for s in 0 1; do
-            policy train "$WORK/study-fragile-dart/demos/part-0" "$WORK/study-fragile-dart/demos/part-1" \
-                "$G/corrections-s$s" --corrections --init "$WORK/study-fragile-dart/ckpt/haptic-act-s$s/last.pt" \
-                --preset cpu-small --model haptic-act --task fragile --seed "$s" --epochs 150 --checkpoint-every 25 \
-                --amp off --resume --no-progress --out "$G/ckpt/haptic-act-s$s"
-        done
-        # shellcheck disable=SC2046
-        policy eval $(ckpts "$G" haptic-act) --names haptic-act-dagger,haptic-act-dagger -n 50 --seed 1000 \
-            --task fragile --threads 1 --no-scripted --temporal-ensemble 0.01 --resume --out "$G/report" ;;
+        dagger_round "$G" haptic-act-dagger ;;
+    fragile-dagger2)  # the same, the expert also taking over a hand closing ahead or an arm off its way in
+        dagger_round "$WORK/dagger2-fragile" haptic-act-dagger2 --lead-limit 0.1 --stray-limit 0.02 ;;
     fragile-margin)
         policy margin --preshape 0.5,0.25 --lead 0.05,0.1,0.125,0.15,0.2,0.3 --over 0.05,0.1,0.15,0.2 -n 50 --seed 1000 \
             --out "$WORK/fragile-margin" ;;
-    fragile-wide)
-        policy study --task fragile --out "$WORK/study-fragile-wide" --preshape 0.25 "${COMMON[@]}" ;;
+    fragile-wide)  # the screening (training seed 0; its report kept), its hands on the scripted arm, then both seeds
+        W=$WORK/study-fragile-wide
+        policy study --task fragile --out "$W" --preshape 0.25 --train-seeds 0 "${COMMON[@]}"
+        [[ -n "$PRINT" || -e "$W/report-seed0" ]] || cp -r "$W/report" "$W/report-seed0"
+        ARM=(--arm scripted --preshape 0.25 --task fragile --threads 1 --no-scripted --resume)
+        policy eval "$W/ckpt/act-s0/last.pt" "$W/ckpt/haptic-act-s0/last.pt" --names act-arm,haptic-act-arm \
+            "${ARM[@]}" --temporal-ensemble 0.01 -n 50 --seed 1000 --out "$WORK/fragile-wide-scripted-arm"
+        for m in act haptic-act; do
+            policy eval "$W/ckpt/$m-s0/last.pt" --names "$m-arm-chunk" "${ARM[@]}" --query-every 10 -n 20 \
+                --seed 1000 --out "$WORK/fragile-wide-scripted-arm-chunk/$m"
+        done
+        policy study --task fragile --out "$W" --preshape 0.25 "${COMMON[@]}" ;;
     pick)
         policy study --task pick_place --out "$WORK/study-pick" "${COMMON[@]}" ;;
     heavy)

@@ -24,34 +24,47 @@ def test_every_step_is_a_policy_command_the_cli_takes():
     lines = [ln.removeprefix("+ policy ") for ln in p.stdout.splitlines()]
     assert lines and all(not ln.startswith("+") for ln in lines)
     args = [build_parser().parse_args(shlex.split(ln)) for ln in lines]  # SystemExit on a flag the CLI lacks
-    assert [a.command for a in args] == ["study", "eval", "eval", "study", "study", "study", "correct", "correct",
-                                         "train", "train", "eval", "margin", "study", "study", "study", "compare"]
+    dagger_round = ["correct", "correct", "train", "train", "eval"]
+    assert [a.command for a in args] == ["study", "eval", "eval", "study", "study", "study", *dagger_round,
+                                         *dagger_round, "margin", "study", "eval", "eval", "eval", "study", "study",
+                                         "study", "compare"]
     studies = [study_config(a) for a in args if a.command == "study"]
-    assert [(s.task, s.force_dropout, s.closure_noise, s.preshape, s.models) for s in studies] == [
-        ("fragile", 0.0, 0.0, None, ("act", "haptic-act")),
-        ("fragile", 0.5, 0.0, None, ("haptic-act",)),
-        ("fragile", 0.0, 0.02, None, ("haptic-act",)),  # the screening, then ACT on the same demonstrations
-        ("fragile", 0.0, 0.02, None, ("act", "haptic-act")),
-        ("fragile", 0.0, 0.0, 0.25, ("act", "haptic-act")),  # the wider reach
-        ("pick_place", 0.0, 0.0, None, ("act", "haptic-act")),
-        ("heavy", 0.0, 0.0, None, ("act", "haptic-act"))]
+    assert [(s.task, s.force_dropout, s.closure_noise, s.preshape, s.models, s.train_seeds) for s in studies] == [
+        ("fragile", 0.0, 0.0, None, ("act", "haptic-act"), (0, 1)),
+        ("fragile", 0.5, 0.0, None, ("haptic-act",), (0, 1)),
+        ("fragile", 0.0, 0.02, None, ("haptic-act",), (0, 1)),  # the screening, then ACT on the same demonstrations
+        ("fragile", 0.0, 0.02, None, ("act", "haptic-act"), (0, 1)),
+        ("fragile", 0.0, 0.0, 0.25, ("act", "haptic-act"), (0,)),  # the wider reach: its screening, then both seeds
+        ("fragile", 0.0, 0.0, 0.25, ("act", "haptic-act"), (0, 1)),
+        ("pick_place", 0.0, 0.0, None, ("act", "haptic-act"), (0, 1)),
+        ("heavy", 0.0, 0.0, None, ("act", "haptic-act"), (0, 1))]
     # the cpu budget (the committed results' seeds and sizes), the environment's precision and folder
-    assert all((s.preset, s.demos, s.train_seeds, s.eval_episodes, s.amp) == ("cpu-small", 50, (0, 1), 50, "off")
-               for s in studies)
+    assert all((s.preset, s.demos, s.eval_episodes, s.amp) == ("cpu-small", 50, 50, "off") for s in studies)
     assert [str(a.out) for a in args if a.command == "study"][:2] == ["/w/study-fragile", "/w/study-fragile-fd"]
     # the ablations evaluate the fragile study's own checkpoints on the study's held-out seeds
-    chunk, zero, dagger = (a for a in args if a.command == "eval")
+    chunk, zero, dagger, dagger2, arm, arm_chunk, arm_chunk_h = (a for a in args if a.command == "eval")
     assert str(chunk.checkpoints[0]) == "/w/study-fragile/ckpt/act-s0/last.pt" and chunk.query_every == 10
     assert zero.force_input == "zero" and zero.seed == 1000 and zero.episodes == 50
-    # the DAgger round: the DART study's Haptic-ACT checkpoints corrected, fine-tuned, evaluated on the same seeds
+    # the DAgger rounds: the DART study's Haptic-ACT checkpoints corrected, fine-tuned, evaluated on the same seeds;
+    # the second with the closure and the arm rules
     corrects = [a for a in args if a.command == "correct"]
     assert [str(a.checkpoint) for a in corrects] == [f"/w/study-fragile-dart/ckpt/haptic-act-s{s}/last.pt"
-                                                     for s in (0, 1)]
+                                                     for s in (0, 1)] * 2
     assert all(a.seed == 2000 and a.episodes == 50 for a in corrects)
+    assert [(a.lead_limit, a.stray_limit) for a in corrects] == [(None, None)] * 2 + [(0.1, 0.02)] * 2
     trains = [a for a in args if a.command == "train"]
     assert [a.flag_init for a in trains] == [str(a.checkpoint) for a in corrects]
     assert all(a.flag_corrections and a.data[-1] == str(c.out) for a, c in zip(trains, corrects))
-    assert [str(c) for c in dagger.checkpoints] == [f"{a.out}/last.pt" for a in trains] and dagger.seed == 1000
+    for round_eval, round_trains in ((dagger, trains[:2]), (dagger2, trains[2:])):
+        assert [str(c) for c in round_eval.checkpoints] == [f"{a.out}/last.pt" for a in round_trains]
+        assert round_eval.seed == 1000 and round_eval.episodes == 50
+    # the wide screening's seed-0 checkpoints on the scripted arm: with the ensemble, then chunk execution
+    wide = [f"/w/study-fragile-wide/ckpt/{m}-s0/last.pt" for m in ("act", "haptic-act")]
+    assert [str(c) for c in arm.checkpoints] == wide and arm.temporal_ensemble == 0.01 and arm.episodes == 50
+    assert [str(a.checkpoints[0]) for a in (arm_chunk, arm_chunk_h)] == wide
+    assert all(a.arm == "scripted" and a.preshape == 0.25 and a.seed == 1000 for a in (arm, arm_chunk, arm_chunk_h))
+    assert all(a.query_every == 10 and a.temporal_ensemble is None and a.episodes == 20
+               for a in (arm_chunk, arm_chunk_h))
     # the margin sweep: the demonstrations' pre-shape and the wider one, on the held-out seeds
     (margin,) = (a for a in args if a.command == "margin")
     assert margin.preshape == (0.5, 0.25) and margin.seed == 1000 and margin.episodes == 50
