@@ -125,10 +125,11 @@ class TakeoverController:
         grasp = np.asarray(forces_n, dtype=float)[_GRASPING]
         if phase in ("reach", "close") and grasp.max() > self.config.force_ratio * target:
             return "pressing"
-        if self.config.lead_rad is not None and last is not None and self.expert.phase_of(step - 1) == "reach":
+        in_reach = last is not None and self.expert.phase_of(step - 1) == "reach"  # the last set-point's phase
+        if in_reach and self.config.lead_rad is not None:
             if closure_lead_rad(last, self.expert.reach_closure(step - 1)) > self.config.lead_rad:
                 return "leading"
-        if self.config.stray_m is not None and last is not None and self.expert.phase_of(step - 1) == "reach":
+        if in_reach and self.config.stray_m is not None:
             if path_distance_m(grasp_point_m(last, self.expert.config)[None], self._path)[0] > self.config.stray_m:
                 return "straying"
         if (self.config.grip_check and phase == "lift" and self.expert.phase_of(step - 1) == "close"

@@ -334,6 +334,8 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     # (the training and collection commands follow, read from the checkpoints and the demonstrations' summary)
     variant = cfg.task
     trained_for: dict[str, str] = {}
+    # the scripted demonstrator of the scripted group and of `--arm scripted` (the demonstrations' pre-shape)
+    demonstrator = ScriptedConfig(fragile_preshape=resolve_preshape(cfg.preshape))
     task = TaskConfig(variant=variant or "pick_place")
     for i, ck in enumerate(checkpoints):
         runner = PolicyRunner(ck, InferenceConfig(cfg.ensemble_m, cfg.query_every, cfg.device, cfg.threads,
@@ -364,7 +366,6 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
         controller = PolicyController(runner)
         if cfg.arm == "scripted":  # (absent otherwise, as above)
             key["arm"] = "scripted"
-            demonstrator = ScriptedConfig(fragile_preshape=resolve_preshape(cfg.preshape))
             controller = ScriptedArmController(controller, demonstrator, task, rollout.scene())
         g = rollouts_group(label, controller, cfg, rollout, log, _cache(out, cfg, label), key)
         trained = runner.training_provenance
@@ -379,7 +380,6 @@ def evaluate(checkpoints: list[Path], names: list[str] | None, out_dir: Path, cf
     if cfg.scripted:
         rollout = RolloutConfig(task=task, cameras=(), camera_size=cfg.camera_size)
         key = {"scripted": True, "task": task.variant} | _preshape_key(cfg, task)
-        demonstrator = ScriptedConfig(fragile_preshape=resolve_preshape(cfg.preshape))
         groups.append(rollouts_group("scripted", ScriptedController(demonstrator, task=task), cfg, rollout, log,
                                      _cache(out, cfg, "scripted"), key))
     for path in cfg.live:

@@ -281,9 +281,9 @@ class ScriptedArmController:
 
     def __init__(self, policy, config=None, task: TaskConfig = TaskConfig(), scene: SceneConfig = SceneConfig()
                  ) -> None:
-        from policy.scripted import ScriptedConfig, ScriptedPickPlace
+        from policy.scripted import HAND, ScriptedConfig, ScriptedPickPlace
 
-        self.policy = policy
+        self.policy, self._hand = policy, HAND
         self.demo = ScriptedPickPlace(config or ScriptedConfig(), task, scene)
 
     @property
@@ -295,11 +295,9 @@ class ScriptedArmController:
         self.demo.reset(block, task=task)
 
     def act(self, obs: Observation) -> np.ndarray:
-        from policy.scripted import HAND
-
-        hand = np.asarray(self.policy.act(obs), dtype=float)[HAND]
+        hand = np.asarray(self.policy.act(obs), dtype=float)[self._hand]
         q = np.array(self.demo.act(obs.step, obs.q, obs.forces_n), dtype=float)  # its arm tracks its own twin
-        q[HAND] = hand
+        q[self._hand] = hand
         return q
 
 
